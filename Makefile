@@ -1,0 +1,47 @@
+# Two commands for a new user: `make run` (the main job) and `make test`.
+# Each creates the local virtualenv .venv and installs what it needs on first use.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+RUNS   ?= runs
+EPISODES ?= 30
+
+# MuJoCo's offscreen renderer without a display (works without a GPU here).
+export MUJOCO_GL ?= egl
+
+.PHONY: run test install bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build)
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e ".[rl,dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# The main job (for now): baseline evaluation on held-out scenarios and a rendered clip.
+run: $(STAMP)
+	$(BIN)/avmc eval --controller hand-tuned --config 4-6-E --episodes $(EPISODES) --seed 0 \
+		--out $(RUNS)/baselines/hand-tuned-4-6-E
+	$(BIN)/avmc eval --controller best-fixed --config 4-6-E --episodes $(EPISODES) --seed 0 \
+		--out $(RUNS)/baselines/best-fixed-4-6-E
+	$(BIN)/avmc render --controller hand-tuned --config 4-6-E --seed 0 \
+		--out $(RUNS)/baselines/hand-tuned-4-6-E.mp4
+
+test: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/env_speed.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
+
+clean:
+	rm -rf $(VENV) $(RUNS) .pytest_cache

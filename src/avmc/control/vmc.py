@@ -1,0 +1,120 @@
+"""Virtual Model Control: virtual spring-dampers at arm nodes, mapped to joint torques.
+
+For every node i of a configuration (paper eqs. 1-4):
+
+    F_i      = Kp_i (p_tar - p_i) - Kd_i pdot_i             force on the arm at node i (eq. 2)
+    tau_task = sum_i w_i J_i^T F_i                          Jacobian-transpose mapping (eq. 3)
+    tau      = clip(tau_task + tau_g, -tau_max, tau_max)    gravity compensation, saturation (eq. 4)
+
+with J_i the 3 x nv translational Jacobian of node i, w_i the configuration's weights and tau_g
+the gravity torque that MuJoCo computes (``data.qfrc_gravcomp``; Coriolis excluded). The paper's
+eq. 2 writes the gradient of the energy of eq. 1; the force it exerts *on the robot* is the
+attractive one above (DESIGN.md). All nodes are pulled toward the same target.
+
+The motors receive tau_task; MuJoCo adds tau_g and clamps the joint total to tau_max (see
+``assets/panda.xml``), so the torque the arm feels is exactly the ``torque_nm`` computed here.
+The law is a numba kernel (``vmc_torque``) so that the environment step stays cheap;
+:class:`VirtualModelController` is its pure-function front: (model, data, gains, target) -> tau.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numba import njit
+
+from avmc.control.configuration import NodeConfiguration, stick_breaking
+from avmc.control.gains import VMCGains
+from avmc.robot.kinematics import chain_mask, node_kinematics
+
+
+@dataclass(slots=True)
+class NodeKinematics:
+    """Where the k nodes are and how they move (world frame)."""
+
+    position_m: np.ndarray  # (k, 3) p_i
+    velocity_m_s: np.ndarray  # (k, 3) pdot_i = J_i qdot
+    jacobian: np.ndarray  # (3k, nv) J_i stacked row-wise
+
+
+@dataclass(slots=True)
+class VMCOutput:
+    """What one controller evaluation computed (SI units, k nodes, nv joints)."""
+
+    torque_nm: np.ndarray  # (nv,) tau, eq. 4
+    task_torque_nm: np.ndarray  # (nv,) tau_task, eq. 3
+    node_force_n: np.ndarray  # (k, 3) F_i, eq. 2
+    weights: np.ndarray  # (k,) w_i
+
+
+@njit(cache=True)
+def vmc_torque(
+    position, velocity, jacobian, stiffness, damping, coordination, target, gravity, limit,
+    force_out, weights_out, task_out, torque_out,
+):  # pragma: no cover - numba
+    """Eqs. 2-4 for k nodes; writes F_i, w_i, tau_task and tau into the *_out arrays."""
+    stick_breaking(coordination, weights_out)
+    nv = task_out.shape[0]
+    task_out[:] = 0.0
+    for i in range(position.shape[0]):
+        for c in range(3):
+            f = stiffness[i] * (target[c] - position[i, c]) - damping[i] * velocity[i, c]  # eq. 2
+            force_out[i, c] = f
+            wf = weights_out[i] * f
+            for j in range(nv):
+                task_out[j] += jacobian[3 * i + c, j] * wf  # eq. 3
+    for j in range(nv):
+        torque_out[j] = min(max(task_out[j] + gravity[j], -limit[j]), limit[j])  # eq. 4
+
+
+@dataclass(frozen=True)
+class VirtualModelController:
+    """A node configuration compiled against one MuJoCo model (site ids, chains, torque limit)."""
+
+    configuration: NodeConfiguration
+    site_ids: np.ndarray
+    site_chain: np.ndarray
+    torque_limit_nm: np.ndarray
+
+    @classmethod
+    def compile(
+        cls, model: mujoco.MjModel, configuration: NodeConfiguration, torque_limit_nm: np.ndarray
+    ) -> VirtualModelController:
+        site_ids = np.array([model.site(s).id for s in configuration.sites], dtype=np.int64)
+        limit = np.asarray(torque_limit_nm, dtype=float)
+        if limit.shape != (model.nv,) or np.any(limit <= 0):
+            raise ValueError(f"torque limit must be {model.nv} positive numbers, got {limit}")
+        chain = chain_mask(model, model.site_bodyid[site_ids])
+        return cls(configuration, site_ids, chain, limit)
+
+    def node_kinematics(self, model: mujoco.MjModel, data: mujoco.MjData) -> NodeKinematics:
+        """Positions, velocities and Jacobians of the nodes at the current state."""
+        k = self.site_ids.size
+        nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)), np.empty((3 * k, model.nv)))
+        node_kinematics(data.site_xpos, self.site_ids, self.site_chain, data.xaxis, data.xanchor,
+                        data.qvel, nodes.position_m, nodes.velocity_m_s, nodes.jacobian)
+        return nodes
+
+    def torque(
+        self,
+        nodes: NodeKinematics,
+        gains: VMCGains,
+        target_m: np.ndarray,
+        gravity_torque_nm: np.ndarray,
+    ) -> VMCOutput:
+        """Eqs. 2-4 from node kinematics, gains, target and the gravity torque tau_g."""
+        k, nv = self.site_ids.size, self.torque_limit_nm.size
+        out = VMCOutput(np.empty(nv), np.empty(nv), np.empty((k, 3)), np.empty(k))
+        vmc_torque(nodes.position_m, nodes.velocity_m_s, nodes.jacobian, gains.stiffness_n_per_m,
+                   gains.damping_n_s_per_m, gains.coordination, target_m, gravity_torque_nm,
+                   self.torque_limit_nm, out.node_force_n, out.weights, out.task_torque_nm,
+                   out.torque_nm)
+        return out
+
+    def __call__(
+        self, model: mujoco.MjModel, data: mujoco.MjData, gains: VMCGains, target_m: np.ndarray
+    ) -> VMCOutput:
+        """Joint torques for the current state of ``data`` (kinematics must be up to date)."""
+        return self.torque(self.node_kinematics(model, data), gains, target_m, data.qfrc_gravcomp)

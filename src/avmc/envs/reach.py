@@ -1,0 +1,233 @@
+"""ReachEnv: the Panda reaches a target beside compliant obstacles while a policy retunes its VMC.
+
+* Observation (eq. 5): for each node i of the configuration [p_i, pdot_i, p_tar - p_i], then p_tar
+  (9k + 3 numbers, float32; 30 for 4-6-E). Optionally each obstacle's centre and radius.
+* Action: [-1, 1]^n mapped affinely onto the gain box (``avmc.control.gains``): 8 numbers for
+  4-6-E, 5 for 6-E, 2 for E.
+* Reward (eq. 9): R = -|p_E - p_tar|^2 - lambda_tau |tau|^2 - lambda_F F_rep^2, every term in info.
+* Episodes last ``episode_steps`` (600 = 2.5 s at 240 Hz) and are truncated there; there is no
+  termination on success. A non-finite action or an unstable simulation terminates the episode
+  with ``info["invalid_action"]`` or ``info["unstable"]`` set and a finite penalty equal to the
+  largest possible per-step error-and-torque penalty times the steps left, so that blowing up
+  never pays.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from avmc.control.configuration import NodeConfiguration
+from avmc.control.gains import (
+    DEFAULT_DAMPING_RANGE_N_S_PER_M,
+    DEFAULT_STIFFNESS_RANGE_N_PER_M,
+    GainBox,
+    VMCGains,
+)
+from avmc.control.vmc import NodeKinematics, VirtualModelController
+from avmc.robot.kinematics import node_kinematics
+from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
+from avmc.robot.scene import Scene
+
+# Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
+MAX_ERROR_M = 1.9
+
+
+@njit(cache=True)
+def observe(
+    site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, target,
+    position_out, velocity_out, jacobian_out, obs_out,
+):  # pragma: no cover - numba
+    """Node kinematics and the observation of eq. 5; returns the end-effector error [m]."""
+    node_kinematics(site_xpos, site_ids, site_chain, xaxis, xanchor, qvel,
+                    position_out, velocity_out, jacobian_out)
+    k = site_ids.shape[0]
+    for i in range(k):
+        for c in range(3):
+            obs_out[9 * i + c] = position_out[i, c]
+            obs_out[9 * i + 3 + c] = velocity_out[i, c]
+            obs_out[9 * i + 6 + c] = target[c] - position_out[i, c]
+    error2 = 0.0
+    for c in range(3):
+        obs_out[9 * k + c] = target[c]
+        error2 += (target[c] - position_out[k - 1, c]) ** 2
+    return np.sqrt(error2)
+
+
+class EnvConfig(BaseModel):
+    """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    configuration: str = "4-6-E"
+    torque_limit: Literal["paper", "franka"] = "paper"
+    episode_steps: int = Field(600, gt=0)
+    lambda_torque: float = Field(1e-4, ge=0, allow_inf_nan=False)
+    lambda_force: float = Field(1e-4, ge=0, allow_inf_nan=False)
+    stiffness_range_n_per_m: tuple[float, float] = DEFAULT_STIFFNESS_RANGE_N_PER_M
+    damping_range_n_s_per_m: tuple[float, float] = DEFAULT_DAMPING_RANGE_N_S_PER_M
+    n_obstacles: int = Field(1, ge=0, le=8)
+    obstacle_observation: bool = False
+
+    @field_validator("configuration")
+    @classmethod
+    def _known_configuration(cls, name: str) -> str:
+        return NodeConfiguration.parse(name).name
+
+
+class ReachEnv(gym.Env):
+    """Gymnasium environment ``avmc/PandaReach-v0`` (see module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+        self.config = EnvConfig(**config)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unknown render_mode {render_mode!r}; allowed: rgb_array")
+        self.render_mode = render_mode
+        self.configuration = NodeConfiguration.parse(self.config.configuration)
+        self.distribution = ScenarioDistribution(n_obstacles=self.config.n_obstacles)
+        self.scene = Scene(self.config.n_obstacles, self.config.torque_limit)
+        self.controller = VirtualModelController.compile(
+            self.scene.model, self.configuration, self.scene.torque_limit_nm
+        )
+        self.gain_box = GainBox(
+            self.configuration,
+            self.config.stiffness_range_n_per_m,
+            self.config.damping_range_n_s_per_m,
+        )
+        k = self.configuration.n_nodes
+        obs_dim = 9 * k + 3 + (4 * self.config.n_obstacles if self.config.obstacle_observation else 0)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
+        limit = self.scene.torque_limit_nm
+        self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)
+        self._ee = k - 1  # the end-effector is the last node
+        self.scenario: Scenario | None = None
+        self.nodes: NodeKinematics | None = None
+        self.last_gains: VMCGains | None = None
+        self.last_torque_nm = np.zeros(self.scene.model.nv)
+        self._steps = 0
+        self.error_m = float("nan")
+        self._last_obs = np.zeros(obs_dim, dtype=np.float32)
+        self._renderer: mujoco.Renderer | None = None
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode: ``options={"scenario": Scenario}`` fixes it, else one is sampled."""
+        super().reset(seed=seed)
+        scenario = (options or {}).get("scenario")
+        if scenario is None:
+            scenario = sample_scenario(self.distribution, self.np_random)
+        self.scenario = scenario
+        self.scene.reset(scenario)
+        self._steps = 0
+        self.last_gains = None
+        self.last_torque_nm = np.zeros(self.scene.model.nv)
+        obs = self._observe()
+        return obs, {"error_m": self.error_m}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self.nodes is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, "
+                             f"got {action.shape}")
+        if not np.isfinite(action).all():
+            return self._abort("invalid_action", "non-finite action")
+        try:
+            gains = self.gain_box.to_gains(action)
+        except ValueError:
+            return self._abort("invalid_action", "non-finite action")
+        out = self.controller.torque(
+            self.nodes, gains, self.scene.target_m, self.scene.views.qfrc_gravcomp
+        )
+        result = self.scene.step(out.task_torque_nm)
+        self.last_gains, self.last_torque_nm = gains, out.torque_nm
+        if result.unstable:
+            return self._abort("unstable", result.reason)
+        self._steps += 1
+        obs = self._observe()
+        error = self.error_m
+        reward_error = -error * error
+        reward_torque = -self.config.lambda_torque * float(out.torque_nm @ out.torque_nm)
+        reward_force = -self.config.lambda_force * result.force_rep_n**2
+        info = {
+            "error_m": error,
+            "force_rep_n": result.force_rep_n,
+            "reward_error": reward_error,
+            "reward_torque": reward_torque,
+            "reward_force": reward_force,
+            "unstable": False,
+            "invalid_action": False,
+        }
+        truncated = self._steps >= self.config.episode_steps
+        reward = reward_error + reward_torque + reward_force  # eq. 9
+        return obs, reward, False, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        from avmc.experiments.render import default_camera, render_options
+
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.scene.model, 480, 640)
+        self._renderer.update_scene(self.scene.data, default_camera(), render_options())
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def elapsed_steps(self) -> int:
+        return self._steps
+
+    def _observe(self) -> np.ndarray:
+        """Refresh node kinematics and the end-effector error; return the observation (eq. 5)."""
+        k, views, c = self.configuration.n_nodes, self.scene.views, self.controller
+        self.nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)),
+                                    np.empty((3 * k, self.scene.model.nv)))
+        obs = np.empty(self.observation_space.shape[0])
+        self.error_m = float(observe(
+            views.site_xpos, c.site_ids, c.site_chain, views.xaxis, views.xanchor, views.qvel,
+            self.scene.target_m, self.nodes.position_m, self.nodes.velocity_m_s,
+            self.nodes.jacobian, obs,
+        ))
+        if self.config.obstacle_observation:
+            obstacles = self.scene.obstacles
+            n = obstacles.radius_m.size
+            extra = np.zeros((self.config.n_obstacles, 4))
+            extra[:n, :3], extra[:n, 3] = obstacles.center_m, obstacles.radius_m
+            obs[9 * k + 3 :] = extra.ravel()
+        self._last_obs = obs.astype(np.float32)
+        return self._last_obs
+
+    def _abort(self, flag: str, reason: str) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """End the episode with a finite penalty and a flag; the observation stays finite."""
+        steps_left = max(self.config.episode_steps - self._steps, 1)
+        penalty = -self._max_step_penalty * steps_left
+        self._steps += 1
+        obs = np.nan_to_num(self._last_obs, nan=0.0, posinf=0.0, neginf=0.0)
+        info = {
+            "error_m": self.error_m,
+            "force_rep_n": 0.0,
+            "reward_error": 0.0,
+            "reward_torque": 0.0,
+            "reward_force": 0.0,
+            "penalty": penalty,
+            "unstable": flag == "unstable",
+            "invalid_action": flag == "invalid_action",
+            "reason": reason,
+        }
+        return obs, penalty, True, False, info

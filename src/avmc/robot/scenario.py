@@ -1,0 +1,146 @@
+"""Seeded reaching scenarios: start pose, target and compliant obstacles "extremely nearby".
+
+Distribution (documented in docs/scenarios.md):
+
+* start: the ready pose plus uniform joint noise of +-0.05 rad;
+* target: uniform in the box x 0.35-0.65 m, y -0.3-0.3 m, z 0.2-0.6 m (world frame, base at origin);
+* each obstacle: a sphere of radius 4-6 cm beside the end of the approach: its centre lies 0-10 cm
+  back from the target along the straight line to the start TCP and, perpendicular to that line in
+  a random direction, at radius + 2-6 cm from it. Its surface is thus a few centimetres from the
+  target and from the straight path, within reach of the 21 cm wide Franka Hand: a stiff, straight
+  end-effector reach presses into it (peak F_rep ~70 N for Kp = 1500 N/m) while a compliant reach
+  only grazes it (~14 N at Kp = 60 N/m), at the cost of reach time and accuracy;
+* obstacle stiffness log-uniform in 300-5000 N/m, damping ratio 0.5 against a 1 kg reference mass.
+
+Training and held-out evaluation draw from independent streams of one root seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from avmc.robot import panda
+
+SPLITS = ("train", "eval")
+
+
+@dataclass(frozen=True)
+class CompliantSphere:
+    """A spherical obstacle that pushes back with a linear spring-damper on penetration."""
+
+    center_m: tuple[float, float, float]
+    radius_m: float
+    stiffness_n_per_m: float
+    damping_n_s_per_m: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One episode's initial state: joint angles, target position and obstacles."""
+
+    start_q_rad: tuple[float, ...]
+    target_m: tuple[float, float, float]
+    obstacles: tuple[CompliantSphere, ...] = ()
+
+
+@dataclass(frozen=True)
+class ScenarioDistribution:
+    """Parameters of the scenario distribution (SI units)."""
+
+    start_noise_rad: float = 0.05
+    target_low_m: tuple[float, float, float] = (0.35, -0.3, 0.2)
+    target_high_m: tuple[float, float, float] = (0.65, 0.3, 0.6)
+    n_obstacles: int = 1
+    obstacle_radius_m: tuple[float, float] = (0.04, 0.06)
+    obstacle_path_offset_m: tuple[float, float] = (0.0, 0.10)
+    obstacle_lateral_clearance_m: tuple[float, float] = (0.02, 0.06)
+    stiffness_n_per_m: tuple[float, float] = (300.0, 5000.0)
+    damping_ratio: float = 0.5
+    reference_mass_kg: float = 1.0
+    start_clearance_m: float = 0.08
+    floor_clearance_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.n_obstacles < 0:
+            raise ValueError(f"n_obstacles must be >= 0, got {self.n_obstacles}")
+        for name in ("obstacle_radius_m", "obstacle_path_offset_m",
+                     "obstacle_lateral_clearance_m", "stiffness_n_per_m"):
+            low, high = getattr(self, name)
+            if not low <= high:
+                raise ValueError(f"{name} must satisfy low <= high, got {(low, high)}")
+        if self.obstacle_radius_m[0] <= 0 or self.stiffness_n_per_m[0] <= 0:
+            raise ValueError("obstacle radius and stiffness must be positive")
+        if np.any(np.asarray(self.target_low_m) > np.asarray(self.target_high_m)):
+            raise ValueError("target_low_m must not exceed target_high_m")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _random_perpendicular(axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    v -= v.dot(axis) * axis
+    return _unit(v)
+
+
+def sample_scenario(dist: ScenarioDistribution, rng: np.random.Generator) -> Scenario:
+    """Draw one scenario; rejection keeps obstacles off the start pose and above the floor.
+
+    If a target leaves no room for its obstacles (it lies too close to the start pose), the
+    target is drawn again.
+    """
+    noise = rng.uniform(-dist.start_noise_rad, dist.start_noise_rad, size=panda.N_JOINTS)
+    q0 = np.clip(panda.READY_POSE_RAD + noise, panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD)
+    arm_points = np.array([f[:3, 3] for f in panda.dh_frames(q0)])  # joints, flange, TCP
+    while True:
+        target = rng.uniform(dist.target_low_m, dist.target_high_m)
+        obstacles = _sample_obstacles(dist, rng, target, arm_points)
+        if obstacles is not None:
+            return Scenario(tuple(q0.tolist()), tuple(target.tolist()), obstacles)
+
+
+def _sample_obstacles(
+    dist: ScenarioDistribution,
+    rng: np.random.Generator,
+    target: np.ndarray,
+    arm_points: np.ndarray,
+    max_tries: int = 100,
+) -> tuple[CompliantSphere, ...] | None:
+    back = _unit(arm_points[-1] - target)  # from the target back toward the start TCP
+    obstacles: list[CompliantSphere] = []
+    for _ in range(max_tries):
+        if len(obstacles) == dist.n_obstacles:
+            return tuple(obstacles)
+        radius = rng.uniform(*dist.obstacle_radius_m)
+        along = rng.uniform(*dist.obstacle_path_offset_m)
+        lateral = radius + rng.uniform(*dist.obstacle_lateral_clearance_m)
+        center = target + along * back + lateral * _random_perpendicular(back, rng)
+        stiffness = float(np.exp(rng.uniform(*np.log(dist.stiffness_n_per_m))))
+        if center[2] - radius < dist.floor_clearance_m:
+            continue
+        if np.min(np.linalg.norm(arm_points - center, axis=1)) < radius + dist.start_clearance_m:
+            continue
+        damping = 2.0 * dist.damping_ratio * np.sqrt(stiffness * dist.reference_mass_kg)
+        obstacles.append(
+            CompliantSphere(tuple(center.tolist()), float(radius), stiffness, float(damping))
+        )
+    return tuple(obstacles) if len(obstacles) == dist.n_obstacles else None
+
+
+def split_rng(seed: int, split: str) -> np.random.Generator:
+    """An independent random stream per split ("train" or "eval") of one root seed."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; allowed: {', '.join(SPLITS)}")
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(SPLITS.index(split),)))
+
+
+def sample_scenarios(
+    n: int, seed: int, split: str = "eval", dist: ScenarioDistribution | None = None
+) -> list[Scenario]:
+    """``n`` scenarios from the ``split`` stream of ``seed`` (held-out evaluation by default)."""
+    rng = split_rng(seed, split)
+    dist = dist or ScenarioDistribution()
+    return [sample_scenario(dist, rng) for _ in range(n)]

@@ -1,0 +1,169 @@
+"""The MuJoCo scene: the Panda, a floor, a target marker and compliant obstacle slots.
+
+The simulator stays behind :class:`Scene`: the controller reads kinematics from ``scene.data``
+and the environment drives it through :meth:`Scene.reset` and :meth:`Scene.step`.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numba import njit
+
+from avmc.robot import panda
+from avmc.robot.contact import ContactGeoms, ObstacleSet, apply_obstacle_forces
+from avmc.robot.kinematics import DataViews
+from avmc.robot.scenario import Scenario
+
+ARM_CONTACT_GEOMS = (
+    "link0_geom", "link1_geom", "link2_geom", "link3_geom", "link4_geom", "link5_geom",
+    "link6_geom", "link7_geom", "hand_geom", "finger_left_geom", "finger_right_geom",
+)
+STIFFNESS_COLOUR_RANGE_N_PER_M = (300.0, 5000.0)
+# Physically absurd joint speed [rad/s]: beyond it the step is declared unstable.
+UNSTABLE_SPEED_RAD_S = 50.0
+_INSTABILITY_WARNINGS = np.array([
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+])
+
+
+@njit(cache=True)
+def max_abs(values):  # pragma: no cover - numba
+    """Largest |value|; NaN if any value is NaN."""
+    largest = 0.0
+    for v in values:
+        if np.isnan(v):
+            return np.nan
+        largest = max(largest, abs(v))
+    return largest
+
+
+def stiffness_rgba(stiffness_n_per_m: float) -> np.ndarray:
+    """Obstacle colour: soft = blue, stiff = red, on a log scale over the sampled range."""
+    low, high = np.log(STIFFNESS_COLOUR_RANGE_N_PER_M)
+    s = float(np.clip((np.log(stiffness_n_per_m) - low) / (high - low), 0.0, 1.0))
+    return np.array([0.15 + 0.8 * s, 0.25, 0.95 - 0.8 * s, 0.75])
+
+
+def scene_xml(n_obstacles: int = 1, torque_limit: str = "paper") -> str:
+    """MJCF of the scene: the shipped arm plus floor, lights, target and obstacle mocap bodies."""
+    limits = panda.torque_limits_nm(torque_limit)
+    root = ET.fromstring(panda.panda_xml())
+    joints = [j for j in root.iter("joint") if j.get("name") in panda.JOINT_NAMES]
+    for joint, limit in zip(joints, limits, strict=True):
+        joint.set("actuatorfrcrange", f"{-limit} {limit}")
+    asset = ET.SubElement(root, "asset")
+    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="256",
+                  height="256", rgb1="0.32 0.34 0.38", rgb2="0.26 0.28 0.31")
+    ET.SubElement(asset, "material", name="floor", texture="grid", texrepeat="8 8")
+    visual = ET.SubElement(root, "visual")
+    ET.SubElement(visual, "global", offwidth="1280", offheight="960")
+    ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.5 0.5 0.5")
+    world = root.find("worldbody")
+    ET.SubElement(world, "light", pos="0.5 -1 2.5", dir="-0.2 0.4 -1", diffuse="0.6 0.6 0.6")
+    ET.SubElement(world, "geom", name="floor", type="plane", size="2 2 0.05", material="floor",
+                  contype="1", conaffinity="0", group="0")
+    target = ET.SubElement(world, "body", name="target", mocap="true", pos="0.5 0 0.4")
+    ET.SubElement(target, "geom", name="target_geom", type="sphere", size="0.015",
+                  rgba="0.1 0.9 0.2 0.9", contype="0", conaffinity="0", group="0")
+    for i in range(n_obstacles):
+        body = ET.SubElement(world, "body", name=f"obstacle{i}", mocap="true", pos="0 0 -1")
+        ET.SubElement(body, "geom", name=f"obstacle{i}_geom", type="sphere", size="0.05",
+                      rgba="0.5 0.5 0.5 0.75", contype="0", conaffinity="0", group="0")
+    return ET.tostring(root, encoding="unicode")
+
+
+@dataclass
+class StepResult:
+    """What one physics step did: the obstacle reaction and whether it stayed stable."""
+
+    force_rep_n: float
+    unstable: bool
+    reason: str = ""
+
+
+class Scene:
+    """A MuJoCo model and data for one environment, with the obstacle contact model attached.
+
+    The step is split (``mj_step1`` / ``mj_step2``) so that kinematics in ``data`` always belong to
+    the current state: after :meth:`reset` and after each :meth:`step`, ``site_xpos``, Jacobians and
+    ``subtree_com`` are fresh for the controller.
+    """
+
+    def __init__(self, n_obstacles: int = 1, torque_limit: str = "paper") -> None:
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(n_obstacles, torque_limit))
+        self.data = mujoco.MjData(self.model)
+        self.torque_limit_nm = panda.torque_limits_nm(torque_limit)
+        self.n_obstacle_slots = n_obstacles
+        ids = [self.model.geom(name).id for name in ARM_CONTACT_GEOMS]
+        self.contact_geoms = ContactGeoms.from_model(self.model, ids)
+        self._target_mocap = self.model.body("target").mocapid[0]
+        self._obstacle_mocap = [self.model.body(f"obstacle{i}").mocapid[0]
+                                for i in range(n_obstacles)]
+        self._obstacle_geom = [self.model.geom(f"obstacle{i}_geom").id for i in range(n_obstacles)]
+        self.obstacles = ObstacleSet.from_spheres(())
+        self.target_m = np.zeros(3)
+        # Views into mjData (stable for its lifetime); reading them through data.* costs a wrapper.
+        self.views = DataViews.of(self.data)
+        self._ctrl, self._qfrc_applied = self.data.ctrl, self.data.qfrc_applied
+        self._warnings = self.data.warning
+
+    @property
+    def timestep_s(self) -> float:
+        return float(self.model.opt.timestep)
+
+    def site_id(self, name: str) -> int:
+        return self.model.site(name).id
+
+    def reset(self, scenario: Scenario) -> None:
+        """Put the arm at rest in the scenario's start pose and place target and obstacles."""
+        if len(scenario.obstacles) > self.n_obstacle_slots:
+            raise ValueError(
+                f"scenario has {len(scenario.obstacles)} obstacles, scene has "
+                f"{self.n_obstacle_slots} slots"
+            )
+        model, data = self.model, self.data
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = scenario.start_q_rad
+        self.target_m = np.array(scenario.target_m, dtype=float)
+        data.mocap_pos[self._target_mocap] = self.target_m
+        for i, mocap in enumerate(self._obstacle_mocap):
+            geom = self._obstacle_geom[i]
+            if i < len(scenario.obstacles):
+                sphere = scenario.obstacles[i]
+                data.mocap_pos[mocap] = sphere.center_m
+                model.geom_size[geom, 0] = sphere.radius_m
+                model.geom_rgba[geom] = stiffness_rgba(sphere.stiffness_n_per_m)
+            else:
+                data.mocap_pos[mocap] = (0.0, 0.0, -1.0)
+                model.geom_rgba[geom, 3] = 0.0
+        self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
+        mujoco.mj_step1(model, data)
+
+    def step(self, motor_torque_nm: np.ndarray) -> StepResult:
+        """Command the motors, add the obstacles' reaction and advance one time step."""
+        model, data = self.model, self.data
+        self._ctrl[:] = motor_torque_nm
+        self._qfrc_applied[:] = 0.0
+        force = apply_obstacle_forces(self.views, self.contact_geoms, self.obstacles,
+                                      self._qfrc_applied)
+        mujoco.mj_step2(model, data)
+        mujoco.mj_step1(model, data)
+        unstable, reason = self._instability()
+        return StepResult(force, unstable, reason)
+
+    def _instability(self) -> tuple[bool, str]:
+        # MuJoCo resets the state after a bad position, velocity or acceleration and counts a
+        # warning; a NaN speed fails the "<" test.
+        if self._warnings.number[_INSTABILITY_WARNINGS].any():
+            bad = [mujoco.mjtWarning(w).name for w in _INSTABILITY_WARNINGS
+                   if self._warnings[w].number > 0]
+            return True, f"MuJoCo warning {', '.join(bad)}"
+        if not max_abs(self.views.qvel) < UNSTABLE_SPEED_RAD_S:
+            return True, f"joint speed not finite or above {UNSTABLE_SPEED_RAD_S} rad/s"
+        return False, ""

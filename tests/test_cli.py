@@ -1,0 +1,79 @@
+"""The avmc command line: outputs on good input, one-line errors on bad input."""
+
+import json
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from avmc.cli import main
+
+KEYS = ("final_error_m", "reach_time_s", "success_rate", "peak_force_n", "mean_force_n",
+        "contact_fraction", "return", "torque_rms_nm")
+
+
+@pytest.mark.parametrize("controller", ["hand-tuned", "best-fixed"])
+def test_eval_writes_metrics_and_traces(tmp_path, controller):
+    out = tmp_path / controller
+    assert main(["eval", "--controller", controller, "--config", "6-E", "--episodes", "3",
+                 "--seed", "1", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in KEYS:
+        assert set(metrics[key]) == {"mean", "ci95", "n"}
+    assert metrics["final_error_m"]["n"] == 3
+    assert metrics["manifest"]["seed"] == 1 and "mujoco" in metrics["manifest"]["versions"]
+    traces = np.load(out / "traces.npz")
+    assert traces["error_m"].shape == (3, 600) and traces["gains"].shape == (3, 600, 5)
+    assert traces["torque_nm"].shape == (3, 600, 7)
+
+
+def test_tune_baseline_then_eval_its_file(tmp_path):
+    assert main(["tune-baseline", "--config", "E", "--trials", "3", "--episodes-per-trial", "1",
+                 "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "best_fixed.json").read_text())
+    assert record["configuration"] == "E" and len(record["action"]) == 2
+    assert len(record["history"]) == 3
+    assert record["train_mean_return"] == max(record["history"])
+    assert main(["eval", "--controller", str(tmp_path / "best_fixed.json"), "--config", "E",
+                 "--episodes", "1", "--out", str(tmp_path / "ev")]) == 0
+    # gains tuned for E do not fit 4-6-E
+    assert main(["eval", "--controller", str(tmp_path / "best_fixed.json"), "--config", "4-6-E",
+                 "--episodes", "1", "--out", str(tmp_path / "ev2")]) == 2
+
+
+def test_render_gif(tmp_path):
+    out = tmp_path / "clip.gif"
+    assert main(["render", "--controller", "hand-tuned", "--config", "E", "--seed", "2",
+                 "--out", str(out)]) == 0
+    frames = imageio.mimread(out)
+    assert len(frames) > 50 and frames[0].shape[:2] == (480, 640)
+    assert np.std(frames[0]) > 5  # not a blank image
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--config", "4-7-E", "--out", "x"], "unknown node"),
+    (["eval", "--controller", "nope", "--out", "x"], "neither one of hand-tuned, best-fixed"),
+    (["eval", "--episodes", "-3", "--out", "x"], "positive integer"),
+    (["eval", "--episodes", "nan", "--out", "x"], "positive integer"),
+    (["eval", "--seed", "-1", "--out", "x"], "seed >= 0"),
+    (["render", "--out", "clip.avi"], ".mp4, .gif or .png"),
+    (["fly"], "invalid choice"),
+])
+def test_bad_arguments_give_one_line(capsys, argv, message):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("content, message", [
+    ('{"configuration": "4-6-E", "action": [0, 0, 0, 0, 0, 0, "nan", 0]}', "finite"),
+    ('{"configuration": "4-6-E", "action": [5, 0, 0, 0, 0, 0, 0, 0]}', "[-1, 1]"),
+    ('{"gains": {}}', "not a fixed-gain file"),
+    ("not json", "Expecting value"),
+])
+def test_bad_controller_files(tmp_path, capsys, content, message):
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    assert main(["eval", "--controller", str(path), "--episodes", "1",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert message in capsys.readouterr().err

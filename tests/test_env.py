@@ -1,0 +1,125 @@
+"""ReachEnv: the Gymnasium contract, determinism, reward bookkeeping and graceful failure."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import avmc
+from avmc.envs.reach import ReachEnv
+from avmc.robot import panda
+from avmc.robot.scenario import sample_scenarios
+
+SHAPES = {"E": (12, 2), "6-E": (21, 5), "4-6-E": (30, 8)}
+
+
+@pytest.mark.parametrize("config", SHAPES)
+def test_gymnasium_and_sb3_checkers(config):
+    env = gym.make(avmc.ENV_ID, configuration=config)
+    assert env.observation_space.shape == (SHAPES[config][0],)
+    assert env.action_space.shape == (SHAPES[config][1],)
+    check_env(env.unwrapped, skip_render_check=True)
+    sb3_env_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    sb3_env_checker.check_env(ReachEnv(configuration=config), warn=True)
+
+
+def _rollout(seed: int, steps: int = 200):
+    env = ReachEnv()
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    observations, rewards = [obs], []
+    for _ in range(steps):
+        obs, r, *_ = env.step(env.action_space.sample())
+        observations.append(obs)
+        rewards.append(r)
+    return np.array(observations), np.array(rewards)
+
+
+def test_same_seed_same_trajectory():
+    obs_a, rew_a = _rollout(11)
+    obs_b, rew_b = _rollout(11)
+    obs_c, _ = _rollout(12)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    np.testing.assert_array_equal(rew_a, rew_b)
+    assert not np.array_equal(obs_a, obs_c)
+
+
+def test_observation_layout_and_reward_terms():
+    env = ReachEnv()
+    scenario = sample_scenarios(1, 0)[0]
+    obs, info = env.reset(options={"scenario": scenario})
+    data, target = env.scene.data, np.array(scenario.target_m)
+    for i, site in enumerate(("link4_origin", "link6_origin", "ee")):
+        np.testing.assert_allclose(obs[9 * i : 9 * i + 3], data.site(site).xpos, atol=1e-6)
+        np.testing.assert_allclose(obs[9 * i + 3 : 9 * i + 6], 0.0, atol=1e-6)  # at rest
+        np.testing.assert_allclose(obs[9 * i + 6 : 9 * i + 9], target - data.site(site).xpos,
+                                   atol=1e-6)
+    np.testing.assert_allclose(obs[27:], target, atol=1e-6)
+    assert info["error_m"] == pytest.approx(np.linalg.norm(target - data.site("ee").xpos))
+    total_steps, saw_contact = 0, False
+    while True:
+        obs, reward, terminated, truncated, info = env.step(np.ones(8, dtype=np.float32))
+        total_steps += 1
+        parts = info["reward_error"] + info["reward_torque"] + info["reward_force"]
+        assert reward == pytest.approx(parts)
+        assert info["reward_error"] == pytest.approx(-info["error_m"] ** 2)
+        assert info["reward_torque"] == pytest.approx(
+            -1e-4 * float(env.last_torque_nm @ env.last_torque_nm))
+        assert info["reward_force"] == pytest.approx(-1e-4 * info["force_rep_n"] ** 2)
+        saw_contact |= info["force_rep_n"] > 0
+        assert not terminated
+        if truncated:
+            break
+    assert total_steps == 600
+    assert env.elapsed_steps * env.scene.timestep_s == pytest.approx(2.5)
+
+
+def test_nan_action_ends_episode_flagged():
+    env = ReachEnv()
+    env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(np.full(8, np.nan, dtype=np.float32))
+    assert terminated and not truncated
+    assert info["invalid_action"] and not info["unstable"]
+    assert np.isfinite(reward) and reward < 0 and np.all(np.isfinite(obs))
+
+
+def test_exploding_gains_end_episode_flagged_without_exception():
+    env = ReachEnv(stiffness_range_n_per_m=(1e9, 1e10), damping_range_n_s_per_m=(1e7, 1e8),
+                   torque_limit="paper")
+    # with clipping at 120 N m nothing explodes, so lift the limit to make the physics fail
+    env.scene.model.jnt_actfrcrange[:] = [-1e12, 1e12]
+    env.controller.torque_limit_nm[:] = 1e12
+    env.reset(seed=0)
+    for _ in range(600):
+        obs, reward, terminated, truncated, info = env.step(np.ones(8, dtype=np.float32))
+        if terminated:
+            break
+    assert terminated and info["unstable"], "the simulation should have been flagged unstable"
+    assert "reason" in info and np.isfinite(reward) and np.all(np.isfinite(obs))
+    obs, _ = env.reset(seed=1)  # reset restores a valid state and clears MuJoCo's warnings
+    assert np.all(np.isfinite(obs)) and not env.scene.data.warning.number.any()
+
+
+def test_torque_stays_within_franka_limits():
+    env = ReachEnv(torque_limit="franka")
+    env.reset(seed=3)
+    limit = panda.torque_limits_nm("franka")
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        env.step(rng.choice([-1.0, 1.0], size=8).astype(np.float32))
+        assert np.all(np.abs(env.last_torque_nm) <= limit + 1e-9)
+
+
+@pytest.mark.parametrize("bad", [{"configuration": "4-5-E"}, {"lambda_torque": -1.0},
+                                 {"episode_steps": 0}, {"torque_limit": "huge"},
+                                 {"no_such_key": 1}])
+def test_bad_env_config_is_rejected(bad):
+    with pytest.raises(ValueError):
+        ReachEnv(**bad)
+
+
+def test_obstacle_observation_option():
+    env = ReachEnv(obstacle_observation=True, n_obstacles=2)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (30 + 8,)
+    np.testing.assert_allclose(obs[30:33], env.scenario.obstacles[0].center_m, atol=1e-6)
