@@ -4,7 +4,8 @@ A configuration is a list of nodes (named "4", "6", "E") and a weighting rule. T
 (Sec. 2.1, "w4 = alpha(1 - beta), w6 = alpha beta, wE = 1 - alpha") is stick-breaking from the
 end-effector inward: with nodes n_1 .. n_k and coordination factors c_1 .. c_{k-1} in [0, 1],
 
-    w_k = 1 - c_1,   w_{k-1} = c_1 c_2,   w_{k-2} = c_1 (1 - c_2) c_3,  ...,  w_1 = c_1 ... (1 - c_{k-1})
+    w_k = 1 - c_1,  w_{k-1} = c_1 c_2,  w_{k-2} = c_1 (1 - c_2) c_3,  ...,
+    w_1 = c_1 (1 - c_2) ... (1 - c_{k-1})
 
 so 4-6-E gives (alpha(1-beta), alpha beta, 1-alpha), 6-E gives (alpha, 1-alpha) and E gives (1).
 The weights are non-negative and sum to one for any factors in [0, 1].

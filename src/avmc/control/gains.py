@@ -1,7 +1,8 @@
 """The action box: how a policy action in [-1, 1]^n maps onto VMC gains (Theta_t, eq. 6).
 
-Action layout for a configuration with nodes n_1 .. n_k: [Kp_1 .. Kp_k, Kd_1 .. Kd_k, c_1 .. c_{k-1}],
-each mapped affinely from [-1, 1] onto its range: 4-6-E has 8 numbers, 6-E 5, E 2.
+Action layout for a configuration with nodes n_1 .. n_k:
+[Kp_1 .. Kp_k, Kd_1 .. Kd_k, c_1 .. c_{k-1}], each mapped affinely from [-1, 1] onto its
+range: 4-6-E has 8 numbers, 6-E 5, E 2.
 """
 
 from __future__ import annotations

@@ -102,7 +102,8 @@ class ReachEnv(gym.Env):
             self.config.damping_range_n_s_per_m,
         )
         k = self.configuration.n_nodes
-        obs_dim = 9 * k + 3 + (4 * self.config.n_obstacles if self.config.obstacle_observation else 0)
+        n_extra = 4 * self.config.n_obstacles if self.config.obstacle_observation else 0
+        obs_dim = 9 * k + 3 + n_extra
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
         limit = self.scene.torque_limit_nm
