@@ -41,6 +41,18 @@ def test_tune_baseline_then_eval_its_file(tmp_path):
                  "--episodes", "1", "--out", str(tmp_path / "ev2")]) == 2
 
 
+def test_hand_written_gains_file(tmp_path):
+    path = tmp_path / "gains.json"
+    path.write_text(json.dumps({"configuration": "E", "gains": {"Kp_E": 300, "Kd_E": 40}}))
+    assert main(["eval", "--controller", str(path), "--config", "E", "--episodes", "2",
+                 "--out", str(tmp_path / "a")]) == 0
+    assert main(["eval", "--controller", "hand-tuned", "--config", "E", "--episodes", "2",
+                 "--out", str(tmp_path / "b")]) == 0
+    a = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert a["return"] == b["return"]  # the same gains as the hand-tuned baseline
+
+
 def test_render_gif(tmp_path):
     out = tmp_path / "clip.gif"
     assert main(["render", "--controller", "hand-tuned", "--config", "E", "--seed", "2",
@@ -69,11 +81,16 @@ def test_bad_arguments_give_one_line(capsys, argv, message):
     ('{"configuration": "4-6-E", "action": [0, 0, 0, 0, 0, 0, "nan", 0]}', "finite"),
     ('{"configuration": "4-6-E", "action": [5, 0, 0, 0, 0, 0, 0, 0]}', "[-1, 1]"),
     ('{"gains": {}}', "not a fixed-gain file"),
+    ('{"configuration": "E", "gains": {"Kp_E": 100}}', "exactly Kp_E, Kd_E"),
+    ('{"configuration": "E", "gains": {"Kp_E": -5, "Kd_E": 10}}', "must be finite and >= 0"),
+    ('{"configuration": "E", "gains": {"Kp_E": "nan", "Kd_E": 10}}', "must be finite and >= 0"),
+    ('{"configuration": "E", "gains": {"Kp_E": 1e6, "Kd_E": 10}}', "outside the action box"),
     ("not json", "Expecting value"),
 ])
 def test_bad_controller_files(tmp_path, capsys, content, message):
     path = tmp_path / "bad.json"
     path.write_text(content)
-    assert main(["eval", "--controller", str(path), "--episodes", "1",
+    config = json.loads(content).get("configuration", "4-6-E") if "{" in content else "4-6-E"
+    assert main(["eval", "--controller", str(path), "--config", config, "--episodes", "1",
                  "--out", str(tmp_path / "o")]) == 2
     assert message in capsys.readouterr().err

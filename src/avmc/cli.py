@@ -70,9 +70,11 @@ def resolve_controller(name: str, configuration: str):
         record = load_fixed_action(path, configuration)
     except (ValueError, json.JSONDecodeError) as err:
         raise UsageError(str(err)) from None
-    action = np.asarray(record["action"], dtype=float)
-
     def factory(env):
+        action = record.get("action")
+        if action is None:  # a hand-written file of gains in SI units
+            action = _gains_to_action(env.gain_box, record["gains"], name)
+        action = np.asarray(action, dtype=float)
         if action.shape != env.action_space.shape or not np.all(np.isfinite(action)):
             raise UsageError(f"controller {name!r}: action must be {env.action_space.shape[0]} "
                              f"finite numbers for {configuration}")
@@ -81,6 +83,18 @@ def resolve_controller(name: str, configuration: str):
         return constant_policy(action)
 
     return factory, {"controller": name, "fixed_gains": record.get("gains")}
+
+
+def _gains_to_action(box, gains: dict, name: str) -> np.ndarray:
+    """An action from {"Kp_E": N/m, "Kd_E": N s/m, "alpha": ..}; errors name what is wrong."""
+    names = box.action_names()
+    if not isinstance(gains, dict) or set(gains) != set(names):
+        raise UsageError(f"controller {name!r}: gains must give exactly {', '.join(names)}")
+    try:
+        values = np.array([float(gains[n]) for n in names])
+        return box.to_action(box.split(values))
+    except (TypeError, ValueError) as err:
+        raise UsageError(f"controller {name!r}: {err}") from None
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

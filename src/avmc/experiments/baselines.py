@@ -47,9 +47,11 @@ def hand_tuned_action(box: GainBox) -> np.ndarray:
 
 
 def load_fixed_action(path: Path | None, configuration: str) -> dict:
-    """A best-fixed record {"configuration", "action", "gains", ...} from a JSON file.
+    """A fixed-gain record {"configuration", "action" and/or "gains", ...} from a JSON file.
 
-    ``path`` may be a file written by ``avmc tune-baseline`` or None for the shipped values.
+    ``path`` may be a file written by ``avmc tune-baseline``, a hand-written file with
+    "configuration" and "gains" (SI units, names as ``GainBox.action_names``), or None for the
+    shipped best-fixed values.
     """
     if path is None:
         records = json.loads(
@@ -60,8 +62,11 @@ def load_fixed_action(path: Path | None, configuration: str) -> dict:
                              f"'avmc tune-baseline --config {configuration}'")
         return records[configuration]
     record = json.loads(Path(path).read_text())
-    if "action" not in record or "configuration" not in record:
-        raise ValueError(f"{path} is not a fixed-gain file (needs 'configuration' and 'action')")
+    if not isinstance(record, dict) or "configuration" not in record or not (
+        "action" in record or "gains" in record
+    ):
+        raise ValueError(f"{path} is not a fixed-gain file (needs 'configuration' and "
+                         f"'action' or 'gains')")
     if record["configuration"] != configuration:
         raise ValueError(f"{path} holds gains for {record['configuration']!r}, "
                          f"not for {configuration!r}")
