@@ -1,7 +1,9 @@
 """Environment speed against raw MuJoCo, measured in one run on the same scene.
 
 Prints ``raw mj_step: N steps/s``, ``env.step: N steps/s`` (the env from ``gymnasium.make``, random
-actions drawn beforehand, resets included) and their ``ratio``. Usage:
+actions drawn beforehand, resets included) and their ``ratio``. Raw ``mj_step`` runs on the same
+model and data from an episode's start state with a zero command: the arm rests, nothing touches,
+the cheapest physics the scene has, so the ratio is a conservative one. Usage:
 
     python benchmarks/env_speed.py [--steps 60000] [--config 4-6-E]
 """

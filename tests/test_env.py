@@ -74,6 +74,15 @@ def test_observation_layout_and_reward_terms():
     assert env.elapsed_steps * env.scene.timestep_s == pytest.approx(2.5)
 
 
+def test_step_before_reset_and_wrong_shape_are_errors():
+    env = gym.make(avmc.ENV_ID)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(8, dtype=np.float32))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3, dtype=np.float32))
+
+
 def test_nan_action_ends_episode_flagged():
     env = ReachEnv()
     env.reset(seed=0)

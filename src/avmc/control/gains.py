@@ -107,10 +107,15 @@ class GainBox:
     def _half_span(self) -> np.ndarray:
         return 0.5 * (self.high - self.low)
 
+    def fill(self, action: np.ndarray, values_out: np.ndarray) -> bool:
+        """Write the gains of an action (clipped to [-1, 1]) into ``values_out`` (layout as
+        the action); False if the action is not finite."""
+        return affine_from_unit_box(action, self.low, self._half_span, values_out)
+
     def to_gains(self, action: np.ndarray) -> VMCGains:
         """Map an action (clipped to [-1, 1]) onto gains; ValueError if it is not finite."""
         values = np.empty(self.action_dim)
-        if not affine_from_unit_box(action, self.low, self._half_span, values):
+        if not self.fill(action, values):
             raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
         return self.split(values)
 

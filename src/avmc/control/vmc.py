@@ -103,15 +103,21 @@ class VirtualModelController:
         gains: VMCGains,
         target_m: np.ndarray,
         gravity_torque_nm: np.ndarray,
+        out: VMCOutput | None = None,
     ) -> VMCOutput:
-        """Eqs. 2-4 from node kinematics, gains, target and the gravity torque tau_g."""
-        k, nv = self.site_ids.size, self.torque_limit_nm.size
-        out = VMCOutput(np.empty(nv), np.empty(nv), np.empty((k, 3)), np.empty(k))
+        """Eqs. 2-4 from node kinematics, gains, target and the gravity torque tau_g
+        (written into ``out`` when given, else into new arrays)."""
+        if out is None:
+            out = self.new_output()
         vmc_torque(nodes.position_m, nodes.velocity_m_s, nodes.jacobian, gains.stiffness_n_per_m,
                    gains.damping_n_s_per_m, gains.coordination, target_m, gravity_torque_nm,
                    self.torque_limit_nm, out.node_force_n, out.weights, out.task_torque_nm,
                    out.torque_nm)
         return out
+
+    def new_output(self) -> VMCOutput:
+        k, nv = self.site_ids.size, self.torque_limit_nm.size
+        return VMCOutput(np.empty(nv), np.empty(nv), np.empty((k, 3)), np.empty(k))
 
     def __call__(
         self, model: mujoco.MjModel, data: mujoco.MjData, gains: VMCGains, target_m: np.ndarray

@@ -56,7 +56,7 @@ def observe(
     for c in range(3):
         obs_out[9 * k + c] = target[c]
         error2 += (target[c] - position_out[k - 1, c]) ** 2
-    return np.sqrt(error2)
+    return float(np.sqrt(error2))
 
 
 class EnvConfig(BaseModel):
@@ -110,7 +110,12 @@ class ReachEnv(gym.Env):
         self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)
         self._ee = k - 1  # the end-effector is the last node
         self.scenario: Scenario | None = None
-        self.nodes: NodeKinematics | None = None
+        self.nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)),
+                                    np.empty((3 * k, self.scene.model.nv)))
+        # Buffers reused every step: what they hold is valid until the next step.
+        self._gain_values = np.empty(self.gain_box.action_dim)
+        self._gains = self.gain_box.split(self._gain_values)
+        self._out = self.controller.new_output()
         self.last_gains: VMCGains | None = None
         self.last_torque_nm = np.zeros(self.scene.model.nv)
         self._steps = 0
@@ -136,7 +141,7 @@ class ReachEnv(gym.Env):
         return obs, {"error_m": self.error_m}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self.nodes is None:
+        if self.scenario is None:
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action)
         if action.shape != self.action_space.shape:
@@ -144,12 +149,11 @@ class ReachEnv(gym.Env):
                              f"got {action.shape}")
         if not np.isfinite(action).all():
             return self._abort("invalid_action", "non-finite action")
-        try:
-            gains = self.gain_box.to_gains(action)
-        except ValueError:
+        if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
-        out = self.controller.torque(
-            self.nodes, gains, self.scene.target_m, self.scene.views.qfrc_gravcomp
+        gains, out = self._gains, self._out
+        self.controller.torque(
+            self.nodes, gains, self.scene.target_m, self.scene.views.qfrc_gravcomp, out
         )
         result = self.scene.step(out.task_torque_nm)
         self.last_gains, self.last_torque_nm = gains, out.torque_nm
@@ -195,24 +199,24 @@ class ReachEnv(gym.Env):
         return self._steps
 
     def _observe(self) -> np.ndarray:
-        """Refresh node kinematics and the end-effector error; return the observation (eq. 5)."""
-        k, views, c = self.configuration.n_nodes, self.scene.views, self.controller
-        self.nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)),
-                                    np.empty((3 * k, self.scene.model.nv)))
-        obs = np.empty(self.observation_space.shape[0])
-        self.error_m = float(observe(
+        """Refresh node kinematics and the end-effector error; return the observation (eq. 5).
+
+        ``self.nodes`` is updated in place: it is valid until the next step.
+        """
+        views, c, nodes = self.scene.views, self.controller, self.nodes
+        obs = np.empty(self.observation_space.shape[0], dtype=np.float32)
+        self.error_m = observe(
             views.site_xpos, c.site_ids, c.site_chain, views.xaxis, views.xanchor, views.qvel,
-            self.scene.target_m, self.nodes.position_m, self.nodes.velocity_m_s,
-            self.nodes.jacobian, obs,
-        ))
+            self.scene.target_m, nodes.position_m, nodes.velocity_m_s, nodes.jacobian, obs,
+        )
         if self.config.obstacle_observation:
-            obstacles = self.scene.obstacles
+            k, obstacles = self.configuration.n_nodes, self.scene.obstacles
             n = obstacles.radius_m.size
             extra = np.zeros((self.config.n_obstacles, 4))
             extra[:n, :3], extra[:n, 3] = obstacles.center_m, obstacles.radius_m
             obs[9 * k + 3 :] = extra.ravel()
-        self._last_obs = obs.astype(np.float32)
-        return self._last_obs
+        self._last_obs = obs
+        return obs
 
     def _abort(self, flag: str, reason: str) -> tuple[np.ndarray, float, bool, bool, dict]:
         """End the episode with a finite penalty and a flag; the observation stays finite."""

@@ -25,11 +25,11 @@ ARM_CONTACT_GEOMS = (
 STIFFNESS_COLOUR_RANGE_N_PER_M = (300.0, 5000.0)
 # Physically absurd joint speed [rad/s]: beyond it the step is declared unstable.
 UNSTABLE_SPEED_RAD_S = 50.0
-_INSTABILITY_WARNINGS = np.array([
+_BADQPOS, _BADQVEL, _BADQACC = _INSTABILITY_WARNINGS = (
     int(mujoco.mjtWarning.mjWARN_BADQPOS),
     int(mujoco.mjtWarning.mjWARN_BADQVEL),
     int(mujoco.mjtWarning.mjWARN_BADQACC),
-])
+)
 
 
 @njit(cache=True)
@@ -160,7 +160,8 @@ class Scene:
     def _instability(self) -> tuple[bool, str]:
         # MuJoCo resets the state after a bad position, velocity or acceleration and counts a
         # warning; a NaN speed fails the "<" test.
-        if self._warnings.number[_INSTABILITY_WARNINGS].any():
+        counts = self._warnings.number
+        if counts[_BADQPOS] or counts[_BADQVEL] or counts[_BADQACC]:
             bad = [mujoco.mjtWarning(w).name for w in _INSTABILITY_WARNINGS
                    if self._warnings[w].number > 0]
             return True, f"MuJoCo warning {', '.join(bad)}"
