@@ -32,7 +32,7 @@ from avmc.control.gains import (
 from avmc.control.vmc import NodeKinematics, VirtualModelController
 from avmc.robot.kinematics import node_kinematics
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
-from avmc.robot.scene import Scene
+from avmc.robot.scene import Scene, default_camera
 
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
@@ -181,11 +181,9 @@ class ReachEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        from avmc.experiments.render import default_camera, render_options
-
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.scene.model, 480, 640)
-        self._renderer.update_scene(self.scene.data, default_camera(), render_options())
+        self._renderer.update_scene(self.scene.data, default_camera())
         return self._renderer.render()
 
     def close(self) -> None:

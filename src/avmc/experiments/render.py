@@ -1,27 +1,12 @@
-"""Offscreen rendering of episodes (MuJoCo's renderer; set MUJOCO_GL=egl on a headless machine)."""
+"""Writing rendered episodes to video (MuJoCo offscreen; MUJOCO_GL=egl on a headless machine)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
 FRAME_EVERY_STEPS = 8  # 240 Hz physics -> 30 frames per second
-
-
-def default_camera() -> mujoco.MjvCamera:
-    """A three-quarter view of the workspace in front of the robot."""
-    camera = mujoco.MjvCamera()
-    camera.lookat[:] = (0.35, 0.0, 0.35)
-    camera.distance = 1.6
-    camera.azimuth = 215.0
-    camera.elevation = -18.0
-    return camera
-
-
-def render_options() -> mujoco.MjvOption:
-    return mujoco.MjvOption()
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> Path:

@@ -43,6 +43,16 @@ def max_abs(values):  # pragma: no cover - numba
     return largest
 
 
+def default_camera() -> mujoco.MjvCamera:
+    """A three-quarter view of the workspace in front of the robot."""
+    camera = mujoco.MjvCamera()
+    camera.lookat[:] = (0.35, 0.0, 0.35)
+    camera.distance = 1.6
+    camera.azimuth = 215.0
+    camera.elevation = -18.0
+    return camera
+
+
 def stiffness_rgba(stiffness_n_per_m: float) -> np.ndarray:
     """Obstacle colour: soft = blue, stiff = red, on a log scale over the sampled range."""
     low, high = np.log(STIFFNESS_COLOUR_RANGE_N_PER_M)
@@ -116,9 +126,6 @@ class Scene:
     @property
     def timestep_s(self) -> float:
         return float(self.model.opt.timestep)
-
-    def site_id(self, name: str) -> int:
-        return self.model.site(name).id
 
     def reset(self, scenario: Scenario) -> None:
         """Put the arm at rest in the scenario's start pose and place target and obstacles."""
