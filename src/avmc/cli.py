@@ -1,4 +1,4 @@
-"""The ``avmc`` command line: evaluate, tune and render fixed-gain VMC controllers.
+"""The ``avmc`` command line: train, evaluate, tune, render and plot adaptive VMC controllers.
 
 Bad arguments end with one line on stderr that says what is wrong and what is allowed, and exit
 status 2; no traceback.
@@ -56,8 +56,42 @@ def _seed(text: str) -> int:
     return value
 
 
+def trained_policy_paths(path: Path) -> list[Path]:
+    """Run folders (or model files) of a trained controller: one, or one per seed folder."""
+    if path.is_dir() and not (path / "model.zip").exists():
+        seeds = sorted(p for p in path.glob("seed-*") if (p / "model.zip").exists())
+        if not seeds:
+            raise UsageError(f"{path} holds no trained policy (model.zip) yet")
+        return seeds
+    return [path]
+
+
+def resolve_policies(name: str, configuration: str | None):
+    """([(policy factory taking the env, description)], configuration) for a controller."""
+    path = Path(name)
+    if name not in CONTROLLERS and (path.is_dir() or path.suffix == ".zip"):
+        from avmc.rl.policy import load_policy
+
+        found = []
+        for item in trained_policy_paths(path):
+            try:
+                policy, config = load_policy(item)
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+            trained_on = config.get("env", {}).get("configuration", configuration)
+            if configuration is not None and trained_on != configuration:
+                raise UsageError(f"{item} was trained on {trained_on}, not on {configuration}")
+            configuration = trained_on
+            found.append(((lambda env, p=policy: p),
+                          {"controller": str(item), "algo": config.get("algo")}))
+        return found, configuration
+    configuration = configuration or "4-6-E"
+    factory, described = resolve_controller(name, configuration)
+    return [(factory, described)], configuration
+
+
 def resolve_controller(name: str, configuration: str):
-    """(policy factory taking the env, description) for a controller name or a file path."""
+    """(policy factory taking the env, description) for a fixed-gain controller."""
     from avmc.experiments.baselines import constant_policy, hand_tuned_action, load_fixed_action
 
     if name == "hand-tuned":
@@ -65,7 +99,7 @@ def resolve_controller(name: str, configuration: str):
     path = None if name == "best-fixed" else Path(name)
     if path is not None and not path.is_file():
         raise UsageError(f"controller {name!r} is neither one of {', '.join(CONTROLLERS)} "
-                         f"nor an existing file")
+                         f"nor an existing file or run folder")
     try:
         record = load_fixed_action(path, configuration)
     except (ValueError, json.JSONDecodeError) as err:
@@ -98,21 +132,25 @@ def _gains_to_action(box, gains: dict, name: str) -> np.ndarray:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from avmc.experiments.evaluate import evaluate
+    from avmc.experiments.evaluate import evaluate, merge_evaluations
     from avmc.experiments.manifest import manifest
 
-    factory, described = resolve_controller(args.controller, args.config)
+    policies, configuration = resolve_policies(args.controller, args.config)
     start = time.perf_counter()
-    result = evaluate(factory, {"configuration": args.config, "torque_limit": args.torque_limit},
-                      args.episodes, args.seed, policy_needs_env=True)
+    env_config = {"configuration": configuration, "torque_limit": args.torque_limit}
+    result = merge_evaluations([
+        evaluate(factory, env_config, args.episodes, args.seed, policy_needs_env=True)
+        for factory, _ in policies
+    ])
     wall = time.perf_counter() - start
+    described = {"controllers": [d for _, d in policies], "policies": len(policies)}
     path = result.save(args.out, {**described,
                                   "manifest": manifest(args.seed, wall, episodes=args.episodes)})
     s = result.summary
-    print(f"{args.controller} on {args.config}: final error {s['final_error_m']['mean']:.4f} m, "
+    print(f"{args.controller} on {configuration}: final error {s['final_error_m']['mean']:.4f} m, "
           f"reach time {s['reach_time_s']['mean']:.3f} s, success {s['success_rate']['mean']:.2f}, "
           f"peak F_rep {s['peak_force_n']['mean']:.1f} N, return {s['return']['mean']:.1f} "
-          f"({args.episodes} episodes, {wall:.1f} s) -> {path}")
+          f"({len(policies)} x {args.episodes} episodes, {wall:.1f} s) -> {path}")
     return 0
 
 
@@ -140,8 +178,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     suffix = Path(args.out).suffix
     if suffix not in (".mp4", ".gif", ".png"):
         raise UsageError(f"--out must end in .mp4, .gif or .png, got {args.out!r}")
-    factory, _ = resolve_controller(args.controller, args.config)
-    env = ReachEnv(configuration=args.config, torque_limit=args.torque_limit,
+    policies, configuration = resolve_policies(args.controller, args.config)
+    factory = policies[0][0]
+    env = ReachEnv(configuration=configuration, torque_limit=args.torque_limit,
                    render_mode="rgb_array")
     policy = factory(env)
     scenario = sample_scenarios(1, args.seed, "eval", env.distribution)[0]
@@ -157,8 +196,101 @@ def cmd_render(args: argparse.Namespace) -> int:
             break
     env.close()
     path = write_video(frames, Path(args.out))
-    print(f"rendered {len(frames)} frames ({args.controller}, {args.config}, seed {args.seed}, "
+    print(f"rendered {len(frames)} frames ({args.controller}, {configuration}, seed {args.seed}, "
           f"final error {error:.3f} m) -> {path}")
+    return 0
+
+
+def _seeds(text: str) -> list[int]:
+    """"0-4" -> [0, 1, 2, 3, 4]; "0,3,7" -> [0, 3, 7]; "2" -> [2]."""
+    try:
+        if "-" in text:
+            low, high = (int(x) for x in text.split("-", 1))
+            seeds = list(range(low, high + 1))
+        else:
+            seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected seeds like 0-4, 0,2,5 or 3, got {text!r}")
+    return seeds
+
+
+def _train_one(job: tuple[str, dict, bool]) -> dict:
+    from avmc.rl.config import TrainConfig
+    from avmc.rl.train import train_run
+
+    run_dir, config, resume = job
+    return train_run(Path(run_dir), TrainConfig(**config), resume=resume)
+
+
+def _run_jobs(jobs: list[tuple[str, dict, bool]], n_jobs: int) -> list[dict]:
+    if n_jobs <= 1 or len(jobs) == 1:
+        return [_train_one(job) for job in jobs]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
+        return list(pool.map(_train_one, jobs))
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from avmc.rl.config import build_config, read_overrides
+    from avmc.rl.train import load_run_config
+
+    if args.resume is not None:
+        root = Path(args.resume)
+        folders = [root] if (root / "config.json").exists() else sorted(root.glob("seed-*"))
+        folders = [f for f in folders if (f / "config.json").exists()]
+        if not folders:
+            raise UsageError(f"{root} holds no training run to resume")
+        jobs = []
+        for folder in folders:
+            try:
+                jobs.append((str(folder), load_run_config(folder).model_dump(mode="json"), True))
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+    else:
+        if args.out is None:
+            raise UsageError("--out is required (or --resume RUNDIR)")
+        overrides: dict = {}
+        if args.config_file is not None:
+            try:
+                overrides = read_overrides(Path(args.config_file))
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+        if args.algo is not None:
+            overrides["algo"] = args.algo
+        if args.steps is not None:
+            overrides["total_steps"] = args.steps
+        if args.config is not None:
+            overrides["env"] = {**overrides.get("env", {}), "configuration": args.config}
+        jobs = []
+        for seed in args.seeds:
+            try:
+                config = build_config({**overrides, "seed": seed})
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+            jobs.append((str(Path(args.out) / f"seed-{seed}"), config.model_dump(mode="json"),
+                         False))
+    try:
+        statuses = _run_jobs(jobs, args.jobs)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    for (folder, _, _), status in zip(jobs, statuses, strict=True):
+        print(f"{folder}: {status['state']} at {status['num_timesteps']} steps")
+    return 0
+
+
+def cmd_plot_curves(args: argparse.Namespace) -> int:
+    from avmc.experiments.plots import plot_learning_curves
+
+    try:
+        path = plot_learning_curves([Path(p) for p in args.runs], Path(args.out))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    print(f"learning curves -> {path}")
     return 0
 
 
@@ -167,13 +299,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def common(p: argparse.ArgumentParser, controller: bool = True) -> None:
-        p.add_argument("--config", type=_configuration, default="4-6-E",
-                       help=f"node configuration: {', '.join(CONFIGURATIONS)} (default 4-6-E)")
+        p.add_argument("--config", type=_configuration, default=None if controller else "4-6-E",
+                       help=f"node configuration: {', '.join(CONFIGURATIONS)} (default 4-6-E, "
+                            f"or the one a trained policy was trained on)")
         p.add_argument("--seed", type=_seed, default=0)
         p.add_argument("--torque-limit", choices=("paper", "franka"), default="paper")
         if controller:
             p.add_argument("--controller", default="hand-tuned",
-                           help="hand-tuned, best-fixed, or a fixed-gain JSON file")
+                           help="hand-tuned, best-fixed, a fixed-gain JSON file, or a training "
+                                "run folder / model .zip")
 
     p = sub.add_parser("eval", help="evaluate a controller on held-out scenarios")
     common(p)
@@ -187,6 +321,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-trial", type=_positive_int, default=8)
     p.add_argument("--out", required=True, help="output folder (best_fixed.json)")
     p.set_defaults(func=cmd_tune_baseline)
+
+    p = sub.add_parser("train", help="train PPO or Lyapunov PPO (one run per seed)")
+    p.add_argument("--config", type=_configuration, default=None,
+                   help=f"node configuration: {', '.join(CONFIGURATIONS)} (default 4-6-E)")
+    p.add_argument("--algo", choices=("ppo", "lyapunov-ppo"), default=None)
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="environment steps per run (default 300000)")
+    p.add_argument("--seeds", type=_seeds, default=[0], help="e.g. 0-4 (default 0)")
+    p.add_argument("--jobs", type=_positive_int, default=1, help="runs in parallel")
+    p.add_argument("--config-file", default=None, help="TOML or YAML overrides")
+    p.add_argument("--out", default=None, help="run folder (one seed-N folder per seed)")
+    p.add_argument("--resume", default=None, help="continue the runs in this folder")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("plot", help="figures from run folders")
+    plots = p.add_subparsers(dest="figure", required=True, parser_class=_Parser)
+    q = plots.add_parser("curves", help="learning curves, mean and 95 %% CI over seeds")
+    q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
+    q.add_argument("--out", default="curves.png")
+    q.set_defaults(func=cmd_plot_curves)
 
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     common(p)

@@ -116,3 +116,14 @@ def evaluate(
     env.close()
     episodes = [trace_metrics(t, env.scene.timestep_s) for t in traces]
     return Evaluation(env.config.model_dump(), episodes, traces, env.gain_box.action_names())
+
+
+def merge_evaluations(evaluations: list[Evaluation]) -> Evaluation:
+    """Pool the episodes of several evaluations (e.g. one policy per training seed)."""
+    first = evaluations[0]
+    return Evaluation(
+        first.env_config,
+        [e for ev in evaluations for e in ev.episodes],
+        [t for ev in evaluations for t in ev.traces],
+        first.action_names,
+    )

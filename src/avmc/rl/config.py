@@ -1,0 +1,92 @@
+"""Training configuration: the paper's PPO settings as defaults, overridable from TOML or YAML."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from avmc.envs.reach import EnvConfig
+from avmc.rl.lyapunov import LyapunovSettings
+
+ALGORITHMS = ("ppo", "lyapunov-ppo")
+
+
+class TrainConfig(BaseModel):
+    """Everything a training run depends on (written to the run folder as config.json)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    algo: Literal["ppo", "lyapunov-ppo"] = "ppo"
+    env: EnvConfig = EnvConfig()
+    total_steps: int = Field(300_000, ge=1)  # 500 episodes x 600 steps
+    seed: int = Field(0, ge=0)
+    # PPO, the paper's Table 1; "rollout_steps" is per update, whatever the number of envs.
+    learning_rate: float = Field(3e-4, gt=0)
+    gamma: float = Field(0.99, gt=0, le=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip_range: float = Field(0.2, gt=0)
+    rollout_steps: int = Field(2048, ge=1)
+    batch_size: int = Field(256, ge=1)
+    n_epochs: int = Field(10, ge=1)
+    hidden_units: tuple[int, ...] = (128, 128)
+    ent_coef: float = Field(0.0, ge=0)
+    vf_coef: float = Field(0.5, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    log_std_init: float = 0.0
+    # engineering
+    n_envs: int = Field(8, ge=1)
+    normalize_observations: bool = True
+    normalize_rewards: bool = True
+    torch_threads: int = Field(1, ge=1)
+    checkpoint_every: int = Field(51_200, ge=1)
+    eval_every: int = Field(51_200, ge=1)
+    eval_episodes: int = Field(5, ge=1)
+    lyapunov: LyapunovSettings = LyapunovSettings()
+
+    @model_validator(mode="after")
+    def _divisible(self) -> TrainConfig:
+        if self.rollout_steps % self.n_envs:
+            raise ValueError(f"rollout_steps ({self.rollout_steps}) must be a multiple of "
+                             f"n_envs ({self.n_envs})")
+        if self.rollout_steps % self.batch_size:
+            raise ValueError(f"rollout_steps ({self.rollout_steps}) must be a multiple of "
+                             f"batch_size ({self.batch_size})")
+        return self
+
+
+def read_overrides(path: Path) -> dict[str, Any]:
+    """Key-value overrides from a TOML (.toml) or YAML (.yaml/.yml) file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            data = tomllib.loads(text)
+        elif path.suffix in (".yaml", ".yml"):
+            data = yaml.safe_load(text) or {}
+        else:
+            raise ValueError(f"config file {path} must end in .toml, .yaml or .yml")
+    except (tomllib.TOMLDecodeError, yaml.YAMLError) as err:
+        raise ValueError(f"config file {path} is not valid: {err}".splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path} must hold a table of settings")
+    return data
+
+
+def build_config(overrides: dict[str, Any]) -> TrainConfig:
+    """Validate overrides; errors name the offending key."""
+    try:
+        return TrainConfig(**overrides)
+    except ValidationError as err:
+        problems = []
+        for e in err.errors():
+            key = ".".join(str(p) for p in e["loc"]) or "config"
+            message = ("unknown key" if e["type"] == "extra_forbidden"
+                       else e["msg"].removeprefix("Value error, "))
+            problems.append(f"{key}: {message}")
+        raise ValueError("invalid training config: " + "; ".join(problems)) from None

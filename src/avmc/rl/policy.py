@@ -1,0 +1,60 @@
+"""Trained policies as plain callables (observation -> action) for the evaluator and renderer."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import VecNormalize
+
+from avmc.experiments.evaluate import Policy
+
+
+def policy_from_model(model: PPO, vec_normalize: VecNormalize | None) -> Policy:
+    """Deterministic actions of ``model`` on raw observations (normalised as in training)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        if vec_normalize is not None:
+            obs = vec_normalize.normalize_obs(obs)
+        action, _ = model.predict(obs, deterministic=True)
+        return action
+
+    return act
+
+
+def find_model(path: Path) -> Path:
+    """The model file of a run folder (model.zip) or a model file given directly."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.zip"
+    if path.suffix != ".zip" or not path.is_file():
+        raise ValueError(f"no trained policy at {path} (expected a run folder with model.zip "
+                         f"or a .zip model file)")
+    return path
+
+
+def load_policy(path: Path) -> tuple[Policy, dict]:
+    """(policy, training config as dict) from a run folder or a model .zip next to its files."""
+    from avmc.rl.train import algorithm_class
+
+    model_path = find_model(path)
+    folder = model_path.parent
+    config_path = folder / "config.json"
+    if not config_path.exists():
+        config_path = folder.parent / "config.json"  # a checkpoint inside checkpoints/
+    config = json.loads(config_path.read_text()) if config_path.exists() else {}
+    algo = config.get("algo", "ppo")
+    model = algorithm_class(algo).load(model_path, device="cpu")
+    steps = model_path.stem.split("_")[-1]
+    candidates = [folder / "vecnormalize.pkl", folder / f"vecnormalize_{steps}.pkl"]
+    vec_normalize = None
+    for candidate in candidates:
+        if candidate.exists():
+            with candidate.open("rb") as f:
+                vec_normalize = pickle.load(f)
+            vec_normalize.training = False
+            break
+    return policy_from_model(model, vec_normalize), config

@@ -1,0 +1,240 @@
+"""PPO and Lyapunov PPO: the constraint's pieces, configs, run folders, kill-and-resume."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+from avmc.cli import main
+from avmc.rl.config import build_config, read_overrides
+from avmc.rl.lyapunov import (
+    LyapunovCritic,
+    LyapunovPPO,
+    LyapunovSettings,
+    combine_advantages,
+    descent_violation,
+    dual_ascent,
+    goal_observation,
+    lambda_returns,
+    task_cost,
+)
+from avmc.rl.train import build_model, make_vec_env
+
+FAST = {"n_envs": 4, "rollout_steps": 512, "batch_size": 128, "n_epochs": 2,
+        "env": {"configuration": "E", "episode_steps": 100}, "eval_every": 10**9,
+        "eval_episodes": 1, "checkpoint_every": 1024}
+
+
+def test_critic_is_nonnegative_everywhere():
+    critic = LyapunovCritic(30)
+    x = th.randn(10_000, 30) * 100.0
+    assert (critic(x) >= 0).all()
+
+
+def test_cost_and_goal_state():
+    settings = LyapunovSettings()
+    obs = np.zeros(12)  # E only: [p, v, e], target
+    obs[6:9] = [0.3, 0.0, 0.0]  # 0.3 m error -> cost 1
+    obs[3:6] = [0.0, 1.0, 0.0]  # 1 m/s -> cost 1
+    obs[9:] = [0.5, 0.0, 0.4]
+    assert task_cost(obs, 1, settings) == pytest.approx(2.0)
+    goal = goal_observation(obs, 1)
+    assert task_cost(goal, 1, settings) == 0.0
+    np.testing.assert_allclose(goal[0:3], obs[9:12])
+
+
+def test_lambda_returns_equal_discounted_cost_without_bootstrap():
+    costs = np.array([[1.0], [1.0], [1.0]])
+    zeros = np.zeros((3, 1))
+    targets = lambda_returns(costs, zeros, np.zeros(1), zeros, np.ones(1), 0.5, 1.0)
+    np.testing.assert_allclose(targets[:, 0], [1.75, 1.5, 1.0])
+
+
+def test_multiplier_rises_with_violations_and_falls_without():
+    settings = LyapunovSettings(multiplier_learning_rate=0.1)
+    rng = np.random.default_rng(0)
+    cost = rng.uniform(0.5, 1.0, 256)
+    rising = rng.uniform(1.0, 2.0, 256)  # L grows along transitions: violations
+    multiplier = 0.0
+    for _ in range(20):
+        multiplier = dual_ascent(multiplier, descent_violation(
+            np.zeros(256), rising, cost, settings.descent_rate).mean(), settings)
+    assert multiplier > 1.0
+    for _ in range(200):  # L falls faster than c * cost: no violation
+        multiplier = dual_ascent(multiplier, descent_violation(
+            np.full(256, 5.0), np.full(256, 1.0), cost, settings.descent_rate).mean(), settings)
+    assert multiplier == 0.0
+
+
+def test_constraint_on_a_synthetic_rollout():
+    """The algorithm's own post-processing: injected violations raise lambda_L, none lower it."""
+    config = build_config({**FAST, "algo": "lyapunov-ppo", "normalize_observations": False,
+                           "normalize_rewards": False,
+                           "lyapunov": {"multiplier_learning_rate": 0.5}})
+    model = build_model(config, make_vec_env(config, 0), Path("/tmp/unused"))
+    assert isinstance(model, LyapunovPPO)
+
+    class CostCritic(th.nn.Module):  # L = 20 c: decreasing costs satisfy the descent condition
+        def forward(self, obs):
+            return 20 * th.as_tensor(task_cost(obs.numpy(), 1, model.lyapunov))
+
+    model.lyapunov_critic = CostCritic()
+    buffer = model.rollout_buffer
+    n, e = buffer.buffer_size, buffer.n_envs
+
+    def fill(errors):
+        buffer.observations[:] = 0.0
+        buffer.observations[:, :, 6] = errors[:, None]
+        buffer.episode_starts[:] = 0.0
+        buffer.advantages[:] = 1.0
+        model._last_obs = np.zeros((e, 12), dtype=np.float32)
+        model._last_obs[:, 6] = errors[-1] * (errors[-1] / errors[-2])
+        model._last_episode_starts = np.zeros(e, dtype=bool)
+        model._apply_constraint(buffer)
+
+    model.multiplier = 1.0
+    fill(0.3 * 0.99 ** np.arange(n))  # converging: Delta < 0 everywhere
+    assert model.last_lyapunov_stats["decrease_rate_batch"] == 1.0
+    assert model.multiplier < 1.0
+    model.multiplier = 0.0
+    fill(0.05 * 1.01 ** np.arange(n))  # diverging: every transition violates
+    assert model.last_lyapunov_stats["decrease_rate_batch"] == 0.0
+    assert model.multiplier > 0.0
+    # the combined advantage shrinks by 1 + lambda_L and penalises normalised violations
+    adv = combine_advantages(np.ones(4), np.array([0.0, 1.0, 2.0, 3.0]), np.ones(4, bool), 1.0)
+    assert adv[0] > adv[-1] and adv.mean() == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("content, suffix, message", [
+    ("learning_rat = 0.1\n", ".toml", "learning_rat: unknown key"),
+    ("gamma = 2.0\n", ".toml", "gamma: Input should be less than or equal to 1"),
+    ("[env]\nconfiguration = '4-5-E'\n", ".toml", "env.configuration"),
+    ("algo: sac\n", ".yaml", "algo: Input should be 'ppo' or 'lyapunov-ppo'"),
+    ("rollout_steps: 1001\n", ".yaml", "multiple of n_envs"),
+    ("[broken\n", ".toml", "is not valid"),
+    ("- 1\n- 2\n", ".yaml", "must hold a table"),
+    ("x = 1\n", ".ini", "must end in .toml, .yaml or .yml"),
+])
+def test_bad_config_files_are_rejected_with_the_key(tmp_path, capsys, content, suffix, message):
+    path = tmp_path / f"config{suffix}"
+    path.write_text(content)
+    with pytest.raises(ValueError) as err:
+        build_config(read_overrides(path))
+    assert message in str(err.value)
+    assert main(["train", "--config-file", str(path), "--out", str(tmp_path / "run")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def _curve(folder: Path) -> list[dict]:
+    with (folder / "curve.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def _write_fast_config(path: Path, steps: int) -> Path:
+    import yaml
+
+    path.write_text(yaml.safe_dump({**FAST, "total_steps": steps}))
+    return path
+
+
+def test_kill_and_resume_continue_without_gaps_or_duplicates(tmp_path):
+    steps = 8192
+    config_file = _write_fast_config(tmp_path / "fast.yaml", steps)
+    # reference: an uninterrupted run
+    assert main(["train", "--config-file", str(config_file), "--seeds", "3",
+                 "--out", str(tmp_path / "straight")]) == 0
+    straight = json.loads((tmp_path / "straight/seed-3/status.json").read_text())
+    # the same run, killed with SIGKILL after its second checkpoint, then resumed
+    run = tmp_path / "killed"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "avmc.cli", "train", "--config-file", str(config_file),
+         "--seeds", "3", "--out", str(run)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    status_path = run / "seed-3" / "status.json"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if status_path.exists() and json.loads(status_path.read_text()).get("checkpoint", 0) >= 2048:
+            break
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    status = json.loads(status_path.read_text())
+    assert status["state"] == "running" and status["checkpoint"] < steps
+    assert main(["train", "--resume", str(run)]) == 0
+    resumed = json.loads(status_path.read_text())
+    assert resumed["state"] == "finished"
+    assert resumed["num_timesteps"] == straight["num_timesteps"] >= steps
+    rows = _curve(run / "seed-3")
+    assert [int(r["episode"]) for r in rows] == list(range(len(rows)))  # no gaps, no repeats
+    timesteps = [int(r["timesteps"]) for r in rows]
+    assert timesteps == sorted(timesteps) and timesteps[-1] <= resumed["num_timesteps"]
+    assert len(rows) >= 0.8 * len(_curve(tmp_path / "straight/seed-3"))
+    manifest = json.loads((run / "seed-3" / "manifest.json").read_text())
+    assert manifest["resumed_from"] == status["checkpoint"]
+    # a finished run is not retrained
+    mtime = (run / "seed-3" / "model.zip").stat().st_mtime
+    assert main(["train", "--resume", str(run)]) == 0
+    assert (run / "seed-3" / "model.zip").stat().st_mtime == mtime
+    # without --resume an unfinished folder is refused, a finished one left alone
+    assert main(["train", "--config-file", str(config_file), "--seeds", "3",
+                 "--out", str(run)]) == 0
+
+
+def test_run_folder_contents_and_policy_evaluation(tmp_path):
+    config_file = _write_fast_config(tmp_path / "fast.yaml", 2048)
+    assert main(["train", "--algo", "lyapunov-ppo", "--config-file", str(config_file),
+                 "--seeds", "0-1", "--out", str(tmp_path / "run")]) == 0
+    for seed in (0, 1):
+        folder = tmp_path / "run" / f"seed-{seed}"
+        config = json.loads((folder / "config.json").read_text())
+        assert config["seed"] == seed and config["algo"] == "lyapunov-ppo"
+        manifest = json.loads((folder / "manifest.json").read_text())
+        assert manifest["versions"]["stable-baselines3"] and manifest["wall_time_s"] > 0
+        assert any((folder / "tb").rglob("events.*"))
+        assert list((folder / "checkpoints").glob("model_*.zip"))
+        rows = list(csv.DictReader((folder / "evaluations.csv").open()))
+        assert rows and 0.0 <= float(rows[-1]["decrease_rate"]) <= 1.0
+        assert np.isfinite(float(_curve(folder)[-1]["lyapunov_multiplier"]))
+    # evaluate the trained policies (pooled over both seeds) and render one
+    assert main(["eval", "--controller", str(tmp_path / "run"), "--episodes", "2",
+                 "--out", str(tmp_path / "ev")]) == 0
+    metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert metrics["final_error_m"]["n"] == 4 and metrics["env_config"]["configuration"] == "E"
+    assert main(["eval", "--controller", str(tmp_path / "run"), "--config", "4-6-E",
+                 "--episodes", "1", "--out", str(tmp_path / "ev2")]) == 2
+    assert main(["render", "--controller", str(tmp_path / "run" / "seed-0"),
+                 "--out", str(tmp_path / "clip.png")]) == 0
+    assert main(["plot", "curves", str(tmp_path / "run"), "--out",
+                 str(tmp_path / "curves.png")]) == 0
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_short_training_beats_the_untrained_policy(tmp_path):
+    """16k steps of PPO on E raise the held-out return by more than its paired noise."""
+    from avmc.experiments.evaluate import evaluate
+    from avmc.rl.policy import load_policy, policy_from_model
+
+    overrides = {"total_steps": 16384, "env": {"configuration": "E"}, "learning_rate": 1e-3,
+                 "rollout_steps": 1024, "eval_every": 10**9, "seed": 0}
+    config = build_config(overrides)
+    untrained = build_model(config, make_vec_env(config, 0), tmp_path / "unused")
+    before = evaluate(policy_from_model(untrained, untrained.get_vec_normalize_env()),
+                      {"configuration": "E"}, 12, seed=123)
+    from avmc.rl.train import train_run
+
+    train_run(tmp_path / "run", config)
+    policy, _ = load_policy(tmp_path / "run")
+    after = evaluate(policy, {"configuration": "E"}, 12, seed=123)
+    gain = np.array([a.episode_return - b.episode_return
+                     for a, b in zip(after.episodes, before.episodes, strict=True)])
+    standard_error = gain.std(ddof=1) / np.sqrt(gain.size)
+    assert gain.mean() > 3 * standard_error and gain.mean() > 5.0
