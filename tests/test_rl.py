@@ -162,7 +162,8 @@ def test_kill_and_resume_continue_without_gaps_or_duplicates(tmp_path):
     status_path = run / "seed-3" / "status.json"
     deadline = time.time() + 120
     while time.time() < deadline:
-        if status_path.exists() and json.loads(status_path.read_text()).get("checkpoint", 0) >= 2048:
+        status = json.loads(status_path.read_text()) if status_path.exists() else {}
+        if status.get("checkpoint", 0) >= 2048:
             break
         time.sleep(0.05)
     os.kill(process.pid, signal.SIGKILL)
@@ -219,21 +220,22 @@ def test_run_folder_contents_and_policy_evaluation(tmp_path):
 
 
 def test_short_training_beats_the_untrained_policy(tmp_path):
-    """16k steps of PPO on E raise the held-out return by more than its paired noise."""
+    """32k steps of PPO on E raise the held-out return by more than three paired standard
+    errors (same 30 held-out scenarios before and after)."""
     from avmc.experiments.evaluate import evaluate
     from avmc.rl.policy import load_policy, policy_from_model
 
-    overrides = {"total_steps": 16384, "env": {"configuration": "E"}, "learning_rate": 1e-3,
-                 "rollout_steps": 1024, "eval_every": 10**9, "seed": 0}
+    overrides = {"total_steps": 32768, "env": {"configuration": "E"}, "rollout_steps": 1024,
+                 "eval_every": 10**9, "seed": 0}
     config = build_config(overrides)
     untrained = build_model(config, make_vec_env(config, 0), tmp_path / "unused")
     before = evaluate(policy_from_model(untrained, untrained.get_vec_normalize_env()),
-                      {"configuration": "E"}, 12, seed=123)
+                      {"configuration": "E"}, 30, seed=123)
     from avmc.rl.train import train_run
 
     train_run(tmp_path / "run", config)
     policy, _ = load_policy(tmp_path / "run")
-    after = evaluate(policy, {"configuration": "E"}, 12, seed=123)
+    after = evaluate(policy, {"configuration": "E"}, 30, seed=123)
     gain = np.array([a.episode_return - b.episode_return
                      for a, b in zip(after.episodes, before.episodes, strict=True)])
     standard_error = gain.std(ddof=1) / np.sqrt(gain.size)
