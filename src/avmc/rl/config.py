@@ -36,7 +36,7 @@ class TrainConfig(BaseModel):
     ent_coef: float = Field(0.0, ge=0)
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
-    log_std_init: float = 0.0
+    log_std_init: float = -1.0  # initial action std 0.37: std 1 saturates the [-1, 1] box
     # engineering
     n_envs: int = Field(8, ge=1)
     normalize_observations: bool = True
