@@ -27,6 +27,7 @@ class EpisodeTrace:
     gains: np.ndarray  # (T, n_action) Kp..., Kd..., alpha, beta in SI units
     torque_nm: np.ndarray  # (T, nv)
     unstable: bool
+    observations: np.ndarray  # (T + 1, obs_dim) from the reset on (not saved to traces.npz)
 
 
 def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario) -> EpisodeTrace:
@@ -36,10 +37,13 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario) -> EpisodeTra
     error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
     gains = np.full((steps, env.gain_box.action_dim), np.nan)
     torque = np.zeros((steps, env.scene.model.nv))
+    observations = np.zeros((steps + 1, obs.shape[0]), dtype=obs.dtype)
+    observations[0] = obs
     unstable = False
     t = 0
     for t in range(steps):
         obs, r, terminated, truncated, info = env.step(policy(obs))
+        observations[t + 1] = obs
         error[t], force[t], reward[t] = info["error_m"], info["force_rep_n"], r
         if env.last_gains is not None:
             g = env.last_gains
@@ -50,7 +54,8 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario) -> EpisodeTra
             break
     n = t + 1
     time_s = env.scene.timestep_s * np.arange(1, n + 1)
-    return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], gains[:n], torque[:n], unstable)
+    return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], gains[:n], torque[:n], unstable,
+                        observations[: n + 1])
 
 
 def trace_metrics(trace: EpisodeTrace, timestep_s: float) -> EpisodeMetrics:

@@ -33,12 +33,12 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from avmc.envs.reach import ReachEnv
+from avmc.experiments.evaluate import evaluate
 from avmc.experiments.manifest import manifest
 from avmc.experiments.metrics import SUCCESS_RADIUS_M
 from avmc.rl.config import TrainConfig
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import policy_from_model
-from avmc.robot.scenario import sample_scenarios
 
 CURVE_FIELDS = ("episode", "timesteps", "return", "final_error_m", "reach_time_s",
                 "peak_force_n", "lyapunov_multiplier", "decrease_rate_batch")
@@ -250,34 +250,22 @@ class Progress(BaseCallback):
 def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed: int) -> dict:
     """Deterministic held-out episodes: metrics and, for Lyapunov PPO, the fraction of
     transitions that satisfy the descent condition under the current critic."""
-    env = ReachEnv(**config.env.model_dump())
     policy = policy_from_model(model, model.get_vec_normalize_env())
-    returns, errors, peaks, satisfied = [], [], [], []
-    for scenario in sample_scenarios(episodes, seed, "eval", env.distribution):
-        obs, _ = env.reset(options={"scenario": scenario})
-        raw, total, peak, info = [obs], 0.0, 0.0, {}
-        for _ in range(env.config.episode_steps):
-            obs, reward, terminated, truncated, info = env.step(policy(obs))
-            raw.append(obs)
-            total += reward
-            peak = max(peak, info["force_rep_n"])
-            if terminated or truncated:
-                break
-        returns.append(total)
-        errors.append(info["error_m"])
-        peaks.append(peak)
-        if isinstance(model, LyapunovPPO):
-            raw_obs = np.array(raw)
+    result = evaluate(policy, config.env.model_dump(), episodes, seed)
+    satisfied = []
+    if isinstance(model, LyapunovPPO):
+        for trace in result.traces:
+            raw_obs = trace.observations.astype(float)
             values = model.lyapunov_values(model.policy_observations(raw_obs))
             cost = task_cost(raw_obs[:-1], model.n_nodes, model.lyapunov)
             delta = descent_violation(values[:-1], values[1:], cost, model.lyapunov.descent_rate)
             satisfied.extend((delta <= 0.0).tolist())
-    env.close()
+    summary = result.summary
     return {
-        "return": float(np.mean(returns)),
-        "final_error_m": float(np.mean(errors)),
-        "success_rate": float(np.mean(np.array(errors) < SUCCESS_RADIUS_M)),
-        "peak_force_n": float(np.mean(peaks)),
+        "return": summary["return"]["mean"],
+        "final_error_m": summary["final_error_m"]["mean"],
+        "success_rate": summary["success_rate"]["mean"],
+        "peak_force_n": summary["peak_force_n"]["mean"],
         "decrease_rate": float(np.mean(satisfied)) if satisfied else math.nan,
     }
 
@@ -347,7 +335,7 @@ def train_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> dict:
         first_episode, last_eval = 0, 0
     previous = _read_manifest(run_dir)
     wall_before = previous.get("wall_time_s", 0.0) if checkpoint is not None else 0.0
-    timestep = ReachEnv(**config.env.model_dump()).scene.timestep_s
+    timestep = venv.unwrapped.envs[0].unwrapped.scene.timestep_s
     callbacks = CallbackList([
         LearningCurve(run_dir / "curve.csv", first_episode, timestep),
         Checkpointer(run_dir, config.checkpoint_every, start_steps),
