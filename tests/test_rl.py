@@ -25,6 +25,7 @@ from avmc.rl.lyapunov import (
     goal_observation,
     lambda_returns,
     task_cost,
+    violation_advantage,
 )
 from avmc.rl.train import build_model, make_vec_env
 
@@ -56,6 +57,24 @@ def test_lambda_returns_equal_discounted_cost_without_bootstrap():
     zeros = np.zeros((3, 1))
     targets = lambda_returns(costs, zeros, np.zeros(1), zeros, np.ones(1), 0.5, 1.0)
     np.testing.assert_allclose(targets[:, 0], [1.75, 1.5, 1.0])
+
+
+def test_violation_advantage_removes_the_state_dependent_part():
+    """With an exact critic, Delta varies along a trajectory but its action-dependent part is 0."""
+    gamma, n = 0.9, 50
+    costs = (0.95 ** np.arange(n + 200))[:, None]  # a converging trajectory, long tail
+    exact = np.array([[sum(gamma**k * costs[t + k, 0] for k in range(200))] for t in range(n + 1)])
+    values, last_values = exact[:n], exact[n]
+    starts = np.zeros((n, 1))
+    targets = lambda_returns(costs[:n], values, last_values, starts, np.zeros(1), gamma, 0.95)
+    np.testing.assert_allclose(violation_advantage(targets, values), 0.0, atol=1e-6)
+    delta = descent_violation(values[:, 0], exact[1:, 0], costs[:n, 0], 0.1)
+    assert np.ptp(delta) > 0.1  # the raw violation is far from constant across states
+    # an action that lands in a state with higher L than expected is penalised
+    worse = values.copy()
+    worse[10] += 1.0
+    targets = lambda_returns(costs[:n], worse, last_values, starts, np.zeros(1), gamma, 0.0)
+    assert violation_advantage(targets, worse)[9, 0] == pytest.approx(gamma)
 
 
 def test_multiplier_rises_with_violations_and_falls_without():
@@ -109,8 +128,11 @@ def test_constraint_on_a_synthetic_rollout():
     assert model.last_lyapunov_stats["decrease_rate_batch"] == 0.0
     assert model.multiplier > 0.0
     # the combined advantage shrinks by 1 + lambda_L and penalises normalised violations
-    adv = combine_advantages(np.ones(4), np.array([0.0, 1.0, 2.0, 3.0]), np.ones(4, bool), 1.0)
-    assert adv[0] > adv[-1] and adv.mean() == pytest.approx(0.5)
+    adv = combine_advantages(np.zeros(4), np.array([0.0, 1.0, 2.0, 3.0]), 1.0)
+    assert adv[0] > adv[-1] and adv.mean() == pytest.approx(0.0)
+    reward = np.array([3.0, 2.0, 1.0, 0.0]) * 1e-3  # tiny reward advantages still count fully
+    np.testing.assert_allclose(combine_advantages(reward, np.arange(4.0), 1.0),
+                               combine_advantages(reward * 1e3, np.arange(4.0), 1.0), rtol=1e-4)
 
 
 @pytest.mark.parametrize("content, suffix, message", [

@@ -10,7 +10,8 @@ LAC/SPPO, built on Stable-Baselines3 by subclassing :class:`~stable_baselines3.P
 * the violation of the descent condition (eq. 7) with the critic frozen during the rollout,
   Delta_t = L(o_{t+1}) - L(o_t) + c c_t (c = 0.1);
 * a Lagrange multiplier lambda_L >= 0 raised by dual ascent on mean(Delta) and PPO's advantage
-  replaced by (A_R - lambda_L * norm(Delta)) / (1 + lambda_L);
+  replaced by (norm(A_R) - lambda_L * norm(A_Delta)) / (1 + lambda_L), A_Delta the
+  action-dependent part of Delta (see :func:`violation_advantage`);
 * the decrease-satisfaction rate, the fraction of transitions with Delta_t <= 0.
 """
 
@@ -107,15 +108,35 @@ def dual_ascent(multiplier: float, mean_violation: float, settings: LyapunovSett
     return float(np.clip(step, 0.0, settings.multiplier_max))
 
 
+def violation_advantage(targets: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """A_Delta: the part of Delta_t that the action decides, as a GAE(lambda) estimate.
+
+    With L the cost-to-go, E[L(o_{t+1}) | o_t] = (L(o_t) - c_t) / gamma, so Delta_t minus its
+    expectation given o_t is (c_t + gamma L(o_{t+1}) - L(o_t)) / gamma: the TD error of the cost.
+    Its GAE(lambda) sum is the lambda-return of the cost minus L (``targets - values``). Subtracting
+    the state-dependent part matters: across a batch, Delta varies far more with the state (moving
+    vs parked) than with the action, and an un-baselined Delta drowns the reward advantage.
+    """
+    return targets - values
+
+
+def standardise(x: np.ndarray) -> np.ndarray:
+    """(x - mean) / std over the whole batch."""
+    return (x - x.mean()) / (x.std() + 1e-8)
+
+
 def combine_advantages(
-    reward_advantage: np.ndarray, violation: np.ndarray, valid: np.ndarray, multiplier: float
+    reward_advantage: np.ndarray, violation_advantage: np.ndarray, multiplier: float
 ) -> np.ndarray:
-    """(A_R - lambda_L * norm(Delta)) / (1 + lambda_L); invalid transitions keep A_R / (1 + l)."""
-    normalised = np.zeros_like(violation)
-    if valid.any():
-        v = violation[valid]
-        normalised[valid] = (v - v.mean()) / (v.std() + 1e-8)
-    return (reward_advantage - multiplier * normalised) / (1.0 + multiplier)
+    """(norm(A_R) - lambda_L * norm(A_Delta)) / (1 + lambda_L) (DESIGN.md).
+
+    Both advantages are standardised first, so that lambda_L alone sets their balance: with
+    VecNormalize's reward scaling A_R's spread is far below 1, and a standardised A_Delta next to
+    a raw A_R would dominate even for a small multiplier.
+    """
+    return (standardise(reward_advantage) - multiplier * standardise(violation_advantage)) / (
+        1.0 + multiplier
+    )
 
 
 class LyapunovCritic(nn.Module):
@@ -198,10 +219,11 @@ class LyapunovPPO(PPO):
         violation = descent_violation(values, next_values, costs, self.lyapunov.descent_rate)
         mean_violation = float(violation[valid].mean()) if valid.any() else 0.0
         self.multiplier = dual_ascent(self.multiplier, mean_violation, self.lyapunov)
-        buffer.advantages[:] = combine_advantages(buffer.advantages, violation, valid,
-                                                  self.multiplier)
         self._lyapunov_targets = lambda_returns(costs, values, last_values, starts, last_starts,
                                                 self.gamma, self.gae_lambda)
+        buffer.advantages[:] = combine_advantages(
+            buffer.advantages, violation_advantage(self._lyapunov_targets, values),
+            self.multiplier)
         self._goal_obs = self.policy_observations(goal_observation(raw, self.n_nodes))
         self.last_lyapunov_stats = {
             "multiplier": self.multiplier,
