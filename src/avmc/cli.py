@@ -66,28 +66,45 @@ def trained_policy_paths(path: Path) -> list[Path]:
     return [path]
 
 
-def resolve_policies(name: str, configuration: str | None):
-    """([(policy factory taking the env, description)], configuration) for a controller."""
+def resolve_policies(name: str, configuration: str | None, torque_limit: str | None = None):
+    """([(policy factory taking the env, description)], env config) for a controller.
+
+    A trained policy is evaluated in the environment it was trained in (its run's ``env``
+    settings: gain ranges and scale, obstacles, ...); ``torque_limit`` may override that one.
+    """
     path = Path(name)
     if name not in CONTROLLERS and (path.is_dir() or path.suffix == ".zip"):
+        import torch
+
         from avmc.rl.policy import load_policy
 
-        found = []
+        # One observation per call: torch's thread pool only adds overhead, and with another
+        # process on the cores it made evaluation 20x slower (15.6 s vs 0.84 s, 3 episodes).
+        torch.set_num_threads(1)
+
+        found, env_config = [], None
         for item in trained_policy_paths(path):
             try:
                 policy, config = load_policy(item)
             except ValueError as err:
                 raise UsageError(str(err)) from None
-            trained_on = config.get("env", {}).get("configuration", configuration)
+            trained_env = config.get("env", {"configuration": configuration or "4-6-E"})
+            trained_on = trained_env.get("configuration", "4-6-E")
             if configuration is not None and trained_on != configuration:
                 raise UsageError(f"{item} was trained on {trained_on}, not on {configuration}")
-            configuration = trained_on
+            if env_config is not None and trained_env != env_config:
+                raise UsageError(f"the policies under {path} were trained in different "
+                                 f"environments; evaluate them one by one")
+            env_config = trained_env
             found.append(((lambda env, p=policy: p),
                           {"controller": str(item), "algo": config.get("algo")}))
-        return found, configuration
+        if torque_limit is not None:
+            env_config = {**env_config, "torque_limit": torque_limit}
+        return found, env_config
     configuration = configuration or "4-6-E"
     factory, described = resolve_controller(name, configuration)
-    return [(factory, described)], configuration
+    return [(factory, described)], {"configuration": configuration,
+                                    "torque_limit": torque_limit or "paper"}
 
 
 def resolve_controller(name: str, configuration: str):
@@ -105,9 +122,11 @@ def resolve_controller(name: str, configuration: str):
     except (ValueError, json.JSONDecodeError) as err:
         raise UsageError(str(err)) from None
     def factory(env):
-        action = record.get("action")
-        if action is None:  # a hand-written file of gains in SI units
+        # gains in SI units do not depend on the action scale; "action" alone is taken as is
+        if record.get("gains") is not None:
             action = _gains_to_action(env.gain_box, record["gains"], name)
+        else:
+            action = record["action"]
         action = np.asarray(action, dtype=float)
         if action.shape != env.action_space.shape or not np.all(np.isfinite(action)):
             raise UsageError(f"controller {name!r}: action must be {env.action_space.shape[0]} "
@@ -135,9 +154,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from avmc.experiments.evaluate import evaluate, merge_evaluations
     from avmc.experiments.manifest import manifest
 
-    policies, configuration = resolve_policies(args.controller, args.config)
+    policies, env_config = resolve_policies(args.controller, args.config, args.torque_limit)
+    configuration = env_config["configuration"]
     start = time.perf_counter()
-    env_config = {"configuration": configuration, "torque_limit": args.torque_limit}
     result = merge_evaluations([
         evaluate(factory, env_config, args.episodes, args.seed, policy_needs_env=True)
         for factory, _ in policies
@@ -178,10 +197,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     suffix = Path(args.out).suffix
     if suffix not in (".mp4", ".gif", ".png"):
         raise UsageError(f"--out must end in .mp4, .gif or .png, got {args.out!r}")
-    policies, configuration = resolve_policies(args.controller, args.config)
+    policies, env_config = resolve_policies(args.controller, args.config, args.torque_limit)
     factory = policies[0][0]
-    env = ReachEnv(configuration=configuration, torque_limit=args.torque_limit,
-                   render_mode="rgb_array")
+    env = ReachEnv(**env_config, render_mode="rgb_array")
     policy = factory(env)
     scenario = sample_scenarios(1, args.seed, "eval", env.distribution)[0]
     obs, _ = env.reset(options={"scenario": scenario})
@@ -196,7 +214,8 @@ def cmd_render(args: argparse.Namespace) -> int:
             break
     env.close()
     path = write_video(frames, Path(args.out))
-    print(f"rendered {len(frames)} frames ({args.controller}, {configuration}, seed {args.seed}, "
+    print(f"rendered {len(frames)} frames ({args.controller}, {env_config['configuration']}, "
+          f"seed {args.seed}, "
           f"final error {error:.3f} m) -> {path}")
     return 0
 
@@ -303,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"node configuration: {', '.join(CONFIGURATIONS)} (default 4-6-E, "
                             f"or the one a trained policy was trained on)")
         p.add_argument("--seed", type=_seed, default=0)
-        p.add_argument("--torque-limit", choices=("paper", "franka"), default="paper")
+        p.add_argument("--torque-limit", choices=("paper", "franka"), default=None,
+                       help="torque limits (default: a trained run's own, else paper)")
         if controller:
             p.add_argument("--controller", default="hand-tuned",
                            help="hand-tuned, best-fixed, a fixed-gain JSON file, or a training "
