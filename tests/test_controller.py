@@ -151,3 +151,20 @@ def test_gain_box_round_trip_and_rejections():
         box.to_gains(np.array([np.nan] * 8))
     with pytest.raises(ValueError, match="low < high"):
         GainBox(box.configuration, stiffness_range_n_per_m=(10.0, 5.0))
+
+
+def test_log_gain_scale_maps_action_steps_onto_gain_ratios():
+    config = NodeConfiguration.parse("4-6-E")
+    box = GainBox(config, gain_scale="log")
+    gains = box.to_gains(np.zeros(8))
+    np.testing.assert_allclose(gains.stiffness_n_per_m, np.sqrt(20.0 * 1500.0))
+    np.testing.assert_allclose(gains.damping_n_s_per_m, np.sqrt(2.0 * 120.0))
+    np.testing.assert_allclose(gains.coordination, 0.5)  # the coordination stays affine
+    ratios = [box.to_gains(np.full(8, a)).stiffness_n_per_m[0] for a in (-1.0, -0.5, 0.0, 0.5)]
+    np.testing.assert_allclose(np.diff(np.log(ratios)), np.log(1500.0 / 20.0) / 4)
+    action = np.linspace(-1, 1, 8)
+    np.testing.assert_allclose(box.to_action(box.to_gains(action)), action, atol=1e-12)
+    with pytest.raises(ValueError, match="low > 0"):
+        GainBox(config, damping_range_n_s_per_m=(0.0, 10.0), gain_scale="log")
+    with pytest.raises(ValueError, match="gain_scale"):
+        GainBox(config, gain_scale="cubic")

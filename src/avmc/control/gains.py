@@ -1,8 +1,10 @@
 """The action box: how a policy action in [-1, 1]^n maps onto VMC gains (Theta_t, eq. 6).
 
 Action layout for a configuration with nodes n_1 .. n_k:
-[Kp_1 .. Kp_k, Kd_1 .. Kd_k, c_1 .. c_{k-1}], each mapped affinely from [-1, 1] onto its
-range: 4-6-E has 8 numbers, 6-E 5, E 2.
+[Kp_1 .. Kp_k, Kd_1 .. Kd_k, c_1 .. c_{k-1}]: 4-6-E has 8 numbers, 6-E 5, E 2. Each number in
+[-1, 1] maps onto its range, the coordination factors affinely, the stiffness and damping either
+affinely (``gain_scale="linear"``) or log-uniformly (``"log"``: equal action steps are equal gain
+ratios; action 0 is the geometric mean of the range, 173 N/m and 15.5 N s/m by default).
 """
 
 from __future__ import annotations
@@ -20,16 +22,21 @@ DEFAULT_DAMPING_RANGE_N_S_PER_M = (2.0, 120.0)
 COORDINATION_RANGE = (0.0, 1.0)
 
 
+GAIN_SCALES = ("log", "linear")
+
+
 @njit(cache=True)
-def affine_from_unit_box(action, low, half_span, out):  # pragma: no cover - numba
-    """out = low + half_span (clip(action, -1, 1) + 1); False if any action is not finite."""
+def map_from_unit_box(action, low, half_span, log_scale, out):  # pragma: no cover - numba
+    """u = low + half_span (clip(action, -1, 1) + 1), out = exp(u) where ``log_scale`` (low and
+    half_span then in log units) else u; False if any action is not finite."""
     finite = True
     for i in range(out.shape[0]):
         a = action[i]
         if not np.isfinite(a):
             finite = False
             a = 0.0
-        out[i] = low[i] + half_span[i] * (min(max(a, -1.0), 1.0) + 1.0)
+        u = low[i] + half_span[i] * (min(max(a, -1.0), 1.0) + 1.0)
+        out[i] = np.exp(u) if log_scale[i] else u
     return finite
 
 
@@ -66,12 +73,18 @@ class GainBox:
     stiffness_range_n_per_m: tuple[float, float] = DEFAULT_STIFFNESS_RANGE_N_PER_M
     damping_range_n_s_per_m: tuple[float, float] = DEFAULT_DAMPING_RANGE_N_S_PER_M
     coordination_range: tuple[float, float] = COORDINATION_RANGE
+    gain_scale: str = "log"
 
     def __post_init__(self) -> None:
+        if self.gain_scale not in GAIN_SCALES:
+            raise ValueError(f"gain_scale must be one of {GAIN_SCALES}, got {self.gain_scale!r}")
         for name in ("stiffness_range_n_per_m", "damping_range_n_s_per_m", "coordination_range"):
             low, high = getattr(self, name)
             if not (np.isfinite(low) and np.isfinite(high) and 0 <= low < high):
                 raise ValueError(f"{name} must satisfy 0 <= low < high, got {(low, high)}")
+            if self.gain_scale == "log" and name != "coordination_range" and low <= 0:
+                raise ValueError(f"{name} must have low > 0 for gain_scale 'log', got "
+                                 f"{(low, high)}")
         low, high = self.coordination_range
         if high > 1.0:
             raise ValueError(f"coordination_range must lie within [0, 1], got {(low, high)}")
@@ -104,13 +117,27 @@ class GainBox:
         return VMCGains(values[:k], values[k : 2 * k], values[2 * k :])
 
     @cached_property
+    def _log_scale(self) -> np.ndarray:
+        k, c = self.configuration.n_nodes, self.configuration.n_coordination
+        return np.array([self.gain_scale == "log"] * 2 * k + [False] * c)
+
+    def _to_unit(self, values: np.ndarray) -> np.ndarray:
+        """Gains in the units the action is affine in (log of the log-scaled gains)."""
+        return np.where(self._log_scale, np.log(np.maximum(values, 1e-300)), values)
+
+    @cached_property
+    def _unit_low(self) -> np.ndarray:
+        return self._to_unit(self.low)
+
+    @cached_property
     def _half_span(self) -> np.ndarray:
-        return 0.5 * (self.high - self.low)
+        return 0.5 * (self._to_unit(self.high) - self._unit_low)
 
     def fill(self, action: np.ndarray, values_out: np.ndarray) -> bool:
         """Write the gains of an action (clipped to [-1, 1]) into ``values_out`` (layout as
         the action); False if the action is not finite."""
-        return affine_from_unit_box(action, self.low, self._half_span, values_out)
+        return map_from_unit_box(action, self._unit_low, self._half_span, self._log_scale,
+                                 values_out)
 
     def to_gains(self, action: np.ndarray) -> VMCGains:
         """Map an action (clipped to [-1, 1]) onto gains; ValueError if it is not finite."""
@@ -130,4 +157,5 @@ class GainBox:
             names = [n for n, o in zip(self.action_names(), outside, strict=True) if o]
             raise ValueError(f"gains {names} lie outside the action box "
                              f"[{low.tolist()}, {high.tolist()}]")
-        return 2.0 * (values - low) / (high - low) - 1.0
+        action = (self._to_unit(values) - self._unit_low) / self._half_span - 1.0
+        return np.clip(action, -1.0, 1.0)

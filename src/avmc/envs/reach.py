@@ -71,6 +71,7 @@ class EnvConfig(BaseModel):
     lambda_force: float = Field(1e-4, ge=0, allow_inf_nan=False)
     stiffness_range_n_per_m: tuple[float, float] = DEFAULT_STIFFNESS_RANGE_N_PER_M
     damping_range_n_s_per_m: tuple[float, float] = DEFAULT_DAMPING_RANGE_N_S_PER_M
+    gain_scale: Literal["log", "linear"] = "log"
     n_obstacles: int = Field(1, ge=0, le=8)
     obstacle_observation: bool = False
 
@@ -100,6 +101,7 @@ class ReachEnv(gym.Env):
             self.configuration,
             self.config.stiffness_range_n_per_m,
             self.config.damping_range_n_s_per_m,
+            gain_scale=self.config.gain_scale,
         )
         k = self.configuration.n_nodes
         n_extra = 4 * self.config.n_obstacles if self.config.obstacle_observation else 0
