@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e ".[rl,dev]"
+	$(BIN)/pip install --quiet -e ".[rl,llm,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -313,6 +313,103 @@ def cmd_plot_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
+                "without pressing hard on the obstacle.")
+
+
+def _make_advisor(args: argparse.Namespace, env_config):
+    from avmc.llm.advisors import make_advisor
+    from avmc.llm.shaping import gain_limits
+
+    try:
+        return make_advisor(args.llm, gain_limits(env_config.gain_box()), model=args.llm_model,
+                            base_url=args.llm_base_url)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def cmd_advise(args: argparse.Namespace) -> int:
+    from avmc.envs.reach import EnvConfig
+
+    feedback = None
+    if args.feedback is not None:
+        feedback, env_config = _feedback_of_run(Path(args.feedback), args.episodes, args.seed)
+    else:
+        env_config = EnvConfig(configuration=args.config or "4-6-E")
+    advisor = _make_advisor(args, env_config)
+    stage = 1 if feedback is None else feedback.stage + 1
+    call = advisor.advise(args.task, feedback, stage)
+    if args.json:
+        record = call.parsed().model_dump(mode="json")
+        if args.explain:
+            record = {"guidance": record, "explanation": call.explanation, "notes": call.notes,
+                      "backend": call.backend, "fallback": call.fallback,
+                      "errors": call.errors}
+        print(json.dumps(record, indent=2))
+    else:
+        guidance = call.parsed()
+        print(f"labels: {', '.join(guidance.present()) or 'none'}")
+        for label in guidance.present():
+            print(f"  {label}: lambda {guidance.weights[label]:.4f}")
+        print(f"thresholds: {guidance.thresholds.model_dump()}")
+        print(f"rationale: {guidance.rationale}")
+        if args.explain:
+            print(json.dumps(call.explanation, indent=2))
+    return 0
+
+
+def _feedback_of_run(run: Path, episodes: int, seed: int):
+    """(Feedback, EnvConfig) of a finished training run, from a fresh held-out evaluation."""
+    from avmc.envs.reach import EnvConfig
+    from avmc.experiments.evaluate import evaluate
+    from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
+    from avmc.llm.guidance import Guidance
+    from avmc.rl.policy import load_policy
+
+    try:
+        policy, config = load_policy(run)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    env_config = EnvConfig(**config.get("env", {}))
+    guidance = Guidance(**config["guidance"]) if config.get("guidance") else Guidance()
+    evaluation = evaluate(policy, env_config.model_dump(), episodes, seed)
+    n_nodes = len(env_config.configuration.split("-"))
+    stage = int(run.name.split("-")[-1]) if run.name.startswith("stage-") else 1
+    feedback = Feedback(stage, curve_checkpoints(run / "curve.csv"),
+                        evaluation_feedback(evaluation, guidance, n_nodes), previous=guidance)
+    return feedback, env_config
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    from avmc.experiments.refine import refine
+    from avmc.rl.config import build_config, read_overrides
+
+    overrides: dict = {}
+    if args.config_file is not None:
+        try:
+            overrides = read_overrides(Path(args.config_file))
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    overrides.update({"algo": args.algo, "seed": args.seed})
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    overrides["env"] = {**overrides.get("env", {}), "configuration": args.config}
+    try:
+        config = build_config(overrides)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if not args.task.strip():
+        raise UsageError("--task must describe the task")
+    advisor = _make_advisor(args, config.env)  # fails here, before training, without a key
+    try:
+        results = refine(Path(args.out), config, args.stages, args.task, advisor,
+                         eval_episodes=args.eval_episodes, eval_seed=args.seed)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    print(f"{len(results)} stages -> {Path(args.out) / 'refine.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="avmc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -361,6 +458,39 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
     q.add_argument("--out", default="curves.png")
     q.set_defaults(func=cmd_plot_curves)
+
+    def llm_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--task", default=DEFAULT_TASK, help="the task in natural language")
+        p.add_argument("--llm", choices=("offline", "openai"), default="offline",
+                       help="advisor backend (default offline: rules + sentence encoder)")
+        p.add_argument("--llm-model", default=None, help="chat model (default gpt-4o)")
+        p.add_argument("--llm-base-url", default=None,
+                       help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1")
+
+    p = sub.add_parser("advise", help="print the Guidance the advisor would return")
+    llm_options(p)
+    p.add_argument("--config", type=_configuration, default=None)
+    p.add_argument("--feedback", default=None, help="a finished run (or stage) folder to judge")
+    p.add_argument("--episodes", type=_positive_int, default=10,
+                   help="held-out episodes evaluated for --feedback")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--json", action="store_true", help="print the Guidance as JSON")
+    p.add_argument("--explain", action="store_true",
+                   help="also the cue priorities and the rule behind each label")
+    p.set_defaults(func=cmd_advise)
+
+    p = sub.add_parser("refine", help="LLM-guided training in stages (Stage 1 -> 2 -> 3)")
+    llm_options(p)
+    p.add_argument("--config", type=_configuration, default="4-6-E")
+    p.add_argument("--algo", choices=("ppo", "lyapunov-ppo"), default="lyapunov-ppo")
+    p.add_argument("--stages", type=_positive_int, default=3)
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="environment steps of all stages together (default 300000)")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--eval-episodes", type=_positive_int, default=30)
+    p.add_argument("--config-file", default=None, help="TOML or YAML training overrides")
+    p.add_argument("--out", required=True, help="refinement folder")
+    p.set_defaults(func=cmd_refine)
 
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     common(p)

@@ -59,6 +59,12 @@ def observe(
     return float(np.sqrt(error2))
 
 
+def end_effector_slices(n_nodes: int) -> tuple[slice, slice, slice]:
+    """Observation slices (position, velocity, error) of the end-effector node (eq. 5 layout)."""
+    base = 9 * (n_nodes - 1)
+    return slice(base, base + 3), slice(base + 3, base + 6), slice(base + 6, base + 9)
+
+
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
 
@@ -80,6 +86,11 @@ class EnvConfig(BaseModel):
     def _known_configuration(cls, name: str) -> str:
         return NodeConfiguration.parse(name).name
 
+    def gain_box(self) -> GainBox:
+        """The action box these settings define."""
+        return GainBox(NodeConfiguration.parse(self.configuration), self.stiffness_range_n_per_m,
+                       self.damping_range_n_s_per_m, gain_scale=self.gain_scale)
+
 
 class ReachEnv(gym.Env):
     """Gymnasium environment ``avmc/PandaReach-v0`` (see module docstring)."""
@@ -97,12 +108,7 @@ class ReachEnv(gym.Env):
         self.controller = VirtualModelController.compile(
             self.scene.model, self.configuration, self.scene.torque_limit_nm
         )
-        self.gain_box = GainBox(
-            self.configuration,
-            self.config.stiffness_range_n_per_m,
-            self.config.damping_range_n_s_per_m,
-            gain_scale=self.config.gain_scale,
-        )
+        self.gain_box = self.config.gain_box()
         k = self.configuration.n_nodes
         n_extra = 4 * self.config.n_obstacles if self.config.obstacle_observation else 0
         obs_dim = 9 * k + 3 + n_extra

@@ -10,6 +10,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from avmc.envs.reach import EnvConfig
+from avmc.llm.guidance import Guidance
 from avmc.rl.lyapunov import LyapunovSettings
 
 ALGORITHMS = ("ppo", "lyapunov-ppo")
@@ -46,6 +47,7 @@ class TrainConfig(BaseModel):
     eval_every: int = Field(51_200, ge=1)
     eval_episodes: int = Field(5, ge=1)
     lyapunov: LyapunovSettings = LyapunovSettings()
+    guidance: Guidance | None = None  # the advisor's reward shaping and gain priors (eq. 11)
 
     @model_validator(mode="after")
     def _divisible(self) -> TrainConfig:

@@ -26,6 +26,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from torch import nn
 
+from avmc.envs.reach import end_effector_slices
+
 
 class LyapunovSettings(BaseModel):
     """Hyperparameters of the Lyapunov constraint."""
@@ -44,12 +46,6 @@ class LyapunovSettings(BaseModel):
 
 
 # ----------------------------------------------------------------------------- pure pieces
-def end_effector_slices(n_nodes: int) -> tuple[slice, slice, slice]:
-    """Observation slices (position, velocity, error) of the end-effector node (eq. 5 layout)."""
-    base = 9 * (n_nodes - 1)
-    return slice(base, base + 3), slice(base + 3, base + 6), slice(base + 6, base + 9)
-
-
 def task_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> np.ndarray:
     """c(o) = |e_E / s_e|^2 + |v_E / s_v|^2 for observations (..., obs_dim)."""
     _, velocity, error = end_effector_slices(n_nodes)

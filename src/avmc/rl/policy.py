@@ -57,4 +57,12 @@ def load_policy(path: Path) -> tuple[Policy, dict]:
                 vec_normalize = pickle.load(f)
             vec_normalize.training = False
             break
-    return policy_from_model(model, vec_normalize), config
+    policy = policy_from_model(model, vec_normalize)
+    if config.get("guidance") is not None:  # a refined stage: its gain priors are part of it
+        from avmc.envs.reach import EnvConfig
+        from avmc.llm.guidance import Guidance
+        from avmc.llm.shaping import clip_to_priors, prior_action_bounds
+
+        box = EnvConfig(**config.get("env", {})).gain_box()
+        policy = clip_to_priors(policy, *prior_action_bounds(Guidance(**config["guidance"]), box))
+    return policy, config

@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO
@@ -36,6 +37,7 @@ from avmc.envs.reach import ReachEnv
 from avmc.experiments.evaluate import evaluate
 from avmc.experiments.manifest import manifest
 from avmc.experiments.metrics import SUCCESS_RADIUS_M
+from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import policy_from_model
@@ -53,7 +55,9 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
 
     def factory(rank: int):
         def init():
-            env = Monitor(ReachEnv(**env_kwargs))
+            env: gym.Env = Monitor(ReachEnv(**env_kwargs))  # Monitor: the raw eq. 9 return
+            if config.guidance is not None:
+                env = ShapedReward(env, config.guidance)
             env.reset(seed=seed + rank)
             env.action_space.seed(seed + rank)
             return env
@@ -251,6 +255,9 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
     """Deterministic held-out episodes: metrics and, for Lyapunov PPO, the fraction of
     transitions that satisfy the descent condition under the current critic."""
     policy = policy_from_model(model, model.get_vec_normalize_env())
+    if config.guidance is not None:
+        policy = clip_to_priors(policy, *prior_action_bounds(config.guidance,
+                                                             config.env.gain_box()))
     result = evaluate(policy, config.env.model_dump(), episodes, seed)
     satisfied = []
     if isinstance(model, LyapunovPPO):
@@ -295,8 +302,14 @@ def algorithm_class(algo: str) -> type[PPO]:
     return LyapunovPPO if algo == "lyapunov-ppo" else PPO
 
 
-def train_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> dict:
-    """Train (or continue) one run in ``run_dir``; returns its final status."""
+def train_run(
+    run_dir: Path, config: TrainConfig, resume: bool = False, warm_start: Path | None = None
+) -> dict:
+    """Train (or continue) one run in ``run_dir``; returns its final status.
+
+    ``warm_start``: a finished run folder whose policy, critics and normalisation statistics
+    this run starts from (its own step count starts at 0).
+    """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     th.set_num_threads(config.torch_threads)
@@ -331,7 +344,10 @@ def train_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> dict:
     else:
         for stale in ("curve.csv", "evaluations.csv"):
             (run_dir / stale).unlink(missing_ok=True)
-        model = build_model(config, venv, run_dir)
+        if warm_start is not None:
+            model, venv = _warm_start(Path(warm_start), config, venv, run_dir)
+        else:
+            model = build_model(config, venv, run_dir)
         first_episode, last_eval = 0, 0
     previous = _read_manifest(run_dir)
     wall_before = previous.get("wall_time_s", 0.0) if checkpoint is not None else 0.0
@@ -344,8 +360,9 @@ def train_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> dict:
                                      f"seed {config.seed}"),
     ])
     start = time.perf_counter()
+    warm = str(warm_start) if warm_start is not None else previous.get("warm_start")
     _write_json(run_dir / "manifest.json", manifest(
-        config.seed, wall_before, resumed_from=checkpoint, state="running"))
+        config.seed, wall_before, resumed_from=checkpoint, state="running", warm_start=warm))
     model.learn(total_timesteps=max(config.total_steps - start_steps, 1), callback=callbacks,
                 reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
     wall = wall_before + time.perf_counter() - start
@@ -356,11 +373,24 @@ def train_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> dict:
     steps = int(model.num_timesteps)
     _write_json(run_dir / "manifest.json", manifest(
         config.seed, wall, resumed_from=checkpoint, state="finished", num_timesteps=steps,
+        warm_start=warm,
         steps_per_s=(steps - start_steps) / max(time.perf_counter() - start, 1e-9)))
     status = {"state": "finished", "num_timesteps": steps, "checkpoint": latest_checkpoint(run_dir)}
     _write_json(status_path, status)
     venv.close()
     return status
+
+
+def _warm_start(source: Path, config: TrainConfig, venv: VecEnv, run_dir: Path):
+    """(model, venv) continuing from the finished run in ``source``."""
+    if not (source / "model.zip").exists():
+        raise ValueError(f"cannot warm-start from {source}: it holds no finished model.zip")
+    if (source / "vecnormalize.pkl").exists() and isinstance(venv, VecNormalize):
+        venv = VecNormalize.load(str(source / "vecnormalize.pkl"), venv.venv)
+    model = algorithm_class(config.algo).load(source / "model.zip", env=venv, device="cpu")
+    model.tensorboard_log = str(run_dir / "tb")
+    model.set_random_seed(config.seed)
+    return model, venv
 
 
 def _read_manifest(run_dir: Path) -> dict:

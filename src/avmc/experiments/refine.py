@@ -1,0 +1,109 @@
+"""LLM-guided refinement (DESIGN.md "Refinement"): Stage 1 trains with the Guidance from the task
+description alone; the advisor reads each stage's feedback and returns the next stage's Guidance.
+
+Stages warm-start from the previous stage's policy and share the step budget, so a refined run
+costs the same environment steps as a conventional one. A refinement folder holds::
+
+    refine.json        per stage: steps, Guidance, advisor backend/fallback, held-out metrics
+    llm/stage-<s>.json the advisor call that produced stage s's Guidance (prompt, answer, ...)
+    stage-<s>/         a training run folder (see avmc.rl.train), plus evaluation/ (metrics.json,
+                       traces.npz: the error-vs-time traces of the paper's Fig. 3)
+
+Rerunning into the same folder continues it: finished stages are not retrained, recorded advisor
+calls are reused, an unfinished stage resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from avmc.experiments.evaluate import Evaluation, evaluate
+from avmc.llm.advisors import Advisor, AdvisorCall
+from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
+from avmc.rl.config import TrainConfig
+from avmc.rl.policy import load_policy
+from avmc.rl.train import train_run
+
+
+@dataclass(frozen=True)
+class StageResult:
+    stage: int
+    steps: int
+    call: AdvisorCall
+    evaluation: Evaluation
+
+
+def stage_budgets(total_steps: int, stages: int, rollout_steps: int) -> list[int]:
+    """Steps per stage: whole rollouts, the last stage takes the remainder."""
+    if stages < 1:
+        raise ValueError(f"stages must be >= 1, got {stages}")
+    per = (total_steps // stages // rollout_steps) * rollout_steps
+    if per == 0:
+        raise ValueError(f"--steps {total_steps} is less than one rollout "
+                         f"({rollout_steps} steps) per stage")
+    return [per] * (stages - 1) + [total_steps - per * (stages - 1)]
+
+
+def _advise(advisor: Advisor, record: Path, task: str, feedback: Feedback | None,
+            stage: int) -> AdvisorCall:
+    if record.exists():  # a rerun reuses the recorded call
+        return AdvisorCall(**json.loads(record.read_text()))
+    call = advisor.advise(task, feedback, stage)
+    call.save(record)
+    return call
+
+
+def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advisor,
+           eval_episodes: int = 30, eval_seed: int = 0, log=print) -> list[StageResult]:
+    """Run (or continue) a refinement in ``out``; returns each stage's result."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    budgets = stage_budgets(config.total_steps, stages, config.rollout_steps)
+    n_nodes = len(config.env.configuration.split("-"))
+    results: list[StageResult] = []
+    feedback: Feedback | None = None
+    previous_dir: Path | None = None
+    for stage, steps in enumerate(budgets, start=1):
+        call = _advise(advisor, out / "llm" / f"stage-{stage}.json", task, feedback, stage)
+        guidance = call.parsed()
+        how = "fallback to offline" if call.fallback else call.backend
+        log(f"stage {stage}/{stages}: {steps} steps, labels {guidance.present() or 'none'} "
+            f"({how}{', cached' if call.cache_hit else ''})")
+        stage_dir = out / f"stage-{stage}"
+        stage_config = config.model_copy(update={"total_steps": steps, "guidance": guidance,
+                                                 "seed": config.seed + stage - 1})
+        unfinished = (stage_dir / "status.json").exists()
+        train_run(stage_dir, stage_config, resume=unfinished,
+                  warm_start=previous_dir if not unfinished else None)
+        policy, _ = load_policy(stage_dir)
+        evaluation = evaluate(policy, config.env.model_dump(), eval_episodes, eval_seed)
+        evaluation.save(stage_dir / "evaluation", {"stage": stage, "guidance":
+                                                   guidance.model_dump(mode="json")})
+        results.append(StageResult(stage, steps, call, evaluation))
+        s = evaluation.summary
+        log(f"stage {stage}: final error {s['final_error_m']['mean']:.4f} m, reach time "
+            f"{s['reach_time_s']['mean']:.3f} s, peak F_rep {s['peak_force_n']['mean']:.1f} N, "
+            f"oscillations {s['oscillation_count']['mean']:.1f}")
+        feedback = Feedback(stage, curve_checkpoints(stage_dir / "curve.csv"),
+                            evaluation_feedback(evaluation, guidance, n_nodes),
+                            previous=guidance)
+        previous_dir = stage_dir
+    _write_summary(out, task, results)
+    return results
+
+
+def _write_summary(out: Path, task: str, results: list[StageResult]) -> None:
+    keys = ("final_error_m", "reach_time_s", "success_rate", "peak_force_n", "oscillation_count",
+            "return")
+    record = {"task": task, "stages": [{
+        "stage": r.stage,
+        "steps": r.steps,
+        "guidance": r.call.guidance,
+        "advisor": {"backend": r.call.backend, "model": r.call.model,
+                    "fallback": r.call.fallback, "cache_hit": r.call.cache_hit,
+                    "notes": r.call.notes, "errors": r.call.errors},
+        "evaluation": {k: r.evaluation.summary[k] for k in keys},
+    } for r in results]}
+    (out / "refine.json").write_text(json.dumps(record, indent=2, allow_nan=True))

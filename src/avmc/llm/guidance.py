@@ -1,0 +1,155 @@
+"""Guidance: what the advisor returns (labels, weights, predicate thresholds, gain priors).
+
+An answer is data, never code. :func:`guidance_from_answer` checks its structure (a violation is
+an error, so the caller retries) and clamps every number into hard bounds, logging each clamp;
+gain priors are intersected with the environment's gain box, so nothing can widen it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+Label = Literal["rigid", "unsafe", "inefficient"]
+LABELS: tuple[Label, ...] = ("rigid", "unsafe", "inefficient")
+# lambda per step; the eq. 9 reward is about -0.1 to -1 per step, so 0.5 is already dominant
+WEIGHT_BOUNDS = (0.0, 0.5)
+THRESHOLD_BOUNDS = {
+    "stiffness_n_per_m": (20.0, 1500.0),  # rigid: Kp_E >= K*
+    "speed_m_s": (0.05, 3.0),  # rigid: |v_E| >= v* within the success radius (ringing)
+    "force_n": (1.0, 200.0),  # unsafe: F_rep >= F*
+    "time_s": (0.0, 2.5),  # inefficient: error >= 0.12 m at t >= t*
+}
+GAIN_PRIOR_NAMES = ("stiffness_n_per_m", "damping_n_s_per_m")
+RATIONALE_MAX_CHARS = 600
+
+
+class GuidanceError(ValueError):
+    """An answer that is not a Guidance (malformed JSON or a schema violation)."""
+
+
+class Thresholds(BaseModel):
+    """Thresholds of the fixed step-level predicates that ground the labels (SI units)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    stiffness_n_per_m: float = 800.0
+    speed_m_s: float = 0.5
+    force_n: float = 20.0
+    time_s: float = 0.5
+
+
+class GainPriors(BaseModel):
+    """Optional narrower ranges [low, high] of the node gains; they can only narrow the box."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    stiffness_n_per_m: tuple[float, float] | None = None
+    damping_n_s_per_m: tuple[float, float] | None = None
+
+
+class Guidance(BaseModel):
+    """The advisor's answer for one stage (JSON fields as in DESIGN.md)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    labels: dict[Label, bool] = Field(default_factory=lambda: dict.fromkeys(LABELS, False))
+    weights: dict[Label, float] = Field(default_factory=lambda: dict.fromkeys(LABELS, 0.0))
+    thresholds: Thresholds = Thresholds()
+    gain_priors: GainPriors = GainPriors()
+    rationale: str = ""
+
+    def present(self) -> list[Label]:
+        return [label for label in LABELS if self.labels.get(label, False)]
+
+
+def guidance_json_schema() -> dict:
+    """The JSON Schema of :class:`Guidance`, for structured outputs."""
+    return Guidance.model_json_schema()
+
+
+def _clamp(value: float, bounds: tuple[float, float], name: str, notes: list[str]) -> float:
+    if not math.isfinite(value):
+        raise GuidanceError(f"{name} must be a finite number, got {value!r}")
+    low, high = bounds
+    clamped = min(max(value, low), high)
+    if clamped != value:
+        notes.append(f"{name} {value!r} clamped to {clamped!r} (bounds {low}..{high})")
+    return clamped
+
+
+def clamp_guidance(
+    guidance: Guidance, gain_limits: dict[str, tuple[float, float]]
+) -> tuple[Guidance, list[str]]:
+    """Guidance with every number in bounds and priors within ``gain_limits``; and the notes."""
+    notes: list[str] = []
+    weights = {label: _clamp(float(guidance.weights.get(label, 0.0)), WEIGHT_BOUNDS,
+                             f"weights.{label}", notes) for label in LABELS}
+    labels = {label: bool(guidance.labels.get(label, False)) for label in LABELS}
+    thresholds = Thresholds(**{
+        name: _clamp(float(getattr(guidance.thresholds, name)), bounds, f"thresholds.{name}",
+                     notes)
+        for name, bounds in THRESHOLD_BOUNDS.items()
+    })
+    priors: dict[str, tuple[float, float] | None] = {}
+    for name in GAIN_PRIOR_NAMES:
+        prior = getattr(guidance.gain_priors, name)
+        if prior is None:
+            priors[name] = None
+            continue
+        if not all(math.isfinite(v) for v in prior):
+            raise GuidanceError(f"gain_priors.{name} must be finite, got {list(prior)}")
+        limit_low, limit_high = gain_limits[name]
+        low, high = max(prior[0], limit_low), min(prior[1], limit_high)
+        if (low, high) != tuple(prior):
+            notes.append(f"gain_priors.{name} {list(prior)} narrowed to the hard limits "
+                         f"[{low}, {high}]")
+        if not low < high:
+            notes.append(f"gain_priors.{name} dropped: empty within [{limit_low}, {limit_high}]")
+            priors[name] = None
+        else:
+            priors[name] = (low, high)
+    rationale = guidance.rationale
+    if len(rationale) > RATIONALE_MAX_CHARS:
+        rationale = rationale[:RATIONALE_MAX_CHARS]
+        notes.append(f"rationale cut to {RATIONALE_MAX_CHARS} characters")
+    clamped = Guidance(labels=labels, weights=weights, thresholds=thresholds,
+                       gain_priors=GainPriors(**priors), rationale=rationale)
+    return clamped, notes
+
+
+def extract_json(text: str) -> Any:
+    """The first JSON object in ``text`` (plain, fenced in ``` or surrounded by prose)."""
+    if text is None or not text.strip():
+        raise GuidanceError("empty answer")
+    decoder = json.JSONDecoder()
+    for start in [i for i, ch in enumerate(text) if ch == "{"]:
+        try:
+            value, _ = decoder.raw_decode(text[start:])
+        except json.JSONDecodeError:
+            continue
+        if isinstance(value, dict):
+            return value
+    raise GuidanceError(f"no JSON object in the answer: {text[:80]!r}")
+
+
+def guidance_from_answer(
+    text: str, gain_limits: dict[str, tuple[float, float]]
+) -> tuple[Guidance, list[str]]:
+    """Parse, validate and clamp an answer; GuidanceError if it is not a Guidance."""
+    data = extract_json(text)
+    try:
+        guidance = Guidance.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "answer"
+        raise GuidanceError(f"schema violation at {where}: {first['msg']}") from None
+    return clamp_guidance(guidance, gain_limits)
+
+
+def guidance_text(guidance: Guidance) -> str:
+    """Compact JSON of a Guidance (for prompts and records)."""
+    return guidance.model_dump_json()

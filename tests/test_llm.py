@@ -1,0 +1,341 @@
+"""The LLM advisor: Guidance parsing, shaping, the offline encoder, the openai backend against a
+local chat-completions server, records and cache, and a tiny 3-stage refinement."""
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avmc.cli import main
+from avmc.envs.reach import ReachEnv
+from avmc.llm.advisors import OfflineAdvisor, OpenAIAdvisor, make_advisor
+from avmc.llm.encoder import cue_priorities
+from avmc.llm.guidance import (
+    LABELS,
+    Guidance,
+    GuidanceError,
+    Thresholds,
+    guidance_from_answer,
+    guidance_json_schema,
+)
+from avmc.llm.shaping import ShapedReward, gain_limits, predicates
+from avmc.robot.scenario import sample_scenarios
+
+LIMITS = {"stiffness_n_per_m": (20.0, 1500.0), "damping_n_s_per_m": (2.0, 120.0)}
+KEY = "sk-test-7f3a9c-DO-NOT-WRITE"
+GOOD = {
+    "labels": {"rigid": False, "unsafe": True, "inefficient": True},
+    "weights": {"rigid": 0.0, "unsafe": 0.2, "inefficient": 0.05},
+    "thresholds": {"stiffness_n_per_m": 900.0, "speed_m_s": 0.4, "force_n": 15.0, "time_s": 0.4},
+    "gain_priors": {"stiffness_n_per_m": [50.0, 600.0], "damping_n_s_per_m": None},
+    "rationale": "presses on the obstacle",
+}
+
+
+# ----------------------------------------------------------------------------- a local server
+class ChatServer:
+    """An OpenAI-compatible /v1/chat/completions endpoint that plays scripted replies.
+
+    A reply is (status, content) with content a string (the assistant's message), None (an empty
+    message), or a dict with "refusal", "body" (raw JSON body) or "sleep_s".
+    """
+
+    def __init__(self, replies):
+        self.replies = list(replies)
+        self.requests: list[dict] = []
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_POST(self):
+                length = int(self.headers.get("content-length", 0))
+                server.requests.append({"path": self.path, "headers": dict(self.headers),
+                                        "body": json.loads(self.rfile.read(length))})
+                status, content = server.replies.pop(0) if server.replies else (500, "gone")
+                if isinstance(content, dict) and "sleep_s" in content:
+                    time.sleep(content["sleep_s"])
+                    status, content = 200, json.dumps(GOOD)
+                if status != 200:
+                    body = {"error": {"message": content, "type": "server_error"}}
+                elif isinstance(content, dict) and "body" in content:
+                    body = content["body"]
+                else:
+                    message = {"role": "assistant", "content": content}
+                    if isinstance(content, dict) and "refusal" in content:
+                        message = {"role": "assistant", "content": None,
+                                   "refusal": content["refusal"]}
+                    body = {"id": "c1", "object": "chat.completion", "created": 0,
+                            "model": "scripted", "choices": [{"index": 0, "message": message,
+                                                              "finish_reason": "stop"}],
+                            "usage": {"prompt_tokens": 321, "completion_tokens": 54,
+                                      "total_tokens": 375}}
+                data = json.dumps(body).encode()
+                self.send_response(status)
+                self.send_header("content-type", "application/json")
+                self.send_header("content-length", str(len(data)))
+                self.send_header("retry-after-ms", "10")
+                self.end_headers()
+                self.wfile.write(data)
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        threading.Thread(target=self.httpd.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.httpd.shutdown()
+
+
+@pytest.fixture
+def chat(monkeypatch, tmp_path):
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)
+    servers = []
+
+    def start(*replies, **settings):
+        server = ChatServer(replies)
+        servers.append(server)
+        advisor = OpenAIAdvisor(LIMITS, model="scripted", base_url=server.url,
+                                cache_dir=tmp_path / "cache", **settings)
+        return server, advisor
+
+    yield start
+    for server in servers:
+        server.close()
+
+
+TASK = "Reach the target next to the obstacle."
+
+
+def test_good_answer_end_to_end_then_cache_hit(chat, tmp_path):
+    server, advisor = chat((200, json.dumps(GOOD)))
+    call = advisor.advise(TASK, None, 1)
+    assert not call.fallback and not call.cache_hit and call.attempts == 1
+    assert call.parsed() == Guidance(**GOOD)
+    assert (call.prompt_tokens, call.completion_tokens) == (321, 54)
+    request = server.requests[0]
+    assert request["path"] == "/v1/chat/completions"
+    assert request["body"]["temperature"] == 0.1 and request["body"]["max_tokens"] == 300
+    assert request["body"]["response_format"]["type"] == "json_schema"
+    headers = {k.lower(): v for k, v in request["headers"].items()}
+    assert headers["authorization"] == f"Bearer {KEY}"
+    # the same call again: answered from the cache, no request, same Guidance
+    again = advisor.advise(TASK, None, 1)
+    assert again.cache_hit and len(server.requests) == 1
+    assert again.parsed() == call.parsed()
+    # the key is in no file written
+    call.save(tmp_path / "run" / "llm" / "stage-1.json")
+    for path in tmp_path.rglob("*"):
+        if path.is_file():
+            assert KEY not in path.read_text(errors="ignore"), path
+
+
+def test_answer_in_prose_and_fences_is_extracted(chat):
+    _, advisor = chat((200, "Here you go:\n```json\n" + json.dumps(GOOD) + "\n```\nGood luck."))
+    assert advisor.advise(TASK, None, 1).parsed() == Guidance(**GOOD)
+
+
+@pytest.mark.parametrize("bad", [
+    "not json at all",
+    json.dumps({**GOOD, "labels": {"sloppy": True}}),  # unknown label
+    json.dumps({**GOOD, "thresholds": {"force_n": "high"}}),  # wrong type
+    json.dumps({**GOOD, "exec": "import os"}),  # unknown field
+    None,  # empty message
+    {"refusal": "I can't help with that."},
+])
+def test_faulty_answers_are_retried(chat, bad):
+    server, advisor = chat((200, bad), (200, json.dumps(GOOD)))
+    call = advisor.advise(TASK, None, 1)
+    assert call.attempts == 2 and not call.fallback and len(call.errors) == 1
+    assert call.parsed() == Guidance(**GOOD)
+
+
+def test_persistent_faults_fall_back_to_the_offline_advisor(chat):
+    server, advisor = chat(*[(200, "{broken")] * 3)
+    call = advisor.advise(TASK, None, 1)
+    assert call.fallback and call.backend == "openai" and len(call.errors) == 3
+    assert len(server.requests) == 3
+    offline = OfflineAdvisor(LIMITS).advise(TASK, None, 1)
+    assert call.parsed() == offline.parsed()
+
+
+@pytest.mark.parametrize("status", [429, 500, 503])
+def test_http_errors_are_retried_with_backoff(chat, status):
+    server, advisor = chat((status, "busy"), (200, json.dumps(GOOD)), http_retries=2)
+    call = advisor.advise(TASK, None, 1)
+    assert not call.fallback and call.parsed() == Guidance(**GOOD)
+    assert len(server.requests) == 2
+
+
+def test_timeouts_fall_back(chat):
+    server, advisor = chat((200, {"sleep_s": 1.0}), (200, {"sleep_s": 1.0}), timeout_s=0.3,
+                           http_retries=0,
+                           attempts=2)
+    call = advisor.advise(TASK, None, 1)
+    assert call.fallback and all("Timeout" in e for e in call.errors)
+
+
+def test_endpoint_without_structured_output_is_parsed_tolerantly(chat):
+    server, advisor = chat((400, "response_format json_schema is not supported"),
+                           (200, json.dumps(GOOD)), http_retries=0)
+    call = advisor.advise(TASK, None, 1)
+    assert call.parsed() == Guidance(**GOOD)
+    assert "response_format" in server.requests[0]["body"]
+    assert "response_format" not in server.requests[1]["body"]
+
+
+def test_an_answer_cannot_widen_the_gain_box_or_exceed_bounds(chat):
+    greedy = {**GOOD, "weights": {"rigid": 5.0, "unsafe": -1.0, "inefficient": 0.1},
+              "thresholds": {**GOOD["thresholds"], "force_n": 1e6},
+              "gain_priors": {"stiffness_n_per_m": [0.0, 1e6], "damping_n_s_per_m": [300, 400]}}
+    _, advisor = chat((200, json.dumps(greedy)))
+    call = advisor.advise(TASK, None, 1)
+    g = call.parsed()
+    assert g.weights["rigid"] == 0.5 and g.weights["unsafe"] == 0.0
+    assert g.thresholds.force_n == 200.0
+    assert g.gain_priors.stiffness_n_per_m == (20.0, 1500.0)
+    assert g.gain_priors.damping_n_s_per_m is None  # empty within the limits: dropped
+    assert len(call.notes) >= 5 and any("narrowed" in n for n in call.notes)
+
+
+def test_non_finite_numbers_are_schema_violations():
+    with pytest.raises(GuidanceError, match="finite"):
+        guidance_from_answer(json.dumps({**GOOD, "weights": {"unsafe": float("nan")}}), LIMITS)
+
+
+def test_missing_key_fails_before_any_training(monkeypatch, tmp_path, capsys):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    with pytest.raises(ValueError, match="OPENAI_API_KEY"):
+        make_advisor("openai", LIMITS)
+    code = main(["refine", "--llm", "openai", "--steps", "2048", "--out", str(tmp_path / "r")])
+    assert code == 2 and "OPENAI_API_KEY" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_schema_export_names_the_fields():
+    schema = guidance_json_schema()
+    assert set(schema["properties"]) == {"labels", "weights", "thresholds", "gain_priors",
+                                         "rationale"}
+
+
+# ----------------------------------------------------------------------------- offline advisor
+def test_encoder_orders_priorities_sensibly():
+    advisor = OfflineAdvisor(LIMITS)
+    fragile = advisor.advise("the obstacle is fragile — never press on it", None, 1).parsed()
+    fast = advisor.advise("reach as fast as you can, touching is fine", None, 1).parsed()
+    assert (fragile.weights["unsafe"] / fragile.weights["inefficient"]
+            > 2 * fast.weights["unsafe"] / fast.weights["inefficient"])
+    assert fragile.thresholds.force_n < fast.thresholds.force_n  # a fragile obstacle: lower F*
+    safety = cue_priorities("the obstacle is fragile — never press on it")
+    assert safety.safety > max(safety.compliance, safety.efficiency)
+
+
+def test_offline_rules_follow_the_feedback():
+    from avmc.llm.feedback import Feedback
+
+    advisor = OfflineAdvisor(LIMITS)
+    first = advisor.advise(TASK, None, 1).parsed()
+    calm = {"final_error_m": 0.03, "reach_time_s": 0.2, "success_rate": 1.0, "peak_force_n": 2.0,
+            "oscillation_count": 1.0, "overshoot_m": 0.0, "return": -60.0,
+            "kp_e_mean_n_per_m": 200.0, "rate_rigid": 0.0, "rate_unsafe": 0.0,
+            "rate_inefficient": 0.0}
+    g = advisor.advise(TASK, Feedback(1, {}, calm, previous=first), 2).parsed()
+    assert g.present() == []
+    pressing = {**calm, "peak_force_n": 80.0, "rate_unsafe": 0.5}
+    g = advisor.advise(TASK, Feedback(1, {}, pressing, previous=first), 2).parsed()
+    assert g.present() == ["unsafe"]
+    assert g.weights["unsafe"] == pytest.approx(first.weights["unsafe"] * 1.5)
+
+
+# ----------------------------------------------------------------------------- shaping
+def test_shaping_subtracts_the_weights_of_present_labels_that_fire():
+    guidance = Guidance(
+        labels={"rigid": True, "unsafe": True, "inefficient": False},
+        weights={"rigid": 0.1, "unsafe": 0.3, "inefficient": 0.2},
+        # rigid always fires (Kp >= 20), unsafe never (F* 200 N), inefficient fires but is absent
+        thresholds=Thresholds(stiffness_n_per_m=20.0, force_n=200.0, time_s=0.0))
+    scenario = sample_scenarios(1, 0, "eval", ReachEnv().distribution)[0]
+    plain, shaped = ReachEnv(), ShapedReward(ReachEnv(), guidance)
+    plain.reset(options={"scenario": scenario})
+    shaped.reset(options={"scenario": scenario})
+    action = np.zeros(plain.action_space.shape, dtype=np.float32)
+    for _ in range(5):
+        _, r_plain, *_ = plain.step(action)
+        _, r_shaped, _, _, info = shaped.step(action)
+        assert r_shaped == pytest.approx(r_plain - 0.1, abs=1e-12)
+        assert info["shaping_rigid"] and not info["shaping_unsafe"]
+        assert info["shaping_inefficient"] and info["penalty_inefficient"] == 0.0
+        assert info["penalty_rigid"] == -0.1
+
+
+def test_gain_priors_narrow_what_the_controller_gets():
+    guidance = Guidance(gain_priors={"stiffness_n_per_m": (100.0, 200.0)})
+    env = ShapedReward(ReachEnv(), guidance)
+    env.reset(seed=0)
+    for a in (-1.0, 1.0):
+        env.step(np.full(env.action_space.shape, a, dtype=np.float32))
+        kp = env.unwrapped.last_gains.stiffness_n_per_m
+        assert np.all(kp >= 100.0 - 1e-9) and np.all(kp <= 200.0 + 1e-9)
+    assert gain_limits(env.unwrapped.gain_box) == LIMITS
+
+
+def test_predicates():
+    t = Thresholds()
+    fired = predicates(900.0, 0.0, 0.3, 25.0, 0.6, t)
+    assert fired == {"rigid": True, "unsafe": True, "inefficient": True}
+    assert predicates(100.0, 0.6, 0.05, 0.0, 0.6, t)["rigid"]  # ringing at the target
+    assert not any(predicates(100.0, 0.1, 0.05, 5.0, 0.6, t).values())
+    assert set(fired) == set(LABELS)
+
+
+# ----------------------------------------------------------------------------- refinement
+TINY = 'n_envs = 4\nrollout_steps = 1024\nbatch_size = 256\neval_episodes = 1\n'
+
+
+def test_three_stage_refinement_with_the_offline_advisor(tmp_path, capsys):
+    overrides = tmp_path / "tiny.toml"
+    overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
+    out = tmp_path / "refine"
+    args = ["refine", "--stages", "3", "--steps", "6144", "--eval-episodes", "2",
+            "--config-file", str(overrides), "--task", "the obstacle is fragile", "--out",
+            str(out)]
+    assert main(args) == 0
+    record = json.loads((out / "refine.json").read_text())
+    assert [s["stage"] for s in record["stages"]] == [1, 2, 3]
+    assert sum(s["steps"] for s in record["stages"]) == 6144
+    for stage in (1, 2, 3):
+        status = json.loads((out / f"stage-{stage}" / "status.json").read_text())
+        assert (status["state"], status["num_timesteps"]) == ("finished", 2048)
+        assert (out / f"stage-{stage}" / "evaluation" / "traces.npz").exists()
+        call = json.loads((out / "llm" / f"stage-{stage}.json").read_text())
+        assert call["backend"] == "offline" and call["messages"][1]["role"] == "user"
+    manifest = json.loads((out / "stage-2" / "manifest.json").read_text())
+    assert manifest["warm_start"] == str(out / "stage-1")
+    assert "held-out peak_force_n" in json.loads(
+        (out / "llm" / "stage-2.json").read_text())["messages"][1]["content"]
+    # a rerun trains nothing and gives the same guidance
+    before = (out / "stage-3" / "model.zip").stat().st_mtime
+    assert main(args) == 0
+    assert (out / "stage-3" / "model.zip").stat().st_mtime == before
+    assert json.loads((out / "refine.json").read_text())["stages"][2]["guidance"] == \
+        record["stages"][2]["guidance"]
+
+
+def test_advise_prints_guidance_json_with_explanation(capsys):
+    assert main(["advise", "--task", "never press on the fragile obstacle", "--json",
+                 "--explain"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert set(record["explanation"]["cue_priorities"]) == {"safety", "compliance", "efficiency"}
+    assert Guidance(**record["guidance"]).present() == list(LABELS)
+
+
+def test_prompt_templates_are_versioned_files():
+    from avmc.llm import advisors
+
+    folder = Path(advisors.__file__).parent / "prompts"
+    assert (folder / f"{advisors.PROMPT_VERSION}.system.md").exists()
+    assert "{feedback}" in (folder / f"{advisors.PROMPT_VERSION}.user.md").read_text()
