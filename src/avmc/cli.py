@@ -254,8 +254,27 @@ def _run_jobs(jobs: list[tuple[str, dict, bool]], n_jobs: int) -> list[dict]:
         return list(pool.map(_train_one, jobs))
 
 
+def _training_overrides(args: argparse.Namespace) -> dict:
+    """Training settings from --config-file, then --algo, --steps and --config on top."""
+    from avmc.rl.config import read_overrides
+
+    overrides: dict = {}
+    if args.config_file is not None:
+        try:
+            overrides = read_overrides(Path(args.config_file))
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    if args.algo is not None:
+        overrides["algo"] = args.algo
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    if args.config is not None:
+        overrides["env"] = {**overrides.get("env", {}), "configuration": args.config}
+    return overrides
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    from avmc.rl.config import build_config, read_overrides
+    from avmc.rl.config import build_config
     from avmc.rl.train import load_run_config
 
     if args.resume is not None:
@@ -273,18 +292,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         if args.out is None:
             raise UsageError("--out is required (or --resume RUNDIR)")
-        overrides: dict = {}
-        if args.config_file is not None:
-            try:
-                overrides = read_overrides(Path(args.config_file))
-            except ValueError as err:
-                raise UsageError(str(err)) from None
-        if args.algo is not None:
-            overrides["algo"] = args.algo
-        if args.steps is not None:
-            overrides["total_steps"] = args.steps
-        if args.config is not None:
-            overrides["env"] = {**overrides.get("env", {}), "configuration": args.config}
+        overrides = _training_overrides(args)
         jobs = []
         for seed in args.seeds:
             try:
@@ -382,18 +390,9 @@ def _feedback_of_run(run: Path, episodes: int, seed: int):
 
 def cmd_refine(args: argparse.Namespace) -> int:
     from avmc.experiments.refine import refine
-    from avmc.rl.config import build_config, read_overrides
+    from avmc.rl.config import build_config
 
-    overrides: dict = {}
-    if args.config_file is not None:
-        try:
-            overrides = read_overrides(Path(args.config_file))
-        except ValueError as err:
-            raise UsageError(str(err)) from None
-    overrides.update({"algo": args.algo, "seed": args.seed})
-    if args.steps is not None:
-        overrides["total_steps"] = args.steps
-    overrides["env"] = {**overrides.get("env", {}), "configuration": args.config}
+    overrides = {**_training_overrides(args), "seed": args.seed}
     try:
         config = build_config(overrides)
     except ValueError as err:
