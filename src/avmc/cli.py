@@ -66,11 +66,13 @@ def trained_policy_paths(path: Path) -> list[Path]:
     return [path]
 
 
-def resolve_policies(name: str, configuration: str | None, torque_limit: str | None = None):
+def resolve_policies(name: str, configuration: str | None, torque_limit: str | None = None,
+                     safety_filter: str | None = None):
     """([(policy factory taking the env, description)], env config) for a controller.
 
     A trained policy is evaluated in the environment it was trained in (its run's ``env``
-    settings: gain ranges and scale, obstacles, ...); ``torque_limit`` may override that one.
+    settings: gain ranges and scale, obstacles, ...); ``torque_limit`` and ``safety_filter``
+    may override those.
     """
     path = Path(name)
     if name not in CONTROLLERS and (path.is_dir() or path.suffix == ".zip"):
@@ -100,11 +102,14 @@ def resolve_policies(name: str, configuration: str | None, torque_limit: str | N
                           {"controller": str(item), "algo": config.get("algo")}))
         if torque_limit is not None:
             env_config = {**env_config, "torque_limit": torque_limit}
+        if safety_filter is not None:
+            env_config = {**env_config, "safety_filter": safety_filter}
         return found, env_config
     configuration = configuration or "4-6-E"
     factory, described = resolve_controller(name, configuration)
     return [(factory, described)], {"configuration": configuration,
-                                    "torque_limit": torque_limit or "paper"}
+                                    "torque_limit": torque_limit or "paper",
+                                    "safety_filter": safety_filter or "none"}
 
 
 def resolve_controller(name: str, configuration: str):
@@ -154,7 +159,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from avmc.experiments.evaluate import evaluate, merge_evaluations
     from avmc.experiments.manifest import manifest
 
-    policies, env_config = resolve_policies(args.controller, args.config, args.torque_limit)
+    policies, env_config = resolve_policies(args.controller, args.config, args.torque_limit,
+                                            args.safety_filter)
     configuration = env_config["configuration"]
     start = time.perf_counter()
     result = merge_evaluations([
@@ -197,7 +203,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     suffix = Path(args.out).suffix
     if suffix not in (".mp4", ".gif", ".png"):
         raise UsageError(f"--out must end in .mp4, .gif or .png, got {args.out!r}")
-    policies, env_config = resolve_policies(args.controller, args.config, args.torque_limit)
+    policies, env_config = resolve_policies(args.controller, args.config, args.torque_limit,
+                                            args.safety_filter)
     factory = policies[0][0]
     env = ReachEnv(**env_config, render_mode="rgb_array")
     policy = factory(env)
@@ -270,6 +277,8 @@ def _training_overrides(args: argparse.Namespace) -> dict:
         overrides["total_steps"] = args.steps
     if args.config is not None:
         overrides["env"] = {**overrides.get("env", {}), "configuration": args.config}
+    if args.safety_filter is not None:
+        overrides["env"] = {**overrides.get("env", {}), "safety_filter": args.safety_filter}
     return overrides
 
 
@@ -420,6 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=_seed, default=0)
         p.add_argument("--torque-limit", choices=("paper", "franka"), default=None,
                        help="torque limits (default: a trained run's own, else paper)")
+        p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
+                       help="passivity filter (default: a trained run's own, else none)")
         if controller:
             p.add_argument("--controller", default="hand-tuned",
                            help="hand-tuned, best-fixed, a fixed-gain JSON file, or a training "
@@ -447,6 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_seeds, default=[0], help="e.g. 0-4 (default 0)")
     p.add_argument("--jobs", type=_positive_int, default=1, help="runs in parallel")
     p.add_argument("--config-file", default=None, help="TOML or YAML overrides")
+    p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
+                   help="passivity filter in the training env (default none)")
     p.add_argument("--out", default=None, help="run folder (one seed-N folder per seed)")
     p.add_argument("--resume", default=None, help="continue the runs in this folder")
     p.set_defaults(func=cmd_train)
@@ -488,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--eval-episodes", type=_positive_int, default=30)
     p.add_argument("--config-file", default=None, help="TOML or YAML training overrides")
+    p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
+                   help="passivity filter in the training env (default none)")
     p.add_argument("--out", required=True, help="refinement folder")
     p.set_defaults(func=cmd_refine)
 

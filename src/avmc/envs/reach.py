@@ -29,6 +29,7 @@ from avmc.control.gains import (
     GainBox,
     VMCGains,
 )
+from avmc.control.passivity import EnergyTank, TankSettings
 from avmc.control.vmc import NodeKinematics, VirtualModelController
 from avmc.robot.kinematics import node_kinematics
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
@@ -65,6 +66,31 @@ def end_effector_slices(n_nodes: int) -> tuple[slice, slice, slice]:
     return slice(base, base + 3), slice(base + 3, base + 6), slice(base + 6, base + 9)
 
 
+class Disturbances(BaseModel):
+    """What the controller does not know (robustness evaluation; all off by default).
+
+    * a push: one impulse on the hand per episode, at a uniformly random time in [0.2, 2.0] s and
+      a random horizontal direction, applied as a force over one step;
+    * a payload on the hand: its mass is added to the hand body and its weight is not
+      compensated (the hand's gravity compensation covers only the hand's own mass);
+    * dry friction on every joint (MuJoCo ``frictionloss``);
+    * Gaussian noise on the node positions and velocities the controller and the policy measure
+      (the Jacobians stay exact; metrics use the true state).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    push_impulse_n_s: float = Field(0.0, ge=0, allow_inf_nan=False)
+    payload_kg: float = Field(0.0, ge=0, le=10, allow_inf_nan=False)
+    joint_friction_nm: float = Field(0.0, ge=0, allow_inf_nan=False)
+    position_noise_m: float = Field(0.0, ge=0, allow_inf_nan=False)
+    velocity_noise_m_s: float = Field(0.0, ge=0, allow_inf_nan=False)
+
+    @property
+    def any(self) -> bool:
+        return any(v > 0 for v in self.model_dump().values())
+
+
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
 
@@ -80,6 +106,9 @@ class EnvConfig(BaseModel):
     gain_scale: Literal["log", "linear"] = "log"
     n_obstacles: int = Field(1, ge=0, le=8)
     obstacle_observation: bool = False
+    safety_filter: Literal["none", "tank"] = "none"  # the passivity filter (control/passivity.py)
+    tank: TankSettings = TankSettings()
+    disturbances: Disturbances = Disturbances()
 
     @field_validator("configuration")
     @classmethod
@@ -109,6 +138,11 @@ class ReachEnv(gym.Env):
             self.scene.model, self.configuration, self.scene.torque_limit_nm
         )
         self.gain_box = self.config.gain_box()
+        self.tank = (EnergyTank(self.config.tank, self.configuration.n_nodes)
+                     if self.config.safety_filter == "tank" else None)
+        self.disturbances = self.config.disturbances
+        self._apply_model_disturbances()
+        self._push_step, self._push_force_n = -1, np.zeros(3)
         k = self.configuration.n_nodes
         n_extra = 4 * self.config.n_obstacles if self.config.obstacle_observation else 0
         obs_dim = 9 * k + 3 + n_extra
@@ -145,6 +179,15 @@ class ReachEnv(gym.Env):
         self._steps = 0
         self.last_gains = None
         self.last_torque_nm = np.zeros(self.scene.model.nv)
+        if self.tank is not None:
+            self.tank.reset()
+        if self.disturbances.push_impulse_n_s > 0:
+            rng = self.np_random
+            dt = self.scene.timestep_s
+            self._push_step = int(rng.uniform(0.2, 2.0) / dt)
+            angle = rng.uniform(0.0, 2.0 * np.pi)
+            force = self.disturbances.push_impulse_n_s / dt
+            self._push_force_n = np.array([np.cos(angle), np.sin(angle), 0.0]) * force
         obs = self._observe()
         return obs, {"error_m": self.error_m}
 
@@ -160,10 +203,20 @@ class ReachEnv(gym.Env):
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
         gains, out = self._gains, self._out
+        filter_active, refused = False, 0.0
+        if self.tank is not None:
+            filter_active, refused = self.tank.filter(
+                gains, self.nodes.position_m, self.nodes.velocity_m_s, self.scene.target_m,
+                self.scene.timestep_s)
         self.controller.torque(
             self.nodes, gains, self.scene.target_m, self.scene.views.qfrc_gravcomp, out
         )
+        pushing = self._steps == self._push_step
+        if pushing:
+            self.scene.data.xfrc_applied[self._hand, :3] = self._push_force_n
         result = self.scene.step(out.task_torque_nm)
+        if pushing:
+            self.scene.data.xfrc_applied[self._hand, :3] = 0.0
         self.last_gains, self.last_torque_nm = gains, out.torque_nm
         if result.unstable:
             return self._abort("unstable", result.reason)
@@ -182,6 +235,10 @@ class ReachEnv(gym.Env):
             "unstable": False,
             "invalid_action": False,
         }
+        if self.tank is not None:
+            info["tank_energy_j"] = self.tank.energy_j
+            info["filter_active"] = filter_active
+            info["filter_refused_j"] = refused
         truncated = self._steps >= self.config.episode_steps
         reward = reward_error + reward_torque + reward_force  # eq. 9
         return obs, reward, False, truncated, info
@@ -215,6 +272,9 @@ class ReachEnv(gym.Env):
             views.site_xpos, c.site_ids, c.site_chain, views.xaxis, views.xanchor, views.qvel,
             self.scene.target_m, nodes.position_m, nodes.velocity_m_s, nodes.jacobian, obs,
         )
+        d = self.disturbances
+        if d.position_noise_m > 0 or d.velocity_noise_m_s > 0:
+            self._add_sensor_noise(obs)
         if self.config.obstacle_observation:
             k, obstacles = self.configuration.n_nodes, self.scene.obstacles
             n = obstacles.radius_m.size
@@ -223,6 +283,28 @@ class ReachEnv(gym.Env):
             obs[9 * k + 3 :] = extra.ravel()
         self._last_obs = obs
         return obs
+
+    def _apply_model_disturbances(self) -> None:
+        model, d = self.scene.model, self.disturbances
+        self._hand = model.body("hand").id
+        if d.payload_kg > 0:
+            mass = float(model.body_mass[self._hand])
+            model.body_mass[self._hand] = mass + d.payload_kg
+            model.body_gravcomp[self._hand] = mass / (mass + d.payload_kg)
+        if d.joint_friction_nm > 0:
+            model.dof_frictionloss[:] = d.joint_friction_nm
+
+    def _add_sensor_noise(self, obs: np.ndarray) -> None:
+        """Noisy node positions and velocities for the controller and the observation."""
+        rng, d, nodes = self.np_random, self.disturbances, self.nodes
+        k = self.configuration.n_nodes
+        nodes.position_m += rng.normal(0.0, d.position_noise_m, (k, 3))
+        nodes.velocity_m_s += rng.normal(0.0, d.velocity_noise_m_s, (k, 3))
+        target = self.scene.target_m
+        for i in range(k):
+            obs[9 * i : 9 * i + 3] = nodes.position_m[i]
+            obs[9 * i + 3 : 9 * i + 6] = nodes.velocity_m_s[i]
+            obs[9 * i + 6 : 9 * i + 9] = target - nodes.position_m[i]
 
     def _abort(self, flag: str, reason: str) -> tuple[np.ndarray, float, bool, bool, dict]:
         """End the episode with a finite penalty and a flag; the observation stays finite."""

@@ -28,6 +28,9 @@ class EpisodeTrace:
     torque_nm: np.ndarray  # (T, nv)
     unstable: bool
     observations: np.ndarray  # (T + 1, obs_dim) from the reset on (not saved to traces.npz)
+    tank_energy_j: np.ndarray | None = None  # (T,) with the passivity filter on
+    filter_active: np.ndarray | None = None  # (T,) 1 where the filter changed the gains
+    refused_energy_j: np.ndarray | None = None  # (T,)
 
 
 def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario) -> EpisodeTrace:
@@ -37,6 +40,8 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario) -> EpisodeTra
     error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
     gains = np.full((steps, env.gain_box.action_dim), np.nan)
     torque = np.zeros((steps, env.scene.model.nv))
+    filtered = env.tank is not None
+    tank, active, refused = (np.zeros(steps), np.zeros(steps), np.zeros(steps))
     observations = np.zeros((steps + 1, obs.shape[0]), dtype=obs.dtype)
     observations[0] = obs
     unstable = False
@@ -49,18 +54,23 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario) -> EpisodeTra
             g = env.last_gains
             gains[t] = np.concatenate([g.stiffness_n_per_m, g.damping_n_s_per_m, g.coordination])
         torque[t] = env.last_torque_nm
+        if filtered and "tank_energy_j" in info:
+            tank[t], active[t] = info["tank_energy_j"], info["filter_active"]
+            refused[t] = info["filter_refused_j"]
         if terminated or truncated:
             unstable = bool(info.get("unstable") or info.get("invalid_action"))
             break
     n = t + 1
     time_s = env.scene.timestep_s * np.arange(1, n + 1)
+    filter_arrays = (tank[:n], active[:n], refused[:n]) if filtered else (None, None, None)
     return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], gains[:n], torque[:n], unstable,
-                        observations[: n + 1])
+                        observations[: n + 1], *filter_arrays)
 
 
 def trace_metrics(trace: EpisodeTrace, timestep_s: float) -> EpisodeMetrics:
     return episode_metrics(trace.error_m, trace.force_rep_n, trace.reward, trace.torque_nm,
-                           timestep_s, trace.unstable)
+                           timestep_s, trace.unstable, trace.filter_active,
+                           trace.refused_energy_j)
 
 
 @dataclass
@@ -100,6 +110,9 @@ def stack_traces(traces: list[EpisodeTrace]) -> dict[str, np.ndarray]:
     fields = ("time_s", "error_m", "force_rep_n", "reward", "gains", "torque_nm")
     stacked = {f: np.stack([pad(getattr(t, f)) for t in traces]) for f in fields}
     stacked["unstable"] = np.array([t.unstable for t in traces])
+    if all(t.tank_energy_j is not None for t in traces):
+        for f in ("tank_energy_j", "filter_active", "refused_energy_j"):
+            stacked[f] = np.stack([pad(getattr(t, f)) for t in traces])
     return stacked
 
 

@@ -27,6 +27,8 @@ class EpisodeMetrics:
     overshoot_m: float  # largest rebound of the error above its running minimum
     oscillation_count: int  # sign changes of the error rate beyond the deadband
     unstable: bool
+    filter_active_fraction: float = float("nan")  # steps where the passivity filter changed gains
+    refused_energy_j: float = float("nan")  # energy the filter refused to inject
 
 
 def episode_metrics(
@@ -36,6 +38,8 @@ def episode_metrics(
     torque_nm: np.ndarray,
     timestep_s: float,
     unstable: bool = False,
+    filter_active: np.ndarray | None = None,
+    refused_energy_j: np.ndarray | None = None,
 ) -> EpisodeMetrics:
     """Metrics from per-step arrays (error after each step, F_rep, reward, torques (T, nv))."""
     below = np.nonzero(error_m < SUCCESS_RADIUS_M)[0]
@@ -55,6 +59,10 @@ def episode_metrics(
         overshoot_m=float(np.max(error_m - np.minimum.accumulate(error_m), initial=0.0)),
         oscillation_count=int(np.count_nonzero(np.diff(signs))),
         unstable=unstable,
+        filter_active_fraction=(float(np.mean(filter_active)) if filter_active is not None
+                                else float("nan")),
+        refused_energy_j=(float(np.sum(refused_energy_j)) if refused_energy_j is not None
+                          else float("nan")),
     )
 
 
@@ -91,12 +99,20 @@ METRIC_FIELDS = {
     "overshoot_m": "overshoot_m",
     "oscillation_count": "oscillation_count",
     "unstable_rate": "unstable",
+    "filter_active_fraction": "filter_active_fraction",
+    "refused_energy_j": "refused_energy_j",
 }
 
 
+FILTER_METRICS = ("filter_active_fraction", "refused_energy_j")
+
+
 def summarise(episodes: list[EpisodeMetrics]) -> dict[str, dict]:
-    """Every metric as {"mean", "ci95", "n"}; reach time over the episodes that reached."""
+    """Every metric as {"mean", "ci95", "n"}; reach time over the episodes that reached; the
+    filter's figures only when the passivity filter was on."""
+    filtered = any(np.isfinite(e.filter_active_fraction) for e in episodes)
     return {
         key: asdict(Summary.of([float(getattr(e, field)) for e in episodes]))
         for key, field in METRIC_FIELDS.items()
+        if filtered or key not in FILTER_METRICS
     }

@@ -1,0 +1,94 @@
+"""The passivity filter: energy bound under adversarial gains, transparency for constant gains."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from avmc.envs.reach import ReachEnv
+from avmc.robot.scenario import sample_scenarios
+
+
+def system_energy_j(env: ReachEnv) -> float:
+    """Kinetic energy of the arm + energy of the virtual springs + the tank (gravity is
+    compensated, so it stores nothing)."""
+    model, data = env.scene.model, env.scene.data
+    m_qdot = np.zeros(model.nv)
+    mujoco.mj_mulM(model, data, m_qdot, data.qvel)
+    gains = env.last_gains
+    weights = env.configuration.weights(gains.coordination)
+    stretch = env.scene.target_m - env.nodes.position_m
+    springs = 0.5 * np.sum(weights * gains.stiffness_n_per_m * (stretch**2).sum(1))
+    tank = env.tank.energy_j if env.tank is not None else 0.0
+    return 0.5 * data.qvel @ m_qdot + springs + tank
+
+
+def adversarial_run(safety_filter: str, sequence: str, seed: int = 0, steps: int = 600):
+    """(initial energy, largest energy, saturated steps) under an adversarial gain sequence.
+
+    No obstacles, so no external work (joint damping only dissipates)."""
+    env = ReachEnv(n_obstacles=0, torque_limit="franka", safety_filter=safety_filter)
+    scenario = sample_scenarios(1, seed, "eval", env.distribution)[0]
+    env.reset(seed=seed, options={"scenario": scenario})
+    rng = np.random.default_rng(seed)
+    n, k = env.action_space.shape[0], env.configuration.n_nodes
+    soft = -np.ones(n)
+    soft[2 * k :] = 0.0  # Kp 20 N/m, Kd 2 N s/m, alpha = beta = 0.5
+    env.step(soft.astype(np.float32))
+    initial = largest = system_energy_j(env)
+    saturated = 0
+    for _ in range(steps):
+        if sequence == "random":
+            action = rng.uniform(-1.0, 1.0, n)
+        else:  # pumping: stiff while the spring is stretched (moving away or at rest), soft else
+            stretch = env.scene.target_m - env.nodes.position_m[-1]
+            action = soft.copy()
+            action[:k] = 1.0 if stretch @ env.nodes.velocity_m_s[-1] <= 0.0 else -1.0
+        env.step(action.astype(np.float32))
+        saturated += np.any(np.abs(env.last_torque_nm) >= env.scene.torque_limit_nm - 1e-9)
+        largest = max(largest, system_energy_j(env))
+    return initial, largest, saturated
+
+
+@pytest.mark.parametrize("sequence", ["random", "pump"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_with_the_tank_energy_never_exceeds_its_initial_value(sequence, seed):
+    initial, largest, saturated = adversarial_run("tank", sequence, seed)
+    assert saturated == 0  # the bound is for the unsaturated law; here it never saturates
+    assert largest <= initial * 1.005 + 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_without_the_filter_pumping_injects_energy(seed):
+    initial, largest, _ = adversarial_run("none", "pump", seed)
+    assert largest > 5.0 * initial
+
+
+def test_constant_gains_pass_unchanged():
+    scenario = sample_scenarios(1, 3, "eval", ReachEnv().distribution)[0]
+    action = np.array([0.2, -0.3, 0.5, 0.1, 0.0, -0.2, 0.4, 0.6], dtype=np.float32)
+    errors = {}
+    for safety_filter in ("none", "tank"):
+        env = ReachEnv(safety_filter=safety_filter)
+        env.reset(options={"scenario": scenario})
+        trace = []
+        for _ in range(300):
+            _, _, _, _, info = env.step(action)
+            trace.append(info["error_m"])
+            assert not info.get("filter_active", False)
+        errors[safety_filter] = np.array(trace)
+    np.testing.assert_array_equal(errors["none"], errors["tank"])
+
+
+def test_stiffness_rate_limit_and_logged_figures():
+    env = ReachEnv(safety_filter="tank", tank={"stiffness_rate_n_per_m_s": 2400.0,
+                                                "initial_energy_j": 100.0,
+                                                "max_energy_j": 100.0})
+    env.reset(seed=0)
+    n = env.action_space.shape[0]
+    env.step(-np.ones(n, dtype=np.float32))
+    before = env.last_gains.stiffness_n_per_m.copy()
+    _, _, _, _, info = env.step(np.ones(n, dtype=np.float32))
+    step = 2400.0 * env.scene.timestep_s  # 10 N/m per step
+    np.testing.assert_allclose(env.last_gains.stiffness_n_per_m - before, step)
+    assert info["filter_active"] and info["tank_energy_j"] < 100.0
+    assert info["filter_refused_j"] == 0.0  # the tank could pay; only the rate limit acted
