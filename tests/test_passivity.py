@@ -92,3 +92,36 @@ def test_stiffness_rate_limit_and_logged_figures():
     np.testing.assert_allclose(env.last_gains.stiffness_n_per_m - before, step)
     assert info["filter_active"] and info["tank_energy_j"] < 100.0
     assert info["filter_refused_j"] == 0.0  # the tank could pay; only the rate limit acted
+
+
+# ----------------------------------------------------------------------------- disturbances
+def _final_error(**config) -> float:
+    from avmc.experiments.baselines import hand_tuned_action
+
+    env = ReachEnv(**config)
+    scenario = sample_scenarios(1, 2, "eval", env.distribution)[0]
+    env.reset(seed=0, options={"scenario": scenario})
+    action = hand_tuned_action(env.gain_box).astype(np.float32)
+    for _ in range(600):
+        _, _, terminated, _, info = env.step(action)
+        assert not terminated
+    return info["error_m"]
+
+
+def test_disturbances_act_on_the_arm():
+    calm = _final_error(n_obstacles=0)
+    payload = _final_error(n_obstacles=0, disturbances={"payload_kg": 2.0})
+    # 2 kg uncompensated on a ~300 N/m end-effector spring sags ~ 2 * 9.81 / 300 = 6.5 cm
+    assert payload > calm + 0.03
+    friction = _final_error(n_obstacles=0, disturbances={"joint_friction_nm": 3.0})
+    assert friction > calm + 0.005  # dry friction leaves a steady-state error
+    pushed = _final_error(n_obstacles=0, disturbances={"push_impulse_n_s": 3.0})
+    assert pushed != calm
+
+
+def test_sensor_noise_reaches_the_observation_not_the_metrics():
+    env = ReachEnv(disturbances={"position_noise_m": 0.01, "velocity_noise_m_s": 0.1})
+    obs, info = env.reset(seed=0)
+    true = env.scene.target_m - env.scene.data.site_xpos[env.controller.site_ids[-1]]
+    assert np.linalg.norm(obs[24:27] - true) > 1e-4  # the measured error is noisy
+    assert info["error_m"] == pytest.approx(np.linalg.norm(true))  # the metric is not

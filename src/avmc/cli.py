@@ -330,6 +330,42 @@ def cmd_plot_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certify(args: argparse.Namespace) -> int:
+    import torch
+
+    from avmc.rl.certificate import check_certificate
+    from avmc.rl.lyapunov import LyapunovPPO, task_cost
+    from avmc.rl.policy import load_model, load_policy
+
+    torch.set_num_threads(1)
+    path = trained_policy_paths(Path(args.controller))[0]
+    try:
+        model, vec_normalize, config = load_model(path)
+        policy, _ = load_policy(path)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if not isinstance(model, LyapunovPPO):
+        raise UsageError(f"{path} has no Lyapunov critic (trained with --algo "
+                         f"{config.get('algo', 'ppo')}); certify a lyapunov-ppo run")
+
+    def critic(raw):
+        obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
+        return model.lyapunov_values(obs)
+
+    env_config = config.get("env", {})
+    if args.safety_filter is not None:
+        env_config = {**env_config, "safety_filter": args.safety_filter}
+    report = check_certificate(
+        policy, critic, lambda raw: task_cost(raw, model.n_nodes, model.lyapunov), env_config,
+        model.lyapunov.descent_rate, rollout_episodes=args.episodes,
+        workspace_states=args.states, seed=args.seed)
+    saved = report.save(Path(args.out))
+    print(f"{path}: decrease satisfied on {report.decrease_rate_rollouts:.2f} of rollout "
+          f"transitions and {report.decrease_rate_workspace:.2f} of {report.n_workspace_states} "
+          f"workspace states; {len(report.counterexamples)} counterexamples -> {saved}")
+    return 0
+
+
 DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
                 "without pressing hard on the obstacle.")
 
@@ -505,6 +541,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="passivity filter in the training env (default none)")
     p.add_argument("--out", required=True, help="refinement folder")
     p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("certify", help="check a Lyapunov PPO run's descent condition")
+    p.add_argument("--controller", required=True, help="a lyapunov-ppo run folder or model")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="fresh rollouts")
+    p.add_argument("--states", type=_positive_int, default=1000, help="workspace states")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--safety-filter", choices=("tank", "none"), default=None)
+    p.add_argument("--out", required=True, help="output folder (certificate.json)")
+    p.set_defaults(func=cmd_certify)
 
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     common(p)

@@ -243,6 +243,13 @@ class ReachEnv(gym.Env):
         reward = reward_error + reward_torque + reward_force  # eq. 9
         return obs, reward, False, truncated, info
 
+    def set_state(self, qpos_rad: np.ndarray, qvel_rad_s: np.ndarray) -> np.ndarray:
+        """Move the arm to a state within the current episode; returns its observation."""
+        if self.scenario is None:
+            raise RuntimeError("call reset() before set_state()")
+        self.scene.set_state(qpos_rad, qvel_rad_s)
+        return self._observe()
+
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None

@@ -36,8 +36,9 @@ def find_model(path: Path) -> Path:
     return path
 
 
-def load_policy(path: Path) -> tuple[Policy, dict]:
-    """(policy, training config as dict) from a run folder or a model .zip next to its files."""
+def load_model(path: Path) -> tuple[PPO, VecNormalize | None, dict]:
+    """(model, its observation normalisation or None, training config as dict) from a run
+    folder or a model .zip next to its files."""
     from avmc.rl.train import algorithm_class
 
     model_path = find_model(path)
@@ -57,6 +58,12 @@ def load_policy(path: Path) -> tuple[Policy, dict]:
                 vec_normalize = pickle.load(f)
             vec_normalize.training = False
             break
+    return model, vec_normalize, config
+
+
+def load_policy(path: Path) -> tuple[Policy, dict]:
+    """(policy, training config as dict) from a run folder or a model .zip next to its files."""
+    model, vec_normalize, config = load_model(path)
     policy = policy_from_model(model, vec_normalize)
     if config.get("guidance") is not None:  # a refined stage: its gain priors are part of it
         from avmc.envs.reach import EnvConfig

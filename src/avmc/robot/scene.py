@@ -152,6 +152,12 @@ class Scene:
         self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
         mujoco.mj_step1(model, data)
 
+    def set_state(self, qpos_rad: np.ndarray, qvel_rad_s: np.ndarray) -> None:
+        """Put the arm in a given state (target and obstacles stay); kinematics refreshed."""
+        self.data.qpos[:] = qpos_rad
+        self.data.qvel[:] = qvel_rad_s
+        mujoco.mj_step1(self.model, self.data)
+
     def step(self, motor_torque_nm: np.ndarray) -> StepResult:
         """Command the motors, add the obstacles' reaction and advance one time step."""
         model, data = self.model, self.data
