@@ -125,3 +125,20 @@ def test_sensor_noise_reaches_the_observation_not_the_metrics():
     true = env.scene.target_m - env.scene.data.site_xpos[env.controller.site_ids[-1]]
     assert np.linalg.norm(obs[24:27] - true) > 1e-4  # the measured error is noisy
     assert info["error_m"] == pytest.approx(np.linalg.norm(true))  # the metric is not
+
+
+def test_robustness_command_sweeps_every_disturbance(tmp_path, capsys):
+    import csv
+
+    from avmc.cli import main
+
+    out = tmp_path / "robust"
+    assert main(["robustness", "--controller", "hand-tuned", "--config", "4-6-E",
+                 "--episodes", "2", "--filters", "none", "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "robustness.csv").open()))
+    assert len(rows) == 16 and (out / "robustness.png").exists()
+    payload = {float(r["level"]): float(r["final_error_m"]) for r in rows
+               if r["disturbance"] == "payload_kg"}
+    assert payload[2.0] > payload[0.0] + 0.02  # an uncompensated 2 kg makes the hand sag
+    assert "payload (kg)" in (out / "robustness.md").read_text()
+    assert main(["robustness", "--filters", "tank,lol", "--out", str(out)]) == 2

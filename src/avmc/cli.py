@@ -366,6 +366,41 @@ def cmd_certify(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from avmc.experiments.robustness import (
+        Controller,
+        markdown_table,
+        plot_robustness,
+        robustness,
+        write_rows,
+    )
+
+    controllers = []
+    for name in args.controller or ["hand-tuned", "best-fixed"]:
+        policies, env_config = resolve_policies(name, args.config)
+        if args.config is None:
+            args.config = env_config["configuration"]
+        label = name
+        if Path(name).exists():
+            algo = policies[0][1].get("algo") or "policy"
+            label = f"{algo} ({Path(name).name})"
+        env_config = {k: v for k, v in env_config.items()
+                      if k not in ("safety_filter", "disturbances")}
+        controllers.append(Controller(label, [f for f, _ in policies], env_config))
+    filters = tuple(args.filters.split(","))
+    if not set(filters) <= {"none", "tank"} or not filters:
+        raise UsageError(f"--filters must list none and/or tank, got {args.filters!r}")
+    start = time.perf_counter()
+    rows = robustness(controllers, args.episodes, args.seed, filters)
+    out = Path(args.out)
+    csv_path = write_rows(rows, out)
+    (out / "robustness.md").write_text(markdown_table(rows))
+    figure = plot_robustness(rows, out / "robustness.png")
+    print(f"{len(rows)} rows in {time.perf_counter() - start:.0f} s -> {csv_path}, "
+          f"{out / 'robustness.md'}, {figure}")
+    return 0
+
+
 DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
                 "without pressing hard on the obstacle.")
 
@@ -550,6 +585,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--safety-filter", choices=("tank", "none"), default=None)
     p.add_argument("--out", required=True, help="output folder (certificate.json)")
     p.set_defaults(func=cmd_certify)
+
+    p = sub.add_parser("robustness", help="metrics against unknown disturbances")
+    p.add_argument("--controller", action="append", default=None,
+                   help="repeatable: hand-tuned, best-fixed, a gain file or a run folder "
+                        "(default: hand-tuned and best-fixed)")
+    p.add_argument("--config", type=_configuration, default=None)
+    p.add_argument("--episodes", type=_positive_int, default=20)
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--filters", default="none,tank", help="none, tank or none,tank")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     common(p)

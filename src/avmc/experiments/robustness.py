@@ -1,0 +1,154 @@
+"""Robustness: metrics against the size of disturbances the controller does not know.
+
+Each disturbance of :class:`avmc.envs.reach.Disturbances` is swept alone over ``LEVELS`` (level
+0 is the undisturbed env), for every controller, with and without the passivity filter, on the
+same held-out scenarios. Sensor noise is one knob: position noise sigma [m] with velocity noise
+10 sigma [m/s].
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from avmc.envs.reach import ReachEnv  # noqa: E402
+from avmc.experiments.evaluate import evaluate, merge_evaluations  # noqa: E402
+
+LEVELS = {
+    "push_impulse_n_s": (0.0, 1.0, 2.0, 4.0),
+    "payload_kg": (0.0, 0.5, 1.0, 2.0),
+    "joint_friction_nm": (0.0, 0.5, 1.0, 2.0),
+    "sensor_noise_m": (0.0, 0.002, 0.005, 0.01),
+}
+UNITS = {"push_impulse_n_s": "push impulse (N s)", "payload_kg": "payload (kg)",
+         "joint_friction_nm": "joint friction (N m)", "sensor_noise_m": "position noise σ (m)"}
+ROW_FIELDS = ("controller", "safety_filter", "disturbance", "level", "episodes",
+              "final_error_m", "final_error_ci95", "success_rate", "reach_time_s", "peak_force_n",
+              "unstable_rate", "filter_active_fraction")
+
+
+@dataclass(frozen=True)
+class Controller:
+    """A name, policy factories (one per trained seed) and the env settings it runs in."""
+
+    name: str
+    factories: list[Callable[[ReachEnv], Callable]]
+    env_config: dict
+
+
+def disturbance_config(name: str, level: float) -> dict:
+    if name == "sensor_noise_m":
+        return {"position_noise_m": level, "velocity_noise_m_s": 10.0 * level}
+    return {name: level}
+
+
+def robustness(controllers: list[Controller], episodes: int, seed: int,
+               filters: tuple[str, ...] = ("none", "tank"),
+               levels: dict[str, tuple[float, ...]] = LEVELS, log=print) -> list[dict]:
+    """One row per controller x filter x disturbance x level (level 0 evaluated once)."""
+    rows = []
+    for controller in controllers:
+        done: dict[str, dict] = {}
+        for safety_filter in filters:
+            for name, values in levels.items():
+                for level in values:
+                    disturbances = disturbance_config(name, level) if level > 0 else {}
+                    env_config = {**controller.env_config, "safety_filter": safety_filter,
+                                  "disturbances": disturbances}
+                    key = json.dumps(env_config, sort_keys=True)
+                    if key not in done:
+                        done[key] = merge_evaluations([
+                            evaluate(f, env_config, episodes, seed, policy_needs_env=True)
+                            for f in controller.factories])
+                    result = done[key]
+                    s = result.summary
+                    rows.append({
+                        "controller": controller.name, "safety_filter": safety_filter,
+                        "disturbance": name, "level": level, "episodes": len(result.episodes),
+                        "final_error_m": s["final_error_m"]["mean"],
+                        "final_error_ci95": s["final_error_m"]["ci95"],
+                        "success_rate": s["success_rate"]["mean"],
+                        "reach_time_s": s["reach_time_s"]["mean"],
+                        "peak_force_n": s["peak_force_n"]["mean"],
+                        "unstable_rate": s["unstable_rate"]["mean"],
+                        "filter_active_fraction": s.get("filter_active_fraction",
+                                                        {"mean": math.nan})["mean"],
+                    })
+            log(f"{controller.name}, filter {safety_filter}: done")
+    return rows
+
+
+def write_rows(rows: list[dict], out_dir: Path) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "robustness.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=ROW_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """Final error (m) and success per controller/filter (rows) and disturbance level (columns)."""
+    lines = []
+    for name, values in LEVELS.items():
+        chosen = [r for r in rows if r["disturbance"] == name]
+        if not chosen:
+            continue
+        lines.append(f"**{UNITS[name]}** — final error in m (success rate)\n")
+        lines.append("| controller | filter | " + " | ".join(f"{v:g}" for v in values) + " |")
+        lines.append("|---|---|" + "---|" * len(values))
+        keys = sorted({(r["controller"], r["safety_filter"]) for r in chosen},
+                      key=lambda k: ([r["controller"] for r in rows].index(k[0]), k[1]))
+        for controller, safety_filter in keys:
+            cells = []
+            for v in values:
+                match = [r for r in chosen if r["controller"] == controller
+                         and r["safety_filter"] == safety_filter and r["level"] == v]
+                cells.append(f"{match[0]['final_error_m']:.3f} ({match[0]['success_rate']:.2f})"
+                             if match else "–")
+            lines.append(f"| {controller} | {safety_filter} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_robustness(rows: list[dict], out: Path) -> Path:
+    """Final error against disturbance size, one panel per disturbance; dashed: filter on."""
+    names = [n for n in LEVELS if any(r["disturbance"] == n for r in rows)]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.4), squeeze=False)
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, name in zip(axes[0], names, strict=True):
+        for i, controller in enumerate(controllers):
+            for safety_filter, style in (("none", "-"), ("tank", "--")):
+                chosen = sorted((r for r in rows if r["disturbance"] == name
+                                 and r["controller"] == controller
+                                 and r["safety_filter"] == safety_filter),
+                                key=lambda r: r["level"])
+                if not chosen:
+                    continue
+                x = [r["level"] for r in chosen]
+                y = np.array([r["final_error_m"] for r in chosen])
+                ci = np.array([r["final_error_ci95"] for r in chosen])
+                label = f"{controller}" + (" + tank" if safety_filter == "tank" else "")
+                ax.errorbar(x, y, yerr=ci, fmt=style, marker="o", ms=3, capsize=2,
+                            color=colours[i % len(colours)], label=label)
+        ax.set_xlabel(UNITS[name])
+        ax.set_ylabel("final error (m)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
