@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -197,7 +196,7 @@ def cmd_tune_baseline(args: argparse.Namespace) -> int:
 
 def cmd_render(args: argparse.Namespace) -> int:
     from avmc.envs.reach import ReachEnv
-    from avmc.experiments.render import FRAME_EVERY_STEPS, write_video
+    from avmc.experiments.render import render_episode, write_video
     from avmc.robot.scenario import sample_scenarios
 
     suffix = Path(args.out).suffix
@@ -209,16 +208,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     env = ReachEnv(**env_config, render_mode="rgb_array")
     policy = factory(env)
     scenario = sample_scenarios(1, args.seed, "eval", env.distribution)[0]
-    obs, _ = env.reset(options={"scenario": scenario})
-    frames = [env.render()]
-    error = math.nan
-    for t in range(env.config.episode_steps):
-        obs, _, terminated, truncated, info = env.step(policy(obs))
-        error = info["error_m"]
-        if t % FRAME_EVERY_STEPS == FRAME_EVERY_STEPS - 1:
-            frames.append(env.render())
-        if terminated or truncated:
-            break
+    frames, error = render_episode(env, policy, scenario)
     env.close()
     path = write_video(frames, Path(args.out))
     print(f"rendered {len(frames)} frames ({args.controller}, {env_config['configuration']}, "

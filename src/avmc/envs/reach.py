@@ -20,7 +20,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from avmc.control.configuration import NodeConfiguration
 from avmc.control.gains import (
@@ -109,11 +109,23 @@ class EnvConfig(BaseModel):
     safety_filter: Literal["none", "tank"] = "none"  # the passivity filter (control/passivity.py)
     tank: TankSettings = TankSettings()
     disturbances: Disturbances = Disturbances()
+    # alpha, beta, ... held at these values whatever the policy asks (the Fig. 7 heatmaps)
+    coordination_override: tuple[float, ...] | None = None
 
     @field_validator("configuration")
     @classmethod
     def _known_configuration(cls, name: str) -> str:
         return NodeConfiguration.parse(name).name
+
+    @model_validator(mode="after")
+    def _override_fits(self) -> EnvConfig:
+        override = self.coordination_override
+        if override is not None:
+            n = NodeConfiguration.parse(self.configuration).n_coordination
+            if len(override) != n or not all(0.0 <= c <= 1.0 for c in override):
+                raise ValueError(f"coordination_override must be {n} numbers in [0, 1] for "
+                                 f"{self.configuration}, got {override}")
+        return self
 
     def gain_box(self) -> GainBox:
         """The action box these settings define."""
@@ -143,6 +155,8 @@ class ReachEnv(gym.Env):
         self.disturbances = self.config.disturbances
         self._apply_model_disturbances()
         self._push_step, self._push_force_n = -1, np.zeros(3)
+        override = self.config.coordination_override
+        self._override = np.array(override, dtype=float) if override is not None else None
         k = self.configuration.n_nodes
         n_extra = 4 * self.config.n_obstacles if self.config.obstacle_observation else 0
         obs_dim = 9 * k + 3 + n_extra
@@ -203,6 +217,8 @@ class ReachEnv(gym.Env):
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
         gains, out = self._gains, self._out
+        if self._override is not None:
+            gains.coordination[:] = self._override
         filter_active, refused = False, 0.0
         if self.tank is not None:
             filter_active, refused = self.tank.filter(

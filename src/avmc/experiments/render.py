@@ -24,3 +24,19 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> Path:
     else:
         raise ValueError(f"unknown video format {path.suffix!r}; allowed: .mp4, .gif, .png")
     return path
+
+
+def render_episode(env, policy, scenario) -> tuple[list[np.ndarray], float]:
+    """Frames (every FRAME_EVERY_STEPS steps) of one episode and its final error [m]; ``env``
+    must have render_mode="rgb_array"."""
+    obs, _ = env.reset(options={"scenario": scenario})
+    frames = [env.render()]
+    error = float("nan")
+    for t in range(env.config.episode_steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        error = info["error_m"]
+        if t % FRAME_EVERY_STEPS == FRAME_EVERY_STEPS - 1:
+            frames.append(env.render())
+        if terminated or truncated:
+            break
+    return frames, error
