@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -391,6 +392,17 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from avmc.experiments.study import SCALES, reproduce
+
+    try:
+        reproduce(Path(args.out), SCALES[args.scale], args.llm, args.executor, args.jobs,
+                  args.ray_address, args.task, args.llm_model, args.llm_base_url)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return 0
+
+
 DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
                 "without pressing hard on the obstacle.")
 
@@ -587,6 +599,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_robustness)
 
+    p = sub.add_parser("reproduce", help="the paper's study end to end, with REPORT.md")
+    llm_options(p)
+    p.add_argument("--scale", choices=("smoke", "quick", "full"), default="quick")
+    p.add_argument("--executor", choices=("local", "ray"), default="local")
+    p.add_argument("--jobs", type=_positive_int, default=2, help="jobs in parallel")
+    p.add_argument("--ray-address", default=None, help="an existing Ray cluster")
+    p.add_argument("--out", required=True, help="study folder")
+    p.set_defaults(func=cmd_reproduce)
+
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     common(p)
     p.add_argument("--out", required=True, help="FILE.mp4, FILE.gif or FILE.png")
@@ -595,6 +616,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: offscreen rendering without X
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
