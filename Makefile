@@ -6,7 +6,6 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 RUNS   ?= runs
-EPISODES ?= 30
 
 # MuJoCo's offscreen renderer without a display (works without a GPU here).
 export MUJOCO_GL ?= egl
@@ -18,19 +17,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e ".[rl,llm,dev]"
+	$(BIN)/pip install --quiet -e ".[rl,llm,ray,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
 
-# The main job (for now): baseline evaluation on held-out scenarios and a rendered clip.
+# The main job: the paper's study at the quick scale (<= 15 min on 2 cores) -> $(RUNS)/quick/REPORT.md
+SCALE ?= quick
 run: $(STAMP)
-	$(BIN)/avmc eval --controller hand-tuned --config 4-6-E --episodes $(EPISODES) --seed 0 \
-		--out $(RUNS)/baselines/hand-tuned-4-6-E
-	$(BIN)/avmc eval --controller best-fixed --config 4-6-E --episodes $(EPISODES) --seed 0 \
-		--out $(RUNS)/baselines/best-fixed-4-6-E
-	$(BIN)/avmc render --controller hand-tuned --config 4-6-E --seed 0 \
-		--out $(RUNS)/baselines/hand-tuned-4-6-E.mp4
+	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -25,6 +25,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
@@ -316,13 +317,16 @@ def fig5(r: Results, out: Path) -> None:
                 mean, half = mean_and_ci(samples)
                 ok = np.isfinite(mean)
                 ax = axes[row, col]
-                line, = ax.plot(centres[ok], mean[ok], label=f"{label} (n={len(curves)})")
+                line, = ax.plot(centres[ok], mean[ok], marker="o", ms=2,
+                                label=f"{label} (n={len(curves)} seeds)")
                 ax.fill_between(centres[ok], (mean - half)[ok], (mean + half)[ok],
                                 color=line.get_color(), alpha=0.2)
         axes[0, col].set_title(f"Fig. 5: {configuration}")
         axes[0, col].set_ylabel("training episode return")
         axes[1, col].set_ylabel("final error (m)")
-        axes[1, col].set_xlabel("environment steps")
+        axes[1, col].set_xlabel("environment steps (thousands)")
+        axes[1, col].xaxis.set_major_formatter(
+            matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}"))
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
         axes[0, col].legend(fontsize=7)
