@@ -41,6 +41,18 @@ class TankSettings(BaseModel):
 
 
 @njit(cache=True)
+def _remember(stiffness, damping, velocity, weights, prev_stiffness, prev_effective,
+              prev_damping_w, prev_velocity):  # pragma: no cover - numba
+    """What the next step's filter needs of the gains just let through."""
+    for i in range(stiffness.shape[0]):
+        prev_stiffness[i] = stiffness[i]
+        prev_effective[i] = weights[i] * stiffness[i]
+        prev_damping_w[i] = weights[i] * damping[i]
+        for c in range(3):
+            prev_velocity[i, c] = velocity[i, c]
+
+
+@njit(cache=True)
 def tank_filter(
     stiffness, damping, coordination, position, velocity, target, dt,
     state, prev_stiffness, prev_effective, prev_damping_w, prev_velocity, weights,
@@ -56,12 +68,8 @@ def tank_filter(
     if state[1] == 0.0:  # first step of an episode: the initial gains define the system
         state[0] = initial_energy
         state[1] = 1.0
-        for i in range(k):
-            prev_stiffness[i] = stiffness[i]
-            prev_effective[i] = weights[i] * stiffness[i]
-            prev_damping_w[i] = weights[i] * damping[i]
-            for c in range(3):
-                prev_velocity[i, c] = velocity[i, c]
+        _remember(stiffness, damping, velocity, weights, prev_stiffness, prev_effective,
+                  prev_damping_w, prev_velocity)
         return False, 0.0
     energy = state[0]
     # what the dampers dissipated during the last step
@@ -103,12 +111,8 @@ def tank_filter(
     else:
         energy -= paid
     state[0] = min(energy, max_energy)
-    for i in range(k):
-        prev_stiffness[i] = stiffness[i]
-        prev_effective[i] = weights[i] * stiffness[i]
-        prev_damping_w[i] = weights[i] * damping[i]
-        for c in range(3):
-            prev_velocity[i, c] = velocity[i, c]
+    _remember(stiffness, damping, velocity, weights, prev_stiffness, prev_effective,
+              prev_damping_w, prev_velocity)
     return changed, refused
 
 
