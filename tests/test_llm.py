@@ -323,6 +323,12 @@ def test_three_stage_refinement_with_the_offline_advisor(tmp_path, capsys):
     assert (out / "stage-3" / "model.zip").stat().st_mtime == before
     assert json.loads((out / "refine.json").read_text())["stages"][2]["guidance"] == \
         record["stages"][2]["guidance"]
+    # the advisor judges a finished stage without training
+    capsys.readouterr()
+    assert main(["advise", "--feedback", str(out / "stage-1"), "--episodes", "1", "--json",
+                 "--explain", "--task", "the obstacle is fragile"]) == 0
+    advice = json.loads(capsys.readouterr().out)
+    assert "held-out peak F_rep" in advice["explanation"]["rules"]["unsafe"]
 
 
 def test_advise_prints_guidance_json_with_explanation(capsys):
