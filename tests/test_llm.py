@@ -345,3 +345,26 @@ def test_prompt_templates_are_versioned_files():
     folder = Path(advisors.__file__).parent / "prompts"
     assert (folder / f"{advisors.PROMPT_VERSION}.system.md").exists()
     assert "{feedback}" in (folder / f"{advisors.PROMPT_VERSION}.user.md").read_text()
+
+
+def test_refinement_with_the_openai_backend_writes_no_key(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)
+    monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))
+    server = ChatServer([(200, json.dumps(GOOD))] * 3)
+    try:
+        overrides = tmp_path / "tiny.toml"
+        overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
+        out = tmp_path / "refine"
+        assert main(["refine", "--stages", "3", "--steps", "3072", "--eval-episodes", "1",
+                     "--config-file", str(overrides), "--llm", "openai", "--llm-base-url",
+                     server.url, "--llm-model", "scripted", "--out", str(out)]) == 0
+    finally:
+        server.close()
+    assert len(server.requests) == 3  # one call per stage, never per step
+    record = json.loads((out / "refine.json").read_text())
+    assert all(s["advisor"]["backend"] == "openai" and not s["advisor"]["fallback"]
+               for s in record["stages"])
+    assert record["stages"][0]["guidance"] == Guidance(**GOOD).model_dump(mode="json")
+    for path in tmp_path.rglob("*"):  # models, statistics, logs, records, cache: all of it
+        if path.is_file():
+            assert KEY.encode() not in path.read_bytes(), path
