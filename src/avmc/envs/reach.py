@@ -153,6 +153,8 @@ class ReachEnv(gym.Env):
         self.tank = (EnergyTank(self.config.tank, self.configuration.n_nodes)
                      if self.config.safety_filter == "tank" else None)
         self.disturbances = self.config.disturbances
+        self._noisy = (self.disturbances.position_noise_m > 0
+                       or self.disturbances.velocity_noise_m_s > 0)
         self._apply_model_disturbances()
         self._push_step, self._push_force_n = -1, np.zeros(3)
         override = self.config.coordination_override
@@ -295,8 +297,7 @@ class ReachEnv(gym.Env):
             views.site_xpos, c.site_ids, c.site_chain, views.xaxis, views.xanchor, views.qvel,
             self.scene.target_m, nodes.position_m, nodes.velocity_m_s, nodes.jacobian, obs,
         )
-        d = self.disturbances
-        if d.position_noise_m > 0 or d.velocity_noise_m_s > 0:
+        if self._noisy:
             self._add_sensor_noise(obs)
         if self.config.obstacle_observation:
             k, obstacles = self.configuration.n_nodes, self.scene.obstacles
