@@ -137,10 +137,6 @@ class EnergyTank:
     def energy_j(self) -> float:
         return float(self._state[0])
 
-    def effective_stiffness(self) -> np.ndarray:
-        """w_i Kp_i of the gains the filter last let through."""
-        return self._prev_effective.copy()
-
     def filter(self, gains, position_m: np.ndarray, velocity_m_s: np.ndarray,
                target_m: np.ndarray, dt: float) -> tuple[bool, float]:
         """Filter ``gains.stiffness_n_per_m`` in place; (changed, refused energy [J])."""

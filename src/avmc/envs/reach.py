@@ -86,10 +86,6 @@ class Disturbances(BaseModel):
     position_noise_m: float = Field(0.0, ge=0, allow_inf_nan=False)
     velocity_noise_m_s: float = Field(0.0, ge=0, allow_inf_nan=False)
 
-    @property
-    def any(self) -> bool:
-        return any(v > 0 for v in self.model_dump().values())
-
 
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
