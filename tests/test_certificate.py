@@ -1,12 +1,15 @@
 """The certificate checks find a violation planted in a deliberately broken critic."""
 
 import numpy as np
+import pytest
 
-from avmc.envs.reach import ReachEnv, end_effector_slices
-from avmc.experiments.baselines import hand_tuned_action
+from avmc.envs.observation import ObservationLayout
+from avmc.envs.reach import ReachEnv
+from avmc.evaluation.fixed_gains import hand_tuned_action
 from avmc.rl.certificate import check_certificate
 
-POSITION, _, ERROR = end_effector_slices(3)
+LAYOUT = ObservationLayout(3)
+POSITION, ERROR = LAYOUT.position(-1), LAYOUT.error(-1)
 CENTER, SIGMA = np.array([0.35, 0.0, 0.45]), 0.05
 
 
@@ -28,6 +31,7 @@ def check(critic):
                              rollout_episodes=2, workspace_states=300, seed=0)
 
 
+@pytest.mark.slow
 def test_counterexample_search_finds_the_planted_violation():
     report, reference = check(broken), check(healthy)
     assert report.counterexamples and reference.counterexamples

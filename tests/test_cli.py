@@ -53,6 +53,7 @@ def test_hand_written_gains_file(tmp_path):
     assert a["return"] == b["return"]  # the same gains as the hand-tuned baseline
 
 
+@pytest.mark.slow
 def test_render_gif(tmp_path):
     out = tmp_path / "clip.gif"
     assert main(["render", "--controller", "hand-tuned", "--config", "E", "--seed", "2",

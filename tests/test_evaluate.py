@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from avmc.experiments.baselines import constant_policy, hand_tuned_action
-from avmc.experiments.evaluate import evaluate
+from avmc.evaluation.evaluate import evaluate
+from avmc.evaluation.fixed_gains import constant_policy, hand_tuned_action
 
 
 def _hand_tuned(env):
@@ -15,7 +15,7 @@ def test_evaluation_is_deterministic_and_seeded():
     b = evaluate(_hand_tuned, {"configuration": "E"}, 3, seed=5, policy_needs_env=True)
     c = evaluate(_hand_tuned, {"configuration": "E"}, 3, seed=6, policy_needs_env=True)
     assert a.summary == b.summary
-    assert a.summary["return"] != c.summary["return"]
+    assert a.summary.episode_return != c.summary.episode_return
 
 
 def test_traces_match_episode_metrics():

@@ -154,6 +154,7 @@ def test_faulty_answers_are_retried(chat, bad):
     assert call.parsed() == Guidance(**GOOD)
 
 
+@pytest.mark.slow
 def test_persistent_faults_fall_back_to_the_offline_advisor(chat):
     server, advisor = chat(*[(200, "{broken")] * 3)
     call = advisor.advise(TASK, None, 1)
@@ -296,6 +297,7 @@ def test_predicates():
 TINY = 'n_envs = 4\nrollout_steps = 1024\nbatch_size = 256\neval_episodes = 1\n'
 
 
+@pytest.mark.slow
 def test_three_stage_refinement_with_the_offline_advisor(tmp_path, capsys):
     overrides = tmp_path / "tiny.toml"
     overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
@@ -347,6 +349,7 @@ def test_prompt_templates_are_versioned_files():
     assert "{feedback}" in (folder / f"{advisors.PROMPT_VERSION}.user.md").read_text()
 
 
+@pytest.mark.slow
 def test_refinement_with_the_openai_backend_writes_no_key(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
     monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))

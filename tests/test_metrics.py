@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from avmc.experiments.metrics import Summary, episode_metrics, summarise
+from avmc.evaluation.metrics import MetricSummaries, episode_metrics, summarise
+from avmc.evaluation.stats import Summary
 
 DT = 1 / 240
 
@@ -42,7 +43,9 @@ def test_summary_ci_is_student_t():
 
 def test_summarise_has_every_key():
     m = episode_metrics(np.array([0.3, 0.1]), np.zeros(2), np.zeros(2), np.zeros((2, 7)), DT)
-    keys = summarise([m, m])
+    summaries = summarise([m, m])
+    keys = summaries.to_dict()
+    assert MetricSummaries.from_dict(keys) == summaries
     for key in ("final_error_m", "reach_time_s", "success_rate", "peak_force_n", "mean_force_n",
                 "contact_fraction", "return", "torque_rms_nm"):
         assert set(keys[key]) == {"mean", "ci95", "n"}

@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from avmc.control.vmc import spring_energy
 from avmc.envs.reach import ReachEnv
 from avmc.robot.scenario import sample_scenarios
 
@@ -16,8 +17,8 @@ def system_energy_j(env: ReachEnv) -> float:
     mujoco.mj_mulM(model, data, m_qdot, data.qvel)
     gains = env.last_gains
     weights = env.configuration.weights(gains.coordination)
-    stretch = env.scene.target_m - env.nodes.position_m
-    springs = 0.5 * np.sum(weights * gains.stiffness_n_per_m * (stretch**2).sum(1))
+    springs = spring_energy(weights, gains.stiffness_n_per_m, env.references_m,
+                            env.nodes.position_m)
     tank = env.tank.energy_j if env.tank is not None else 0.0
     return 0.5 * data.qvel @ m_qdot + springs + tank
 
@@ -96,7 +97,7 @@ def test_stiffness_rate_limit_and_logged_figures():
 
 # ----------------------------------------------------------------------------- disturbances
 def _final_error(**config) -> float:
-    from avmc.experiments.baselines import hand_tuned_action
+    from avmc.evaluation.fixed_gains import hand_tuned_action
 
     env = ReachEnv(**config)
     scenario = sample_scenarios(1, 2, "eval", env.distribution)[0]

@@ -167,6 +167,7 @@ def _write_fast_config(path: Path, steps: int) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_kill_and_resume_continue_without_gaps_or_duplicates(tmp_path):
     steps = 8192
     config_file = _write_fast_config(tmp_path / "fast.yaml", steps)
@@ -212,6 +213,7 @@ def test_kill_and_resume_continue_without_gaps_or_duplicates(tmp_path):
                  "--out", str(run)]) == 0
 
 
+@pytest.mark.slow
 def test_run_folder_contents_and_policy_evaluation(tmp_path):
     config_file = _write_fast_config(tmp_path / "fast.yaml", 2048)
     assert main(["train", "--algo", "lyapunov-ppo", "--config-file", str(config_file),
@@ -241,10 +243,11 @@ def test_run_folder_contents_and_policy_evaluation(tmp_path):
     assert (tmp_path / "curves.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_short_training_beats_the_untrained_policy(tmp_path):
     """32k steps of PPO on E raise the held-out return by more than three paired standard
     errors (same 30 held-out scenarios before and after)."""
-    from avmc.experiments.evaluate import evaluate
+    from avmc.evaluation.evaluate import evaluate
     from avmc.rl.policy import load_policy, policy_from_model
 
     overrides = {"total_steps": 32768, "env": {"configuration": "E"}, "rollout_steps": 1024,

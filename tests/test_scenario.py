@@ -1,4 +1,4 @@
-"""Scenario sampling: seeded, separate train/eval streams, obstacles where DESIGN.md puts them."""
+"""Scenario sampling: seeded, separate train/eval streams, obstacles where the docs put them."""
 
 import numpy as np
 import pytest

@@ -2,51 +2,64 @@
 
 import json
 import re
+from dataclasses import dataclass
 
 import pytest
 
-from avmc.experiments.jobs import Job, job_dir, result_of, run_jobs
+from avmc.experiments.jobs import job_dir, read_result, run_jobs
 from avmc.experiments.report import FIGURES, SECTIONS
+from avmc.experiments.study import EvalJob
 
-EVAL = "avmc.experiments.study:eval_job"
+
+@dataclass(frozen=True)
+class After(EvalJob):
+    """An evaluation that needs another job first."""
+
+    after: str = ""
+
+    @property
+    def id(self) -> str:
+        return "eval/after-broken"
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.after,)
 
 
 def tiny_jobs():
+    broken = EvalJob("4-5-E", 1, baseline="hand-tuned")
     return [
-        Job("eval/hand-tuned/E", EVAL, {"baseline": "hand-tuned", "configuration": "E",
-                                         "episodes": 1}),
-        Job("eval/best-fixed/4-6-E", EVAL, {"baseline": "best-fixed", "configuration": "4-6-E",
-                                             "episodes": 1}),
-        Job("eval/broken", EVAL, {"baseline": "hand-tuned", "configuration": "4-5-E",
-                                  "episodes": 1}),
-        Job("eval/after-broken", EVAL, {"baseline": "hand-tuned", "configuration": "E",
-                                        "episodes": 1}, after=("eval/broken",)),
+        EvalJob("E", 1, baseline="hand-tuned"),
+        EvalJob("4-6-E", 1, baseline="best-fixed"),
+        broken,
+        After("E", 1, baseline="hand-tuned", after=broken.id),
     ]
 
 
+@pytest.mark.slow
 def test_ray_and_local_executors_agree_and_survive_a_failing_job(tmp_path):
     pytest.importorskip("ray")
     outcomes = {}
     for executor in ("local", "ray"):
         root = tmp_path / executor
         summary = run_jobs(tiny_jobs(), root, executor, workers=2, log=lambda *_: None)
-        assert sorted(summary["done"]) == ["eval/best-fixed/4-6-E", "eval/hand-tuned/E"]
-        assert summary["failed"] == ["eval/broken"]
-        assert summary["blocked"] == ["eval/after-broken"]
-        error = json.loads((job_dir(root, "eval/broken") / "error.json").read_text())
+        assert sorted(summary.done) == ["eval/best-fixed/4-6-E", "eval/hand-tuned/E"]
+        assert summary.failed == ["eval/hand-tuned/4-5-E"]
+        assert summary.blocked == ["eval/after-broken"]
+        error = json.loads((job_dir(root, "eval/hand-tuned/4-5-E") / "error.json").read_text())
         assert "4-5-E" in error["error"]
-        outcomes[executor] = {j: result_of(root, j)["summary"]
-                              for j in ("eval/hand-tuned/E", "eval/best-fixed/4-6-E")}
+        outcomes[executor] = {j.id: read_result(root, j).summary for j in tiny_jobs()[:2]}
         # a rerun skips what finished and tries the failed job again
         again = run_jobs(tiny_jobs(), root, executor, workers=2, log=lambda *_: None)
-        assert sorted(again["skipped"]) == ["eval/best-fixed/4-6-E", "eval/hand-tuned/E"]
-        assert again["done"] == [] and again["failed"] == ["eval/broken"]
+        assert sorted(again.skipped) == ["eval/best-fixed/4-6-E", "eval/hand-tuned/E"]
+        assert again.done == [] and again.failed == ["eval/hand-tuned/4-5-E"]
     assert outcomes["local"] == outcomes["ray"]
     import ray
 
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_smoke_study_end_to_end(tmp_path):
     from avmc.cli import main
 

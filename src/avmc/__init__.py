@@ -1,10 +1,66 @@
-"""avmc: adaptive Virtual Model Control for a simulated Franka Panda."""
+"""avmc: adaptive Virtual Model Control for a simulated Franka Panda.
+
+The public API, bottom layer first (docs/design.md has the data flow):
+
+* robot:      :class:`Scenario`, :func:`sample_scenarios`, :class:`ScenarioDistribution`
+* control:    :class:`NodeConfiguration`, :class:`GainBox`, :class:`VMCGains`,
+              :class:`VirtualModelController`, :class:`NodeReferences`, :class:`EnergyTank`
+* envs:       ``ENV_ID`` (``gymnasium.make(avmc.ENV_ID)``), :class:`ReachEnv`,
+              :class:`EnvConfig`, :class:`ObservationLayout`
+* evaluation: :func:`evaluate`, :class:`Evaluation`, :func:`run_episode`, :class:`Summary`
+* rl, llm, experiments (imported on first use, they load torch and the sentence encoder):
+  :class:`TrainConfig`, :func:`train_run`, :class:`LyapunovPPO`, :func:`load_policy`,
+  :class:`Guidance`, :func:`make_advisor`, :class:`Study`, :func:`resolve_controller`
+
+Bad user input raises :class:`InputError` (a ``ValueError``).
+"""
+
+from importlib import import_module
 
 from gymnasium.envs.registration import register, registry
+
+from avmc.control.configuration import NodeConfiguration
+from avmc.control.gains import GainBox, VMCGains
+from avmc.control.passivity import EnergyTank
+from avmc.control.references import NodeReferences
+from avmc.control.vmc import VirtualModelController
+from avmc.envs.observation import ObservationLayout
+from avmc.envs.reach import EnvConfig, ReachEnv
+from avmc.errors import InputError
+from avmc.evaluation.episode import run_episode
+from avmc.evaluation.evaluate import Evaluation, evaluate
+from avmc.evaluation.stats import Summary
+from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenarios
 
 __version__ = "0.1.0"
 
 ENV_ID = "avmc/PandaReach-v0"
+
+# name -> module, for what is imported on first use (torch, sentence-transformers)
+_LAZY = {
+    "TrainConfig": "avmc.rl.config",
+    "train_run": "avmc.rl.train",
+    "LyapunovPPO": "avmc.rl.lyapunov",
+    "load_policy": "avmc.rl.policy",
+    "Guidance": "avmc.llm.guidance",
+    "make_advisor": "avmc.llm.advisors",
+    "Study": "avmc.experiments.study",
+    "resolve_controller": "avmc.experiments.controllers",
+}
+
+__all__ = [
+    "ENV_ID", "EnergyTank", "EnvConfig", "Evaluation", "GainBox", "InputError",
+    "NodeConfiguration", "NodeReferences", "ObservationLayout", "ReachEnv", "Scenario",
+    "ScenarioDistribution", "Summary", "VMCGains", "VirtualModelController", "evaluate",
+    "run_episode", "sample_scenarios", *_LAZY,
+]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'avmc' has no attribute {name!r}")
+
 
 if ENV_ID not in registry:
     # The passive checker re-validates every step (tests run Gymnasium's full checker instead);

@@ -18,6 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from avmc.errors import InputError
+
+__all__ = ["CONFIGURATIONS", "COORDINATION_NAMES", "NODE_SITES", "NodeConfiguration",
+           "stick_breaking"]
+
 NODE_SITES: dict[str, str] = {"4": "link4_origin", "6": "link6_origin", "E": "ee"}
 CONFIGURATIONS = ("E", "6-E", "4-6-E")
 COORDINATION_NAMES = ("alpha", "beta", "gamma", "delta")
@@ -48,24 +53,24 @@ class NodeConfiguration:
     def __post_init__(self) -> None:
         unknown = [n for n in self.nodes if n not in NODE_SITES]
         if not self.nodes or unknown:
-            raise ValueError(
+            raise InputError(
                 f"unknown node(s) {unknown or self.nodes}; allowed nodes: {', '.join(NODE_SITES)}"
             )
         if len(set(self.nodes)) != len(self.nodes):
-            raise ValueError(f"repeated node in {self.nodes}")
+            raise InputError(f"repeated node in {self.nodes}")
         if self.nodes[-1] != "E":
-            raise ValueError("the end-effector node 'E' must come last")
+            raise InputError("the end-effector node 'E' must come last")
 
     @classmethod
     def parse(cls, name: str) -> NodeConfiguration:
         """From a name such as "4-6-E"."""
         if not isinstance(name, str) or not name:
-            raise ValueError(f"invalid node configuration {name!r}; allowed: "
+            raise InputError(f"invalid node configuration {name!r}; allowed: "
                              f"{', '.join(CONFIGURATIONS)} (or any '-'-joined subset ending in E)")
         try:
             return cls(tuple(name.split("-")))
         except ValueError as err:
-            raise ValueError(f"invalid node configuration {name!r}: {err}") from None
+            raise InputError(f"invalid node configuration {name!r}: {err}") from None
 
     @property
     def name(self) -> str:

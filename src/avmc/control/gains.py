@@ -16,6 +16,11 @@ import numpy as np
 from numba import njit
 
 from avmc.control.configuration import NodeConfiguration
+from avmc.errors import InputError
+
+__all__ = ["COORDINATION_RANGE", "DEFAULT_DAMPING_RANGE_N_S_PER_M",
+           "DEFAULT_STIFFNESS_RANGE_N_PER_M", "GAIN_SCALES", "GainBox", "map_from_unit_box",
+           "VMCGains"]
 
 DEFAULT_STIFFNESS_RANGE_N_PER_M = (20.0, 1500.0)
 DEFAULT_DAMPING_RANGE_N_S_PER_M = (2.0, 120.0)
@@ -54,15 +59,15 @@ class VMCGains:
         shapes = (self.stiffness_n_per_m.shape, self.damping_n_s_per_m.shape,
                   self.coordination.shape)
         if shapes != ((k,), (k,), (k - 1,)):
-            raise ValueError(f"gains for {configuration.name} need shapes ({k},), ({k},), "
+            raise InputError(f"gains for {configuration.name} need shapes ({k},), ({k},), "
                              f"({k - 1},); got {shapes}")
         for name, values in (("stiffness", self.stiffness_n_per_m),
                              ("damping", self.damping_n_s_per_m)):
             if not np.all(np.isfinite(values)) or np.any(values < 0):
-                raise ValueError(f"{name} gains must be finite and >= 0, got {values.tolist()}")
+                raise InputError(f"{name} gains must be finite and >= 0, got {values.tolist()}")
         c = self.coordination
         if not np.all(np.isfinite(c)) or np.any(c < 0) or np.any(c > 1):
-            raise ValueError(f"coordination factors must lie in [0, 1], got {c.tolist()}")
+            raise InputError(f"coordination factors must lie in [0, 1], got {c.tolist()}")
 
 
 @dataclass(frozen=True)
@@ -77,17 +82,17 @@ class GainBox:
 
     def __post_init__(self) -> None:
         if self.gain_scale not in GAIN_SCALES:
-            raise ValueError(f"gain_scale must be one of {GAIN_SCALES}, got {self.gain_scale!r}")
+            raise InputError(f"gain_scale must be one of {GAIN_SCALES}, got {self.gain_scale!r}")
         for name in ("stiffness_range_n_per_m", "damping_range_n_s_per_m", "coordination_range"):
             low, high = getattr(self, name)
             if not (np.isfinite(low) and np.isfinite(high) and 0 <= low < high):
-                raise ValueError(f"{name} must satisfy 0 <= low < high, got {(low, high)}")
+                raise InputError(f"{name} must satisfy 0 <= low < high, got {(low, high)}")
             if self.gain_scale == "log" and name != "coordination_range" and low <= 0:
-                raise ValueError(f"{name} must have low > 0 for gain_scale 'log', got "
+                raise InputError(f"{name} must have low > 0 for gain_scale 'log', got "
                                  f"{(low, high)}")
         low, high = self.coordination_range
         if high > 1.0:
-            raise ValueError(f"coordination_range must lie within [0, 1], got {(low, high)}")
+            raise InputError(f"coordination_range must lie within [0, 1], got {(low, high)}")
 
     @cached_property
     def action_dim(self) -> int:
@@ -143,7 +148,7 @@ class GainBox:
         """Map an action (clipped to [-1, 1]) onto gains; ValueError if it is not finite."""
         values = np.empty(self.action_dim)
         if not self.fill(action, values):
-            raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
+            raise InputError(f"action must be finite, got {np.asarray(action).tolist()}")
         return self.split(values)
 
     def to_action(self, gains: VMCGains) -> np.ndarray:
@@ -155,7 +160,7 @@ class GainBox:
         outside = (values < low - 1e-9) | (values > high + 1e-9)
         if np.any(outside):
             names = [n for n, o in zip(self.action_names(), outside, strict=True) if o]
-            raise ValueError(f"gains {names} lie outside the action box "
+            raise InputError(f"gains {names} lie outside the action box "
                              f"[{low.tolist()}, {high.tolist()}]")
         action = (self._to_unit(values) - self._unit_low) / self._half_span - 1.0
         return np.clip(action, -1.0, 1.0)

@@ -28,12 +28,15 @@ from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
 from avmc.control.configuration import stick_breaking
+from avmc.control.vmc import spring_stretch2
+
+__all__ = ["EnergyTank", "tank_filter", "TankSettings"]
 
 
 class TankSettings(BaseModel):
     """Parameters of the energy tank and the rate limit."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     initial_energy_j: float = Field(0.5, ge=0)
     max_energy_j: float = Field(2.0, gt=0)
@@ -54,7 +57,7 @@ def _remember(stiffness, damping, velocity, weights, prev_stiffness, prev_effect
 
 @njit(cache=True)
 def tank_filter(
-    stiffness, damping, coordination, position, velocity, target, dt,
+    stiffness, damping, coordination, position, velocity, reference, dt,
     state, prev_stiffness, prev_effective, prev_damping_w, prev_velocity, weights,
     initial_energy, max_energy, rate,
 ):  # pragma: no cover - numba
@@ -88,10 +91,7 @@ def tank_filter(
     # energy of the stiffness change at the current stretch
     paid, released = 0.0, 0.0
     for i in range(k):
-        e2 = 0.0
-        for c in range(3):
-            d = target[c] - position[i, c]
-            e2 += d * d
+        e2 = spring_stretch2(reference, position, i)  # the spring of eq. 1, as the law uses it
         delta = weights[i] * stiffness[i] - prev_effective[i]
         if delta > 0.0:
             paid += 0.5 * delta * e2
@@ -133,16 +133,28 @@ class EnergyTank:
     def reset(self) -> None:
         self._state[:] = 0.0
 
+    def snapshot(self) -> tuple[np.ndarray, ...]:
+        """The filter's memory (copies), for :meth:`restore`."""
+        return tuple(a.copy() for a in (self._state, self._prev_stiffness, self._prev_effective,
+                                        self._prev_damping_w, self._prev_velocity))
+
+    def restore(self, snapshot: tuple[np.ndarray, ...]) -> None:
+        for target, saved in zip((self._state, self._prev_stiffness, self._prev_effective,
+                                  self._prev_damping_w, self._prev_velocity), snapshot,
+                                 strict=True):
+            target[:] = saved
+
     @property
     def energy_j(self) -> float:
         return float(self._state[0])
 
     def filter(self, gains, position_m: np.ndarray, velocity_m_s: np.ndarray,
-               target_m: np.ndarray, dt: float) -> tuple[bool, float]:
-        """Filter ``gains.stiffness_n_per_m`` in place; (changed, refused energy [J])."""
+               reference_m: np.ndarray, dt: float) -> tuple[bool, float]:
+        """Filter ``gains.stiffness_n_per_m`` in place, the springs pulling to
+        ``reference_m`` (k, 3); (changed, refused energy [J])."""
         s = self.settings
         return tank_filter(gains.stiffness_n_per_m, gains.damping_n_s_per_m, gains.coordination,
-                           position_m, velocity_m_s, target_m, dt, self._state,
+                           position_m, velocity_m_s, reference_m, dt, self._state,
                            self._prev_stiffness, self._prev_effective, self._prev_damping_w,
                            self._prev_velocity, self._weights, s.initial_energy_j,
                            s.max_energy_j, s.stiffness_rate_n_per_m_s)

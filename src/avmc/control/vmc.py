@@ -1,20 +1,26 @@
 """Virtual Model Control: virtual spring-dampers at arm nodes, mapped to joint torques.
 
-For every node i of a configuration (paper eqs. 1-4):
+Each node i of a configuration carries a linear spring-damper between its point p_i and a
+reference point r_i (paper eqs. 1-4):
 
-    F_i      = Kp_i (p_tar - p_i) - Kd_i pdot_i             force on the arm at node i (eq. 2)
+    E_i      = 1/2 Kp_i |r_i - p_i|^2                       the spring's stored energy (eq. 1)
+    F_i      = Kp_i (r_i - p_i) - Kd_i pdot_i               its force on the arm (eq. 2)
     tau_task = sum_i w_i J_i^T F_i                          Jacobian-transpose mapping (eq. 3)
     tau      = clip(tau_task + tau_g, -tau_max, tau_max)    gravity compensation, saturation (eq. 4)
 
 with J_i the 3 x nv translational Jacobian of node i, w_i the configuration's weights and tau_g
 the gravity torque that MuJoCo computes (``data.qfrc_gravcomp``; Coriolis excluded). The paper's
 eq. 2 writes the gradient of the energy of eq. 1; the force it exerts *on the robot* is the
-attractive one above (DESIGN.md). All nodes are pulled toward the same target.
+attractive one above. Which point r_i each node is pulled to is a reading of eq. 1, decided
+once per episode by ``control/references.py`` (literally: r_i = p_tar for every node); the law
+itself does not know. The weighted spring energy sum_i w_i E_i is the potential that the
+passivity filter and the physical Lyapunov candidate account with: :func:`spring_energy` sits
+beside the force so that both always describe the same spring.
 
 The motors receive tau_task; MuJoCo adds tau_g and clamps the joint total to tau_max (see
 ``assets/panda.xml``), so the torque the arm feels is exactly the ``torque_nm`` computed here.
 The law is a numba kernel (``vmc_torque``) so that the environment step stays cheap;
-:class:`VirtualModelController` is its pure-function front: (model, data, gains, target) -> tau.
+:class:`VirtualModelController` is its pure-function front: (model, data, gains, references) -> tau.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ from numba import njit
 from avmc.control.configuration import NodeConfiguration, stick_breaking
 from avmc.control.gains import VMCGains
 from avmc.robot.kinematics import chain_mask, node_kinematics
+
+__all__ = ["NodeKinematics", "VMCOutput", "VirtualModelController", "spring_energy",
+           "spring_stretch2", "vmc_torque"]
 
 
 @dataclass(slots=True)
@@ -50,8 +59,28 @@ class VMCOutput:
 
 
 @njit(cache=True)
+def spring_stretch2(reference, position, i):  # pragma: no cover - numba
+    """|r_i - p_i|^2 [m^2]: the squared stretch of node i's spring."""
+    e2 = 0.0
+    for c in range(3):
+        d = reference[i, c] - position[i, c]
+        e2 += d * d
+    return e2
+
+
+@njit(cache=True)
+def spring_energy(weights, stiffness, reference, position):  # pragma: no cover - numba
+    """Stored energy of the weighted virtual springs, sum_i w_i 1/2 Kp_i |r_i - p_i|^2 [J]
+    (eq. 1)."""
+    energy = 0.0
+    for i in range(position.shape[0]):
+        energy += 0.5 * weights[i] * stiffness[i] * spring_stretch2(reference, position, i)
+    return energy
+
+
+@njit(cache=True)
 def vmc_torque(
-    position, velocity, jacobian, stiffness, damping, coordination, target, gravity, limit,
+    position, velocity, jacobian, stiffness, damping, coordination, reference, gravity, limit,
     force_out, weights_out, task_out, torque_out,
 ):  # pragma: no cover - numba
     """Eqs. 2-4 for k nodes; writes F_i, w_i, tau_task and tau into the *_out arrays."""
@@ -60,8 +89,8 @@ def vmc_torque(
     task_out[:] = 0.0
     for i in range(position.shape[0]):
         for c in range(3):
-            f = stiffness[i] * (target[c] - position[i, c]) - damping[i] * velocity[i, c]  # eq. 2
-            force_out[i, c] = f
+            f = stiffness[i] * (reference[i, c] - position[i, c]) - damping[i] * velocity[i, c]
+            force_out[i, c] = f  # eq. 2
             wf = weights_out[i] * f
             for j in range(nv):
                 task_out[j] += jacobian[3 * i + c, j] * wf  # eq. 3
@@ -101,16 +130,16 @@ class VirtualModelController:
         self,
         nodes: NodeKinematics,
         gains: VMCGains,
-        target_m: np.ndarray,
+        reference_m: np.ndarray,
         gravity_torque_nm: np.ndarray,
         out: VMCOutput | None = None,
     ) -> VMCOutput:
-        """Eqs. 2-4 from node kinematics, gains, target and the gravity torque tau_g
-        (written into ``out`` when given, else into new arrays)."""
+        """Eqs. 2-4 from node kinematics, gains, the nodes' reference points (k, 3) and the
+        gravity torque tau_g (written into ``out`` when given, else into new arrays)."""
         if out is None:
             out = self.new_output()
         vmc_torque(nodes.position_m, nodes.velocity_m_s, nodes.jacobian, gains.stiffness_n_per_m,
-                   gains.damping_n_s_per_m, gains.coordination, target_m, gravity_torque_nm,
+                   gains.damping_n_s_per_m, gains.coordination, reference_m, gravity_torque_nm,
                    self.torque_limit_nm, out.node_force_n, out.weights, out.task_torque_nm,
                    out.torque_nm)
         return out
@@ -120,7 +149,11 @@ class VirtualModelController:
         return VMCOutput(np.empty(nv), np.empty(nv), np.empty((k, 3)), np.empty(k))
 
     def __call__(
-        self, model: mujoco.MjModel, data: mujoco.MjData, gains: VMCGains, target_m: np.ndarray
+        self, model: mujoco.MjModel, data: mujoco.MjData, gains: VMCGains, reference_m: np.ndarray
     ) -> VMCOutput:
-        """Joint torques for the current state of ``data`` (kinematics must be up to date)."""
-        return self.torque(self.node_kinematics(model, data), gains, target_m, data.qfrc_gravcomp)
+        """Joint torques for the current state of ``data`` (kinematics must be up to date);
+        ``reference_m`` (k, 3), or one point (3,) that every node is pulled to."""
+        reference = np.broadcast_to(np.asarray(reference_m, dtype=float),
+                                    (self.site_ids.size, 3))
+        return self.torque(self.node_kinematics(model, data), gains,
+                           np.ascontiguousarray(reference), data.qfrc_gravcomp)

@@ -1,15 +1,48 @@
-"""ReachEnv: the Panda reaches a target beside compliant obstacles while a policy retunes its VMC.
+"""ReachEnv (``avmc/PandaReach-v0``): the Panda reaches a target beside compliant obstacles while
+a policy retunes its Virtual Model Control every step.
 
-* Observation (eq. 5): for each node i of the configuration [p_i, pdot_i, p_tar - p_i], then p_tar
-  (9k + 3 numbers, float32; 30 for 4-6-E). Optionally each obstacle's centre and radius.
-* Action: [-1, 1]^n mapped affinely onto the gain box (``avmc.control.gains``): 8 numbers for
-  4-6-E, 5 for 6-E, 2 for E.
-* Reward (eq. 9): R = -|p_E - p_tar|^2 - lambda_tau |tau|^2 - lambda_F F_rep^2, every term in info.
-* Episodes last ``episode_steps`` (600 = 2.5 s at 240 Hz) and are truncated there; there is no
-  termination on success. A non-finite action or an unstable simulation terminates the episode
-  with ``info["invalid_action"]`` or ``info["unstable"]`` set and a finite penalty equal to the
-  largest possible per-step error-and-torque penalty times the steps left, so that blowing up
-  never pays.
+Observation (eq. 5; layout in :mod:`avmc.envs.observation`), float32, 9k + 3 numbers for k nodes:
+
+===============  ===========================================  ======
+index            observation                                  unit
+===============  ===========================================  ======
+9i + 0..2        position p_i of node i (4, 6, E; E last)     m
+9i + 3..5        velocity pdot_i                              m/s
+9i + 6..8        r_i - p_i, node i's spring stretch            m
+9k + 0..2        target p_tar                                 m
+(option)         each obstacle's centre and radius            m
+===============  ===========================================  ======
+
+r_i is node i's reference under ``node_reference`` (``control/references.py``); for E it is
+always p_tar, so block E's last three numbers are the task error. 4-6-E: 30 numbers, 6-E 21, E 12.
+
+Action, [-1, 1]^n mapped onto the gain box (``control/gains.py``; Kp, Kd log-uniform by
+default), n = 2k + (k - 1):
+
+==========  ==================================  ===============  =========
+index       action                              range            unit
+==========  ==================================  ===============  =========
+0..k-1      stiffness Kp_i of each node         20 - 1500        N/m
+k..2k-1     damping Kd_i of each node           2 - 120          N s/m
+2k..        coordination alpha, beta (eq. 3)    0 - 1            -
+==========  ==================================  ===============  =========
+
+4-6-E: 8 numbers, 6-E 5, E 2. Weights: w4 = alpha(1 - beta), w6 = alpha beta, wE = 1 - alpha.
+
+Reward (eq. 9): R = -|p_E - p_tar|^2 - lambda_tau |tau|^2 - lambda_F F_rep^2, every term in
+``info`` (``reward_error``, ``reward_torque``, ``reward_force``); ``torque_term`` says which
+torque is charged (``total``: tau of eq. 4, gravity torque included, the literal reading;
+``task``: tau_task of eq. 3 only).
+
+Episodes last ``episode_steps`` (600 = 2.5 s at 240 Hz) and are truncated there; there is no
+termination on success. A non-finite action or an unstable simulation terminates the episode
+with ``info["invalid_action"]`` or ``info["unstable"]`` set and a finite penalty equal to the
+largest possible per-step error-and-torque penalty times the steps left, so that blowing up
+never pays.
+
+Version history:
+
+* v0: the paper's task in MuJoCo (this package's first release).
 """
 
 from __future__ import annotations
@@ -20,7 +53,14 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from avmc.control.configuration import NodeConfiguration
 from avmc.control.gains import (
@@ -30,40 +70,47 @@ from avmc.control.gains import (
     VMCGains,
 )
 from avmc.control.passivity import EnergyTank, TankSettings
+from avmc.control.references import NodeReference, NodeReferences
 from avmc.control.vmc import NodeKinematics, VirtualModelController
+from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
+from avmc.errors import InputError, validation_message
 from avmc.robot.kinematics import node_kinematics
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
 from avmc.robot.scene import Scene, default_camera
+
+__all__ = ["Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv", "write_observation"]
 
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
 
 
 @njit(cache=True)
+def write_observation(position, velocity, reference, target, obs_out):  # pragma: no cover
+    """The eq. 5 part of the observation from node kinematics and references; returns the
+    end-effector error |p_tar - p_E| [m]."""
+    k = position.shape[0]
+    for i in range(k):
+        base = NODE_BLOCK * i
+        for c in range(3):
+            obs_out[base + POSITION + c] = position[i, c]
+            obs_out[base + VELOCITY + c] = velocity[i, c]
+            obs_out[base + ERROR + c] = reference[i, c] - position[i, c]
+    error2 = 0.0
+    for c in range(3):
+        obs_out[NODE_BLOCK * k + c] = target[c]
+        error2 += (target[c] - position[k - 1, c]) ** 2
+    return float(np.sqrt(error2))
+
+
+@njit(cache=True)
 def observe(
-    site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, target,
+    site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, reference, target,
     position_out, velocity_out, jacobian_out, obs_out,
 ):  # pragma: no cover - numba
     """Node kinematics and the observation of eq. 5; returns the end-effector error [m]."""
     node_kinematics(site_xpos, site_ids, site_chain, xaxis, xanchor, qvel,
                     position_out, velocity_out, jacobian_out)
-    k = site_ids.shape[0]
-    for i in range(k):
-        for c in range(3):
-            obs_out[9 * i + c] = position_out[i, c]
-            obs_out[9 * i + 3 + c] = velocity_out[i, c]
-            obs_out[9 * i + 6 + c] = target[c] - position_out[i, c]
-    error2 = 0.0
-    for c in range(3):
-        obs_out[9 * k + c] = target[c]
-        error2 += (target[c] - position_out[k - 1, c]) ** 2
-    return float(np.sqrt(error2))
-
-
-def end_effector_slices(n_nodes: int) -> tuple[slice, slice, slice]:
-    """Observation slices (position, velocity, error) of the end-effector node (eq. 5 layout)."""
-    base = 9 * (n_nodes - 1)
-    return slice(base, base + 3), slice(base + 3, base + 6), slice(base + 6, base + 9)
+    return write_observation(position_out, velocity_out, reference, target, obs_out)
 
 
 class Disturbances(BaseModel):
@@ -78,25 +125,29 @@ class Disturbances(BaseModel):
       (the Jacobians stay exact; metrics use the true state).
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    push_impulse_n_s: float = Field(0.0, ge=0, allow_inf_nan=False)
-    payload_kg: float = Field(0.0, ge=0, le=10, allow_inf_nan=False)
-    joint_friction_nm: float = Field(0.0, ge=0, allow_inf_nan=False)
-    position_noise_m: float = Field(0.0, ge=0, allow_inf_nan=False)
-    velocity_noise_m_s: float = Field(0.0, ge=0, allow_inf_nan=False)
+    push_impulse_n_s: float = Field(0.0, ge=0)
+    payload_kg: float = Field(0.0, ge=0, le=10)
+    joint_friction_nm: float = Field(0.0, ge=0)
+    position_noise_m: float = Field(0.0, ge=0)
+    velocity_noise_m_s: float = Field(0.0, ge=0)
 
 
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     configuration: str = "4-6-E"
+    # the readings of the paper's text (docs/design-choices.md): where links 4 and 6 are
+    # pulled (control/references.py) and which torque eq. 9 charges
+    node_reference: NodeReference = "shared"
+    torque_term: Literal["total", "task"] = "total"
     torque_limit: Literal["paper", "franka"] = "paper"
     episode_steps: int = Field(600, gt=0)
-    lambda_torque: float = Field(1e-4, ge=0, allow_inf_nan=False)
-    lambda_force: float = Field(1e-4, ge=0, allow_inf_nan=False)
+    lambda_torque: float = Field(1e-4, ge=0)
+    lambda_force: float = Field(1e-4, ge=0)
     stiffness_range_n_per_m: tuple[float, float] = DEFAULT_STIFFNESS_RANGE_N_PER_M
     damping_range_n_s_per_m: tuple[float, float] = DEFAULT_DAMPING_RANGE_N_S_PER_M
     gain_scale: Literal["log", "linear"] = "log"
@@ -123,6 +174,10 @@ class EnvConfig(BaseModel):
                                  f"{self.configuration}, got {override}")
         return self
 
+    @property
+    def n_nodes(self) -> int:
+        return NodeConfiguration.parse(self.configuration).n_nodes
+
     def gain_box(self) -> GainBox:
         """The action box these settings define."""
         return GainBox(NodeConfiguration.parse(self.configuration), self.stiffness_range_n_per_m,
@@ -132,10 +187,14 @@ class EnvConfig(BaseModel):
 class ReachEnv(gym.Env):
     """Gymnasium environment ``avmc/PandaReach-v0`` (see module docstring)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+    # one frame per step: what Gymnasium's RecordVideo plays back in real time
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 240}
 
     def __init__(self, render_mode: str | None = None, **config: Any) -> None:
-        self.config = EnvConfig(**config)
+        try:
+            self.config = EnvConfig(**config)
+        except ValidationError as err:
+            raise InputError(validation_message(err, "env settings")) from None
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}; allowed: rgb_array")
         self.render_mode = render_mode
@@ -146,6 +205,8 @@ class ReachEnv(gym.Env):
             self.scene.model, self.configuration, self.scene.torque_limit_nm
         )
         self.gain_box = self.config.gain_box()
+        self.node_references = NodeReferences(self.config.node_reference, self.controller.site_ids)
+        self.references_m = np.zeros((self.configuration.n_nodes, 3))  # r_i, set at reset
         self.tank = (EnergyTank(self.config.tank, self.configuration.n_nodes)
                      if self.config.safety_filter == "tank" else None)
         self.disturbances = self.config.disturbances
@@ -156,13 +217,15 @@ class ReachEnv(gym.Env):
         override = self.config.coordination_override
         self._override = np.array(override, dtype=float) if override is not None else None
         k = self.configuration.n_nodes
-        n_extra = 4 * self.config.n_obstacles if self.config.obstacle_observation else 0
-        obs_dim = 9 * k + 3 + n_extra
+        self.layout = ObservationLayout(
+            k, n_obstacles=self.config.n_obstacles if self.config.obstacle_observation else 0)
+        obs_dim = self.layout.size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
         limit = self.scene.torque_limit_nm
         self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)
         self._ee = k - 1  # the end-effector is the last node
+        self._charge_total_torque = self.config.torque_term == "total"
         self.scenario: Scenario | None = None
         self.nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)),
                                     np.empty((3 * k, self.scene.model.nv)))
@@ -183,11 +246,16 @@ class ReachEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode: ``options={"scenario": Scenario}`` fixes it, else one is sampled."""
         super().reset(seed=seed)
+        unknown = sorted(set(options or {}) - {"scenario"})
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {', '.join(unknown)}; allowed: scenario")
         scenario = (options or {}).get("scenario")
         if scenario is None:
             scenario = sample_scenario(self.distribution, self.np_random)
         self.scenario = scenario
         self.scene.reset(scenario)
+        self.references_m = self.node_references.at_reset(self.scene.model, self.scene.data,
+                                                          self.scene.target_m)
         self._steps = 0
         self.last_gains = None
         self.last_torque_nm = np.zeros(self.scene.model.nv)
@@ -220,10 +288,10 @@ class ReachEnv(gym.Env):
         filter_active, refused = False, 0.0
         if self.tank is not None:
             filter_active, refused = self.tank.filter(
-                gains, self.nodes.position_m, self.nodes.velocity_m_s, self.scene.target_m,
+                gains, self.nodes.position_m, self.nodes.velocity_m_s, self.references_m,
                 self.scene.timestep_s)
         self.controller.torque(
-            self.nodes, gains, self.scene.target_m, self.scene.views.qfrc_gravcomp, out
+            self.nodes, gains, self.references_m, self.scene.views.qfrc_gravcomp, out
         )
         pushing = self._steps == self._push_step
         if pushing:
@@ -238,7 +306,8 @@ class ReachEnv(gym.Env):
         obs = self._observe()
         error = self.error_m
         reward_error = -error * error
-        reward_torque = -self.config.lambda_torque * float(out.torque_nm @ out.torque_nm)
+        charged = out.torque_nm if self._charge_total_torque else out.task_torque_nm
+        reward_torque = -self.config.lambda_torque * float(charged @ charged)
         reward_force = -self.config.lambda_force * result.force_rep_n**2
         info = {
             "error_m": error,
@@ -263,6 +332,41 @@ class ReachEnv(gym.Env):
             raise RuntimeError("call reset() before set_state()")
         self.scene.set_state(qpos_rad, qvel_rad_s)
         return self._observe()
+
+    def snapshot(self) -> dict:
+        """Everything the episode in flight depends on (picklable), for :meth:`restore`:
+        a training checkpoint saves it so that a resumed run goes on mid-episode."""
+        if self.scenario is None:
+            raise RuntimeError("call reset() before snapshot()")
+        return {
+            "scenario": self.scenario,
+            "physics": self.scene.integration_state(),
+            "references_m": self.references_m.copy(),
+            "steps": self._steps,
+            "tank": self.tank.snapshot() if self.tank is not None else None,
+            "push": (self._push_step, self._push_force_n.copy()),
+            "rng": self.np_random.bit_generator.state,
+            "nodes": (self.nodes.position_m.copy(), self.nodes.velocity_m_s.copy()),
+            "error_m": self.error_m,
+            "last_obs": self._last_obs.copy(),
+        }
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue the episode of a :meth:`snapshot` (of an env with the same settings)."""
+        self.scenario = snapshot["scenario"]
+        self.scene.reset(self.scenario)
+        self.scene.restore_integration_state(snapshot["physics"])
+        self.references_m = snapshot["references_m"].copy()
+        self._steps = snapshot["steps"]
+        if self.tank is not None:
+            self.tank.restore(snapshot["tank"])
+        self._push_step, force = snapshot["push"]
+        self._push_force_n = force.copy()
+        self._observe()  # Jacobians of the restored state; then the measured values as saved
+        self.nodes.position_m[:], self.nodes.velocity_m_s[:] = snapshot["nodes"]
+        self.np_random.bit_generator.state = snapshot["rng"]
+        self.error_m = snapshot["error_m"]
+        self._last_obs = snapshot["last_obs"].copy()
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -291,16 +395,17 @@ class ReachEnv(gym.Env):
         obs = np.empty(self.observation_space.shape[0], dtype=np.float32)
         self.error_m = observe(
             views.site_xpos, c.site_ids, c.site_chain, views.xaxis, views.xanchor, views.qvel,
-            self.scene.target_m, nodes.position_m, nodes.velocity_m_s, nodes.jacobian, obs,
+            self.references_m, self.scene.target_m, nodes.position_m, nodes.velocity_m_s,
+            nodes.jacobian, obs,
         )
         if self._noisy:
             self._add_sensor_noise(obs)
         if self.config.obstacle_observation:
-            k, obstacles = self.configuration.n_nodes, self.scene.obstacles
+            obstacles = self.scene.obstacles
             n = obstacles.radius_m.size
             extra = np.zeros((self.config.n_obstacles, 4))
             extra[:n, :3], extra[:n, 3] = obstacles.center_m, obstacles.radius_m
-            obs[9 * k + 3 :] = extra.ravel()
+            obs[self.layout.obstacles] = extra.ravel()
         self._last_obs = obs
         return obs
 
@@ -320,11 +425,8 @@ class ReachEnv(gym.Env):
         k = self.configuration.n_nodes
         nodes.position_m += rng.normal(0.0, d.position_noise_m, (k, 3))
         nodes.velocity_m_s += rng.normal(0.0, d.velocity_noise_m_s, (k, 3))
-        target = self.scene.target_m
-        for i in range(k):
-            obs[9 * i : 9 * i + 3] = nodes.position_m[i]
-            obs[9 * i + 3 : 9 * i + 6] = nodes.velocity_m_s[i]
-            obs[9 * i + 6 : 9 * i + 9] = target - nodes.position_m[i]
+        write_observation(nodes.position_m, nodes.velocity_m_s, self.references_m,
+                          self.scene.target_m, obs)
 
     def _abort(self, flag: str, reason: str) -> tuple[np.ndarray, float, bool, bool, dict]:
         """End the episode with a finite penalty and a flag; the observation stays finite."""

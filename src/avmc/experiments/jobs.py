@@ -1,144 +1,400 @@
-"""Independent jobs with deterministic ids, run by a local process pool or by Ray.
+"""Study jobs: typed specs with ids and identities, run by a local process pool or by Ray.
 
-A job is data (kind, params, the ids it needs); :func:`run_job` executes one in whatever process
-it lands in and writes ``<root>/jobs/<id>/result.json`` when it finishes, or ``error.json`` when
-it raises. :func:`run_jobs` runs a job graph in waves (a job starts once what it needs has
-finished); finished jobs are skipped, so rerunning a study redoes only what is missing, and a
-failed job only stops the jobs that need it.
+A job is a frozen dataclass (:class:`Job` subclass): its fields are everything that decides its
+result, ``id`` is where it lives (``<root>/jobs/<id>/``) and ``needs`` names the jobs whose
+results it reads. Its **identity** is a hash of its kind, its fields and its dependencies'
+identities, so a job whose settings (or whose inputs' settings) changed is never mistaken for
+a finished one:
+
+* ``job.json`` holds the identity; ``result.json`` (written atomically, validated when read) the
+  result. A job is finished when both are there, the identity matches and the result is valid;
+  a stale folder (other settings) or a corrupt result is named in the log, cleared and rerun.
+* :func:`run_jobs` keeps at most ``workers`` jobs running and starts the next one as soon as
+  what it needs has finished; a failed job (``error.json``) only blocks the jobs that need it.
+* SIGINT or SIGTERM stop the whole study promptly: nothing new starts, running jobs are
+  terminated, finished results stay; a rerun resumes (training jobs from their checkpoints).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import shutil
+import signal
 import time
 import traceback
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
-from importlib import import_module
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-EXECUTORS = ("local", "ray")
+from pydantic import BaseModel, ValidationError
+
+from avmc.errors import InputError
+from avmc.evaluation.records import differences, read_json, to_json, write_json
+
+__all__ = ["EXECUTORS", "Job", "RunSummary", "StudyInterrupted", "job_dir", "job_identity",
+           "read_result", "run_jobs"]
+
+EXECUTORS = ("local", "ray", "inline")
+# Bumped when what a job writes changes meaning: every older result is then stale.
+JOB_FORMAT = 2
+BROKEN_POOL_RETRIES = 1  # a job that was running when a worker died is retried once
+
+
+class StudyInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the study; finished jobs are kept, a rerun resumes."""
 
 
 @dataclass(frozen=True)
 class Job:
-    id: str  # deterministic, path-like: "train/ours/4-6-E/seed-0"
-    kind: str  # "module:function" that takes (params, job_dir) and returns a JSON-able dict
-    params: dict = field(default_factory=dict)
-    after: tuple[str, ...] = ()
+    """A unit of the study. Subclasses are frozen dataclasses whose fields decide the result.
+
+    ``kind`` names the subclass, ``id`` is a path under ``<root>/jobs/``, ``needs`` the ids of
+    the jobs whose results it reads, ``Result`` the pydantic model of ``result.json``.
+    """
+
+    kind: ClassVar[str] = "job"
+    Result: ClassVar[type[BaseModel] | None] = None
+
+    @property
+    def id(self) -> str:  # pragma: no cover - every kind defines its own
+        raise NotImplementedError
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return ()
+
+    def run(self, folder: Path, root: Path) -> BaseModel | dict:  # pragma: no cover
+        raise NotImplementedError
+
+    def folder(self, root: Path) -> Path:
+        """Where the job writes (``<root>/jobs/<id>`` unless a kind says otherwise)."""
+        return job_dir(root, self.id)
+
+    def spec(self) -> dict:
+        """The fields that decide the result, as JSON-able data."""
+        return json.loads(to_json({f.name: getattr(self, f.name) for f in fields(self)}))
 
 
 def job_dir(root: Path, job_id: str) -> Path:
     return Path(root) / "jobs" / job_id
 
 
-def result_of(root: Path, job_id: str) -> dict | None:
-    path = job_dir(root, job_id) / "result.json"
-    return json.loads(path.read_text()) if path.exists() else None
+def job_identity(job: Job, needed: dict[str, str]) -> str:
+    """Hash of the job's kind, its fields and the identities of the jobs it needs."""
+    blob = json.dumps({"format": JOB_FORMAT, "kind": job.kind, "spec": job.spec(),
+                       "needs": {i: needed[i] for i in sorted(job.needs)}}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def run_job(job: Job, root: str) -> dict:
-    """Run one job (in any process); returns {"id", "ok", "result" or "error", "wall_s"}."""
-    folder = job_dir(Path(root), job.id)
+def read_result(root: Path, job: Job) -> Any:
+    """The validated result of a finished job (its ``Result`` model), or None if missing."""
+    path = job.folder(Path(root)) / "result.json"
+    if not path.exists():
+        return None
+    record = read_json(path, "job result")
+    if job.Result is None:
+        return record
+    return job.Result.model_validate(record)
+
+
+# ----------------------------------------------------------------------------- one job
+def run_job(job: Job, root: str, identity: str) -> dict:
+    """Run one job (in any process); returns {"id", "ok", "error", "wall_s"}."""
+    folder = job.folder(Path(root))
     folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / "job.json", {"id": job.id, "kind": job.kind, "identity": identity,
+                                     "spec": job.spec(), "needs": list(job.needs)})
     start = time.perf_counter()
     try:
-        import torch
-
-        torch.set_num_threads(1)  # one job per core
-        module, function = job.kind.split(":")
-        result = getattr(import_module(module), function)(job.params, folder)
+        result = job.run(folder, Path(root))
     except Exception as err:  # noqa: BLE001 - a failed job is reported, the others go on
         record = {"id": job.id, "error": f"{type(err).__name__}: {err}",
                   "traceback": traceback.format_exc()}
-        (folder / "error.json").write_text(json.dumps(record, indent=2))
+        write_json(folder / "error.json", record)
         return {"id": job.id, "ok": False, "error": record["error"],
                 "wall_s": time.perf_counter() - start}
     wall = time.perf_counter() - start
     (folder / "error.json").unlink(missing_ok=True)
-    (folder / "result.json").write_text(json.dumps({**result, "wall_s": wall}, indent=2,
-                                                   allow_nan=True))
-    return {"id": job.id, "ok": True, "result": result, "wall_s": wall}
+    record = result.model_dump(mode="json") if isinstance(result, BaseModel) else result
+    write_json(folder / "result.json", {**record, "wall_s": wall})
+    return {"id": job.id, "ok": True, "error": None, "wall_s": wall}
+
+
+def _one_core() -> None:
+    """One torch thread per worker: one job per core."""
+    from avmc.rl.policy import set_torch_threads
+
+    set_torch_threads(1)
+
+
+def _worker_init() -> None:
+    """A pool worker leaves Ctrl-C to the main process (which stops it) and uses one core."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _one_core()
+
+
+# ----------------------------------------------------------------------------- the graph
+@dataclass
+class RunSummary:
+    done: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    blocked: list[str] = field(default_factory=list)
+    rerun: list[str] = field(default_factory=list)  # stale or corrupt results, run again
+
+
+def _identities(jobs: list[Job]) -> dict[str, str]:
+    by_id = {j.id: j for j in jobs}
+    identities: dict[str, str] = {}
+
+    def visit(job: Job, path: tuple[str, ...]) -> str:
+        if job.id in identities:
+            return identities[job.id]
+        if job.id in path:
+            raise ValueError(f"job graph has a cycle through {job.id}")
+        for need in job.needs:
+            if need not in by_id:
+                raise ValueError(f"job {job.id} needs {need}, which is not in the study")
+            visit(by_id[need], (*path, job.id))
+        identities[job.id] = job_identity(job, identities)
+        return identities[job.id]
+
+    for job in jobs:
+        visit(job, ())
+    return identities
+
+
+def _check_finished(root: Path, job: Job, identity: str, log) -> bool | None:
+    """True if finished with this identity; False if never finished; None if a stale or
+    corrupt result was found and cleared (the job runs again)."""
+    folder = job.folder(root)
+    if not (folder / "result.json").exists():
+        return False
+    try:
+        stored = read_json(folder / "job.json", "job record")
+        if stored.get("identity") != identity:
+            changed = differences(stored.get("spec", {}), job.spec()) or ["its inputs"]
+            log(f"jobs/{job.id} was made with other settings ({'; '.join(changed[:3])}): "
+                f"cleared, it runs again")
+            shutil.rmtree(folder)
+            return None
+        read_result(root, job)
+    except (InputError, ValidationError, TypeError, AttributeError) as err:
+        reason = str(err).splitlines()[0][:160]
+        log(f"jobs/{job.id}/result.json is not a valid result ({reason}): discarded, the job "
+            f"runs again")
+        (folder / "result.json").unlink(missing_ok=True)
+        return None
+    return True
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM raise StudyInterrupted in the main thread while the study runs."""
+    def handler(signum, frame):
+        raise StudyInterrupted(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def run_jobs(jobs: list[Job], root: Path, executor: str = "local", workers: int = 2,
-             ray_address: str | None = None, log: Callable[[str], Any] = print) -> dict:
-    """Run what is not finished yet; returns {"done", "failed", "skipped", "blocked"} id lists."""
+             ray_address: str | None = None, log: Callable[[str], Any] = print,
+             skip_finished: bool = True) -> RunSummary:
+    """Run what is not finished yet (see the module docstring); returns what happened.
+
+    ``executor``: ``local`` (a pool of ``workers`` spawned processes), ``ray``, or ``inline``
+    (one job after the other in this process). ``skip_finished=False`` runs every job and
+    leaves it to the job to decide what is left to do (``avmc train`` does).
+    """
     if executor not in EXECUTORS:
-        raise ValueError(f"unknown executor {executor!r}; allowed: {', '.join(EXECUTORS)}")
+        raise InputError(f"unknown executor {executor!r}; allowed: {', '.join(EXECUTORS)}")
     ids = [j.id for j in jobs]
     if len(set(ids)) != len(ids):
         raise ValueError("job ids must be unique")
     root = Path(root)
-    finished = {j.id for j in jobs if result_of(root, j.id) is not None}
-    summary = {"done": [], "failed": [], "skipped": sorted(finished), "blocked": []}
-    if finished:
-        log(f"{len(finished)} of {len(jobs)} jobs already finished: skipped")
-    done, failed = set(finished), set()
-    submit = _ray_submitter(ray_address, workers) if executor == "ray" else None
-    pool = (ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
-            if executor == "local" else None)
+    identities = _identities(jobs)
+    summary = RunSummary()
+    done: set[str] = set()
+    for job in jobs if skip_finished else ():
+        state = _check_finished(root, job, identities[job.id], log)
+        if state:
+            done.add(job.id)
+            summary.skipped.append(job.id)
+        elif state is None:
+            summary.rerun.append(job.id)
+    if done:
+        log(f"{len(done)} of {len(jobs)} jobs already finished: skipped")
+    if executor == "inline":
+        workers = 1
+    backend = {"ray": lambda: _RayBackend(ray_address, workers),
+               "local": lambda: _PoolBackend(workers), "inline": _InlineBackend}[executor]()
+    pending = [j for j in jobs if j.id not in done]
+    failed: set[str] = set()
+    broken_retries: dict[str, int] = {}
+    running: dict[str, Job] = {}
     try:
-        while True:
-            ready = [j for j in jobs if j.id not in done | failed
-                     and all(a in done for a in j.after)]
-            if not ready:
-                break
-            log(f"running {len(ready)} jobs ({executor}): "
-                f"{', '.join(j.id for j in ready[:4])}{' ...' if len(ready) > 4 else ''}")
-            if pool is not None:
-                outcomes, pool = _run_in_pool(pool, ready, str(root), workers)
-            else:
-                outcomes = submit(ready, str(root))
-            for outcome in outcomes:
-                if outcome["ok"]:
-                    done.add(outcome["id"])
-                    summary["done"].append(outcome["id"])
-                else:
-                    failed.add(outcome["id"])
-                    summary["failed"].append(outcome["id"])
-                    log(f"job {outcome['id']} failed: {outcome['error']}")
+        with _stop_on_signals():
+            while True:
+                blocked = {j.id for j in pending if any(n in failed for n in j.needs)}
+                for job_id in blocked:  # a failure blocks what needs it, transitively
+                    failed.add(job_id)
+                    summary.blocked.append(job_id)
+                pending = [j for j in pending if j.id not in blocked]
+                ready = [j for j in pending if all(n in done for n in j.needs)]
+                while ready and len(running) < workers:
+                    job = ready.pop(0)
+                    pending.remove(job)
+                    running[job.id] = job
+                    backend.submit(job, str(root), identities[job.id])
+                    log(f"started {job.id}")
+                if not running:
+                    break
+                for outcome in backend.wait_any():
+                    job = running.pop(outcome["id"])
+                    if outcome.get("broken") and broken_retries.get(job.id, 0) < \
+                            BROKEN_POOL_RETRIES:
+                        broken_retries[job.id] = broken_retries.get(job.id, 0) + 1
+                        pending.insert(0, job)
+                        log(f"job {job.id}: a worker died while it ran; it runs again")
+                    elif outcome["ok"]:
+                        done.add(job.id)
+                        summary.done.append(job.id)
+                        log(f"finished {job.id} ({outcome['wall_s']:.0f} s; "
+                            f"{len(done)}/{len(jobs)})")
+                    else:
+                        failed.add(job.id)
+                        summary.failed.append(job.id)
+                        log(f"job {job.id} failed: {outcome['error']}")
+    except KeyboardInterrupt as err:
+        backend.terminate()
+        raise StudyInterrupted(f"stopped: {len(done)} of {len(jobs)} jobs finished, "
+                               f"{len(running)} stopped; rerun the same command to resume"
+                               ) from err
     finally:
-        if pool is not None:
-            pool.shutdown()
-    summary["blocked"] = [j.id for j in jobs if j.id not in done | failed]
+        backend.close()
+    summary.blocked += [j.id for j in pending if j.id not in summary.blocked]
     return summary
 
 
-def _run_in_pool(pool: ProcessPoolExecutor, ready: list[Job], root: str, workers: int):
-    """Outcomes of ``ready``; a worker that dies (not just raises) fails only its own job, and
-    the pool is replaced for the next wave."""
-    futures = [pool.submit(run_job, job, root) for job in ready]
-    outcomes, broken = [], False
-    for job, future in zip(ready, futures, strict=True):
-        try:
-            outcomes.append(future.result())
-        except BrokenProcessPool as err:
-            broken = True
-            outcomes.append({"id": job.id, "ok": False, "error": f"worker died: {err}",
-                             "wall_s": math.nan})
-    if broken:
-        pool.shutdown()
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
-    return outcomes, pool
+# ----------------------------------------------------------------------------- executors
+class _PoolBackend:
+    """A process pool of spawned workers; a dead worker breaks the pool, which is replaced."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.futures: dict[Future, str] = {}
+        self.pool = self._new_pool()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context("spawn"),
+                                   initializer=_worker_init)
+
+    def submit(self, job: Job, root: str, identity: str) -> None:
+        self.futures[self.pool.submit(run_job, job, root, identity)] = job.id
+
+    def wait_any(self) -> list[dict]:
+        finished, _ = wait(list(self.futures), return_when=FIRST_COMPLETED)
+        outcomes, broken = [], False
+        for future in finished:
+            job_id = self.futures.pop(future)
+            try:
+                outcomes.append(future.result())
+            except BrokenProcessPool as err:
+                broken = True
+                outcomes.append({"id": job_id, "ok": False, "broken": True,
+                                 "error": f"worker died: {err}", "wall_s": math.nan})
+        if broken:  # every job still in the broken pool is lost with it
+            for job_id in list(self.futures.values()):
+                outcomes.append({"id": job_id, "ok": False, "broken": True,
+                                 "error": "worker pool broke", "wall_s": math.nan})
+            self.futures.clear()
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = self._new_pool()
+        return outcomes
+
+    def terminate(self) -> None:
+        """Stop every worker now (their jobs' folders keep what they had finished)."""
+        terminate = getattr(self.pool, "terminate_workers", None)  # Python >= 3.14
+        if terminate is not None:
+            terminate()
+            return
+        for process in list(getattr(self.pool, "_processes", {}).values()):
+            process.terminate()
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _ray_submitter(address: str | None, workers: int):
-    import ray
+class _InlineBackend:
+    """One job at a time in this process (tracebacks and signals as usual)."""
 
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
+    def __init__(self) -> None:
+        self.queue: list[tuple[Job, str, str]] = []
 
-    def submit(ready: list[Job], root: str) -> list[dict]:
-        return ray.get([remote.remote(job, root) for job in ready])
+    def submit(self, job: Job, root: str, identity: str) -> None:
+        self.queue.append((job, root, identity))
 
-    return submit
+    def wait_any(self) -> list[dict]:
+        return [run_job(*self.queue.pop(0))]
+
+    def terminate(self) -> None:
+        self.queue.clear()
+
+    def close(self) -> None:
+        pass
+
+
+class _RayBackend:
+    """The same jobs as Ray tasks (a local Ray, or a cluster at ``address``)."""
+
+    def __init__(self, address: str | None, workers: int) -> None:
+        import ray
+
+        self.ray = ray
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
+        self.refs: dict[Any, str] = {}
+
+    def submit(self, job: Job, root: str, identity: str) -> None:
+        self.refs[self.remote.remote(job, root, identity)] = job.id
+
+    def wait_any(self) -> list[dict]:
+        ready, _ = self.ray.wait(list(self.refs), num_returns=1)
+        outcomes = []
+        for ref in ready:
+            job_id = self.refs.pop(ref)
+            try:
+                outcomes.append(self.ray.get(ref))
+            except Exception as err:  # noqa: BLE001 - a dead Ray worker fails its job
+                outcomes.append({"id": job_id, "ok": False, "broken": True,
+                                 "error": f"worker died: {err}", "wall_s": math.nan})
+        return outcomes
+
+    def terminate(self) -> None:
+        for ref in self.refs:
+            self.ray.cancel(ref, force=True)
+        self.refs.clear()
+
+    def close(self) -> None:
+        pass
+
+
+def _ray_job(job: Job, root: str, identity: str) -> dict:
+    _one_core()
+    return run_job(job, root, identity)

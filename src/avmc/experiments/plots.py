@@ -1,18 +1,21 @@
-"""Figures from run folders: learning curves with 95 % confidence bands over seeds."""
+"""Figures from run folders: learning curves with 95 % bands over seeds, the actions a policy
+takes over training, and the shared figure helpers.
+
+Figures are drawn with matplotlib's object API (``matplotlib.figure.Figure``), which needs no
+backend and changes no global state. Needs the ``plot`` extra: ``pip install 'avmc[plot]'``.
+"""
 
 from __future__ import annotations
 
-import csv
-import json
-import warnings
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
+from avmc.errors import InputError
+from avmc.evaluation.records import read_json, read_learning_curve
+from avmc.evaluation.stats import column_mean_ci
+
+__all__ = ["binned", "colours", "new_figure", "plot_learning_curves", "save_figure"]
 
 CURVE_PANELS = (
     ("return", "episode return"),
@@ -21,26 +24,30 @@ CURVE_PANELS = (
 )
 
 
-def _seed_folders(run: Path) -> list[Path]:
-    if (run / "curve.csv").exists():
-        return [run]
-    folders = sorted(p for p in run.glob("seed-*") if (p / "curve.csv").exists())
-    if not folders:
-        raise ValueError(f"{run} holds no learning curve (curve.csv)")
-    return folders
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.5, 4.0), **kwargs):
+    """(Figure, axes array of shape (nrows, ncols)) without pyplot."""
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:  # pragma: no cover - an install without the extra
+        raise InputError("figures need the 'plot' extra: pip install 'avmc[plot]'") from None
+    fig = Figure(figsize=figsize)
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kwargs)
+    return fig, axes
 
 
-def _label(folder: Path) -> str:
-    config = json.loads((folder / "config.json").read_text())
-    return f"{config['algo']} {config['env']['configuration']}"
+def colours() -> list[str]:
+    """matplotlib's default colour cycle."""
+    import matplotlib
+
+    return matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
 
 
-def _read_curve(folder: Path) -> dict[str, np.ndarray]:
-    with (folder / "curve.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        raise ValueError(f"{folder / 'curve.csv'} has no finished episode yet")
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+def save_figure(fig, out: Path, dpi: int = 110) -> Path:
+    out = Path(out)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    return out
 
 
 def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -49,50 +56,61 @@ def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarr
     index = np.clip(np.digitize(steps, edges) - 1, 0, edges.size - 2)
     for b in range(edges.size - 1):
         chosen = values[index == b]
-        if chosen.size:
+        if np.isfinite(chosen).any():
             out[b] = np.nanmean(chosen)
     return out
 
 
-def mean_and_ci(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-column mean and 95 % CI half-width (Student t) over rows (seeds)."""
-    n = np.sum(np.isfinite(samples), axis=0)
-    with warnings.catch_warnings():  # empty bins and single seeds give NaN, on purpose
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mean = np.nanmean(samples, axis=0)
-        std = np.nanstd(samples, axis=0, ddof=1) if samples.shape[0] > 1 else np.zeros_like(mean)
-    t = stats.t.ppf(0.975, np.maximum(n - 1, 1))
-    half = np.where(n > 1, t * std / np.sqrt(np.maximum(n, 1)), 0.0)
-    return mean, half
+def seed_folders(run: Path) -> list[Path]:
+    """A run folder itself, or its seed-N folders, that hold a learning curve."""
+    run = Path(run)
+    if (run / "curve.csv").exists():
+        return [run]
+    folders = sorted(p for p in run.glob("seed-*") if (p / "curve.csv").exists())
+    if not folders:
+        raise InputError(f"{run} holds no learning curve (curve.csv)")
+    return folders
+
+
+def _label(folder: Path) -> str:
+    config = read_json(folder / "config.json", "run config")
+    return f"{config['algo']} {config['env']['configuration']}"
+
+
+def _curve(folder: Path) -> dict[str, np.ndarray]:
+    curve = read_learning_curve(folder)
+    if curve is None:
+        raise InputError(f"{folder / 'curve.csv'} has no finished episode yet")
+    return curve
+
+
+def band(ax, x: np.ndarray, samples: np.ndarray, label: str, **style) -> None:
+    """Mean over rows (seeds) with its 95 % band, where defined."""
+    mean, half = column_mean_ci(samples)
+    ok = np.isfinite(mean)
+    line, = ax.plot(x[ok], mean[ok], label=label, **style)
+    ax.fill_between(x[ok], (mean - half)[ok], (mean + half)[ok], color=line.get_color(),
+                    alpha=0.2)
 
 
 def plot_learning_curves(runs: list[Path], out: Path, n_bins: int = 30) -> Path:
     """Return, final error and peak F_rep against steps; one line per algorithm/configuration."""
     groups: dict[str, list[dict[str, np.ndarray]]] = {}
     for run in runs:
-        for folder in _seed_folders(Path(run)):
-            groups.setdefault(_label(folder), []).append(_read_curve(folder))
+        for folder in seed_folders(Path(run)):
+            groups.setdefault(_label(folder), []).append(_curve(folder))
     max_steps = max(c["timesteps"].max() for curves in groups.values() for c in curves)
     edges = np.linspace(0, max_steps, n_bins + 1)
     centres = 0.5 * (edges[1:] + edges[:-1])
-    fig, axes = plt.subplots(1, len(CURVE_PANELS), figsize=(5 * len(CURVE_PANELS), 3.8))
+    fig, axes = new_figure(1, len(CURVE_PANELS), figsize=(5 * len(CURVE_PANELS), 3.8))
     for label, curves in sorted(groups.items()):
-        for ax, (key, _) in zip(axes, CURVE_PANELS, strict=True):
+        for ax, (key, _) in zip(axes[0], CURVE_PANELS, strict=True):
             samples = np.array([binned(c["timesteps"], c[key], edges) for c in curves])
-            mean, half = mean_and_ci(samples)
-            ok = np.isfinite(mean)
-            line, = ax.plot(centres[ok], mean[ok], label=f"{label} (n={len(curves)} seeds)")
-            ax.fill_between(centres[ok], (mean - half)[ok], (mean + half)[ok],
-                            color=line.get_color(), alpha=0.2)
-    for ax, (_, title) in zip(axes, CURVE_PANELS, strict=True):
+            band(ax, centres, samples, f"{label} (n={len(curves)} seeds)")
+    for ax, (_, title) in zip(axes[0], CURVE_PANELS, strict=True):
         ax.set_xlabel("environment steps")
         ax.set_ylabel(title)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0, 0].legend(fontsize=8)
     fig.suptitle("Learning curves (mean and 95 % CI over seeds)")
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=120)

@@ -1,4 +1,4 @@
-"""LLM-guided refinement (DESIGN.md "Refinement"): Stage 1 trains with the Guidance from the task
+"""LLM-guided refinement (docs/advisor.md): Stage 1 trains with the Guidance from the task
 description alone; the advisor reads each stage's feedback and returns the next stage's Guidance.
 
 Stages warm-start from the previous stage's policy and share the step budget, so a refined run
@@ -15,16 +15,21 @@ calls are reused, an unfinished stage resumes from its last checkpoint.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from avmc.experiments.evaluate import Evaluation, evaluate
+from avmc.envs.reach import EnvConfig
+from avmc.errors import InputError
+from avmc.evaluation.evaluate import Evaluation, evaluate
+from avmc.evaluation.records import read_json, write_json
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
+from avmc.llm.guidance import Guidance
 from avmc.rl.config import TrainConfig
 from avmc.rl.policy import load_policy
 from avmc.rl.train import train_run
+
+__all__ = ["feedback_of_run", "refine", "stage_budgets", "StageResult"]
 
 
 @dataclass(frozen=True)
@@ -38,10 +43,10 @@ class StageResult:
 def stage_budgets(total_steps: int, stages: int, rollout_steps: int) -> list[int]:
     """Steps per stage: whole rollouts, the last stage takes the remainder."""
     if stages < 1:
-        raise ValueError(f"stages must be >= 1, got {stages}")
+        raise InputError(f"stages must be >= 1, got {stages}")
     per = (total_steps // stages // rollout_steps) * rollout_steps
     if per == 0:
-        raise ValueError(f"--steps {total_steps} is less than one rollout "
+        raise InputError(f"--steps {total_steps} is less than one rollout "
                          f"({rollout_steps} steps) per stage")
     return [per] * (stages - 1) + [total_steps - per * (stages - 1)]
 
@@ -49,7 +54,7 @@ def stage_budgets(total_steps: int, stages: int, rollout_steps: int) -> list[int
 def _advise(advisor: Advisor, record: Path, task: str, feedback: Feedback | None,
             stage: int) -> AdvisorCall:
     if record.exists():  # a rerun reuses the recorded call
-        return AdvisorCall(**json.loads(record.read_text()))
+        return AdvisorCall(**read_json(record, "advisor record"))
     call = advisor.advise(task, feedback, stage)
     call.save(record)
     return call
@@ -61,7 +66,7 @@ def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advi
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     budgets = stage_budgets(config.total_steps, stages, config.rollout_steps)
-    n_nodes = len(config.env.configuration.split("-"))
+    n_nodes = config.env.n_nodes
     results: list[StageResult] = []
     feedback: Feedback | None = None
     previous_dir: Path | None = None
@@ -83,10 +88,10 @@ def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advi
                                                    guidance.model_dump(mode="json")})
         results.append(StageResult(stage, steps, call, evaluation))
         s = evaluation.summary
-        log(f"stage {stage}: final error {s['final_error_m']['mean']:.4f} m, reach time "
-            f"{s['reach_time_s']['mean']:.3f} s, peak F_rep {s['peak_force_n']['mean']:.1f} N, "
-            f"oscillations {s['oscillation_count']['mean']:.1f}")
-        feedback = Feedback(stage, curve_checkpoints(stage_dir / "curve.csv"),
+        log(f"stage {stage}: final error {s.final_error_m.mean:.4f} m, reach time "
+            f"{s.reach_time_s.mean:.3f} s, peak F_rep {s.peak_force_n.mean:.1f} N, "
+            f"oscillations {s.oscillation_count.mean:.1f}")
+        feedback = Feedback(stage, curve_checkpoints(stage_dir),
                             evaluation_feedback(evaluation, guidance, n_nodes),
                             previous=guidance)
         previous_dir = stage_dir
@@ -104,6 +109,20 @@ def _write_summary(out: Path, task: str, results: list[StageResult]) -> None:
         "advisor": {"backend": r.call.backend, "model": r.call.model,
                     "fallback": r.call.fallback, "cache_hit": r.call.cache_hit,
                     "notes": r.call.notes, "errors": r.call.errors},
-        "evaluation": {k: r.evaluation.summary[k] for k in keys},
+        "evaluation": {k: r.evaluation.summary.to_dict()[k] for k in keys},
     } for r in results]}
-    (out / "refine.json").write_text(json.dumps(record, indent=2, allow_nan=True))
+    write_json(out / "refine.json", record)
+
+
+def feedback_of_run(run: Path, episodes: int, seed: int) -> tuple[Feedback, EnvConfig]:
+    """(Feedback, EnvConfig) of a finished training run, from a fresh held-out evaluation
+    (what ``avmc advise --feedback`` judges)."""
+    policy, config = load_policy(run)
+    env_config = EnvConfig(**config.get("env", {}))
+    guidance = Guidance(**config["guidance"]) if config.get("guidance") else Guidance()
+    evaluation = evaluate(policy, env_config.model_dump(), episodes, seed)
+    stage = int(run.name.split("-")[-1]) if run.name.startswith("stage-") else 1
+    feedback = Feedback(stage, curve_checkpoints(run),
+                        evaluation_feedback(evaluation, guidance, env_config.n_nodes),
+                        previous=guidance)
+    return feedback, env_config

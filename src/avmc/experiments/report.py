@@ -14,29 +14,28 @@ Verdicts, per claim, on per-episode values pooled over seeds (n seeds x n episod
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import platform
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from scipy import stats
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import matplotlib.ticker  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
-
-from avmc.experiments.jobs import job_dir, result_of  # noqa: E402
-from avmc.experiments.plots import binned, mean_and_ci  # noqa: E402
-from avmc.experiments.study import (  # noqa: E402
+from avmc.evaluation.records import read_json, read_learning_curve, write_json, write_text
+from avmc.evaluation.stats import Summary, bootstrap_iqm, welch
+from avmc.experiments.jobs import RunSummary, job_dir
+from avmc.experiments.plots import band, binned, colours, new_figure, save_figure
+from avmc.experiments.study import (
     CONFIGURATIONS,
-    HEATMAP_CONFIGURATION,
-    Scale,
-    train_id,
+    METHODS,
+    STAGES,
+    Study,
 )
+
+__all__ = ["ABLATION", "both", "Claim", "claims", "compare", "fig3", "fig4", "fig5", "fig6",
+           "fig7", "fig8", "FIGURES", "fmt", "learning_curve", "Results", "SECTIONS",
+           "seed_level_rows", "slope", "threshold", "write_report"]
 
 FIGURES = ("fig3_error_vs_time.png", "fig4_baseline_vs_ours.png", "fig5_learning_curves.png",
            "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png")
@@ -57,53 +56,41 @@ class Claim:
 class Results:
     """Per-episode values of every evaluation job of a study, pooled over seeds."""
 
-    def __init__(self, root: Path, scale: Scale) -> None:
-        self.root, self.scale = Path(root), scale
+    def __init__(self, root: Path, study: Study) -> None:
+        self.root, self.study, self.scale = Path(root), study, study.scale
+
+    def per_seed(self, method: str, configuration: str, stage: int | None = None,
+                 key: str = "final_error_m") -> list[np.ndarray]:
+        """Per-episode values of each evaluation job (one per seed; one for a baseline);
+        missing jobs are left out."""
+        values = []
+        for job in self.study.evaluations(method, configuration, stage):
+            result = self.study.result(self.root, job)
+            if result is not None:
+                values.append(result.values(key))
+        return values
 
     def episodes(self, method: str, configuration: str, stage: int | None = None,
                  key: str = "final_error_m") -> np.ndarray:
         """Pooled per-episode values; empty if the jobs are missing."""
-        if method in ("hand-tuned", "best-fixed"):
-            ids = [f"eval/{method}/{configuration}"]
-        else:
-            suffix = f"/stage-{stage}" if stage else ""
-            ids = [f"eval/{method}/{configuration}/seed-{s}{suffix}" for s in self.scale.seeds]
-        values = []
-        for job_id in ids:
-            result = result_of(self.root, job_id)
-            if result is not None:
-                values.extend(result["episodes"][key])
-        return np.array(values, dtype=float)
+        parts = self.per_seed(method, configuration, stage, key)
+        return np.concatenate(parts) if parts else np.array([], dtype=float)
 
     def final(self, method: str, configuration: str, key: str = "final_error_m") -> np.ndarray:
-        stage = 3 if method in ("ours", "advisor") else None
-        return self.episodes(method, configuration, stage, key)
-
-
-def mean_ci(x: np.ndarray) -> tuple[float, float, int]:
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return math.nan, math.nan, 0
-    if x.size == 1:
-        return float(x[0]), math.nan, 1
-    half = stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
-    return float(x.mean()), float(half), int(x.size)
+        """A method's final policy (a refined method's last stage), pooled over seeds."""
+        return self.episodes(method, configuration, None, key)
 
 
 def fmt(x: np.ndarray, unit: str = "", digits: int = 3) -> str:
-    m, h, n = mean_ci(x)
-    if n == 0:
-        return "missing"
-    ci = f" ± {h:.{digits}f}" if math.isfinite(h) else ""
-    return f"{m:.{digits}f}{ci}{unit} (n={n})"
+    return Summary.of(x).text(unit, digits)
 
 
 def compare(a: np.ndarray, b: np.ndarray, lower_is_claimed: bool = True) -> tuple[str, str]:
     """Verdict and test text for "a is lower than b" (or higher)."""
-    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
-    if a.size < 2 or b.size < 2:
+    t, p = welch(a, b)
+    if not math.isfinite(p):
         return "inconclusive", "too few values"
-    t, p = stats.ttest_ind(a, b, equal_var=False)
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
     claimed = (a.mean() < b.mean()) if lower_is_claimed else (a.mean() > b.mean())
     text = f"Welch t = {t:.2f}, p = {p:.3g}"
     if not claimed:
@@ -118,10 +105,10 @@ def both(*verdicts: tuple[str, str]) -> tuple[str, str]:
 
 
 def threshold(x: np.ndarray, level: float, above: bool = True) -> tuple[str, str]:
-    m, h, n = mean_ci(x)
-    if n < 2:
+    summary = Summary.of(x)
+    if summary.n < 2:
         return "inconclusive", "too few values"
-    low, high = m - h, m + h
+    low, high = summary.mean - summary.ci95, summary.mean + summary.ci95
     text = f"95 % CI [{low:.1f}, {high:.1f}] vs {level:g}"
     if (low > level) if above else (high < level):
         return "reproduced", text
@@ -147,7 +134,7 @@ def slope(grid: list[float], values: np.ndarray, axis: int, positive: bool) -> t
 
 
 # ----------------------------------------------------------------------------- claims
-def claims(r: Results, heat: dict | None) -> list[Claim]:
+def claims(r: Results, heat) -> list[Claim]:
     c4 = "4-6-E"
     rows = []
     ours_err, base_err = r.final("ours", c4), r.final("hand-tuned", c4)
@@ -193,17 +180,17 @@ def claims(r: Results, heat: dict | None) -> list[Claim]:
                       f"{fmt(r.final('lyapunov', c4), ' m')}, advisor only "
                       f"{fmt(r.final('advisor', c4), ' m')}", t, v))
     if heat is not None:
-        grid = heat["grid"]
+        grid = heat.grid
         for key, positive, text in (
             ("final_error_m", True, "Small α favours accuracy (final error grows with α)"),
             ("return", False, "Small α favours reward (return falls with α)"),
             ("peak_force_n", False, "Large α favours safety (F_rep falls with α)"),
         ):
-            v, t = slope(grid, np.array(heat[key]), 0, positive)
-            values = np.array(heat[key])
+            values = heat.cells(key)
+            v, t = slope(grid, values, 0, positive)
             rows.append(Claim(text, "Fig. 7", f"α = 0: {np.nanmean(values[0]):.3g}, α = 1: "
                               f"{np.nanmean(values[-1]):.3g} (mean over β)", t, v))
-        err = np.array(heat["final_error_m"])
+        err = heat.cells("final_error_m")
         range_alpha = float(np.nanmax(np.nanmean(err, 1)) - np.nanmin(np.nanmean(err, 1)))
         range_beta = float(np.nanmax(np.nanmean(err, 0)) - np.nanmin(np.nanmean(err, 0)))
         rows.append(Claim("β matters less than α (final error)", "β minor",
@@ -214,10 +201,10 @@ def claims(r: Results, heat: dict | None) -> list[Claim]:
 
 
 # ----------------------------------------------------------------------------- figures
-def _traces(root: Path, job_ids: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+def _traces(r: Results, jobs) -> tuple[np.ndarray, np.ndarray] | None:
     errors, time = [], None
-    for job_id in job_ids:
-        path = job_dir(root, job_id) / "traces.npz"
+    for job in jobs:
+        path = job_dir(r.root, job.id) / "traces.npz"
         if path.exists():
             data = np.load(path)
             errors.append(data["error_m"])
@@ -228,33 +215,29 @@ def _traces(root: Path, job_ids: list[str]) -> tuple[np.ndarray, np.ndarray] | N
 
 
 def fig3(r: Results, out: Path) -> None:
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    seeds = r.scale.seeds
-    curves = [("baseline (hand-tuned)", ["eval/hand-tuned/4-6-E"])]
-    curves += [(f"ours, Stage {k}", [f"eval/ours/4-6-E/seed-{s}/stage-{k}" for s in seeds])
-               for k in (1, 2, 3)]
-    for label, ids in curves:
-        found = _traces(r.root, ids)
+    fig, axes = new_figure(figsize=(6.5, 4))
+    ax = axes[0, 0]
+    curves = [("baseline (hand-tuned)", r.study.evaluations("hand-tuned", "4-6-E"))]
+    curves += [(f"ours, Stage {k}", r.study.evaluations("ours", "4-6-E", k)) for k in STAGES]
+    for label, jobs in curves:
+        found = _traces(r, jobs)
         if found is None:
             continue
         time, errors = found
-        mean, half = mean_and_ci(errors)
-        line, = ax.plot(time, mean, label=f"{label} (n={errors.shape[0]})")
-        ax.fill_between(time, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+        band(ax, time, errors, f"{label} (n={errors.shape[0]})")
     ax.axhline(0.12, color="grey", ls=":", lw=1, label="success radius 0.12 m")
     ax.set(xlabel="time (s)", ylabel="end-effector error (m)",
            title="Fig. 3: error vs time, 4-6-E (mean, 95 % CI)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    _save(fig, out)
+    save_figure(fig, out)
 
 
 def _bars(ax, labels, samples, ylabel, title):
-    stats_ = [mean_ci(s) for s in samples]
-    means = [m for m, _, _ in stats_]
-    errs = [h if math.isfinite(h) else 0.0 for _, h, _ in stats_]
-    ax.bar(range(len(labels)), means, yerr=errs, capsize=4,
-           color=plt.rcParams["axes.prop_cycle"].by_key()["color"][: len(labels)])
+    summaries = [Summary.of(s) for s in samples]
+    errs = [x.ci95 if math.isfinite(x.ci95) else 0.0 for x in summaries]
+    ax.bar(range(len(labels)), [x.mean for x in summaries], yerr=errs, capsize=4,
+           color=colours()[: len(labels)])
     ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
     ax.set(ylabel=ylabel, title=title)
     ax.grid(alpha=0.3, axis="y")
@@ -263,64 +246,49 @@ def _bars(ax, labels, samples, ylabel, title):
 def fig4(r: Results, out: Path) -> None:
     methods = [("hand-tuned", "hand-tuned"), ("best-fixed", "best-fixed"),
                ("ppo", "conventional RL"), ("ours", "ours (Stage 3)")]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
-    for ax, (key, ylabel) in zip(axes, (("final_error_m", "final error (m)"),
-                                        ("reach_time_s", "reach time (s)")), strict=True):
+    fig, axes = new_figure(1, 2, figsize=(9, 3.8))
+    for ax, (key, ylabel) in zip(axes[0], (("final_error_m", "final error (m)"),
+                                           ("reach_time_s", "reach time (s)")), strict=True):
         _bars(ax, [n for _, n in methods], [r.final(m, "4-6-E", key) for m, _ in methods],
               ylabel, f"Fig. 4: {ylabel.split(' (')[0]}, 4-6-E")
-    _save(fig, out)
+    save_figure(fig, out)
 
 
-def _curve(folder: Path, offset: int) -> dict[str, np.ndarray] | None:
-    path = folder / "curve.csv"
-    if not path.exists():
+def learning_curve(r: Results, method: str, configuration: str, seed: int):
+    """A training job's learning curve; a refined job's stages joined, steps continued."""
+    base = job_dir(r.root, r.study.train(method, configuration, seed).id)
+    if not METHODS[method][1]:
+        return read_learning_curve(base / "run")
+    parts, offset = [], 0
+    for stage in STAGES:
+        folder = base / "refine" / f"stage-{stage}"
+        part = read_learning_curve(folder)
+        if part is not None:
+            part["timesteps"] = part["timesteps"] + offset
+            parts.append(part)
+        if (folder / "status.json").exists():
+            offset += read_json(folder / "status.json", "run status")["num_timesteps"]
+    if not parts:
         return None
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return None
-    data = {k: np.array([float(x[k]) for x in rows]) for k in ("timesteps", "return",
-                                                                 "final_error_m")}
-    data["timesteps"] = data["timesteps"] + offset
-    return data
-
-
-def learning_curve(root: Path, method: str, configuration: str, seed: int):
-    base = job_dir(root, train_id(method, configuration, seed))
-    if (base / "refine").exists():
-        parts, offset = [], 0
-        for stage in (1, 2, 3):
-            part = _curve(base / "refine" / f"stage-{stage}", offset)
-            status = base / "refine" / f"stage-{stage}" / "status.json"
-            if part is not None:
-                parts.append(part)
-            if status.exists():
-                offset += json.loads(status.read_text())["num_timesteps"]
-        if not parts:
-            return None
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return _curve(base / "run", 0)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def fig5(r: Results, out: Path) -> None:
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    import matplotlib.ticker
+
+    fig, axes = new_figure(2, 3, figsize=(13, 6.5), sharex=True)
     edges = np.linspace(0, r.scale.steps, 21)
     centres = 0.5 * (edges[1:] + edges[:-1])
     for col, configuration in enumerate(CONFIGURATIONS):
         for method, label in (("ppo", "conventional RL"), ("ours", "ours")):
             curves = [c for s in r.scale.seeds
-                      if (c := learning_curve(r.root, method, configuration, s)) is not None]
+                      if (c := learning_curve(r, method, configuration, s)) is not None]
             if not curves:
                 continue
             for row, key in enumerate(("return", "final_error_m")):
                 samples = np.array([binned(c["timesteps"], c[key], edges) for c in curves])
-                mean, half = mean_and_ci(samples)
-                ok = np.isfinite(mean)
-                ax = axes[row, col]
-                line, = ax.plot(centres[ok], mean[ok], marker="o", ms=2,
-                                label=f"{label} (n={len(curves)} seeds)")
-                ax.fill_between(centres[ok], (mean - half)[ok], (mean + half)[ok],
-                                color=line.get_color(), alpha=0.2)
+                band(axes[row, col], centres, samples, f"{label} (n={len(curves)} seeds)",
+                     marker="o", ms=2)
         axes[0, col].set_title(f"Fig. 5: {configuration}")
         axes[0, col].set_ylabel("training episode return")
         axes[1, col].set_ylabel("final error (m)")
@@ -330,33 +298,32 @@ def fig5(r: Results, out: Path) -> None:
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
         axes[0, col].legend(fontsize=7)
-    _save(fig, out)
+    save_figure(fig, out)
 
 
 def fig6(r: Results, out: Path) -> None:
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for ax, (key, ylabel) in zip(axes, (("final_error_m", "final error (m)"),
-                                        ("reach_time_s", "reach time (s)"),
-                                        ("peak_force_n", "peak F_rep (N)")), strict=True):
+    fig, axes = new_figure(1, 3, figsize=(13, 3.8))
+    for ax, (key, ylabel) in zip(axes[0], (("final_error_m", "final error (m)"),
+                                           ("reach_time_s", "reach time (s)"),
+                                           ("peak_force_n", "peak F_rep (N)")), strict=True):
         _bars(ax, [f"ours {c}" for c in CONFIGURATIONS] + [f"ppo {c}" for c in CONFIGURATIONS],
               [r.final("ours", c, key) for c in CONFIGURATIONS]
               + [r.final("ppo", c, key) for c in CONFIGURATIONS],
               ylabel, f"Fig. 6: {ylabel.split(' (')[0]}")
-    _save(fig, out)
+    save_figure(fig, out)
 
 
-def fig7(heat: dict | None, retrained: dict | None, out: Path) -> None:
+def fig7(heat, retrained, out: Path) -> None:
     maps = [(h, name) for h, name in ((heat, "α, β held"), (retrained, "retrained per cell"))
             if h is not None]
-    fig, axes = plt.subplots(max(len(maps), 1), 3, figsize=(12, 3.6 * max(len(maps), 1)),
-                             squeeze=False)
+    fig, axes = new_figure(max(len(maps), 1), 3, figsize=(12, 3.6 * max(len(maps), 1)))
     for row, (h, name) in enumerate(maps):
-        grid = h["grid"]
+        grid = h.grid
         for col, (key, label) in enumerate((("return", "episode return"),
                                             ("final_error_m", "final error (m)"),
                                             ("peak_force_n", "peak F_rep (N)"))):
             ax = axes[row, col]
-            values = np.array(h[key])
+            values = h.cells(key)
             image = ax.imshow(values, origin="lower", cmap="viridis", aspect="auto")
             ax.set_xticks(range(len(grid)), [f"{g:g}" for g in grid])
             ax.set_yticks(range(len(grid)), [f"{g:g}" for g in grid])
@@ -368,35 +335,52 @@ def fig7(heat: dict | None, retrained: dict | None, out: Path) -> None:
             fig.colorbar(image, ax=ax)
     if not maps:
         axes[0, 0].text(0.5, 0.5, "heatmap job missing", ha="center")
-    _save(fig, out)
+    save_figure(fig, out)
+
+
+ABLATION = (("ppo", "PPO"), ("lyapunov", "+ Lyapunov"), ("advisor", "+ advisor"),
+            ("ours", "+ both"))
 
 
 def fig8(r: Results, out: Path) -> None:
-    methods = [("ppo", "PPO"), ("lyapunov", "+ Lyapunov"), ("advisor", "+ advisor"),
-               ("ours", "+ both")]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for ax, (key, ylabel) in zip(axes, (("final_error_m", "final error (m)"),
-                                        ("episode_return", "episode return"),
-                                        ("peak_force_n", "peak F_rep (N)")), strict=True):
-        _bars(ax, [n for _, n in methods], [r.final(m, "4-6-E", key) for m, _ in methods],
+    fig, axes = new_figure(1, 3, figsize=(13, 3.8))
+    for ax, (key, ylabel) in zip(axes[0], (("final_error_m", "final error (m)"),
+                                           ("episode_return", "episode return"),
+                                           ("peak_force_n", "peak F_rep (N)")), strict=True):
+        _bars(ax, [n for _, n in ABLATION], [r.final(m, "4-6-E", key) for m, _ in ABLATION],
               ylabel, f"Ablation (4-6-E): {ylabel.split(' (')[0]}")
-    _save(fig, out)
+    save_figure(fig, out)
 
 
-def _save(fig, out: Path) -> None:
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+# ----------------------------------------------------------------------------- seed level
+def seed_level_rows(r: Results) -> list[str]:
+    """IQM over seeds of each method's per-seed mean, with 95 % stratified-bootstrap CIs."""
+    lines = ["| method | configuration | seeds | final error IQM (m) [95 % CI] | "
+             "return IQM [95 % CI] |", "|---|---|---|---|---|"]
+    rows = [(m, c) for m in ("ppo", "ours") for c in CONFIGURATIONS]
+    rows += [(m, "4-6-E") for m in ("lyapunov", "advisor")]
+    for method, configuration in rows:
+        cells = []
+        n = 0
+        for key, digits in (("final_error_m", 3), ("episode_return", 1)):
+            scores = [float(np.nanmean(v)) for v in r.per_seed(method, configuration, None, key)
+                      if np.isfinite(v).any()]
+            n = len(scores)
+            point, low, high = bootstrap_iqm([np.array(scores)])
+            cells.append("missing" if not scores else
+                         f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]")
+        lines.append(f"| {method} | {configuration} | {n} | {cells[0]} | {cells[1]} |")
+    return lines
 
 
 # ----------------------------------------------------------------------------- the report
-def write_report(root: Path, scale: Scale, summary: dict, wall_s: float, llm: str) -> Path:
-    root = Path(root)
+def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -> Path:
+    root, scale, llm = Path(root), study.scale, study.settings.llm
     figures = root / "figures"
-    r = Results(root, scale)
-    heat = result_of(root, "heatmap/held")
-    retrained = result_of(root, "heatmap/retrained")
+    r = Results(root, study)
+    heat = study.result(root, study.heatmap())
+    retrained_job = study.heatmap(retrained=True)
+    retrained = study.result(root, retrained_job) if retrained_job is not None else None
     fig3(r, figures / FIGURES[0])
     fig4(r, figures / FIGURES[1])
     fig5(r, figures / FIGURES[2])
@@ -427,22 +411,33 @@ def write_report(root: Path, scale: Scale, summary: dict, wall_s: float, llm: st
               "`avmc.experiments.report`.", "",
               "| claim | paper | ours | test | verdict |", "|---|---|---|---|---|"]
     lines += [f"| {c.claim} | {c.paper} | {c.ours} | {c.test} | **{c.verdict}** |" for c in rows]
+    lines += ["", "### Seed level", "",
+              "Episodes of one seed share a policy, so the pooled intervals above treat them as "
+              "more independent than they are. Here each seed is one score (its mean over the "
+              "held-out episodes): the interquartile mean over seeds with a 95 % stratified-"
+              "bootstrap interval (2000 resamples of the seeds), as rliable reports it. With "
+              "few seeds the interval is wide; that is the honest width.", ""]
+    lines += seed_level_rows(r)
     lines += ["", "## Figures", ""]
     lines += [f"![{name}](figures/{name})" for name in FIGURES]
     lines += ["", "## Advisor", ""]
-    for job_id in sorted(p for p in _train_ids(scale) if "/ours/" in p or "/advisor/" in p):
-        result = result_of(root, job_id)
-        if result is None or "advisor" not in result:
+    for method, configuration in study.runs:
+        if not METHODS[method][1]:
             continue
-        stages = "; ".join(_stage_text(a) for a in result["advisor"])
-        lines.append(f"* `{job_id}` ({result['advisor'][0]['backend']}): {stages}")
+        for seed in scale.seeds:
+            job = study.train(method, configuration, seed)
+            result = study.result(root, job)
+            if result is None or not result.advisor:
+                continue
+            stages = "; ".join(_stage_text(a) for a in result.advisor)
+            lines.append(f"* `{job.id}` ({result.advisor[0]['backend']}): {stages}")
     lines += ["", "Full transcripts: `jobs/train/<method>/<configuration>/seed-N/refine/llm/`.",
               "", "## Videos", ""]
-    for name in ("hand-tuned-4-6-E", "ours-4-6-E", "ours-E"):
-        video = result_of(root, f"video/{name}")
+    for job in study.videos():
+        video = study.result(root, job)
         if video is not None:
-            lines.append(f"* [{name}](jobs/video/{name}/episode.mp4) — final error "
-                         f"{video['final_error_m']:.3f} m")
+            lines.append(f"* [{job.name}](jobs/{job.id}/episode.mp4) — final error "
+                         f"{video.final_error_m:.3f} m")
     lines += ["", "## Differences from the paper", "",
               "* MuJoCo instead of Webots; our own Panda MJCF (Franka DH, published inertias).",
               "* Compliant obstacles as explicit penalty springs; our scenario distribution.",
@@ -453,16 +448,17 @@ def write_report(root: Path, scale: Scale, summary: dict, wall_s: float, llm: st
               f"* Scale `{scale.name}`: {len(scale.seeds)} seeds × {scale.steps} steps "
               "(the paper: 5 × 300 000).", "",
               "## Jobs", "",
-              f"{len(summary['done'])} run now, {len(summary['skipped'])} already finished, "
-              f"{len(summary['failed'])} failed, {len(summary['blocked'])} blocked by a failure."]
-    for job_id in summary["failed"]:
-        error = json.loads((job_dir(root, job_id) / "error.json").read_text())["error"]
+              f"{len(summary.done)} run now, {len(summary.skipped)} already finished, "
+              f"{len(summary.failed)} failed, {len(summary.blocked)} blocked by a failure."]
+    for job_id in summary.rerun:
+        lines.append(f"* rerun `{job_id}` (its earlier result was stale or not valid)")
+    for job_id in summary.failed:
+        error = read_json(job_dir(root, job_id) / "error.json", "job error")["error"]
         lines.append(f"* failed `{job_id}`: {error}")
-    for job_id in summary["blocked"]:
+    for job_id in summary.blocked:
         lines.append(f"* blocked `{job_id}`")
-    path = root / "REPORT.md"
-    path.write_text("\n".join(lines) + "\n")
-    (root / "claims.json").write_text(json.dumps([c.__dict__ for c in rows], indent=2))
+    path = write_text(root / "REPORT.md", "\n".join(lines) + "\n")
+    write_json(root / "claims.json", [c.__dict__ for c in rows])
     return path
 
 
@@ -470,10 +466,3 @@ def _stage_text(call: dict) -> str:
     weights = ", ".join(f"{k} {call['weights'][k]:.3f}" for k in call["labels"]) or "none"
     fallback = " — fell back to offline" if call["fallback"] else ""
     return f"stage {call['stage']}: λ {weights}{fallback}"
-
-
-def _train_ids(scale: Scale) -> list[str]:
-    ids = [train_id(m, c, s) for m in ("ppo", "ours") for c in CONFIGURATIONS
-           for s in scale.seeds]
-    return ids + [train_id(m, HEATMAP_CONFIGURATION, s) for m in ("lyapunov", "advisor")
-                  for s in scale.seeds]

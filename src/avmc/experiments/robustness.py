@@ -8,21 +8,18 @@ same held-out scenarios. Sensor noise is one knob: position noise sigma [m] with
 
 from __future__ import annotations
 
-import csv
 import json
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from avmc.evaluation.evaluate import evaluate, merge_evaluations
+from avmc.evaluation.records import write_csv_rows
+from avmc.experiments.controllers import ResolvedController
+from avmc.experiments.plots import colours, new_figure, save_figure
 
-from avmc.envs.reach import ReachEnv  # noqa: E402
-from avmc.experiments.evaluate import evaluate, merge_evaluations  # noqa: E402
+__all__ = ["LEVELS", "markdown_table", "plot_robustness", "robustness", "write_rows"]
 
 LEVELS = {
     "push_impulse_n_s": (0.0, 1.0, 2.0, 4.0),
@@ -37,33 +34,26 @@ ROW_FIELDS = ("controller", "safety_filter", "disturbance", "level", "episodes",
               "unstable_rate", "filter_active_fraction")
 
 
-@dataclass(frozen=True)
-class Controller:
-    """A name, policy factories (one per trained seed) and the env settings it runs in."""
-
-    name: str
-    factories: list[Callable[[ReachEnv], Callable]]
-    env_config: dict
-
-
 def disturbance_config(name: str, level: float) -> dict:
     if name == "sensor_noise_m":
         return {"position_noise_m": level, "velocity_noise_m_s": 10.0 * level}
     return {name: level}
 
 
-def robustness(controllers: list[Controller], episodes: int, seed: int,
+def robustness(controllers: list[ResolvedController], episodes: int, seed: int,
                filters: tuple[str, ...] = ("none", "tank"),
                levels: dict[str, tuple[float, ...]] = LEVELS, log=print) -> list[dict]:
     """One row per controller x filter x disturbance x level (level 0 evaluated once)."""
     rows = []
     for controller in controllers:
         done: dict[str, dict] = {}
+        base = {k: v for k, v in controller.env_config.items()
+                if k not in ("safety_filter", "disturbances")}
         for safety_filter in filters:
             for name, values in levels.items():
                 for level in values:
                     disturbances = disturbance_config(name, level) if level > 0 else {}
-                    env_config = {**controller.env_config, "safety_filter": safety_filter,
+                    env_config = {**base, "safety_filter": safety_filter,
                                   "disturbances": disturbances}
                     key = json.dumps(env_config, sort_keys=True)
                     if key not in done:
@@ -72,29 +62,26 @@ def robustness(controllers: list[Controller], episodes: int, seed: int,
                             for f in controller.factories])
                     result = done[key]
                     s = result.summary
+                    active = s.filter_active_fraction
                     rows.append({
-                        "controller": controller.name, "safety_filter": safety_filter,
+                        "controller": controller.label, "safety_filter": safety_filter,
                         "disturbance": name, "level": level, "episodes": len(result.episodes),
-                        "final_error_m": s["final_error_m"]["mean"],
-                        "final_error_ci95": s["final_error_m"]["ci95"],
-                        "success_rate": s["success_rate"]["mean"],
-                        "reach_time_s": s["reach_time_s"]["mean"],
-                        "peak_force_n": s["peak_force_n"]["mean"],
-                        "unstable_rate": s["unstable_rate"]["mean"],
-                        "filter_active_fraction": s.get("filter_active_fraction",
-                                                        {"mean": math.nan})["mean"],
+                        "final_error_m": s.final_error_m.mean,
+                        "final_error_ci95": s.final_error_m.ci95,
+                        "success_rate": s.success_rate.mean,
+                        "reach_time_s": s.reach_time_s.mean,
+                        "peak_force_n": s.peak_force_n.mean,
+                        "unstable_rate": s.unstable_rate.mean,
+                        "filter_active_fraction": active.mean if active else math.nan,
                     })
-            log(f"{controller.name}, filter {safety_filter}: done")
+            log(f"{controller.label}, filter {safety_filter}: done")
     return rows
 
 
 def write_rows(rows: list[dict], out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "robustness.csv"
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=ROW_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv_rows(path, ROW_FIELDS, rows)
     return path
 
 
@@ -125,9 +112,9 @@ def markdown_table(rows: list[dict]) -> str:
 def plot_robustness(rows: list[dict], out: Path) -> Path:
     """Final error against disturbance size, one panel per disturbance; dashed: filter on."""
     names = [n for n in LEVELS if any(r["disturbance"] == n for r in rows)]
-    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.4), squeeze=False)
+    fig, axes = new_figure(1, len(names), figsize=(4 * len(names), 3.4))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    cycle = colours()
     for ax, name in zip(axes[0], names, strict=True):
         for i, controller in enumerate(controllers):
             for safety_filter, style in (("none", "-"), ("tank", "--")):
@@ -142,13 +129,9 @@ def plot_robustness(rows: list[dict], out: Path) -> Path:
                 ci = np.array([r["final_error_ci95"] for r in chosen])
                 label = f"{controller}" + (" + tank" if safety_filter == "tank" else "")
                 ax.errorbar(x, y, yerr=ci, fmt=style, marker="o", ms=3, capsize=2,
-                            color=colours[i % len(colours)], label=label)
+                            color=cycle[i % len(cycle)], label=label)
         ax.set_xlabel(UNITS[name])
         ax.set_ylabel("final error (m)")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=120)

@@ -1,4 +1,4 @@
-"""The study (DESIGN.md "Experiments and report"): the job graph behind ``avmc reproduce``.
+"""The study behind ``avmc reproduce``: the paper's experiments as a graph of typed jobs.
 
 Methods, each trained with the same step budget and seeds:
 
@@ -13,23 +13,37 @@ stream, seed 0); the advisor's feedback uses another stream (seed 1000 + trainin
 never sees them. The (alpha, beta) heatmaps hold alpha, beta of ``ours``' 4-6-E policy (seed 0)
 at each grid value while it adapts the gains; at ``full`` scale policies are also retrained with
 alpha, beta fixed per cell.
+
+Job ids are made by the job classes only (:attr:`TrainJob.id`, ...); the report finds a job's
+result by asking :class:`Study` for the job, never by spelling its id.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-from avmc.experiments.jobs import Job, job_dir
+from avmc.evaluation.evaluate import evaluate
+from avmc.evaluation.fixed_gains import shipped_best_fixed_digest
+from avmc.experiments.jobs import Job, job_dir, read_result
+
+__all__ = ["CONFIGURATIONS", "DEFAULT_TASK", "EVAL_SEED", "METHODS", "SCALES", "EvalJob",
+           "EvalResult", "HeatmapJob", "HeatmapResult", "Scale", "Study", "StudySettings",
+           "TrainJob", "TrainResult", "VideoJob", "policy_folder"]
 
 CONFIGURATIONS = ("E", "6-E", "4-6-E")
 METHODS = {"ppo": ("ppo", False), "lyapunov": ("lyapunov-ppo", False),
            "advisor": ("ppo", True), "ours": ("lyapunov-ppo", True)}
+REFINED = tuple(m for m, (_, refined) in METHODS.items() if refined)
+BASELINES = ("hand-tuned", "best-fixed")
+STAGES = (1, 2, 3)
 EVAL_SEED = 0
 HEATMAP_CONFIGURATION = "4-6-E"
-MODULE = "avmc.experiments.study"
+DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
+                "without pressing hard on the obstacle.")
 
 
 @dataclass(frozen=True)
@@ -51,200 +65,367 @@ SCALES = {
     "quick": Scale("quick", (0, 1), 184_320, 20, (0.0, 0.25, 0.5, 0.75, 1.0), 10, False),
     "full": Scale("full", (0, 1, 2, 3, 4), 300_000, 50, (0.0, 0.25, 0.5, 0.75, 1.0), 20, True),
 }
-DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
-                "without pressing hard on the obstacle.")
 
 
-def train_id(method: str, configuration: str, seed: int) -> str:
-    return f"train/{method}/{configuration}/seed-{seed}"
+@dataclass(frozen=True)
+class StudySettings:
+    """What the study is run with besides its scale."""
+
+    llm: str = "offline"
+    task: str = DEFAULT_TASK
+    llm_model: str | None = None
+    llm_base_url: str | None = None
+    env: dict = field(default_factory=dict)  # env settings every job uses (e.g. a reading)
 
 
-def study_jobs(scale: Scale, llm: str = "offline", task: str = DEFAULT_TASK,
-               llm_model: str | None = None, llm_base_url: str | None = None) -> list[Job]:
-    """Every training, evaluation, heatmap and video job of a study."""
-    jobs: list[Job] = []
-    runs = [(m, c) for m in ("ppo", "ours") for c in CONFIGURATIONS]
-    runs += [(m, HEATMAP_CONFIGURATION) for m in ("lyapunov", "advisor")]
-    training = {"steps": scale.steps, "rollout_steps": scale.rollout_steps,
-                "n_envs": scale.n_envs, "llm": llm, "task": task, "llm_model": llm_model,
-                "llm_base_url": llm_base_url, "eval_episodes": scale.eval_episodes}
-    for method, configuration in runs:
-        for seed in scale.seeds:
-            tid = train_id(method, configuration, seed)
-            jobs.append(Job(tid, f"{MODULE}:train_job",
-                            {**training, "method": method, "configuration": configuration,
-                             "seed": seed}))
-            stages = (1, 2, 3) if METHODS[method][1] else (None,)
-            for stage in stages:
-                suffix = f"/stage-{stage}" if stage else ""
-                jobs.append(Job(f"eval/{method}/{configuration}/seed-{seed}{suffix}",
-                                f"{MODULE}:eval_job",
-                                {"train": tid, "stage": stage, "configuration": configuration,
-                                 "episodes": scale.eval_episodes}, after=(tid,)))
-    for baseline in ("hand-tuned", "best-fixed"):
-        for configuration in CONFIGURATIONS:
-            jobs.append(Job(f"eval/{baseline}/{configuration}", f"{MODULE}:eval_job",
-                            {"baseline": baseline, "configuration": configuration,
-                             "episodes": scale.eval_episodes * len(scale.seeds)}))
-    heat_source = train_id("ours", HEATMAP_CONFIGURATION, scale.seeds[0])
-    jobs.append(Job("heatmap/held", f"{MODULE}:heatmap_job",
-                    {"train": heat_source, "grid": list(scale.heatmap_grid),
-                     "episodes": scale.heatmap_episodes}, after=(heat_source,)))
-    if scale.retrain_heatmap:
-        cells = []
-        for alpha in scale.heatmap_grid:
-            for beta in scale.heatmap_grid:
-                cid = f"train/fixed-ab/{alpha:g}-{beta:g}"
-                cells.append(cid)
-                jobs.append(Job(cid, f"{MODULE}:train_job",
-                                {**training, "method": "lyapunov",
-                                 "configuration": HEATMAP_CONFIGURATION, "seed": 0,
-                                 "coordination_override": [alpha, beta]}))
-        jobs.append(Job("heatmap/retrained", f"{MODULE}:heatmap_job",
-                        {"cells": cells, "grid": list(scale.heatmap_grid),
-                         "episodes": scale.heatmap_episodes}, after=tuple(cells)))
-    for name, spec, configuration in (
-        ("hand-tuned-4-6-E", {"baseline": "hand-tuned"}, "4-6-E"),
-        ("ours-4-6-E", {"train": train_id("ours", "4-6-E", scale.seeds[0]), "stage": 3}, "4-6-E"),
-        ("ours-E", {"train": train_id("ours", "E", scale.seeds[0]), "stage": 3}, "E"),
-    ):
-        after = (spec["train"],) if "train" in spec else ()
-        jobs.append(Job(f"video/{name}", f"{MODULE}:video_job",
-                        {**spec, "configuration": configuration}, after=after))
-    return jobs
+# ----------------------------------------------------------------------------- results
+class TrainResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    policy: str
+    steps: int
+    advisor: list[dict] | None = None
 
 
-# ----------------------------------------------------------------------------- job functions
-def _root_of(folder: Path) -> Path:
-    """The study folder of a job folder <root>/jobs/<id...>."""
-    parts = folder.parts
-    return Path(*parts[: len(parts) - parts[::-1].index("jobs") - 1])
+class EvalResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    summary: dict[str, dict]
+    episodes: dict[str, list[float | None]]
+
+    def values(self, key: str) -> np.ndarray:
+        return np.array([np.nan if v is None else v for v in self.episodes[key]], dtype=float)
+
+
+class HeatmapResult(BaseModel):
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+
+    grid: list[float]
+    episode_return: list[list[float | None]] = Field(alias="return")
+    final_error_m: list[list[float | None]]
+    peak_force_n: list[list[float | None]]
+
+    def cells(self, key: str) -> np.ndarray:
+        """A (alpha, beta) grid of one metric; key as in metrics.json ("return", ...)."""
+        values = self.episode_return if key == "return" else getattr(self, key)
+        return np.array([[np.nan if v is None else v for v in row] for row in values],
+                        dtype=float)
+
+
+class VideoResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    video: str
+    final_error_m: float | None
+
+
+# ----------------------------------------------------------------------------- jobs
+EPISODE_KEYS = ("final_error_m", "reach_time_s", "peak_force_n", "episode_return", "success",
+                "oscillation_count")
 
 
 def policy_folder(root: Path, train: str, stage: int | None) -> Path:
+    """The run folder of a training job's policy (a refined job's stage, by default 3)."""
     base = job_dir(root, train)
     return base / "refine" / f"stage-{stage or 3}" if (base / "refine").exists() else base / "run"
 
 
-def train_job(params: dict, folder: Path) -> dict:
+@dataclass(frozen=True)
+class TrainJob(Job):
     """One training run (ppo, lyapunov) or one 3-stage refinement (advisor, ours)."""
-    from avmc.rl.config import build_config
-    from avmc.rl.train import train_run
 
-    algo, refined = METHODS[params["method"]]
-    env = {"configuration": params["configuration"]}
-    if params.get("coordination_override") is not None:
-        env["coordination_override"] = tuple(params["coordination_override"])
-    config = build_config({"algo": algo, "seed": params["seed"], "total_steps": params["steps"],
-                           "rollout_steps": params["rollout_steps"], "n_envs": params["n_envs"],
-                           "eval_every": 10**9, "eval_episodes": 2,
-                           "checkpoint_every": 10 * params["rollout_steps"], "env": env})
-    if not refined:
-        status = train_run(folder / "run", config, resume=(folder / "run").exists())
-        return {"policy": str(folder / "run"), "steps": status["num_timesteps"]}
-    from avmc.experiments.refine import refine
-    from avmc.llm.advisors import make_advisor
-    from avmc.llm.shaping import gain_limits
+    kind = "train"
+    Result = TrainResult
 
-    advisor = make_advisor(params["llm"], gain_limits(config.env.gain_box()),
-                           model=params.get("llm_model"), base_url=params.get("llm_base_url"))
-    results = refine(folder / "refine", config, 3, params["task"], advisor,
-                     eval_episodes=params["eval_episodes"], eval_seed=1000 + params["seed"],
-                     log=lambda *_: None)
-    return {"policy": str(folder / "refine" / "stage-3"),
-            "steps": int(sum(r.steps for r in results)),
-            "advisor": [{"stage": r.stage, "backend": r.call.backend,
-                         "fallback": r.call.fallback, "labels": r.call.parsed().present(),
-                         "weights": r.call.guidance["weights"]} for r in results]}
+    method: str
+    configuration: str
+    seed: int
+    steps: int
+    rollout_steps: int
+    n_envs: int
+    eval_episodes: int  # held-out episodes the advisor's feedback is computed on
+    env: dict = field(default_factory=dict)
+    advisor: dict | None = None  # llm, task, model, base_url, prompt (refined methods)
+    coordination_override: tuple[float, ...] | None = None
+
+    @property
+    def id(self) -> str:
+        if self.coordination_override is not None:
+            return "train/fixed-ab/" + "-".join(f"{c:g}" for c in self.coordination_override)
+        return f"train/{self.method}/{self.configuration}/seed-{self.seed}"
+
+    def run(self, folder: Path, root: Path) -> TrainResult:
+        from avmc.rl.config import build_config
+        from avmc.rl.train import train_run
+
+        algo, refined = METHODS[self.method]
+        env = {**self.env, "configuration": self.configuration}
+        if self.coordination_override is not None:
+            env["coordination_override"] = tuple(self.coordination_override)
+        config = build_config({"algo": algo, "seed": self.seed, "total_steps": self.steps,
+                               "rollout_steps": self.rollout_steps, "n_envs": self.n_envs,
+                               "eval_every": 10**9, "eval_episodes": 2,
+                               "checkpoint_every": 10 * self.rollout_steps, "env": env})
+        if not refined:
+            status = train_run(folder / "run", config, resume=(folder / "run").exists())
+            return TrainResult(policy=str(folder / "run"), steps=status["num_timesteps"])
+        from avmc.experiments.refine import refine
+        from avmc.llm.advisors import make_advisor
+        from avmc.llm.shaping import gain_limits
+
+        a = self.advisor or {}
+        advisor = make_advisor(a["llm"], gain_limits(config.env.gain_box()),
+                               model=a.get("model"), base_url=a.get("base_url"))
+        results = refine(folder / "refine", config, len(STAGES), a["task"], advisor,
+                         eval_episodes=self.eval_episodes, eval_seed=1000 + self.seed,
+                         log=lambda *_: None)
+        return TrainResult(
+            policy=str(folder / "refine" / f"stage-{STAGES[-1]}"),
+            steps=int(sum(r.steps for r in results)),
+            advisor=[{"stage": r.stage, "backend": r.call.backend, "fallback": r.call.fallback,
+                      "labels": r.call.parsed().present(), "weights": r.call.guidance["weights"]}
+                     for r in results])
 
 
-def _policy_factory(root: Path, params: dict):
-    """(policy factory taking the env, env config) of a baseline or a trained job's policy."""
-    if "baseline" in params:
-        from avmc.cli import resolve_controller
+@dataclass(frozen=True)
+class EvalJob(Job):
+    """Held-out evaluation of a baseline or of a training job's policy (metrics.json,
+    traces.npz) and the per-episode values the report tests."""
 
-        factory, _ = resolve_controller(params["baseline"], params["configuration"])
-        return factory, {"configuration": params["configuration"]}
+    kind = "eval"
+    Result = EvalResult
+
+    configuration: str
+    episodes: int
+    env: dict = field(default_factory=dict)
+    baseline: str | None = None
+    train: str | None = None  # the TrainJob id
+    stage: int | None = None
+    gains_digest: str | None = None  # the shipped best-fixed gains this evaluation used
+
+    @property
+    def id(self) -> str:
+        if self.baseline is not None:
+            return f"eval/{self.baseline}/{self.configuration}"
+        suffix = f"/stage-{self.stage}" if self.stage else ""
+        return "eval/" + self.train.removeprefix("train/") + suffix
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.train,) if self.train else ()
+
+    def run(self, folder: Path, root: Path) -> EvalResult:
+        factory, env_config = source_policy(root, self.baseline, self.train, self.stage,
+                                            self.configuration, self.env)
+        result = evaluate(factory, env_config, self.episodes, EVAL_SEED, policy_needs_env=True)
+        result.save(folder)
+        return EvalResult(summary=result.summary.to_dict(),
+                          episodes={k: result.values(k) for k in EPISODE_KEYS})
+
+
+def source_policy(root: Path, baseline: str | None, train: str | None, stage: int | None,
+                  configuration: str, env: dict):
+    """(policy factory taking the env, env config) of a baseline or a training job's policy."""
+    if baseline is not None:
+        from avmc.experiments.controllers import resolve_controller
+
+        controller = resolve_controller(baseline, configuration, env)
+        return controller.factories[0], controller.env_config
     from avmc.rl.policy import load_policy
 
-    policy, config = load_policy(policy_folder(root, params["train"], params.get("stage")))
+    policy, config = load_policy(policy_folder(root, train, stage))
     return (lambda env: policy), config["env"]
 
 
-def eval_job(params: dict, folder: Path) -> dict:
-    """Held-out evaluation (metrics.json, traces.npz) and the per-episode values."""
-    from avmc.experiments.evaluate import evaluate
+@dataclass(frozen=True)
+class HeatmapJob(Job):
+    """Return, final error and F_rep over the (alpha, beta) grid: one policy with alpha, beta
+    held at each cell (``train``), or one policy trained per cell (``cells``)."""
 
-    factory, env_config = _policy_factory(_root_of(folder), params)
-    result = evaluate(factory, env_config, params["episodes"], EVAL_SEED, policy_needs_env=True)
-    result.save(folder)
-    keys = ("final_error_m", "reach_time_s", "peak_force_n", "episode_return", "success",
-            "oscillation_count")
-    return {"summary": result.summary,
-            "episodes": {k: [float(getattr(e, k)) for e in result.episodes] for k in keys}}
+    kind = "heatmap"
+    Result = HeatmapResult
 
+    grid: tuple[float, ...]
+    episodes: int
+    train: str | None = None
+    cells: tuple[str, ...] = ()
 
-def heatmap_job(params: dict, folder: Path) -> dict:
-    """Return, final error and F_rep over the (alpha, beta) grid."""
-    from avmc.experiments.evaluate import evaluate
-    from avmc.rl.policy import load_policy
+    @property
+    def id(self) -> str:
+        return "heatmap/retrained" if self.cells else "heatmap/held"
 
-    root, grid = _root_of(folder), params["grid"]
-    n = len(grid)
-    out = {k: np.full((n, n), np.nan) for k in ("return", "final_error_m", "peak_force_n")}
-    for i, alpha in enumerate(grid):
-        for j, beta in enumerate(grid):
-            if "cells" in params:
-                source = policy_folder(root, f"train/fixed-ab/{alpha:g}-{beta:g}", None)
-            else:
-                source = policy_folder(root, params["train"], 3)
-            policy, config = load_policy(source)
-            env = {**config["env"], "coordination_override": (alpha, beta)}
-            s = evaluate(policy, env, params["episodes"], EVAL_SEED).summary
-            for key in out:
-                out[key][i, j] = s[key]["mean"]
-    return {"grid": grid, **{k: v.tolist() for k, v in out.items()}}
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return self.cells or (self.train,)
 
+    def run(self, folder: Path, root: Path) -> HeatmapResult:
+        from avmc.rl.policy import load_policy
 
-def video_job(params: dict, folder: Path) -> dict:
-    from avmc.envs.reach import ReachEnv
-    from avmc.experiments.render import render_episode, write_video
-    from avmc.robot.scenario import sample_scenarios
-
-    factory, env_config = _policy_factory(_root_of(folder), params)
-    env = ReachEnv(**env_config, render_mode="rgb_array")
-    scenario = sample_scenarios(1, EVAL_SEED, "eval", env.distribution)[0]
-    frames, error = render_episode(env, factory(env), scenario)
-    env.close()
-    path = write_video(frames, folder / "episode.mp4")
-    return {"video": str(path), "final_error_m": error}
+        n = len(self.grid)
+        out = {k: np.full((n, n), np.nan) for k in ("return", "final_error_m", "peak_force_n")}
+        for i, alpha in enumerate(self.grid):
+            for j, beta in enumerate(self.grid):
+                source = (policy_folder(root, self.cells[i * n + j], None) if self.cells
+                          else policy_folder(root, self.train, STAGES[-1]))
+                policy, config = load_policy(source)
+                env = {**config["env"], "coordination_override": (alpha, beta)}
+                s = evaluate(policy, env, self.episodes, EVAL_SEED).summary
+                out["return"][i, j] = s.episode_return.mean
+                out["final_error_m"][i, j] = s.final_error_m.mean
+                out["peak_force_n"][i, j] = s.peak_force_n.mean
+        return HeatmapResult(grid=list(self.grid), **{k: v.tolist() for k, v in out.items()})
 
 
-def reproduce(out: Path, scale: Scale, llm: str = "offline", executor: str = "local",
-              workers: int = 2, ray_address: str | None = None, task: str = DEFAULT_TASK,
-              llm_model: str | None = None, llm_base_url: str | None = None, log=print) -> Path:
+@dataclass(frozen=True)
+class VideoJob(Job):
+    """One held-out episode rendered to MP4."""
+
+    kind = "video"
+    Result = VideoResult
+
+    name: str
+    configuration: str
+    env: dict = field(default_factory=dict)
+    baseline: str | None = None
+    train: str | None = None
+    stage: int | None = None
+
+    @property
+    def id(self) -> str:
+        return f"video/{self.name}"
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.train,) if self.train else ()
+
+    def run(self, folder: Path, root: Path) -> VideoResult:
+        from avmc.envs.reach import ReachEnv
+        from avmc.evaluation.video import render_episode, write_video
+        from avmc.robot.scenario import sample_scenarios
+
+        factory, env_config = source_policy(root, self.baseline, self.train, self.stage,
+                                            self.configuration, self.env)
+        env = ReachEnv(**env_config, render_mode="rgb_array")
+        scenario = sample_scenarios(1, EVAL_SEED, "eval", env.distribution)[0]
+        frames, error = render_episode(env, factory(env), scenario)
+        env.close()
+        path = write_video(frames, folder / "episode.mp4")
+        return VideoResult(video=str(path), final_error_m=error)
+
+
+# ----------------------------------------------------------------------------- the study
+@dataclass(frozen=True)
+class Study:
+    """Every job of a study at one scale, and where each result is."""
+
+    scale: Scale
+    settings: StudySettings = StudySettings()
+
+    @property
+    def runs(self) -> list[tuple[str, str]]:
+        """(method, configuration) of every training."""
+        runs = [(m, c) for m in ("ppo", "ours") for c in CONFIGURATIONS]
+        return runs + [(m, HEATMAP_CONFIGURATION) for m in ("lyapunov", "advisor")]
+
+    def train(self, method: str, configuration: str, seed: int,
+              coordination_override: tuple[float, ...] | None = None) -> TrainJob:
+        from avmc.llm.advisors import PROMPT_VERSION
+
+        s, scale = self.settings, self.scale
+        advisor = ({"llm": s.llm, "task": s.task, "model": s.llm_model,
+                    "base_url": s.llm_base_url, "prompt": PROMPT_VERSION}
+                   if METHODS[method][1] else None)
+        return TrainJob(method, configuration, seed, scale.steps, scale.rollout_steps,
+                        scale.n_envs, scale.eval_episodes, dict(s.env), advisor,
+                        coordination_override)
+
+    def evaluation(self, method: str, configuration: str, seed: int | None = None,
+                   stage: int | None = None) -> EvalJob:
+        """The held-out evaluation of a baseline (``seed`` unused) or of one trained seed."""
+        env = dict(self.settings.env)
+        if method in BASELINES:
+            digest = shipped_best_fixed_digest() if method == "best-fixed" else None
+            return EvalJob(configuration, self.scale.eval_episodes * len(self.scale.seeds), env,
+                           baseline=method, gains_digest=digest)
+        return EvalJob(configuration, self.scale.eval_episodes, env,
+                       train=self.train(method, configuration, seed).id, stage=stage)
+
+    def evaluations(self, method: str, configuration: str, stage: int | None = None
+                    ) -> list[EvalJob]:
+        """All evaluations pooled for a method: one for a baseline, one per seed otherwise;
+        a refined method's final stage unless ``stage`` says otherwise."""
+        if method in BASELINES:
+            return [self.evaluation(method, configuration)]
+        if method in REFINED:
+            stage = stage or STAGES[-1]
+        return [self.evaluation(method, configuration, s, stage) for s in self.scale.seeds]
+
+    def heatmap(self, retrained: bool = False) -> HeatmapJob | None:
+        grid = tuple(self.scale.heatmap_grid)
+        if not retrained:
+            source = self.train("ours", HEATMAP_CONFIGURATION, self.scale.seeds[0]).id
+            return HeatmapJob(grid, self.scale.heatmap_episodes, train=source)
+        if not self.scale.retrain_heatmap:
+            return None
+        cells = tuple(j.id for j in self.heatmap_cells())
+        return HeatmapJob(grid, self.scale.heatmap_episodes, cells=cells)
+
+    def heatmap_cells(self) -> list[TrainJob]:
+        if not self.scale.retrain_heatmap:
+            return []
+        grid = self.scale.heatmap_grid
+        return [self.train("lyapunov", HEATMAP_CONFIGURATION, 0, (a, b)) for a in grid
+                for b in grid]
+
+    def videos(self) -> list[VideoJob]:
+        seed, env = self.scale.seeds[0], dict(self.settings.env)
+        return [VideoJob("hand-tuned-4-6-E", "4-6-E", env, baseline="hand-tuned"),
+                VideoJob("ours-4-6-E", "4-6-E", env,
+                         train=self.train("ours", "4-6-E", seed).id, stage=STAGES[-1]),
+                VideoJob("ours-E", "E", env, train=self.train("ours", "E", seed).id,
+                         stage=STAGES[-1])]
+
+    def jobs(self) -> list[Job]:
+        """Every training, evaluation, heatmap and video job."""
+        jobs: list[Job] = []
+        for method, configuration in self.runs:
+            for seed in self.scale.seeds:
+                jobs.append(self.train(method, configuration, seed))
+                stages = STAGES if METHODS[method][1] else (None,)
+                jobs += [self.evaluation(method, configuration, seed, s) for s in stages]
+        jobs += [self.evaluation(b, c) for b in BASELINES for c in CONFIGURATIONS]
+        jobs += self.heatmap_cells()
+        jobs += [h for h in (self.heatmap(), self.heatmap(retrained=True)) if h is not None]
+        jobs += self.videos()
+        return jobs
+
+    def result(self, root: Path, job: Job):
+        """The validated result of ``job`` in the study folder ``root``, or None."""
+        return read_result(root, job)
+
+
+def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2,
+              ray_address: str | None = None, log=print) -> Path:
     """Run (or continue) the whole study into ``out`` and write its REPORT.md."""
-    import json
     import time
 
+    from avmc.evaluation.manifest import manifest
+    from avmc.evaluation.records import prepare_output_dir, write_json
     from avmc.experiments.jobs import run_jobs
-    from avmc.experiments.manifest import manifest
     from avmc.experiments.report import write_report
 
-    if llm == "openai":
+    if study.settings.llm == "openai":
         from avmc.llm.advisors import require_api_key
 
         require_api_key()  # before any job starts
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = study_jobs(scale, llm, task, llm_model, llm_base_url)
+    out = prepare_output_dir(Path(out), "study folder")
     start = time.perf_counter()
-    summary = run_jobs(jobs, out, executor, workers, ray_address, log=log)
+    summary = run_jobs(study.jobs(), out, executor, workers, ray_address, log=log)
     wall = time.perf_counter() - start
-    (out / "study.json").write_text(json.dumps({
-        "scale": scale.__dict__, "llm": llm, "task": task, "executor": executor,
-        "jobs": summary, "manifest": manifest(None, wall)}, indent=2, default=list))
-    report = write_report(out, scale, summary, wall, llm)
-    log(f"{len(summary['done'])} jobs run, {len(summary['skipped'])} skipped, "
-        f"{len(summary['failed'])} failed in {wall / 60:.1f} min -> {report}")
+    write_json(out / "study.json", {
+        "scale": study.scale.__dict__, "settings": study.settings.__dict__,
+        "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall)})
+    report = write_report(out, study, summary, wall)
+    log(f"{len(summary.done)} jobs run, {len(summary.skipped)} skipped, "
+        f"{len(summary.failed)} failed in {wall / 60:.1f} min -> {report}")
     return report

@@ -20,6 +20,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Protocol
 
+from avmc.errors import InputError
+from avmc.evaluation.records import read_json, write_json
 from avmc.llm.encoder import cue_priorities
 from avmc.llm.feedback import Feedback
 from avmc.llm.guidance import (
@@ -33,6 +35,10 @@ from avmc.llm.guidance import (
     guidance_from_answer,
     guidance_json_schema,
 )
+
+__all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LABEL",
+           "default_cache_dir", "DEFAULT_MODEL", "load_prompt", "make_advisor", "OfflineAdvisor",
+           "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
 
 PROMPT_VERSION = "advisor-v1"
 DEFAULT_MODEL = "gpt-4o"
@@ -63,8 +69,7 @@ class AdvisorCall:
         return Guidance(**self.guidance)
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(asdict(self), indent=2))
+        write_json(path, asdict(self))
 
 
 class Advisor(Protocol):
@@ -165,7 +170,7 @@ def default_cache_dir() -> Path:
 def require_api_key() -> None:
     """Fail before any work if the openai backend has no key to use."""
     if not os.environ.get("OPENAI_API_KEY"):
-        raise ValueError("--llm openai needs an API key: set OPENAI_API_KEY (for a local "
+        raise InputError("--llm openai needs an API key: set OPENAI_API_KEY (for a local "
                          "server that ignores keys, any non-empty value)")
 
 
@@ -207,7 +212,7 @@ class OpenAIAdvisor:
         cache = Path(self.cache_dir or default_cache_dir())
         cached = cache / f"{key}.json"
         if cached.exists():
-            entry = json.loads(cached.read_text())
+            entry = read_json(cached, "advisor cache entry")
             guidance, notes = guidance_from_answer(entry["raw_answer"], self.gain_limits)
             return AdvisorCall("openai", self.model, messages, entry["raw_answer"],
                                guidance.model_dump(mode="json"), notes, 0.0,
@@ -234,7 +239,7 @@ class OpenAIAdvisor:
                 continue
             latency = time.perf_counter() - start
             cache.mkdir(parents=True, exist_ok=True)
-            cached.write_text(json.dumps({"raw_answer": answer, **usage}))
+            write_json(cached, {"raw_answer": answer, **usage})
             return AdvisorCall("openai", self.model, messages, answer,
                                guidance.model_dump(mode="json"), notes, latency,
                                usage.get("prompt_tokens"), usage.get("completion_tokens"),
@@ -285,4 +290,4 @@ def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,
         require_api_key()
         return OpenAIAdvisor(gain_limits, model=model or DEFAULT_MODEL, base_url=base_url,
                              cache_dir=cache_dir)
-    raise ValueError(f"unknown advisor backend {backend!r}; allowed: offline, openai")
+    raise InputError(f"unknown advisor backend {backend!r}; allowed: offline, openai")

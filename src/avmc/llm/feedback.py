@@ -7,17 +7,20 @@ evaluation of the stage's final policy, including how often each label's predica
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from avmc.envs.reach import end_effector_slices
-from avmc.experiments.evaluate import Evaluation
+from avmc.envs.observation import ObservationLayout
+from avmc.evaluation.evaluate import Evaluation
+from avmc.evaluation.records import read_learning_curve
 from avmc.llm.guidance import LABELS, Guidance
 from avmc.llm.shaping import predicates
+
+__all__ = ["curve_checkpoints", "CURVE_METRICS", "evaluation_feedback", "EVALUATION_METRICS",
+           "Feedback", "N_CHECKPOINTS"]
 
 CURVE_METRICS = ("return", "final_error_m", "reach_time_s", "peak_force_n")
 EVALUATION_METRICS = ("final_error_m", "reach_time_s", "success_rate", "peak_force_n",
@@ -53,16 +56,17 @@ def _fmt(value: float) -> str:
     return "nan" if not math.isfinite(value) else f"{value:.4g}"
 
 
-def curve_checkpoints(curve_csv: Path, n: int = N_CHECKPOINTS) -> dict[str, list[float]]:
-    """Means of the learning-curve metrics over ``n`` equal chunks of the stage's episodes."""
-    with Path(curve_csv).open() as f:
-        rows = list(csv.DictReader(f))
+def curve_checkpoints(run_dir: Path, n: int = N_CHECKPOINTS) -> dict[str, list[float]]:
+    """Means of the learning-curve metrics over ``n`` equal chunks of the stage's episodes
+    (``run_dir``: a training run folder with curve.csv)."""
+    curve = read_learning_curve(run_dir)
     curves: dict[str, list[float]] = {}
-    if not rows:
+    if curve is None:
         return curves
-    chunks = np.array_split(np.arange(len(rows)), min(n, len(rows)))
+    rows = curve["episode"].size
+    chunks = np.array_split(np.arange(rows), min(n, rows))
     for name in CURVE_METRICS:
-        values = np.array([float(r[name]) for r in rows])
+        values = curve[name]
         curves[name] = [float(np.nanmean(values[c])) if np.isfinite(values[c]).any()
                         else math.nan for c in chunks]
     return curves
@@ -71,11 +75,12 @@ def curve_checkpoints(curve_csv: Path, n: int = N_CHECKPOINTS) -> dict[str, list
 def evaluation_feedback(evaluation: Evaluation, guidance: Guidance, n_nodes: int
                         ) -> dict[str, float]:
     """Held-out means, the mean end-effector stiffness and each predicate's rate of steps."""
-    summary = evaluation.summary
+    summary = evaluation.summary.to_dict()
     out = {name: summary[name]["mean"] for name in EVALUATION_METRICS}
     counts = dict.fromkeys(LABELS, 0)
     total, kp_e = 0, []
-    _, velocity, _ = end_effector_slices(n_nodes)
+    layout = ObservationLayout(n_nodes)
+    velocity = layout.velocity(layout.end_effector)
     for trace in evaluation.traces:
         steps = np.isfinite(trace.error_m).sum()
         kp = trace.gains[:steps, n_nodes - 1]

@@ -13,6 +13,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+__all__ = ["clamp_guidance", "extract_json", "GAIN_PRIOR_NAMES", "GainPriors", "Guidance",
+           "guidance_from_answer", "guidance_json_schema", "GuidanceError", "LABELS",
+           "RATIONALE_MAX_CHARS", "THRESHOLD_BOUNDS", "Thresholds", "WEIGHT_BOUNDS"]
+
 Label = Literal["rigid", "unsafe", "inefficient"]
 LABELS: tuple[Label, ...] = ("rigid", "unsafe", "inefficient")
 # lambda per step; the eq. 9 reward is about -0.1 to -1 per step, so 0.5 is already dominant
@@ -52,7 +56,7 @@ class GainPriors(BaseModel):
 
 
 class Guidance(BaseModel):
-    """The advisor's answer for one stage (JSON fields as in DESIGN.md)."""
+    """The advisor's answer for one stage (the fields are documented in docs/advisor.md)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -148,8 +152,3 @@ def guidance_from_answer(
         where = ".".join(str(p) for p in first["loc"]) or "answer"
         raise GuidanceError(f"schema violation at {where}: {first['msg']}") from None
     return clamp_guidance(guidance, gain_limits)
-
-
-def guidance_text(guidance: Guidance) -> str:
-    """Compact JSON of a Guidance (for prompts and records)."""
-    return guidance.model_dump_json()

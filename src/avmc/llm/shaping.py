@@ -16,8 +16,11 @@ import gymnasium as gym
 import numpy as np
 
 from avmc.control.gains import GainBox
-from avmc.experiments.metrics import SUCCESS_RADIUS_M
+from avmc.evaluation.metrics import SUCCESS_RADIUS_M
 from avmc.llm.guidance import LABELS, Guidance, Thresholds
+
+__all__ = ["clip_to_priors", "gain_limits", "predicates", "prior_action_bounds", "ShapedReward",
+           "shaping_penalty"]
 
 
 def predicates(

@@ -1,6 +1,6 @@
 """Checks of a Lyapunov certificate: does the descent condition hold for the trained policy?
 
-The condition (eq. 7, DESIGN.md): Delta(o) = L(o') - L(o) + c * cost(o) <= 0, with o' the
+The condition (eq. 7, ``rl/lyapunov.py``): Delta(o) = L(o') - L(o) + c * cost(o) <= 0, with o' the
 observation one control step after o under the policy. We check it
 
 * on fresh deterministic rollouts (held-out scenarios), and
@@ -15,17 +15,23 @@ reported with where it is: end-effector position, error, speed.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from avmc.envs.reach import ReachEnv, end_effector_slices
-from avmc.experiments.evaluate import Policy, evaluate
+from avmc.envs.observation import ObservationLayout
+from avmc.envs.reach import ReachEnv
+from avmc.evaluation.episode import Policy
+from avmc.evaluation.evaluate import evaluate
+from avmc.evaluation.records import write_json
+from avmc.rl.lyapunov import descent_violation
 from avmc.robot import panda
 from avmc.robot.scenario import sample_scenarios
+
+__all__ = ["CertificateReport", "certify_run", "check_certificate", "Counterexample",
+           "sample_state"]
 
 Critic = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> L (n,)
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
@@ -53,9 +59,7 @@ class CertificateReport:
     def save(self, out_dir: Path) -> Path:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        path = out_dir / "certificate.json"
-        path.write_text(json.dumps(asdict(self), indent=2))
-        return path
+        return write_json(out_dir / "certificate.json", asdict(self))
 
 
 class _OneStep:
@@ -75,11 +79,12 @@ class _OneStep:
         next_obs, *_ = env.step(np.asarray(self.policy(obs), dtype=np.float32))
         pair = np.stack([obs, next_obs]).astype(float)
         values = self.critic(pair)
-        delta = float(values[1] - values[0] + self.c * self.cost(pair[:1])[0])
-        position, velocity, error = end_effector_slices(self.n_nodes)
-        where = {"end_effector_m": obs[position].tolist(),
-                 "error_m": float(np.linalg.norm(obs[error])),
-                 "speed_m_s": float(np.linalg.norm(obs[velocity]))}
+        delta = float(descent_violation(values[0], values[1], self.cost(pair[:1])[0], self.c))
+        layout = ObservationLayout(self.n_nodes)
+        ee = layout.end_effector
+        where = {"end_effector_m": obs[layout.position(ee)].tolist(),
+                 "error_m": float(np.linalg.norm(obs[layout.error(ee)])),
+                 "speed_m_s": float(np.linalg.norm(obs[layout.velocity(ee)]))}
         return delta, where
 
 
@@ -113,7 +118,7 @@ def check_certificate(
     for trace in rollouts.traces:
         obs = trace.observations.astype(float)
         values = critic(obs)
-        delta = values[1:] - values[:-1] + descent_rate * cost(obs[:-1])
+        delta = descent_violation(values[:-1], values[1:], cost(obs[:-1]), descent_rate)
         satisfied.extend((delta <= 0.0).tolist())
     # 2. states across the workspace
     one = _OneStep(env_config, policy, critic, cost, descent_rate, max(workspace_states // 10, 1),
@@ -143,3 +148,30 @@ def check_certificate(
     return CertificateReport(float(np.mean(satisfied)) if satisfied else float("nan"), rate,
                              len(satisfied), len(samples),
                              sorted(found, key=lambda c: -c.violation))
+
+
+def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int,
+                env_overrides: dict | None = None) -> tuple[CertificateReport, Path, Path]:
+    """Check the descent condition of a Lyapunov PPO run (or the first seed of a run folder)
+    and save the report; returns (report, its file, the run checked)."""
+    from avmc.errors import InputError
+    from avmc.rl.lyapunov import LyapunovPPO, task_cost
+    from avmc.rl.policy import load_model, load_policy, trained_run_folders
+
+    path = trained_run_folders(Path(path))[0]
+    model, vec_normalize, config = load_model(path)
+    policy, _ = load_policy(path)
+    if not isinstance(model, LyapunovPPO):
+        raise InputError(f"{path} has no Lyapunov critic (trained with --algo "
+                         f"{config.get('algo', 'ppo')}); certify a lyapunov-ppo run")
+
+    def critic(raw):
+        obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
+        return model.lyapunov_values(obs)
+
+    env_config = {**config.get("env", {}), **(env_overrides or {})}
+    report = check_certificate(
+        policy, critic, lambda raw: task_cost(raw, model.n_nodes, model.lyapunov), env_config,
+        model.lyapunov.descent_rate, rollout_episodes=episodes, workspace_states=states,
+        seed=seed)
+    return report, report.save(Path(out_dir)), path

@@ -10,18 +10,21 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from avmc.envs.reach import EnvConfig
+from avmc.errors import InputError, validation_message
 from avmc.llm.guidance import Guidance
 from avmc.rl.lyapunov import LyapunovSettings
 
-ALGORITHMS = ("ppo", "lyapunov-ppo")
+__all__ = ["Algorithm", "TrainConfig", "build_config", "read_overrides"]
+
+Algorithm = Literal["ppo", "lyapunov-ppo"]
 
 
 class TrainConfig(BaseModel):
     """Everything a training run depends on (written to the run folder as config.json)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    algo: Literal["ppo", "lyapunov-ppo"] = "ppo"
+    algo: Algorithm = "ppo"
     env: EnvConfig = EnvConfig()
     total_steps: int = Field(300_000, ge=1)  # 500 episodes x 600 steps
     seed: int = Field(0, ge=0)
@@ -37,7 +40,7 @@ class TrainConfig(BaseModel):
     ent_coef: float = Field(0.0, ge=0)
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
-    log_std_init: float = -1.0  # initial action std 0.37: std 1 saturates the [-1, 1] box
+    log_std_init: float = Field(-1.0, ge=-10, le=2)  # initial std 0.37: std 1 saturates the box
     # engineering
     n_envs: int = Field(8, ge=1)
     normalize_observations: bool = True
@@ -64,7 +67,7 @@ def read_overrides(path: Path) -> dict[str, Any]:
     """Key-value overrides from a TOML (.toml) or YAML (.yaml/.yml) file."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"config file {path} does not exist")
+        raise InputError(f"config file {path} does not exist")
     text = path.read_text()
     try:
         if path.suffix == ".toml":
@@ -72,23 +75,18 @@ def read_overrides(path: Path) -> dict[str, Any]:
         elif path.suffix in (".yaml", ".yml"):
             data = yaml.safe_load(text) or {}
         else:
-            raise ValueError(f"config file {path} must end in .toml, .yaml or .yml")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as err:
-        raise ValueError(f"config file {path} is not valid: {err}".splitlines()[0]) from None
+            raise InputError(f"config file {path} must end in .toml, .yaml or .yml")
+    except (tomllib.TOMLDecodeError, yaml.YAMLError, UnicodeDecodeError) as err:
+        raise InputError(f"config file {path} is not valid: {err}".splitlines()[0]) from None
     if not isinstance(data, dict):
-        raise ValueError(f"config file {path} must hold a table of settings")
+        raise InputError(f"config file {path} must hold a table of settings")
     return data
 
 
-def build_config(overrides: dict[str, Any]) -> TrainConfig:
-    """Validate overrides; errors name the offending key."""
+def build_config(overrides: dict[str, Any], source: str | None = None) -> TrainConfig:
+    """Validate overrides; errors name the offending key (and ``source``, the file)."""
     try:
         return TrainConfig(**overrides)
     except ValidationError as err:
-        problems = []
-        for e in err.errors():
-            key = ".".join(str(p) for p in e["loc"]) or "config"
-            message = ("unknown key" if e["type"] == "extra_forbidden"
-                       else e["msg"].removeprefix("Value error, "))
-            problems.append(f"{key}: {message}")
-        raise ValueError("invalid training config: " + "; ".join(problems)) from None
+        what = "training config" + (f" in {source}" if source else "")
+        raise InputError(validation_message(err, what)) from None

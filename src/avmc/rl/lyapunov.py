@@ -1,4 +1,4 @@
-"""Lyapunov-constrained PPO (DESIGN.md "RL: PPO and the Lyapunov constraint").
+"""Lyapunov-constrained PPO (docs/design.md, "RL"; docs/training.md).
 
 The paper publishes no algorithm; this is ours, in the style of PPO-Lagrangian and of Han et al.'s
 LAC/SPPO, built on Stable-Baselines3 by subclassing :class:`~stable_baselines3.PPO`:
@@ -26,13 +26,17 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from torch import nn
 
-from avmc.envs.reach import end_effector_slices
+from avmc.envs.observation import ObservationLayout
+
+__all__ = ["combine_advantages", "descent_violation", "dual_ascent", "goal_observation",
+           "lambda_returns", "LyapunovCritic", "LyapunovPPO", "LyapunovSettings", "standardise",
+           "task_cost", "violation_advantage"]
 
 
 class LyapunovSettings(BaseModel):
     """Hyperparameters of the Lyapunov constraint."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     descent_rate: float = Field(0.1, gt=0, lt=1)  # c in eq. 7
     error_scale_m: float = Field(0.3, gt=0)
@@ -48,19 +52,21 @@ class LyapunovSettings(BaseModel):
 # ----------------------------------------------------------------------------- pure pieces
 def task_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> np.ndarray:
     """c(o) = |e_E / s_e|^2 + |v_E / s_v|^2 for observations (..., obs_dim)."""
-    _, velocity, error = end_effector_slices(n_nodes)
-    e = raw_obs[..., error] / settings.error_scale_m
-    v = raw_obs[..., velocity] / settings.speed_scale_m_s
+    layout = ObservationLayout(n_nodes)
+    ee = layout.end_effector
+    e = raw_obs[..., layout.error(ee)] / settings.error_scale_m
+    v = raw_obs[..., layout.velocity(ee)] / settings.speed_scale_m_s
     return (e * e).sum(-1) + (v * v).sum(-1)
 
 
 def goal_observation(raw_obs: np.ndarray, n_nodes: int) -> np.ndarray:
     """o*: the same observations with the end-effector at the target and at rest."""
-    position, velocity, error = end_effector_slices(n_nodes)
+    layout = ObservationLayout(n_nodes)
+    ee = layout.end_effector
     goal = raw_obs.copy()
-    goal[..., position] = raw_obs[..., 9 * n_nodes : 9 * n_nodes + 3]
-    goal[..., velocity] = 0.0
-    goal[..., error] = 0.0
+    goal[..., layout.position(ee)] = raw_obs[..., layout.target]
+    goal[..., layout.velocity(ee)] = 0.0
+    goal[..., layout.error(ee)] = 0.0
     return goal
 
 
@@ -94,8 +100,9 @@ def lambda_returns(
 def descent_violation(
     value_now: np.ndarray, value_next: np.ndarray, cost: np.ndarray, descent_rate: float
 ) -> np.ndarray:
-    """Delta = L(o_{t+1}) - L(o_t) + c * c_t; the descent condition holds where Delta <= 0."""
-    return value_next - value_now + descent_rate * cost
+    """Delta = L(o_{t+1}) - L(o_t) + c * c_t; the descent condition (eq. 7) holds where
+    Delta <= 0."""
+    return value_next - value_now + descent_rate * cost  # eq. 7
 
 
 def dual_ascent(multiplier: float, mean_violation: float, settings: LyapunovSettings) -> float:
@@ -124,7 +131,7 @@ def standardise(x: np.ndarray) -> np.ndarray:
 def combine_advantages(
     reward_advantage: np.ndarray, violation_advantage: np.ndarray, multiplier: float
 ) -> np.ndarray:
-    """(norm(A_R) - lambda_L * norm(A_Delta)) / (1 + lambda_L) (DESIGN.md).
+    """(norm(A_R) - lambda_L * norm(A_Delta)) / (1 + lambda_L) (docs/training.md).
 
     Both advantages are standardised first, so that lambda_L alone sets their balance: with
     VecNormalize's reward scaling A_R's spread is far below 1, and a standardised A_Delta next to

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import pickle
 from pathlib import Path
 
@@ -10,7 +9,28 @@ import numpy as np
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecNormalize
 
-from avmc.experiments.evaluate import Policy
+from avmc.envs.reach import EnvConfig
+from avmc.errors import InputError
+from avmc.evaluation.episode import Policy
+from avmc.evaluation.records import read_json
+from avmc.llm.guidance import Guidance
+from avmc.llm.shaping import clip_to_priors, prior_action_bounds
+from avmc.rl.lyapunov import LyapunovPPO
+
+__all__ = ["algorithm_class", "find_model", "load_model", "load_policy", "policy_from_model",
+           "set_torch_threads", "trained_run_folders"]
+
+
+def set_torch_threads(n: int) -> None:
+    """Torch's intra-op threads for this process (process-wide, as torch has it)."""
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def algorithm_class(algo: str) -> type[PPO]:
+    """The SB3 class that trains (and loads) ``algo``."""
+    return LyapunovPPO if algo == "lyapunov-ppo" else PPO
 
 
 def policy_from_model(model: PPO, vec_normalize: VecNormalize | None) -> Policy:
@@ -31,7 +51,7 @@ def find_model(path: Path) -> Path:
     if path.is_dir():
         path = path / "model.zip"
     if path.suffix != ".zip" or not path.is_file():
-        raise ValueError(f"no trained policy at {path} (expected a run folder with model.zip "
+        raise InputError(f"no trained policy at {path} (expected a run folder with model.zip "
                          f"or a .zip model file)")
     return path
 
@@ -39,14 +59,12 @@ def find_model(path: Path) -> Path:
 def load_model(path: Path) -> tuple[PPO, VecNormalize | None, dict]:
     """(model, its observation normalisation or None, training config as dict) from a run
     folder or a model .zip next to its files."""
-    from avmc.rl.train import algorithm_class
-
     model_path = find_model(path)
     folder = model_path.parent
     config_path = folder / "config.json"
     if not config_path.exists():
         config_path = folder.parent / "config.json"  # a checkpoint inside checkpoints/
-    config = json.loads(config_path.read_text()) if config_path.exists() else {}
+    config = read_json(config_path, "run config") if config_path.exists() else {}
     algo = config.get("algo", "ppo")
     model = algorithm_class(algo).load(model_path, device="cpu")
     steps = model_path.stem.split("_")[-1]
@@ -66,10 +84,18 @@ def load_policy(path: Path) -> tuple[Policy, dict]:
     model, vec_normalize, config = load_model(path)
     policy = policy_from_model(model, vec_normalize)
     if config.get("guidance") is not None:  # a refined stage: its gain priors are part of it
-        from avmc.envs.reach import EnvConfig
-        from avmc.llm.guidance import Guidance
-        from avmc.llm.shaping import clip_to_priors, prior_action_bounds
-
         box = EnvConfig(**config.get("env", {})).gain_box()
         policy = clip_to_priors(policy, *prior_action_bounds(Guidance(**config["guidance"]), box))
     return policy, config
+
+
+def trained_run_folders(path: Path) -> list[Path]:
+    """Run folders (or model files) of a trained controller: ``path`` itself, or its seed-N
+    folders that hold a finished policy."""
+    path = Path(path)
+    if path.is_dir() and not (path / "model.zip").exists():
+        seeds = sorted(p for p in path.glob("seed-*") if (p / "model.zip").exists())
+        if not seeds:
+            raise InputError(f"{path} holds no trained policy (model.zip) yet")
+        return seeds
+    return [path]

@@ -3,24 +3,30 @@
 A run folder holds::
 
     config.json        the resolved TrainConfig
-    manifest.json      command, versions, git commit, seed, timings (updated as the run goes)
-    status.json        {"state": "running" | "finished", "num_timesteps": N}
+    manifest.json      command, versions, git commit, seed, timings (updated at checkpoints)
+    status.json        {"state": "running" | "finished", "num_timesteps", "checkpoint", ...}
     curve.csv          one row per finished training episode
     evaluations.csv    one row per evaluation on held-out scenarios
-    checkpoints/       model_<steps>.zip, vecnormalize_<steps>.pkl (at rollout boundaries)
+    checkpoints/       model_<steps>.zip, vecnormalize_<steps>.pkl, state_<steps>.pkl
     model.zip, vecnormalize.pkl   the final policy
     tb/                TensorBoard logs
+    .lock              held while a process trains in the folder
 
-A killed run continues from its last checkpoint with ``resume_run``: the step counter and the
-learning curve continue from there (rows written after the checkpoint are dropped, the episodes
-in flight are started afresh), so nothing is counted twice.
+A checkpoint is taken at a rollout boundary and holds everything the run needs to go on as if
+it had not stopped: the model and its optimiser, the normalisation statistics, the state of
+every environment (the episodes in flight, their random streams), the random states of torch
+and numpy, and the learning curve's per-episode accumulators. :func:`train_run` with
+``resume=True`` continues from the newest one: rows written after it are dropped, and the
+episodes in flight go on, so the curve equals an uninterrupted run's. A finished run can be
+extended to more steps the same way; any other change of settings is refused
+(:func:`plan_run`), and a second process that tries to train in a folder in use is refused.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import math
+import pickle
+import random
 import sys
 import time
 from pathlib import Path
@@ -34,16 +40,27 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from avmc.envs.reach import ReachEnv
-from avmc.experiments.evaluate import evaluate
-from avmc.experiments.manifest import manifest
-from avmc.experiments.metrics import SUCCESS_RADIUS_M
+from avmc.errors import InputError
+from avmc.evaluation.evaluate import evaluate
+from avmc.evaluation.manifest import manifest
+from avmc.evaluation.metrics import SUCCESS_RADIUS_M
+from avmc.evaluation.records import (
+    CURVE_FIELDS,
+    CsvLog,
+    differences,
+    folder_lock,
+    read_csv_rows,
+    read_json,
+    write_csv_rows,
+    write_json,
+)
 from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
-from avmc.rl.policy import policy_from_model
+from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 
-CURVE_FIELDS = ("episode", "timesteps", "return", "final_error_m", "reach_time_s",
-                "peak_force_n", "lyapunov_multiplier", "decrease_rate_batch")
+__all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "train_run"]
+
 EVAL_FIELDS = ("timesteps", "return", "final_error_m", "success_rate", "peak_force_n",
                "decrease_rate")
 
@@ -93,59 +110,35 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
         verbose=0,
     )
     if config.algo == "lyapunov-ppo":
-        n_nodes = len(config.env.configuration.split("-"))
-        return LyapunovPPO(**kwargs, n_nodes=n_nodes, lyapunov=config.lyapunov)
+        return LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov)
     return PPO(**kwargs)
-
-
-def _write_json(path: Path, record: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(path)  # atomic: a kill never leaves half a file
-
-
-def _csv_rows(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with path.open() as f:
-        return list(csv.DictReader(f))
-
-
-def _rewrite_csv(path: Path, fields, rows: list[dict]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
-    tmp.replace(path)
-
-
-class _CsvLog:
-    def __init__(self, path: Path, fields) -> None:
-        self.path, self.fields = path, fields
-        if not path.exists():
-            _rewrite_csv(path, fields, [])
-
-    def append(self, row: dict) -> None:
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.fields).writerow(row)
 
 
 # ----------------------------------------------------------------------------- callbacks
 class LearningCurve(BaseCallback):
     """Writes one curve.csv row per finished training episode (raw, unnormalised return)."""
 
-    def __init__(self, path: Path, first_episode: int, timestep_s: float) -> None:
+    def __init__(self, path: Path, first_episode: int, timestep_s: float,
+                 state: dict | None = None) -> None:
         super().__init__()
-        self.log = _CsvLog(path, CURVE_FIELDS)
+        self.log = CsvLog(path, CURVE_FIELDS)
         self.episode = first_episode
         self.timestep_s = timestep_s
+        self._restored = state
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
         self.peak = np.zeros(n)
         self.reach = np.full(n, math.nan)
         self.steps = np.zeros(n, dtype=int)
+        if self._restored is not None:  # the episodes in flight at the checkpoint go on
+            self.peak[:], self.reach[:] = self._restored["peak"], self._restored["reach"]
+            self.steps[:] = self._restored["steps"]
+            self._restored = None
+
+    def state(self) -> dict:
+        return {"peak": self.peak.copy(), "reach": self.reach.copy(),
+                "steps": self.steps.copy(), "episode": self.episode}
 
     def _on_step(self) -> bool:
         stats = getattr(self.model, "last_lyapunov_stats", {})
@@ -171,15 +164,15 @@ class LearningCurve(BaseCallback):
 
 
 class Checkpointer(BaseCallback):
-    """Saves model and normalisation statistics at rollout boundaries every ``every`` steps."""
+    """Saves a checkpoint at rollout boundaries every ``every`` steps (module docstring)."""
 
-    def __init__(self, run_dir: Path, every: int, last_saved: int) -> None:
+    def __init__(self, run: _Run, every: int, last_saved: int) -> None:
         super().__init__()
-        self.run_dir, self.every, self.last_saved = run_dir, every, last_saved
+        self.run, self.every, self.last_saved = run, every, last_saved
 
     def _on_rollout_start(self) -> None:
         if self.num_timesteps - self.last_saved >= self.every:
-            save_checkpoint(self.model, self.run_dir)
+            self.run.checkpoint(self.model)
             self.last_saved = self.num_timesteps
 
     def _on_step(self) -> bool:
@@ -191,7 +184,7 @@ class HeldOutEvaluation(BaseCallback):
 
     def __init__(self, run_dir: Path, config: TrainConfig, last_eval: int) -> None:
         super().__init__()
-        self.log = _CsvLog(run_dir / "evaluations.csv", EVAL_FIELDS)
+        self.log = CsvLog(run_dir / "evaluations.csv", EVAL_FIELDS)
         self.config, self.last_eval = config, last_eval
 
     def _on_rollout_start(self) -> None:
@@ -269,137 +262,226 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
             satisfied.extend((delta <= 0.0).tolist())
     summary = result.summary
     return {
-        "return": summary["return"]["mean"],
-        "final_error_m": summary["final_error_m"]["mean"],
-        "success_rate": summary["success_rate"]["mean"],
-        "peak_force_n": summary["peak_force_n"]["mean"],
+        "return": summary.episode_return.mean,
+        "final_error_m": summary.final_error_m.mean,
+        "success_rate": summary.success_rate.mean,
+        "peak_force_n": summary.peak_force_n.mean,
         "decrease_rate": float(np.mean(satisfied)) if satisfied else math.nan,
     }
 
 
-# ----------------------------------------------------------------------------- runs
-def save_checkpoint(model: PPO, run_dir: Path) -> None:
-    folder = run_dir / "checkpoints"
-    folder.mkdir(exist_ok=True)
-    steps = model.num_timesteps
-    model.save(folder / f"model_{steps}.zip")
-    vec_normalize = model.get_vec_normalize_env()
-    if vec_normalize is not None:
-        vec_normalize.save(str(folder / f"vecnormalize_{steps}.pkl"))
-    _write_json(run_dir / "status.json", {"state": "running", "num_timesteps": steps,
-                                          "checkpoint": steps})
-
-
-def latest_checkpoint(run_dir: Path) -> int | None:
-    """Steps of the newest complete checkpoint (model and, if used, its normalisation)."""
-    status_path = run_dir / "status.json"
-    if not status_path.exists():
-        return None
-    return json.loads(status_path.read_text()).get("checkpoint")
-
-
-def algorithm_class(algo: str) -> type[PPO]:
-    return LyapunovPPO if algo == "lyapunov-ppo" else PPO
-
-
-def train_run(
-    run_dir: Path, config: TrainConfig, resume: bool = False, warm_start: Path | None = None
-) -> dict:
-    """Train (or continue) one run in ``run_dir``; returns its final status.
-
-    ``warm_start``: a finished run folder whose policy, critics and normalisation statistics
-    this run starts from (its own step count starts at 0).
-    """
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    th.set_num_threads(config.torch_threads)
-    status_path = run_dir / "status.json"
-    if status_path.exists():
-        status = json.loads(status_path.read_text())
-        if status["state"] == "finished":
-            return status
-        if not resume:
-            raise ValueError(f"{run_dir} holds an unfinished run; continue it with --resume")
-    _write_json(run_dir / "config.json", config.model_dump(mode="json"))
-
-    checkpoint = latest_checkpoint(run_dir) if resume else None
-    start_steps = checkpoint or 0
-    seed = config.seed + 7919 * (start_steps // config.rollout_steps)  # fresh episodes on resume
-    venv = make_vec_env(config, seed)
-    if checkpoint is not None:
-        folder = run_dir / "checkpoints"
-        if (folder / f"vecnormalize_{checkpoint}.pkl").exists():
-            venv = VecNormalize.load(str(folder / f"vecnormalize_{checkpoint}.pkl"), venv.venv)
-        model = algorithm_class(config.algo).load(folder / f"model_{checkpoint}.zip", env=venv,
-                                                  device="cpu")
-        model.set_random_seed(seed)
-        # the curve continues from the checkpoint: drop rows written after it
-        rows = [r for r in _csv_rows(run_dir / "curve.csv") if int(r["timesteps"]) <= checkpoint]
-        _rewrite_csv(run_dir / "curve.csv", CURVE_FIELDS, rows)
-        evals = [r for r in _csv_rows(run_dir / "evaluations.csv")
-                 if int(r["timesteps"]) <= checkpoint]
-        _rewrite_csv(run_dir / "evaluations.csv", EVAL_FIELDS, evals)
-        first_episode = len(rows)
-        last_eval = int(evals[-1]["timesteps"]) if evals else 0
-    else:
-        for stale in ("curve.csv", "evaluations.csv"):
-            (run_dir / stale).unlink(missing_ok=True)
-        if warm_start is not None:
-            model, venv = _warm_start(Path(warm_start), config, venv, run_dir)
-        else:
-            model = build_model(config, venv, run_dir)
-        first_episode, last_eval = 0, 0
-    previous = _read_manifest(run_dir)
-    wall_before = previous.get("wall_time_s", 0.0) if checkpoint is not None else 0.0
-    timestep = venv.unwrapped.envs[0].unwrapped.scene.timestep_s
-    callbacks = CallbackList([
-        LearningCurve(run_dir / "curve.csv", first_episode, timestep),
-        Checkpointer(run_dir, config.checkpoint_every, start_steps),
-        HeldOutEvaluation(run_dir, config, last_eval),
-        Progress(config.total_steps, f"{config.algo} {config.env.configuration} "
-                                     f"seed {config.seed}"),
-    ])
-    start = time.perf_counter()
-    warm = str(warm_start) if warm_start is not None else previous.get("warm_start")
-    _write_json(run_dir / "manifest.json", manifest(
-        config.seed, wall_before, resumed_from=checkpoint, state="running", warm_start=warm))
-    model.learn(total_timesteps=max(config.total_steps - start_steps, 1), callback=callbacks,
-                reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
-    wall = wall_before + time.perf_counter() - start
-    model.save(run_dir / "model.zip")
-    vec_normalize = model.get_vec_normalize_env()
-    if vec_normalize is not None:
-        vec_normalize.save(str(run_dir / "vecnormalize.pkl"))
-    steps = int(model.num_timesteps)
-    _write_json(run_dir / "manifest.json", manifest(
-        config.seed, wall, resumed_from=checkpoint, state="finished", num_timesteps=steps,
-        warm_start=warm,
-        steps_per_s=(steps - start_steps) / max(time.perf_counter() - start, 1e-9)))
-    status = {"state": "finished", "num_timesteps": steps, "checkpoint": latest_checkpoint(run_dir)}
-    _write_json(status_path, status)
-    venv.close()
-    return status
-
-
-def _warm_start(source: Path, config: TrainConfig, venv: VecEnv, run_dir: Path):
-    """(model, venv) continuing from the finished run in ``source``."""
-    if not (source / "model.zip").exists():
-        raise ValueError(f"cannot warm-start from {source}: it holds no finished model.zip")
-    if (source / "vecnormalize.pkl").exists() and isinstance(venv, VecNormalize):
-        venv = VecNormalize.load(str(source / "vecnormalize.pkl"), venv.venv)
-    model = algorithm_class(config.algo).load(source / "model.zip", env=venv, device="cpu")
-    model.tensorboard_log = str(run_dir / "tb")
-    model.set_random_seed(config.seed)
-    return model, venv
-
-
-def _read_manifest(run_dir: Path) -> dict:
-    path = run_dir / "manifest.json"
-    return json.loads(path.read_text()) if path.exists() else {}
+# ----------------------------------------------------------------------------- run folders
+def _read_status(run_dir: Path) -> dict | None:
+    path = run_dir / "status.json"
+    return read_json(path, "run status") if path.exists() else None
 
 
 def load_run_config(run_dir: Path) -> TrainConfig:
     path = Path(run_dir) / "config.json"
     if not path.exists():
-        raise ValueError(f"{run_dir} is not a training run (no config.json)")
-    return TrainConfig(**json.loads(path.read_text()))
+        raise InputError(f"{run_dir} is not a training run (no config.json)")
+    return TrainConfig(**read_json(path, "run config"))
+
+
+def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> str:
+    """What :func:`train_run` will do in ``run_dir``: "start", "resume", "extend" (a finished
+    run trained on to more steps) or "finished" (nothing left); InputError if the folder is in
+    use, holds a run with other settings, or an unfinished run without ``resume``."""
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise InputError(f"run folder {run_dir} exists and is not a folder")
+    with folder_lock(run_dir, "run folder", create=False):
+        pass  # only checks that no other process trains there now
+    status = _read_status(run_dir)
+    if status is None:
+        return "start"
+    stored = load_run_config(run_dir)
+    old = stored.model_dump(mode="json")
+    new = config.model_dump(mode="json")
+    changed = differences({**old, "total_steps": 0}, {**new, "total_steps": 0})
+    if changed:
+        raise InputError(f"{run_dir} holds a run made with other settings "
+                         f"({'; '.join(changed[:4])}); train into another --out")
+    done = int(status["num_timesteps"])
+    if status["state"] == "finished":
+        if config.total_steps > done:
+            return "extend"
+        if config.total_steps != stored.total_steps and config.total_steps < done:
+            raise InputError(f"{run_dir} is already trained for {done} steps, more than the "
+                             f"{config.total_steps} asked for; train into another --out")
+        return "finished"
+    if not resume:
+        raise InputError(f"{run_dir} holds an unfinished run; continue it with --resume")
+    return "resume"
+
+
+def _env_stack(venv: VecEnv) -> tuple[VecNormalize | None, DummyVecEnv]:
+    if isinstance(venv, VecNormalize):
+        return venv, venv.venv
+    return None, venv
+
+
+def _monitor(env: gym.Env) -> Monitor:
+    while not isinstance(env, Monitor):
+        env = env.env
+    return env
+
+
+class _Run:
+    """One training process in a run folder: checkpoints, their restore, timings."""
+
+    def __init__(self, run_dir: Path, config: TrainConfig, venv: VecEnv,
+                 wall_before_s: float) -> None:
+        self.run_dir, self.config, self.venv = run_dir, config, venv
+        self.wall_before_s = wall_before_s
+        self.start = time.perf_counter()
+        self.curve: LearningCurve | None = None
+
+    @property
+    def wall_s(self) -> float:
+        return self.wall_before_s + time.perf_counter() - self.start
+
+    def checkpoint(self, model: PPO, state: str = "running") -> int:
+        folder = self.run_dir / "checkpoints"
+        folder.mkdir(exist_ok=True)
+        steps = int(model.num_timesteps)
+        model.save(folder / f"model_{steps}.zip")
+        normalize, dummy = _env_stack(self.venv)
+        if normalize is not None:
+            normalize.save(str(folder / f"vecnormalize_{steps}.pkl"))
+        snapshot = {
+            "envs": [{"reach": env.unwrapped.snapshot(),
+                      "monitor_rewards": list(_monitor(env).rewards)} for env in dummy.envs],
+            "returns": None if normalize is None else normalize.returns.copy(),
+            "rng": {"torch": th.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002 - SB3 seeds it
+                    "python": random.getstate()},
+            "curve": self.curve.state() if self.curve is not None else None,
+        }
+        with (folder / f"state_{steps}.pkl").open("wb") as f:
+            pickle.dump(snapshot, f)
+        write_json(self.run_dir / "status.json", {
+            "state": state, "num_timesteps": steps, "checkpoint": steps,
+            "wall_time_s": self.wall_s})
+        return steps
+
+    def restore(self, checkpoint: int) -> tuple[PPO, dict | None]:
+        """The model at ``checkpoint`` with every env and random state as it was then."""
+        folder = self.run_dir / "checkpoints"
+        normalize, dummy = _env_stack(self.venv)
+        if normalize is not None and (folder / f"vecnormalize_{checkpoint}.pkl").exists():
+            self.venv = VecNormalize.load(str(folder / f"vecnormalize_{checkpoint}.pkl"), dummy)
+            normalize = self.venv
+        model = algorithm_class(self.config.algo).load(folder / f"model_{checkpoint}.zip",
+                                                       env=self.venv, device="cpu")
+        state_path = folder / f"state_{checkpoint}.pkl"
+        if not state_path.exists():  # a checkpoint of an older avmc: fresh episodes
+            model.set_random_seed(self.config.seed + 7919 * checkpoint)
+            return model, None
+        with state_path.open("rb") as f:
+            snapshot = pickle.load(f)
+        for env, saved in zip(dummy.envs, snapshot["envs"], strict=True):
+            env.unwrapped.restore(saved["reach"])
+            _monitor(env).rewards = list(saved["monitor_rewards"])
+            _monitor(env).needs_reset = False
+        if normalize is not None and snapshot["returns"] is not None:
+            normalize.returns = snapshot["returns"]
+        th.set_rng_state(snapshot["rng"]["torch"])
+        np.random.set_state(snapshot["rng"]["numpy"])  # noqa: NPY002 - SB3 seeds it
+        random.setstate(snapshot["rng"]["python"])
+        return model, snapshot["curve"]
+
+
+def train_run(
+    run_dir: Path, config: TrainConfig, resume: bool = False, warm_start: Path | None = None
+) -> dict:
+    """Train (start, resume or extend) one run in ``run_dir``; returns its final status.
+
+    ``warm_start``: a finished run folder whose policy, critics and normalisation statistics
+    this run starts from (its own step count starts at 0).
+    """
+    run_dir = Path(run_dir)
+    action = plan_run(run_dir, config, resume)
+    if action == "finished":
+        return _read_status(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with folder_lock(run_dir, "run folder"):
+        return _train_locked(run_dir, config, action, warm_start)
+
+
+def _train_locked(run_dir: Path, config: TrainConfig, action: str,
+                  warm_start: Path | None) -> dict:
+    set_torch_threads(config.torch_threads)
+    status = _read_status(run_dir) or {}
+    write_json(run_dir / "config.json", config.model_dump(mode="json"))
+    checkpoint = status.get("checkpoint") if action in ("resume", "extend") else None
+    start_steps = checkpoint or 0
+    run = _Run(run_dir, config, make_vec_env(config, config.seed),
+               status.get("wall_time_s", 0.0) if checkpoint is not None else 0.0)
+    curve_state = None
+    if checkpoint is not None:
+        model, curve_state = run.restore(checkpoint)
+        # the curve continues from the checkpoint: drop rows written after it
+        rows = [r for r in read_csv_rows(run_dir / "curve.csv")
+                if int(r["timesteps"]) <= checkpoint]
+        write_csv_rows(run_dir / "curve.csv", CURVE_FIELDS, rows)
+        evals = [r for r in read_csv_rows(run_dir / "evaluations.csv")
+                 if int(r["timesteps"]) <= checkpoint]
+        write_csv_rows(run_dir / "evaluations.csv", EVAL_FIELDS, evals)
+        first_episode = len(rows)
+        last_eval = int(evals[-1]["timesteps"]) if evals else 0
+    else:
+        for stale in ("curve.csv", "evaluations.csv", "status.json"):
+            (run_dir / stale).unlink(missing_ok=True)
+        if warm_start is not None:
+            model = _warm_start(Path(warm_start), run, run_dir)
+        else:
+            model = build_model(config, run.venv, run_dir)
+        first_episode, last_eval = 0, 0
+    previous = _read_manifest(run_dir) if checkpoint is not None else {}
+    segments = [*previous.get("segments", []), {"from_steps": start_steps, "action": action}]
+    warm = str(warm_start) if warm_start is not None else previous.get("warm_start")
+    timestep = run.venv.unwrapped.envs[0].unwrapped.scene.timestep_s
+    run.curve = LearningCurve(run_dir / "curve.csv", first_episode, timestep, curve_state)
+    callbacks = CallbackList([
+        run.curve,
+        Checkpointer(run, config.checkpoint_every, start_steps),
+        HeldOutEvaluation(run_dir, config, last_eval),
+        Progress(config.total_steps, f"{config.algo} {config.env.configuration} "
+                                     f"seed {config.seed}"),
+    ])
+    write_json(run_dir / "manifest.json", manifest(
+        config.seed, run.wall_before_s, resumed_from=checkpoint, state="running",
+        warm_start=warm, segments=segments))
+    model.learn(total_timesteps=max(config.total_steps - start_steps, 1), callback=callbacks,
+                reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
+    model.save(run_dir / "model.zip")
+    vec_normalize = model.get_vec_normalize_env()
+    if vec_normalize is not None:
+        vec_normalize.save(str(run_dir / "vecnormalize.pkl"))
+    steps = run.checkpoint(model, state="finished")  # a finished run can be extended later
+    segments[-1].update(to_steps=steps, wall_s=time.perf_counter() - run.start)
+    write_json(run_dir / "manifest.json", manifest(
+        config.seed, run.wall_s, resumed_from=checkpoint, state="finished", num_timesteps=steps,
+        warm_start=warm, segments=segments,
+        steps_per_s=(steps - start_steps) / max(time.perf_counter() - run.start, 1e-9)))
+    run.venv.close()
+    return _read_status(run_dir)
+
+
+def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
+    """A model continuing from the finished run in ``source`` (its normalisation too)."""
+    if not (source / "model.zip").exists():
+        raise InputError(f"cannot warm-start from {source}: it holds no finished model.zip")
+    normalize, dummy = _env_stack(run.venv)
+    if (source / "vecnormalize.pkl").exists() and normalize is not None:
+        run.venv = VecNormalize.load(str(source / "vecnormalize.pkl"), dummy)
+    model = algorithm_class(run.config.algo).load(source / "model.zip", env=run.venv,
+                                                  device="cpu")
+    model.tensorboard_log = str(run_dir / "tb")
+    model.set_random_seed(run.config.seed)
+    return model
+
+
+def _read_manifest(run_dir: Path) -> dict:
+    path = run_dir / "manifest.json"
+    return read_json(path, "run manifest") if path.exists() else {}

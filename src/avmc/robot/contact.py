@@ -22,6 +22,9 @@ from numba import njit
 
 from avmc.robot.kinematics import DataViews, chain_mask, point_jacobian
 
+__all__ = ["apply_obstacle_forces", "capsule_sphere_penetration", "ContactGeoms",
+           "obstacle_reaction", "ObstacleSet"]
+
 
 @dataclass(frozen=True)
 class ContactGeoms:

@@ -14,6 +14,8 @@ import mujoco
 import numpy as np
 from numba import njit
 
+__all__ = ["chain_mask", "DataViews", "node_kinematics", "point_jacobian", "reach_configuration"]
+
 
 @dataclass(frozen=True)
 class DataViews:
@@ -83,3 +85,42 @@ def node_kinematics(
             for j in range(nv):
                 v += jac[c, j] * qvel[j]
             velocity_out[i, c] = v
+
+
+def reach_configuration(
+    model: mujoco.MjModel,
+    scratch: mujoco.MjData,
+    site_id: int,
+    target_m: np.ndarray,
+    start_q_rad: np.ndarray,
+    iterations: int = 200,
+    tolerance_m: float = 1e-4,
+    damping: float = 1e-2,
+    posture_gain: float = 0.1,
+) -> np.ndarray:
+    """Joint angles that put ``site_id`` at ``target_m``, from ``start_q_rad``.
+
+    Damped least squares on the site position, q <- q + J^T (J J^T + d^2 I)^-1 e, with a small
+    null-space pull back toward the start pose and the joint limits enforced; ``scratch`` is an
+    MjData of ``model`` whose state is overwritten. Returns the best configuration found.
+    """
+    q = np.array(start_q_rad, dtype=float)
+    low, high = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    jac = np.empty((3, model.nv))
+    best_q, best_error = q.copy(), np.inf
+    eye = np.eye(model.nv)
+    for _ in range(iterations):
+        scratch.qpos[:] = q
+        mujoco.mj_kinematics(model, scratch)
+        mujoco.mj_comPos(model, scratch)
+        error = np.asarray(target_m) - scratch.site_xpos[site_id]
+        norm = float(np.linalg.norm(error))
+        if norm < best_error:
+            best_q, best_error = q.copy(), norm
+        if norm < tolerance_m:
+            break
+        mujoco.mj_jacSite(model, scratch, jac, None, site_id)
+        pinv = jac.T @ np.linalg.inv(jac @ jac.T + damping**2 * np.eye(3))
+        step = pinv @ error + posture_gain * (eye - pinv @ jac) @ (start_q_rad - q)
+        q = np.clip(q + step, low, high)
+    return best_q

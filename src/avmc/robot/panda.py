@@ -10,6 +10,12 @@ from importlib import resources
 
 import numpy as np
 
+from avmc.errors import InputError
+
+__all__ = ["dh_frames", "DH_TABLE", "FLANGE_OFFSET_M", "HAND_YAW_RAD", "JOINT_LOWER_RAD",
+           "JOINT_NAMES", "JOINT_UPPER_RAD", "JOINT_VELOCITY_LIMIT_RAD_S", "N_JOINTS", "panda_xml",
+           "READY_POSE_RAD", "TCP_OFFSET_M", "torque_limits_nm", "TORQUE_LIMITS_NM"]
+
 N_JOINTS = 7
 
 # Franka's modified (Craig) DH table: rows (a_m, d_m, alpha_rad); joint angle adds to theta.
@@ -38,7 +44,6 @@ TORQUE_LIMITS_NM: dict[str, np.ndarray] = {
 }
 
 JOINT_NAMES = tuple(f"joint{i}" for i in range(1, N_JOINTS + 1))
-ARM_BODY_NAMES = tuple(f"link{i}" for i in range(8)) + ("hand",)
 
 
 def panda_xml() -> str:
@@ -51,7 +56,7 @@ def torque_limits_nm(preset: str) -> np.ndarray:
     try:
         return TORQUE_LIMITS_NM[preset].copy()
     except KeyError:
-        raise ValueError(
+        raise InputError(
             f"unknown torque-limit preset {preset!r}; allowed: {', '.join(TORQUE_LIMITS_NM)}"
         ) from None
 

@@ -1,6 +1,6 @@
 """Seeded reaching scenarios: start pose, target and compliant obstacles "extremely nearby".
 
-Distribution (documented in docs/scenarios.md):
+Distribution (docs/design-choices.md, "Scenario distribution"):
 
 * start: the ready pose plus uniform joint noise of +-0.05 rad;
 * target: uniform in the box x 0.35-0.65 m, y -0.3-0.3 m, z 0.2-0.6 m (world frame, base at origin);
@@ -21,7 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from avmc.errors import InputError
 from avmc.robot import panda
+
+__all__ = ["CompliantSphere", "sample_scenario", "sample_scenarios", "Scenario",
+           "ScenarioDistribution", "split_rng", "SPLITS"]
 
 SPLITS = ("train", "eval")
 
@@ -64,16 +68,16 @@ class ScenarioDistribution:
 
     def __post_init__(self) -> None:
         if self.n_obstacles < 0:
-            raise ValueError(f"n_obstacles must be >= 0, got {self.n_obstacles}")
+            raise InputError(f"n_obstacles must be >= 0, got {self.n_obstacles}")
         for name in ("obstacle_radius_m", "obstacle_path_offset_m",
                      "obstacle_lateral_clearance_m", "stiffness_n_per_m"):
             low, high = getattr(self, name)
             if not low <= high:
-                raise ValueError(f"{name} must satisfy low <= high, got {(low, high)}")
+                raise InputError(f"{name} must satisfy low <= high, got {(low, high)}")
         if self.obstacle_radius_m[0] <= 0 or self.stiffness_n_per_m[0] <= 0:
-            raise ValueError("obstacle radius and stiffness must be positive")
+            raise InputError("obstacle radius and stiffness must be positive")
         if np.any(np.asarray(self.target_low_m) > np.asarray(self.target_high_m)):
-            raise ValueError("target_low_m must not exceed target_high_m")
+            raise InputError("target_low_m must not exceed target_high_m")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -133,7 +137,7 @@ def _sample_obstacles(
 def split_rng(seed: int, split: str) -> np.random.Generator:
     """An independent random stream per split ("train" or "eval") of one root seed."""
     if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; allowed: {', '.join(SPLITS)}")
+        raise InputError(f"unknown split {split!r}; allowed: {', '.join(SPLITS)}")
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(SPLITS.index(split),)))
 
 

@@ -18,6 +18,9 @@ from avmc.robot.contact import ContactGeoms, ObstacleSet, apply_obstacle_forces
 from avmc.robot.kinematics import DataViews
 from avmc.robot.scenario import Scenario
 
+__all__ = ["ARM_CONTACT_GEOMS", "default_camera", "max_abs", "Scene", "scene_xml", "StepResult",
+           "STIFFNESS_COLOUR_RANGE_N_PER_M", "stiffness_rgba", "UNSTABLE_SPEED_RAD_S"]
+
 ARM_CONTACT_GEOMS = (
     "link0_geom", "link1_geom", "link2_geom", "link3_geom", "link4_geom", "link5_geom",
     "link6_geom", "link7_geom", "hand_geom", "finger_left_geom", "finger_right_geom",
@@ -156,6 +159,19 @@ class Scene:
         """Put the arm in a given state (target and obstacles stay); kinematics refreshed."""
         self.data.qpos[:] = qpos_rad
         self.data.qvel[:] = qvel_rad_s
+        mujoco.mj_step1(self.model, self.data)
+
+    def integration_state(self) -> np.ndarray:
+        """Everything MuJoCo integrates from (time, qpos, qvel, warm start, ...), a copy."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def restore_integration_state(self, state: np.ndarray) -> None:
+        """Go back to an :meth:`integration_state` of the current scenario; kinematics
+        refreshed."""
+        mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_step1(self.model, self.data)
 
     def step(self, motor_torque_nm: np.ndarray) -> StepResult:

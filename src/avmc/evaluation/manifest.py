@@ -9,6 +9,8 @@ from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
+__all__ = ["git_commit", "manifest", "package_versions", "PACKAGES"]
+
 PACKAGES = ("avmc", "mujoco", "numpy", "numba", "gymnasium", "scipy", "optuna",
             "stable-baselines3", "torch")
 

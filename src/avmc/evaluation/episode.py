@@ -1,0 +1,79 @@
+"""The episode loop: one deterministic episode of a policy in a ReachEnv, recorded step by step.
+
+Everything that plays an episode (evaluation, rendering, the advisor's feedback, certificate
+checks) goes through :func:`run_episode`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avmc.envs.reach import ReachEnv
+from avmc.robot.scenario import Scenario
+
+__all__ = ["EpisodeTrace", "Policy", "run_episode"]
+
+Policy = Callable[[np.ndarray], np.ndarray]  # observation -> action in [-1, 1]^n
+
+
+@dataclass
+class EpisodeTrace:
+    """Per-step arrays of one episode (T steps; T < episode_steps if it ended early)."""
+
+    time_s: np.ndarray  # (T,)
+    error_m: np.ndarray  # (T,) end-effector error after each step
+    force_rep_n: np.ndarray  # (T,) F_rep after each step
+    reward: np.ndarray  # (T,) the env's reward (eq. 9)
+    gains: np.ndarray  # (T, n_action) Kp..., Kd..., alpha, beta in SI units
+    torque_nm: np.ndarray  # (T, nv) tau, eq. 4
+    unstable: bool  # ended by an unstable simulation or an invalid action
+    observations: np.ndarray  # (T + 1, obs_dim) from the reset on (not saved to traces.npz)
+    tank_energy_j: np.ndarray | None = None  # (T,) with the passivity filter on
+    filter_active: np.ndarray | None = None  # (T,) 1 where the filter changed the gains
+    refused_energy_j: np.ndarray | None = None  # (T,)
+    frames: list[np.ndarray] = field(default_factory=list)  # rendered images, if asked for
+
+
+def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
+                frame_every: int | None = None) -> EpisodeTrace:
+    """Play ``scenario`` with ``policy`` until the env truncates or terminates.
+
+    ``frame_every``: also render a frame after the reset and every that many steps (the env
+    must have ``render_mode="rgb_array"``).
+    """
+    obs, _ = env.reset(options={"scenario": scenario})
+    steps = env.config.episode_steps
+    error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
+    gains = np.full((steps, env.gain_box.action_dim), np.nan)
+    torque = np.zeros((steps, env.scene.model.nv))
+    filtered = env.tank is not None
+    tank, active, refused = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    observations = np.zeros((steps + 1, obs.shape[0]), dtype=obs.dtype)
+    observations[0] = obs
+    frames = [env.render()] if frame_every else []
+    unstable = False
+    t = 0
+    for t in range(steps):
+        obs, r, terminated, truncated, info = env.step(policy(obs))
+        observations[t + 1] = obs
+        error[t], force[t], reward[t] = info["error_m"], info["force_rep_n"], r
+        if env.last_gains is not None:
+            g = env.last_gains
+            gains[t] = np.concatenate([g.stiffness_n_per_m, g.damping_n_s_per_m, g.coordination])
+        torque[t] = env.last_torque_nm
+        if filtered and "tank_energy_j" in info:
+            tank[t], active[t] = info["tank_energy_j"], info["filter_active"]
+            refused[t] = info["filter_refused_j"]
+        if frame_every and t % frame_every == frame_every - 1:
+            frames.append(env.render())
+        if terminated or truncated:
+            unstable = bool(info.get("unstable") or info.get("invalid_action"))
+            break
+    n = t + 1
+    time_s = env.scene.timestep_s * np.arange(1, n + 1)
+    filter_arrays = (tank[:n], active[:n], refused[:n]) if filtered else (None, None, None)
+    return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], gains[:n], torque[:n], unstable,
+                        observations[: n + 1], *filter_arrays, frames=frames)

@@ -1,0 +1,140 @@
+"""Per-episode metrics of a reaching trace and their summaries (mean, 95 % CI, n)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import ClassVar
+
+import numpy as np
+
+from avmc.evaluation.stats import Summary
+
+__all__ = [
+    "EpisodeMetrics",
+    "MetricSummaries",
+    "SUCCESS_RADIUS_M",
+    "episode_metrics",
+    "summarise",
+]
+
+SUCCESS_RADIUS_M = 0.12  # the paper's success threshold
+# Error-rate sign changes slower than this [m/s] are ignored when counting oscillations.
+OSCILLATION_DEADBAND_M_S = 0.01
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """What one episode achieved (SI units)."""
+
+    final_error_m: float
+    reach_time_s: float  # first time the error < 0.12 m; NaN if never
+    success: bool  # final error < 0.12 m
+    peak_force_n: float
+    mean_force_n: float
+    contact_fraction: float
+    episode_return: float
+    torque_rms_nm: float
+    overshoot_m: float  # largest rebound of the error above its running minimum
+    oscillation_count: int  # sign changes of the error rate beyond the deadband
+    unstable: bool
+    filter_active_fraction: float = math.nan  # steps where the passivity filter changed gains
+    refused_energy_j: float = math.nan  # energy the filter refused to inject
+
+
+def episode_metrics(
+    error_m: np.ndarray,
+    force_rep_n: np.ndarray,
+    reward: np.ndarray,
+    torque_nm: np.ndarray,
+    timestep_s: float,
+    unstable: bool = False,
+    filter_active: np.ndarray | None = None,
+    refused_energy_j: np.ndarray | None = None,
+) -> EpisodeMetrics:
+    """Metrics from per-step arrays (error after each step, F_rep, reward, torques (T, nv))."""
+    below = np.nonzero(error_m < SUCCESS_RADIUS_M)[0]
+    reach_time = float((below[0] + 1) * timestep_s) if below.size else math.nan
+    rate = np.diff(error_m) / timestep_s
+    signs = np.sign(rate[np.abs(rate) > OSCILLATION_DEADBAND_M_S])
+    final = float(error_m[-1])
+    return EpisodeMetrics(
+        final_error_m=final,
+        reach_time_s=reach_time,
+        success=bool(final < SUCCESS_RADIUS_M and not unstable),
+        peak_force_n=float(force_rep_n.max(initial=0.0)),
+        mean_force_n=float(force_rep_n.mean()),
+        contact_fraction=float(np.mean(force_rep_n > 0.0)),
+        episode_return=float(reward.sum()),
+        torque_rms_nm=float(np.sqrt(np.mean(torque_nm**2))),
+        overshoot_m=float(np.max(error_m - np.minimum.accumulate(error_m), initial=0.0)),
+        oscillation_count=int(np.count_nonzero(np.diff(signs))),
+        unstable=unstable,
+        filter_active_fraction=(float(np.mean(filter_active)) if filter_active is not None
+                                else math.nan),
+        refused_energy_j=(float(np.sum(refused_energy_j)) if refused_energy_j is not None
+                          else math.nan),
+    )
+
+
+@dataclass(frozen=True)
+class MetricSummaries:
+    """Every metric over a set of episodes, as :class:`Summary` (the keys of metrics.json).
+
+    Reach time is summarised over the episodes that reached; the passivity filter's figures
+    are None when the filter was off.
+    """
+
+    final_error_m: Summary
+    reach_time_s: Summary
+    success_rate: Summary
+    peak_force_n: Summary
+    mean_force_n: Summary
+    contact_fraction: Summary
+    episode_return: Summary
+    torque_rms_nm: Summary
+    overshoot_m: Summary
+    oscillation_count: Summary
+    unstable_rate: Summary
+    filter_active_fraction: Summary | None = None
+    refused_energy_j: Summary | None = None
+
+    # metrics.json key -> the EpisodeMetrics field it summarises
+    EPISODE_FIELD: ClassVar = {"success_rate": "success", "unstable_rate": "unstable"}
+    # metrics.json calls the return "return" (a Python keyword)
+    JSON_KEY: ClassVar = {"episode_return": "return"}
+
+    def to_dict(self) -> dict[str, dict]:
+        return {self.JSON_KEY.get(f.name, f.name): asdict(getattr(self, f.name))
+                for f in fields(self) if getattr(self, f.name) is not None}
+
+    @classmethod
+    def from_dict(cls, record: dict) -> MetricSummaries:
+        """From the dict of :meth:`to_dict` (null numbers as NaN); ValueError if incomplete."""
+        values = {}
+        for f in fields(cls):
+            key = cls.JSON_KEY.get(f.name, f.name)
+            item = record.get(key)
+            if item is None:
+                if f.default is None:
+                    continue
+                raise ValueError(f"metric {key!r} missing")
+            try:
+                mean, ci95 = (math.nan if item.get(k) is None else float(item[k])
+                              for k in ("mean", "ci95"))
+                values[f.name] = Summary(mean, ci95, int(item["n"]))
+            except (AttributeError, KeyError, TypeError, ValueError):
+                raise ValueError(f"metric {key!r} is not a summary: {item!r}") from None
+        return cls(**values)
+
+
+def summarise(episodes: list[EpisodeMetrics]) -> MetricSummaries:
+    """Every metric over ``episodes``; the filter's figures only when the filter was on."""
+    filtered = any(math.isfinite(e.filter_active_fraction) for e in episodes)
+    values = {}
+    for f in fields(MetricSummaries):
+        source = MetricSummaries.EPISODE_FIELD.get(f.name, f.name)
+        if f.default is None and not filtered:
+            continue
+        values[f.name] = Summary.of([float(getattr(e, source)) for e in episodes])
+    return MetricSummaries(**values)

@@ -1,0 +1,241 @@
+"""What run folders are made of, read and written in one place.
+
+* JSON: strict (a non-finite number is written as ``null``, never as the literal ``NaN`` that
+  other JSON readers reject), written atomically (a kill never leaves half a file), with every
+  secret the process knows (the API key in ``OPENAI_API_KEY``) replaced by ``[redacted]``; a
+  file that cannot be read is named in the error.
+* CSV logs (learning curves, evaluations during training): appended row by row, rewritten
+  atomically.
+* Output folders and files are checked before the work that fills them starts.
+"""
+
+from __future__ import annotations
+
+import csv
+import errno
+import fcntl
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avmc.errors import InputError
+
+__all__ = [
+    "CURVE_FIELDS",
+    "CsvLog",
+    "differences",
+    "folder_lock",
+    "prepare_output_dir",
+    "prepare_output_file",
+    "read_csv_rows",
+    "read_json",
+    "read_learning_curve",
+    "redact",
+    "to_json",
+    "write_csv_rows",
+    "write_json",
+    "write_text",
+]
+
+SECRET_ENV_VARS = ("OPENAI_API_KEY",)
+REDACTED = "[redacted]"
+# One row per finished training episode (curve.csv of a training run).
+CURVE_FIELDS = ("episode", "timesteps", "return", "final_error_m", "reach_time_s",
+                "peak_force_n", "lyapunov_multiplier", "decrease_rate_batch")
+
+
+# ----------------------------------------------------------------------------- secrets
+def _secrets() -> list[str]:
+    return [v for name in SECRET_ENV_VARS if len(v := os.environ.get(name, "")) >= 4]
+
+
+def redact(text: str) -> str:
+    """``text`` with every known secret replaced by ``[redacted]``."""
+    for secret in _secrets():
+        text = text.replace(secret, REDACTED)
+    return text
+
+
+# ----------------------------------------------------------------------------- JSON
+def _finite(value: Any) -> Any:
+    """A copy with NaN/inf floats as None and numpy scalars/arrays as Python values."""
+    if isinstance(value, dict):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _finite(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def to_json(record: Any, indent: int | None = 2) -> str:
+    """Strict JSON text of ``record`` (non-finite numbers as null), secrets redacted."""
+    return redact(json.dumps(_finite(record), indent=indent, allow_nan=False))
+
+
+def write_text(path: Path, text: str) -> Path:
+    """Write ``text`` atomically (temporary file, then rename), secrets redacted."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(redact(text))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_json(path: Path, record: Any) -> Path:
+    """Write ``record`` as strict JSON, atomically, secrets redacted."""
+    return write_text(path, to_json(record) + "\n")
+
+
+def read_json(path: Path, what: str = "file") -> Any:
+    """The JSON in ``path``; InputError naming the file if it is missing or not valid JSON."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"{what} {path} cannot be read: {err}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{what} {path} is not valid JSON: {err}") from None
+
+
+def differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """``key old -> new`` for every (nested, dotted) key whose value differs."""
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key} {a!r} -> {b!r}")
+    return out
+
+
+# ----------------------------------------------------------------------------- CSV
+def read_csv_rows(path: Path) -> list[dict[str, str]]:
+    """Rows of a CSV file with a header; [] if it does not exist."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_csv_rows(path: Path, fields, rows: list[dict]) -> None:
+    """Rewrite a CSV file atomically."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+class CsvLog:
+    """A CSV file that grows by one row at a time (created with its header if missing)."""
+
+    def __init__(self, path: Path, fields) -> None:
+        self.path, self.fields = Path(path), tuple(fields)
+        if not self.path.exists():
+            write_csv_rows(self.path, self.fields, [])
+
+    def append(self, row: dict) -> None:
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
+
+
+def read_learning_curve(folder: Path) -> dict[str, np.ndarray] | None:
+    """The columns of ``folder/curve.csv`` as float arrays; None if it has no row yet."""
+    rows = read_csv_rows(Path(folder) / "curve.csv")
+    if not rows:
+        return None
+    return {k: np.array([float(r[k]) if r[k] not in ("", None) else math.nan for r in rows])
+            for k in rows[0]}
+
+
+# ----------------------------------------------------------------------------- outputs
+def _check_writable(folder: Path, what: str) -> None:
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".avmc-write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        reason = "no space left on the device" if err.errno == errno.ENOSPC else err.strerror
+        raise InputError(f"{what} {folder} is not writable: {reason}") from None
+
+
+def prepare_output_dir(path: Path, what: str = "output folder") -> Path:
+    """Create ``path`` (and parents) and check it can be written, before any work starts."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{what} {path} exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"cannot create {what} {path}: {err.strerror}") from None
+    _check_writable(path, what)
+    return path
+
+
+def prepare_output_file(path: Path, suffixes: tuple[str, ...] = (),
+                        what: str = "output file") -> Path:
+    """Check that ``path`` can be written (its folder exists or can be made, it is not a
+    folder, its suffix is one of ``suffixes``), before any work starts."""
+    path = Path(path)
+    if suffixes and path.suffix not in suffixes:
+        listed = ", ".join(suffixes[:-1]) + (f" or {suffixes[-1]}" if len(suffixes) > 1
+                                               else suffixes[-1])
+        raise InputError(f"{what} must end in {listed}, got {str(path)!r}")
+    if path.is_dir():
+        raise InputError(f"{what} {path} is a folder")
+    prepare_output_dir(path.parent, f"the folder of {what}")
+    return path
+
+
+@contextmanager
+def folder_lock(folder: Path, what: str = "folder", create: bool = True) -> Iterator[None]:
+    """Hold ``folder/.lock`` exclusively while the block runs; InputError at once if another
+    process holds it. The lock goes with the process (a killed run leaves none behind).
+    ``create=False``: only check, if the folder exists, that nobody holds it."""
+    folder = Path(folder)
+    if not create and not (folder / ".lock").exists():
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="ignore").strip() or "another process"
+            raise InputError(f"{what} {folder} is in use by {holder}; wait for it or use "
+                             f"another folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"avmc process {os.getpid()}".encode(), 0)
+        try:
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
