@@ -10,14 +10,15 @@ RUNS   ?= runs
 # MuJoCo's offscreen renderer without a display (works without a GPU here).
 export MUJOCO_GL ?= egl
 
-.PHONY: run test install bench lint clean
+.PHONY: run test test-fast install bench lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build)
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e ".[rl,llm,ray,dev]"
+	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build); elsewhere
+	# than this machine: make install TORCH_INDEX=https://download.pytorch.org/whl/cpu
+	$(BIN)/pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(BIN)/pip install --quiet -e ".[all,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -27,9 +28,15 @@ SCALE ?= quick
 run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
+# The full suite, what CI runs (a few minutes on 2 cores).
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q
+
+# The development loop: everything but the tests marked slow (under a minute).
+test-fast: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
