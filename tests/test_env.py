@@ -92,7 +92,8 @@ def test_nan_action_ends_episode_flagged():
     assert np.isfinite(reward) and reward < 0 and np.all(np.isfinite(obs))
 
 
-def test_exploding_gains_end_episode_flagged_without_exception():
+def test_exploding_gains_end_episode_flagged_without_exception(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warning to MUJOCO_LOG.TXT in the cwd
     env = ReachEnv(stiffness_range_n_per_m=(1e9, 1e10), damping_range_n_s_per_m=(1e7, 1e8),
                    torque_limit="paper")
     # with clipping at 120 N m nothing explodes, so lift the limit to make the physics fail

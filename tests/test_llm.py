@@ -1,6 +1,7 @@
 """The LLM advisor: Guidance parsing, shaping, the offline encoder, the openai backend against a
 local chat-completions server, records and cache, and a tiny 3-stage refinement."""
 
+import contextlib
 import json
 import threading
 import time
@@ -81,7 +82,8 @@ class ChatServer:
                 self.send_header("content-length", str(len(data)))
                 self.send_header("retry-after-ms", "10")
                 self.end_headers()
-                self.wfile.write(data)
+                with contextlib.suppress(BrokenPipeError):  # the client gave up waiting
+                    self.wfile.write(data)
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
@@ -185,8 +187,12 @@ def test_endpoint_without_structured_output_is_parsed_tolerantly(chat):
                            (200, json.dumps(GOOD)), http_retries=0)
     call = advisor.advise(TASK, None, 1)
     assert call.parsed() == Guidance(**GOOD)
-    assert "response_format" in server.requests[0]["body"]
-    assert "response_format" not in server.requests[1]["body"]
+    formats = [r["body"].get("response_format", {}).get("type") for r in server.requests]
+    assert formats == ["json_schema", "json_object"]
+    # remembered for this server: the next call starts without json_schema
+    server.replies.append((200, json.dumps({**GOOD, "rationale": "again"})))
+    advisor.advise("another task", None, 1)
+    assert server.requests[-1]["body"]["response_format"]["type"] == "json_object"
 
 
 def test_an_answer_cannot_widen_the_gain_box_or_exceed_bounds(chat):
@@ -371,3 +377,61 @@ def test_refinement_with_the_openai_backend_writes_no_key(monkeypatch, tmp_path,
     for path in tmp_path.rglob("*"):  # models, statistics, logs, records, cache: all of it
         if path.is_file():
             assert KEY.encode() not in path.read_bytes(), path
+
+
+def test_a_hanging_server_costs_at_most_the_calls_deadline(chat):
+    messages: list[str] = []
+    server, advisor = chat(*[(200, {"sleep_s": 5.0})] * 9, timeout_s=1.0, deadline_s=2.5,
+                           attempts=3, http_retries=2, backoff_s=0.05)
+    advisor.log = messages.append
+    start = time.perf_counter()
+    call = advisor.advise(TASK, None, 1)
+    assert time.perf_counter() - start < 4.0  # not 9 x 30 s
+    assert call.fallback and any("deadline" in e for e in call.errors)
+    assert messages and all("giving up in" in m for m in messages[:-1])
+    assert "offline advisor answers" in messages[-1]
+
+
+@pytest.mark.slow
+def test_a_key_that_the_server_echoes_reaches_no_file(monkeypatch, tmp_path):
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)
+    monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))
+    echo = json.dumps({**GOOD, "rationale": f"you sent Authorization: Bearer {KEY}"})
+    server = ChatServer([(401, f"invalid key Bearer {KEY}"), (200, echo), (200, echo),
+                         (200, echo)])
+    try:
+        overrides = tmp_path / "tiny.toml"
+        overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
+        out = tmp_path / "refine"
+        assert main(["refine", "--stages", "3", "--steps", "3072", "--eval-episodes", "1",
+                     "--config-file", str(overrides), "--llm", "openai", "--llm-base-url",
+                     server.url, "--llm-model", "scripted", "--out", str(out)]) == 0
+    finally:
+        server.close()
+    record = json.loads((out / "refine.json").read_text())
+    assert record["stages"][0]["advisor"]["fallback"]  # the 401 is not retried
+    assert any("401" in e for e in record["stages"][0]["advisor"]["errors"])
+    written = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert any("[redacted]" in p.read_text(errors="ignore") for p in written)
+    for path in written:
+        assert KEY.encode() not in path.read_bytes(), path
+
+
+@pytest.mark.slow
+def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys):
+    overrides = tmp_path / "tiny.toml"
+    overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
+    out = tmp_path / "refine"
+    base = ["refine", "--steps", "3072", "--eval-episodes", "1", "--config-file",
+            str(overrides), "--out", str(out)]
+    assert main([*base, "--stages", "3", "--task", "reach fast"]) == 0
+    capsys.readouterr()
+    mtimes = {p: p.stat().st_mtime for p in out.rglob("*") if p.is_file() and p.name != ".lock"}
+    for change, word in ((["--stages", "3", "--task", "never touch it"], "task"),
+                         (["--stages", "2", "--task", "reach fast"], "stages"),
+                         (["--stages", "3", "--task", "reach fast", "--algo", "ppo"], "algo")):
+        assert main([*base, *change]) == 2
+        err = capsys.readouterr().err
+        assert "other settings" in err and word in err and err.count("\n") == 1
+    assert {p: p.stat().st_mtime for p in out.rglob("*")
+            if p.is_file() and p.name != ".lock"} == mtimes

@@ -59,11 +59,59 @@ def test_ray_and_local_executors_agree_and_survive_a_failing_job(tmp_path):
     ray.shutdown()
 
 
+def test_identities_cover_scale_task_advisor_and_reading():
+    """Every setting that decides a result is in its job's identity, dependencies included."""
+    from avmc.experiments.jobs import _identities
+    from avmc.experiments.study import SCALES, Study, StudySettings
+
+    def identities(study):
+        return _identities(study.jobs())
+
+    smoke = identities(Study(SCALES["smoke"]))
+    quick = identities(Study(SCALES["quick"]))
+    assert set(smoke) <= set(quick)  # the same ids ...
+    same = {i for i in smoke if smoke[i] == quick[i]}
+    assert same == {"video/hand-tuned-4-6-E"}  # ... the same result only where scale is moot
+    other_task = identities(Study(SCALES["smoke"], StudySettings(task="never touch it")))
+    changed = {i for i in smoke if smoke[i] != other_task[i]}
+    assert "train/ours/E/seed-0" in changed and "train/ppo/E/seed-0" not in changed
+    assert "eval/ours/E/seed-0/stage-3" in changed  # through its dependency
+    assert "eval/hand-tuned/E" not in changed
+    posture = identities(Study(SCALES["smoke"], StudySettings(env={"node_reference": "ik"})))
+    assert all(smoke[i] != posture[i] for i in smoke)
+
+
 @pytest.mark.slow
-def test_smoke_study_end_to_end(tmp_path):
+def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
+    """Ctrl-C stops the whole study at once; a rerun resumes, then skips everything."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
     from avmc.cli import main
 
     out = tmp_path / "study"
+    process = subprocess.Popen([sys.executable, "-m", "avmc.cli", "reproduce", "--scale",
+                                "smoke", "--out", str(out)], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    for line in process.stdout:
+        lines.append(line)
+        if line.startswith("finished "):
+            break
+    os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+    start = time.time()
+    rest = process.communicate(timeout=60)[0]
+    assert process.returncode == 130 and time.time() - start < 20
+    assert "interrupted" in rest and "rerun the same command to resume" in rest
+    assert "started " not in rest  # nothing new was started after the interrupt
+    finished = sorted(p.parent for p in (out / "jobs").rglob("result.json"))
+    time.sleep(3)
+    assert sorted(p.parent for p in (out / "jobs").rglob("result.json")) == finished
+    assert finished
+    # the rerun resumes: what finished is kept, the rest runs
     assert main(["reproduce", "--scale", "smoke", "--out", str(out)]) == 0
     report = (out / "REPORT.md").read_text()
     for section in SECTIONS:
@@ -77,8 +125,8 @@ def test_smoke_study_end_to_end(tmp_path):
     assert all(c["verdict"] in ("reproduced", "not reproduced", "inconclusive") for c in claims)
     rows = [line for line in report.splitlines() if line.startswith("| ") and "**" in line]
     assert len(rows) == len(claims)
-    assert re.search(r"\d+ run now, 0 already finished, 0 failed", report)
-    assert "episode.mp4" in report
+    assert re.search(rf"\d+ run now, {len(finished)} already finished, 0 failed", report)
+    assert "episode.mp4" in report and "### Seed level" in report
     # rerunning finishes at once: every job is skipped
     assert main(["reproduce", "--scale", "smoke", "--out", str(out)]) == 0
     assert "0 run now" in (out / "REPORT.md").read_text()

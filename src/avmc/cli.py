@@ -269,9 +269,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.out is None:
             raise UsageError("--out is required (or --resume RUNDIR)")
         seeds = _seeds(args.seeds or ["0"])
+        configs = [build_config({**overrides, "seed": seed}, source) for seed in seeds]
         root = _out_dir(args.out, "run folder")
         folders = [root / f"seed-{seed}" for seed in seeds]
-        configs = [build_config({**overrides, "seed": seed}, source) for seed in seeds]
         resume = False
     for folder, config in zip(folders, configs, strict=True):
         action = plan_run(folder, config, resume)  # refuses before any run starts

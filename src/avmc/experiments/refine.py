@@ -4,13 +4,15 @@ description alone; the advisor reads each stage's feedback and returns the next 
 Stages warm-start from the previous stage's policy and share the step budget, so a refined run
 costs the same environment steps as a conventional one. A refinement folder holds::
 
+    refinement.json    what decides the refinement (task, stages, advisor, training config)
     refine.json        per stage: steps, Guidance, advisor backend/fallback, held-out metrics
     llm/stage-<s>.json the advisor call that produced stage s's Guidance (prompt, answer, ...)
     stage-<s>/         a training run folder (see avmc.rl.train), plus evaluation/ (metrics.json,
                        traces.npz: the error-vs-time traces of the paper's Fig. 3)
 
 Rerunning into the same folder continues it: finished stages are not retrained, recorded advisor
-calls are reused, an unfinished stage resumes from its last checkpoint.
+calls are reused, an unfinished stage resumes from its last checkpoint. A folder made with another
+task, advisor, stage count or training config is refused before any work, naming what differs.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 from avmc.envs.reach import EnvConfig
 from avmc.errors import InputError
 from avmc.evaluation.evaluate import Evaluation, evaluate
-from avmc.evaluation.records import read_json, write_json
+from avmc.evaluation.records import differences, folder_lock, read_json, write_json
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
 from avmc.llm.guidance import Guidance
@@ -60,12 +62,39 @@ def _advise(advisor: Advisor, record: Path, task: str, feedback: Feedback | None
     return call
 
 
+def _check_identity(out: Path, spec: dict) -> None:
+    """Refuse a folder that holds a refinement made with other settings; record ours."""
+    path = out / "refinement.json"
+    if path.exists():
+        changed = differences(read_json(path, "refinement record"), spec)
+        if changed:
+            raise InputError(f"{out} holds a refinement made with other settings "
+                             f"({'; '.join(changed[:4])}); refine into another --out")
+        return
+    if any(out.glob("stage-*")) or (out / "llm").exists():
+        raise InputError(f"{out} holds stages of an unrecorded refinement; refine into "
+                         f"another --out")
+    write_json(path, spec)
+
+
 def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advisor,
            eval_episodes: int = 30, eval_seed: int = 0, log=print) -> list[StageResult]:
     """Run (or continue) a refinement in ``out``; returns each stage's result."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     budgets = stage_budgets(config.total_steps, stages, config.rollout_steps)
+    spec = {"task": task, "stages": stages, "advisor": advisor.describe(),
+            "config": config.model_dump(mode="json"), "eval_episodes": eval_episodes,
+            "eval_seed": eval_seed}
+    with folder_lock(out, "refinement folder"):
+        _check_identity(out, spec)
+        return _refine_locked(out, config, budgets, task, advisor, eval_episodes, eval_seed,
+                              log)
+
+
+def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str,
+                   advisor: Advisor, eval_episodes: int, eval_seed: int,
+                   log) -> list[StageResult]:
+    stages = len(budgets)
     n_nodes = config.env.n_nodes
     results: list[StageResult] = []
     feedback: Feedback | None = None

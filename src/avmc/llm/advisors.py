@@ -14,7 +14,9 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -75,6 +77,8 @@ class AdvisorCall:
 class Advisor(Protocol):
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall: ...
 
+    def describe(self) -> dict: ...
+
 
 def load_prompt(name: str) -> str:
     return resources.files("avmc.llm").joinpath("prompts", f"{PROMPT_VERSION}.{name}.md") \
@@ -100,6 +104,10 @@ class OfflineAdvisor:
     (sentence encoder, eq. 10) scale the weights and thresholds."""
 
     gain_limits: dict[str, tuple[float, float]]
+
+    def describe(self) -> dict:
+        """What decides this advisor's answers (for a refinement's identity)."""
+        return {"backend": "offline", "model": "rules+all-MiniLM-L6-v2", "prompt": PROMPT_VERSION}
 
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
         start = time.perf_counter()
@@ -174,9 +182,26 @@ def require_api_key() -> None:
                          "server that ignores keys, any non-empty value)")
 
 
+STRUCTURED_MODES = ("json_schema", "json_object", "none")
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
 @dataclass
 class OpenAIAdvisor:
-    """An OpenAI-compatible chat endpoint (GPT-4o by default, or a local server by base URL)."""
+    """An OpenAI-compatible chat endpoint (GPT-4o by default, or a local server by base URL).
+
+    One call is bounded: at most ``deadline_s`` seconds in all (each request gets what is left,
+    up to ``timeout_s``), ``attempts`` answers (malformed, refused or failed ones are asked
+    again) and ``http_retries`` extra tries of a rate limit, a 5xx or a timeout per attempt;
+    then the offline advisor answers and the record says why. Structured output is tried in
+    the order of ``STRUCTURED_MODES``: a server that answers a request with a response format
+    by an error (llama.cpp's server says 500, others 400) is asked again at once without it,
+    and what worked is remembered per server (``<cache>/servers.json``). Each request is
+    announced on stderr with the time left.
+    """
 
     gain_limits: dict[str, tuple[float, float]]
     model: str = DEFAULT_MODEL
@@ -184,33 +209,59 @@ class OpenAIAdvisor:
     temperature: float = 0.1  # the paper's settings
     max_tokens: int = 300
     timeout_s: float = 30.0
+    deadline_s: float = 90.0  # the whole call, every attempt and retry included
     attempts: int = 3  # answers tried before falling back (malformed, refused, failed)
-    http_retries: int = 2  # the client's own retries of 429 / 5xx / timeouts, with backoff
+    http_retries: int = 2  # extra tries of a 429, a 5xx or a timeout, with backoff
+    backoff_s: float = 0.5
     cache_dir: Path | None = None
     structured_output: bool = True
+    log: Callable[[str], None] | None = None
 
     def settings(self) -> dict:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens,
                 "base_url": self.base_url, "structured_output": self.structured_output,
                 "prompt": PROMPT_VERSION}
 
+    def describe(self) -> dict:
+        """What decides this advisor's answers (for a refinement's identity)."""
+        return {"backend": "openai", "model": self.model, **self.settings()}
+
     def cache_key(self, messages: list[dict]) -> str:
         blob = json.dumps({"backend": "openai", "model": self.model, "messages": messages,
                            "settings": self.settings()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
+    @property
+    def _cache(self) -> Path:
+        return Path(self.cache_dir or default_cache_dir())
+
+    @property
+    def _server(self) -> str:
+        return f"{self.base_url or 'https://api.openai.com/v1'}|{self.model}"
+
+    def _start_mode(self) -> str:
+        if not self.structured_output:
+            return "none"
+        path = self._cache / "servers.json"
+        known = read_json(path, "advisor server record") if path.exists() else {}
+        mode = known.get(self._server, STRUCTURED_MODES[0])
+        return mode if mode in STRUCTURED_MODES else STRUCTURED_MODES[0]
+
+    def _remember_mode(self, mode: str) -> None:
+        path = self._cache / "servers.json"
+        known = read_json(path, "advisor server record") if path.exists() else {}
+        if known.get(self._server) != mode:
+            write_json(path, {**known, self._server: mode})
+
     def _client(self):
         from openai import OpenAI
 
         require_api_key()
-        return OpenAI(base_url=self.base_url, timeout=self.timeout_s,
-                      max_retries=self.http_retries)
+        return OpenAI(base_url=self.base_url, timeout=self.timeout_s, max_retries=0)
 
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
         messages = build_messages(task, feedback, stage)
-        key = self.cache_key(messages)
-        cache = Path(self.cache_dir or default_cache_dir())
-        cached = cache / f"{key}.json"
+        cached = self._cache / f"{self.cache_key(messages)}.json"
         if cached.exists():
             entry = read_json(cached, "advisor cache entry")
             guidance, notes = guidance_from_answer(entry["raw_answer"], self.gain_limits)
@@ -218,47 +269,74 @@ class OpenAIAdvisor:
                                guidance.model_dump(mode="json"), notes, 0.0,
                                entry.get("prompt_tokens"), entry.get("completion_tokens"),
                                attempts=0, cache_hit=True)
+        from openai import APIConnectionError, APIStatusError, APITimeoutError
+
+        log = self.log or _stderr
         errors: list[str] = []
         start = time.perf_counter()
+        deadline = start + self.deadline_s
         client = self._client()
-        structured = self.structured_output
-        for attempt in range(1, self.attempts + 1):
+        mode = self._start_mode()
+        attempt, retries_left = 1, self.http_retries
+        while attempt <= self.attempts:
+            left = deadline - time.perf_counter()
+            if left <= 0.05:
+                errors.append(f"gave up after {self.deadline_s:g} s (the call's deadline)")
+                break
+            log(f"advisor: asking {self.model} (attempt {attempt}/{self.attempts}, response "
+                f"format {mode}; giving up in {left:.0f} s)")
             try:
-                answer, usage = self._ask(client, messages, structured)
+                answer, usage = self._ask(client, messages, mode, min(self.timeout_s, left))
                 guidance, notes = guidance_from_answer(answer, self.gain_limits)
             except GuidanceError as err:
                 errors.append(f"attempt {attempt}: {err}")
+                attempt, retries_left = attempt + 1, self.http_retries
                 continue
-            except Exception as err:  # noqa: BLE001 - any client failure is retried, then falls back
-                text = f"{type(err).__name__}: {str(err)[:200]}"
-                if structured and _rejects_response_format(err):
-                    structured = False  # the endpoint has no structured output: parse tolerantly
-                    errors.append(f"attempt {attempt}: {text}; retrying without response_format")
+            except (APIStatusError, APITimeoutError, APIConnectionError) as err:
+                text = f"attempt {attempt}: {type(err).__name__}: {str(err)[:200]}"
+                status = getattr(err, "status_code", None)
+                if mode != "none" and status is not None and status not in (401, 403, 429):
+                    mode = STRUCTURED_MODES[STRUCTURED_MODES.index(mode) + 1]
+                    errors.append(f"{text}; asking again with response format {mode}")
+                    continue  # the format, not the answer, failed: not an attempt
+                if status in (401, 403):
+                    errors.append(f"{text}; not retried (the key or its rights)")
+                    break
+                if retries_left > 0 and (status is None or status == 429 or status >= 500):
+                    retries_left -= 1
+                    errors.append(f"{text}; retried")
+                    time.sleep(min(self.backoff_s * 2 ** (self.http_retries - retries_left - 1),
+                                   max(deadline - time.perf_counter(), 0.0)))
                     continue
-                errors.append(f"attempt {attempt}: {text}")
+                errors.append(text)
+                attempt, retries_left = attempt + 1, self.http_retries
                 continue
-            latency = time.perf_counter() - start
-            cache.mkdir(parents=True, exist_ok=True)
+            if self.structured_output:
+                self._remember_mode(mode)
             write_json(cached, {"raw_answer": answer, **usage})
             return AdvisorCall("openai", self.model, messages, answer,
-                               guidance.model_dump(mode="json"), notes, latency,
-                               usage.get("prompt_tokens"), usage.get("completion_tokens"),
-                               attempts=attempt, errors=errors)
+                               guidance.model_dump(mode="json"), notes,
+                               time.perf_counter() - start, usage.get("prompt_tokens"),
+                               usage.get("completion_tokens"), attempts=attempt, errors=errors)
         # every attempt failed: the offline advisor answers, and the record says so
+        log(f"advisor: {self.model} gave no usable answer; the offline advisor answers")
         fallback = OfflineAdvisor(self.gain_limits).advise(task, feedback, stage)
         fallback.backend, fallback.model = "openai", self.model
         fallback.fallback, fallback.errors = True, errors
-        fallback.attempts = self.attempts
+        fallback.attempts = min(attempt, self.attempts)
         fallback.latency_s = time.perf_counter() - start
         fallback.messages = messages
         return fallback
 
-    def _ask(self, client, messages: list[dict], structured: bool) -> tuple[str, dict]:
+    def _ask(self, client, messages: list[dict], mode: str, timeout_s: float
+             ) -> tuple[str, dict]:
         kwargs = {}
-        if structured:
+        if mode == "json_schema":
             kwargs["response_format"] = {"type": "json_schema", "json_schema": {
                 "name": "guidance", "schema": guidance_json_schema()}}
-        response = client.chat.completions.create(
+        elif mode == "json_object":
+            kwargs["response_format"] = {"type": "json_object"}
+        response = client.with_options(timeout=timeout_s).chat.completions.create(
             model=self.model, messages=messages, temperature=self.temperature,
             max_tokens=self.max_tokens, **kwargs)
         if not response.choices:
@@ -273,12 +351,6 @@ class OpenAIAdvisor:
             "prompt_tokens": getattr(usage, "prompt_tokens", None),
             "completion_tokens": getattr(usage, "completion_tokens", None),
         }
-
-
-def _rejects_response_format(err: Exception) -> bool:
-    from openai import BadRequestError
-
-    return isinstance(err, BadRequestError) and "response_format" in str(err)
 
 
 def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,

@@ -140,11 +140,23 @@ def extract_json(text: str) -> Any:
     raise GuidanceError(f"no JSON object in the answer: {text[:80]!r}")
 
 
+# An answer must state these itself: "{}" or a refusal with an empty object is not an
+# all-clear Guidance.
+REQUIRED_ANSWER_FIELDS = ("labels", "weights", "thresholds")
+
+
 def guidance_from_answer(
     text: str, gain_limits: dict[str, tuple[float, float]]
 ) -> tuple[Guidance, list[str]]:
-    """Parse, validate and clamp an answer; GuidanceError if it is not a Guidance."""
+    """Parse, validate and clamp an answer; GuidanceError if it is not a Guidance (every
+    field of REQUIRED_ANSWER_FIELDS given, every label named in ``labels``)."""
     data = extract_json(text)
+    missing = [f for f in REQUIRED_ANSWER_FIELDS if f not in data]
+    if missing:
+        raise GuidanceError(f"schema violation: the answer gives no {', '.join(missing)}")
+    if not isinstance(data["labels"], dict) or set(data["labels"]) != set(LABELS):
+        raise GuidanceError(f"schema violation at labels: name each of {', '.join(LABELS)}, "
+                            f"got {data['labels']!r}"[:200])
     try:
         guidance = Guidance.model_validate(data)
     except ValidationError as err:

@@ -371,11 +371,15 @@ class _Run:
         if normalize is not None and (folder / f"vecnormalize_{checkpoint}.pkl").exists():
             self.venv = VecNormalize.load(str(folder / f"vecnormalize_{checkpoint}.pkl"), dummy)
             normalize = self.venv
+        # force_reset=False: the observation the model last saw belongs to the envs restored
+        # below (SB3 would otherwise reset them at the first learn() step)
         model = algorithm_class(self.config.algo).load(folder / f"model_{checkpoint}.zip",
-                                                       env=self.venv, device="cpu")
+                                                       env=self.venv, device="cpu",
+                                                       force_reset=False)
         state_path = folder / f"state_{checkpoint}.pkl"
         if not state_path.exists():  # a checkpoint of an older avmc: fresh episodes
             model.set_random_seed(self.config.seed + 7919 * checkpoint)
+            model._last_obs = None  # SB3 resets the envs at the first step
             return model, None
         with state_path.open("rb") as f:
             snapshot = pickle.load(f)
