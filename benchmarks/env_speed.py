@@ -1,11 +1,12 @@
 """Environment speed against raw MuJoCo, measured in one run on the same scene.
 
-Prints ``raw mj_step: N steps/s``, ``env.step: N steps/s`` (the env from ``gymnasium.make``, random
-actions drawn beforehand, resets included) and their ``ratio``. Raw ``mj_step`` runs on the same
-model and data from an episode's start state with a zero command: the arm rests, nothing touches,
-the cheapest physics the scene has, so the ratio is a conservative one. Usage:
+Prints, for every reading of the paper (``envs/readings.py``), ``raw mj_step: N steps/s``,
+``env.step: N steps/s`` (the env from ``gymnasium.make``, random actions drawn beforehand,
+resets included) and their ``ratio``. Raw ``mj_step`` runs on the same model and data from an
+episode's start state with a zero command: the arm rests, nothing touches, the cheapest physics
+the scene has, so the ratio is a conservative one. Usage:
 
-    python benchmarks/env_speed.py [--steps 60000] [--config 4-6-E]
+    python benchmarks/env_speed.py [--steps 60000] [--nodes 4-6-E] [--reading NAME]
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import mujoco
 import numpy as np
 
 import avmc
+from avmc.envs.readings import READINGS, reading_settings
 
 
 def raw_steps_per_s(model: mujoco.MjModel, data: mujoco.MjData, steps: int) -> float:
@@ -37,15 +39,11 @@ def env_steps_per_s(env: gym.Env, actions: np.ndarray) -> float:
     return len(actions) / (time.perf_counter() - start)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=60_000)
-    parser.add_argument("--config", default="4-6-E")
-    args = parser.parse_args()
-
-    env = gym.make(avmc.ENV_ID, configuration=args.config)
+def measure(configuration: str, reading: str, steps: int) -> tuple[float, float]:
+    """(raw mj_step rate, env.step rate) measured interleaved on one machine load."""
+    env = gym.make(avmc.ENV_ID, configuration=configuration, **reading_settings(reading))
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, size=(args.steps, env.action_space.shape[0]))
+    actions = rng.uniform(-1, 1, size=(steps, env.action_space.shape[0]))
     actions = actions.astype(np.float32)
     env_steps_per_s(env, actions[:1000])  # warm-up: numba kernels, caches
     scene = env.unwrapped.scene
@@ -57,10 +55,20 @@ def main() -> None:
         env.reset(seed=0)
         raw.append(raw_steps_per_s(scene.model, scene.data, len(chunk)))
         stepped.append(env_steps_per_s(env, chunk))
-    raw_rate, env_rate = float(np.median(raw)), float(np.median(stepped))
-    print(f"raw mj_step: {raw_rate:.0f} steps/s")
-    print(f"env.step: {env_rate:.0f} steps/s")
-    print(f"ratio: {env_rate / raw_rate:.3f}")
+    return float(np.median(raw)), float(np.median(stepped))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=60_000)
+    parser.add_argument("--nodes", "--config", dest="nodes", default="4-6-E")
+    parser.add_argument("--reading", default=None, help="one reading (default: every one)")
+    args = parser.parse_args()
+    for reading in [args.reading] if args.reading else READINGS:
+        raw_rate, env_rate = measure(args.nodes, reading, args.steps)
+        print(f"[{reading}] raw mj_step: {raw_rate:.0f} steps/s")
+        print(f"[{reading}] env.step: {env_rate:.0f} steps/s")
+        print(f"[{reading}] ratio: {env_rate / raw_rate:.3f}")
 
 
 if __name__ == "__main__":

@@ -95,3 +95,81 @@ def test_no_obstacles_no_force():
     qfrc = np.zeros(7)
     assert apply_obstacle_forces(scene.views, scene.contact_geoms, scene.obstacles, qfrc) == 0.0
     assert not qfrc.any()
+
+
+TWO_CAPSULES_XML = f"""
+<mujoco>
+  <option timestep="0.004166666666666667" gravity="0 0 0"/>
+  <worldbody>
+    <body name="arm">
+      <joint name="hinge" type="hinge" axis="0 0 1" damping="2"/>
+      <geom type="capsule" fromto="0 0 0 {LEVER_M / 2} 0 0" size="0.01" mass="0.1"
+            contype="0" conaffinity="0"/>
+      <geom name="first" type="capsule" fromto="{LEVER_M - 0.1} 0 0 {LEVER_M + 0.02} 0 0"
+            size="{PROBE_RADIUS_M}" mass="0.5" contype="0" conaffinity="0"/>
+      <geom name="second" type="capsule" fromto="{LEVER_M - 0.02} 0 0 {LEVER_M + 0.1} 0 0"
+            size="{PROBE_RADIUS_M}" mass="0.5" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _pressed(xml: str, names: list[str], center: np.ndarray, stiffness: float = 1500.0):
+    """Push a lever with 10 N against a sphere until it rests; (F_rep, k * depth)."""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    geoms = ContactGeoms.from_model(model, [model.geom(n).id for n in names])
+    obstacles = ObstacleSet.from_spheres(
+        [CompliantSphere(tuple(center), OBSTACLE_RADIUS_M, stiffness, 2 * np.sqrt(stiffness))])
+    views = DataViews.of(data)
+    mujoco.mj_step1(model, data)
+    per_obstacle = np.zeros((1, 3))
+    for _ in range(2400):
+        data.qfrc_applied[:] = 10.0 * LEVER_M
+        force = apply_obstacle_forces(views, geoms, obstacles, data.qfrc_applied, per_obstacle)
+        mujoco.mj_step2(model, data)
+        mujoco.mj_step1(model, data)
+    return force, per_obstacle[0]
+
+
+def test_one_sphere_pressed_where_two_capsules_overlap_is_counted_once():
+    """The capsules overlap around x = 1 m; the sphere meets one surface there, not two."""
+    center = np.array([LEVER_M, PROBE_RADIUS_M + OBSTACLE_RADIUS_M, 0.0])
+    both, vector = _pressed(TWO_CAPSULES_XML, ["first", "second"], center)
+    single, _ = _pressed(TWO_CAPSULES_XML, ["first"], center)
+    assert both == pytest.approx(10.0, rel=0.10)  # k * delta balances the 10 N push once
+    assert both == pytest.approx(single, rel=0.02)
+    np.testing.assert_allclose(np.linalg.norm(vector), both)
+    assert vector[1] < 0  # the obstacle pushes the arm back, toward -y
+
+
+SIDE_BY_SIDE_XML = """
+<mujoco>
+  <worldbody>
+    <body name="arm">
+      <joint type="hinge" axis="0 0 1"/>
+      <geom name="upper" type="capsule" fromto="0.9 0 0.03 1.1 0 0.03" size="0.02" mass="1"/>
+      <geom name="lower" type="capsule" fromto="0.9 0 -0.03 1.1 0 -0.03" size="0.02" mass="1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_two_separate_contacts_of_one_sphere_both_count():
+    """Two parallel capsules 6 cm apart touch the sphere in two places: two contacts."""
+    model = mujoco.MjModel.from_xml_string(SIDE_BY_SIDE_XML)
+    data = mujoco.MjData(model)
+    mujoco.mj_step1(model, data)
+    obstacles = ObstacleSet.from_spheres(
+        [CompliantSphere((1.0, 0.06, 0.0), 0.05, 1000.0, 0.0)])
+    forces = {}
+    for names in (("upper",), ("upper", "lower")):
+        geoms = ContactGeoms.from_model(model, [model.geom(n).id for n in names])
+        out = np.zeros((1, 3))
+        forces[names] = apply_obstacle_forces(DataViews.of(data), geoms, obstacles,
+                                              np.zeros(1), out)
+        np.testing.assert_allclose(np.linalg.norm(out[0]), forces[names])
+    one, both = forces[("upper",)], forces[("upper", "lower")]
+    assert one > 0 and both > 1.5 * one  # the z parts cancel, the y parts add

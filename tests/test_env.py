@@ -133,3 +133,30 @@ def test_obstacle_observation_option():
     obs, _ = env.reset(seed=0)
     assert obs.shape == (30 + 8,)
     np.testing.assert_allclose(obs[30:33], env.scenario.obstacles[0].center_m, atol=1e-6)
+
+
+@pytest.mark.parametrize("term", ["total", "task"])
+def test_the_torque_term_charges_the_reading_and_reports_both(term):
+    from avmc.evaluation.evaluate import evaluate
+    from avmc.evaluation.fixed_gains import constant_policy, hand_tuned_action
+
+    env = ReachEnv(torque_term=term)
+    env.reset(seed=4)
+    action = hand_tuned_action(env.gain_box).astype(np.float32)
+    for _ in range(50):
+        _, reward, _, _, info = env.step(action)
+    out = env._out
+    total = -1e-4 * float(out.torque_nm @ out.torque_nm)
+    task = -1e-4 * float(out.task_torque_nm @ out.task_torque_nm)
+    assert info["reward_torque_total"] == pytest.approx(total)
+    assert info["reward_torque_task"] == pytest.approx(task)
+    assert info["reward_torque"] == pytest.approx(total if term == "total" else task)
+    assert reward == pytest.approx(info["reward_error"] + info["reward_torque"]
+                                   + info["reward_force"])
+    ev = evaluate(lambda e: constant_policy(hand_tuned_action(e.gain_box)),
+                  {"torque_term": term}, 2, seed=0, policy_needs_env=True)
+    for episode in ev.episodes:  # each term's size per episode, under both readings
+        charged = episode.return_torque_total if term == "total" else episode.return_torque_task
+        assert episode.episode_return == pytest.approx(
+            episode.return_error + charged + episode.return_force)
+        assert episode.return_torque_total < episode.return_torque_task < 0  # gravity costs

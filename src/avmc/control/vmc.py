@@ -56,6 +56,7 @@ class VMCOutput:
     task_torque_nm: np.ndarray  # (nv,) tau_task, eq. 3
     node_force_n: np.ndarray  # (k, 3) F_i, eq. 2
     weights: np.ndarray  # (k,) w_i
+    squared_norms: np.ndarray  # (2,) |tau|^2, |tau_task|^2 [N^2 m^2] (what eq. 9 may charge)
 
 
 @njit(cache=True)
@@ -81,9 +82,10 @@ def spring_energy(weights, stiffness, reference, position):  # pragma: no cover 
 @njit(cache=True)
 def vmc_torque(
     position, velocity, jacobian, stiffness, damping, coordination, reference, gravity, limit,
-    force_out, weights_out, task_out, torque_out,
+    force_out, weights_out, task_out, torque_out, norms_out,
 ):  # pragma: no cover - numba
-    """Eqs. 2-4 for k nodes; writes F_i, w_i, tau_task and tau into the *_out arrays."""
+    """Eqs. 2-4 for k nodes; writes F_i, w_i, tau_task, tau and (|tau|^2, |tau_task|^2) into
+    the *_out arrays."""
     stick_breaking(coordination, weights_out)
     nv = task_out.shape[0]
     task_out[:] = 0.0
@@ -94,8 +96,12 @@ def vmc_torque(
             wf = weights_out[i] * f
             for j in range(nv):
                 task_out[j] += jacobian[3 * i + c, j] * wf  # eq. 3
+    norms_out[0] = 0.0
+    norms_out[1] = 0.0
     for j in range(nv):
         torque_out[j] = min(max(task_out[j] + gravity[j], -limit[j]), limit[j])  # eq. 4
+        norms_out[0] += torque_out[j] * torque_out[j]
+        norms_out[1] += task_out[j] * task_out[j]
 
 
 @dataclass(frozen=True)
@@ -141,12 +147,12 @@ class VirtualModelController:
         vmc_torque(nodes.position_m, nodes.velocity_m_s, nodes.jacobian, gains.stiffness_n_per_m,
                    gains.damping_n_s_per_m, gains.coordination, reference_m, gravity_torque_nm,
                    self.torque_limit_nm, out.node_force_n, out.weights, out.task_torque_nm,
-                   out.torque_nm)
+                   out.torque_nm, out.squared_norms)
         return out
 
     def new_output(self) -> VMCOutput:
         k, nv = self.site_ids.size, self.torque_limit_nm.size
-        return VMCOutput(np.empty(nv), np.empty(nv), np.empty((k, 3)), np.empty(k))
+        return VMCOutput(np.empty(nv), np.empty(nv), np.empty((k, 3)), np.empty(k), np.empty(2))
 
     def __call__(
         self, model: mujoco.MjModel, data: mujoco.MjData, gains: VMCGains, reference_m: np.ndarray

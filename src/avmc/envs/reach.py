@@ -32,7 +32,10 @@ k..2k-1     damping Kd_i of each node           2 - 120          N s/m
 Reward (eq. 9): R = -|p_E - p_tar|^2 - lambda_tau |tau|^2 - lambda_F F_rep^2, every term in
 ``info`` (``reward_error``, ``reward_torque``, ``reward_force``); ``torque_term`` says which
 torque is charged (``total``: tau of eq. 4, gravity torque included, the literal reading;
-``task``: tau_task of eq. 3 only).
+``task``: tau_task of eq. 3 only), and ``info`` carries both (``reward_torque_total``,
+``reward_torque_task``). F_rep is the sum over obstacles of the magnitude of the net force each
+exerts on the arm (``info["obstacle_force_n"]``: |F_k| per obstacle; the vectors are in
+``env.scene.obstacle_force_n``; ``robot/contact.py`` says what is counted).
 
 Episodes last ``episode_steps`` (600 = 2.5 s at 240 Hz) and are truncated there; there is no
 termination on success. A non-finite action or an unstable simulation terminates the episode
@@ -73,6 +76,7 @@ from avmc.control.passivity import EnergyTank, TankSettings
 from avmc.control.references import NodeReference, NodeReferences
 from avmc.control.vmc import NodeKinematics, VirtualModelController
 from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
+from avmc.envs.readings import DEFAULT_READING, READINGS
 from avmc.errors import InputError, validation_message
 from avmc.robot.kinematics import node_kinematics
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
@@ -140,10 +144,10 @@ class EnvConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     configuration: str = "4-6-E"
-    # the readings of the paper's text (docs/design-choices.md): where links 4 and 6 are
-    # pulled (control/references.py) and which torque eq. 9 charges
-    node_reference: NodeReference = "shared"
-    torque_term: Literal["total", "task"] = "total"
+    # the readings of the paper's text (envs/readings.py, docs/design-choices.md): where links
+    # 4 and 6 are pulled (control/references.py) and which torque eq. 9 charges
+    node_reference: NodeReference = READINGS[DEFAULT_READING]["node_reference"]
+    torque_term: Literal["total", "task"] = READINGS[DEFAULT_READING]["torque_term"]
     torque_limit: Literal["paper", "franka"] = "paper"
     episode_steps: int = Field(600, gt=0)
     lambda_torque: float = Field(1e-4, ge=0)
@@ -278,8 +282,6 @@ class ReachEnv(gym.Env):
         if action.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, "
                              f"got {action.shape}")
-        if not np.isfinite(action).all():
-            return self._abort("invalid_action", "non-finite action")
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
         gains, out = self._gains, self._out
@@ -306,14 +308,19 @@ class ReachEnv(gym.Env):
         obs = self._observe()
         error = self.error_m
         reward_error = -error * error
-        charged = out.torque_nm if self._charge_total_torque else out.task_torque_nm
-        reward_torque = -self.config.lambda_torque * float(charged @ charged)
+        lambda_torque = self.config.lambda_torque
+        torque_total = -lambda_torque * float(out.squared_norms[0])
+        torque_task = -lambda_torque * float(out.squared_norms[1])
+        reward_torque = torque_total if self._charge_total_torque else torque_task
         reward_force = -self.config.lambda_force * result.force_rep_n**2
         info = {
             "error_m": error,
             "force_rep_n": result.force_rep_n,
+            "obstacle_force_n": result.obstacle_force_n,  # |F_k| of each obstacle
             "reward_error": reward_error,
-            "reward_torque": reward_torque,
+            "reward_torque": reward_torque,  # the charged one: ``torque_term``
+            "reward_torque_total": torque_total,  # what each reading would charge
+            "reward_torque_task": torque_task,
             "reward_force": reward_force,
             "unstable": False,
             "invalid_action": False,
@@ -437,8 +444,11 @@ class ReachEnv(gym.Env):
         info = {
             "error_m": self.error_m,
             "force_rep_n": 0.0,
+            "obstacle_force_n": [0.0] * self.config.n_obstacles,
             "reward_error": 0.0,
             "reward_torque": 0.0,
+            "reward_torque_total": 0.0,
+            "reward_torque_task": 0.0,
             "reward_force": 0.0,
             "penalty": penalty,
             "unstable": flag == "unstable",

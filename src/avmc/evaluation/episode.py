@@ -14,9 +14,11 @@ import numpy as np
 from avmc.envs.reach import ReachEnv
 from avmc.robot.scenario import Scenario
 
-__all__ = ["EpisodeTrace", "Policy", "run_episode"]
+__all__ = ["REWARD_TERMS", "EpisodeTrace", "Policy", "run_episode"]
 
 Policy = Callable[[np.ndarray], np.ndarray]  # observation -> action in [-1, 1]^n
+# the terms of eq. 9 an episode records, under both torque readings (envs/reach.py)
+REWARD_TERMS = ("reward_error", "reward_torque_total", "reward_torque_task", "reward_force")
 
 
 @dataclass
@@ -27,6 +29,7 @@ class EpisodeTrace:
     error_m: np.ndarray  # (T,) end-effector error after each step
     force_rep_n: np.ndarray  # (T,) F_rep after each step
     reward: np.ndarray  # (T,) the env's reward (eq. 9)
+    reward_terms: np.ndarray  # (T, 4) error, torque (total), torque (task), force terms of eq. 9
     gains: np.ndarray  # (T, n_action) Kp..., Kd..., alpha, beta in SI units
     torque_nm: np.ndarray  # (T, nv) tau, eq. 4
     unstable: bool  # ended by an unstable simulation or an invalid action
@@ -47,6 +50,7 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     obs, _ = env.reset(options={"scenario": scenario})
     steps = env.config.episode_steps
     error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
+    terms = np.zeros((steps, len(REWARD_TERMS)))
     gains = np.full((steps, env.gain_box.action_dim), np.nan)
     torque = np.zeros((steps, env.scene.model.nv))
     filtered = env.tank is not None
@@ -60,6 +64,8 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
         obs, r, terminated, truncated, info = env.step(policy(obs))
         observations[t + 1] = obs
         error[t], force[t], reward[t] = info["error_m"], info["force_rep_n"], r
+        for i, term in enumerate(REWARD_TERMS):
+            terms[t, i] = info[term]
         if env.last_gains is not None:
             g = env.last_gains
             gains[t] = np.concatenate([g.stiffness_n_per_m, g.damping_n_s_per_m, g.coordination])
@@ -75,5 +81,6 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     n = t + 1
     time_s = env.scene.timestep_s * np.arange(1, n + 1)
     filter_arrays = (tank[:n], active[:n], refused[:n]) if filtered else (None, None, None)
-    return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], gains[:n], torque[:n], unstable,
-                        observations[: n + 1], *filter_arrays, frames=frames)
+    return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], terms[:n], gains[:n],
+                        torque[:n], unstable, observations[: n + 1], *filter_arrays,
+                        frames=frames)

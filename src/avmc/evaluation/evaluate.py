@@ -24,7 +24,7 @@ PolicyFactory = Callable[[ReachEnv], Policy]  # a policy that needs its env (e.g
 def trace_metrics(trace: EpisodeTrace, timestep_s: float) -> EpisodeMetrics:
     return episode_metrics(trace.error_m, trace.force_rep_n, trace.reward, trace.torque_nm,
                            timestep_s, trace.unstable, trace.filter_active,
-                           trace.refused_energy_j)
+                           trace.refused_energy_j, trace.reward_terms)
 
 
 @dataclass
@@ -55,7 +55,8 @@ class Evaluation:
                             action_names=np.array(self.action_names))
         return out_dir / "metrics.json"
 
-    TRACE_FIELDS: ClassVar = ("time_s", "error_m", "force_rep_n", "reward", "gains", "torque_nm")
+    TRACE_FIELDS: ClassVar = ("time_s", "error_m", "force_rep_n", "reward", "reward_terms",
+                              "gains", "torque_nm")
 
 
 def stack_traces(traces: list[EpisodeTrace]) -> dict[str, np.ndarray]:

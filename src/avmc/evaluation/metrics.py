@@ -40,6 +40,11 @@ class EpisodeMetrics:
     unstable: bool
     filter_active_fraction: float = math.nan  # steps where the passivity filter changed gains
     refused_energy_j: float = math.nan  # energy the filter refused to inject
+    # the terms of eq. 9 summed over the episode; the torque term under both readings
+    return_error: float = math.nan
+    return_torque_total: float = math.nan
+    return_torque_task: float = math.nan
+    return_force: float = math.nan
 
 
 def episode_metrics(
@@ -51,8 +56,12 @@ def episode_metrics(
     unstable: bool = False,
     filter_active: np.ndarray | None = None,
     refused_energy_j: np.ndarray | None = None,
+    reward_terms: np.ndarray | None = None,
 ) -> EpisodeMetrics:
-    """Metrics from per-step arrays (error after each step, F_rep, reward, torques (T, nv))."""
+    """Metrics from per-step arrays (error after each step, F_rep, reward, torques (T, nv);
+    ``reward_terms`` (T, 4): error, torque total, torque task and force terms of eq. 9)."""
+    sums = (reward_terms.sum(axis=0) if reward_terms is not None
+            else np.full(4, math.nan))
     below = np.nonzero(error_m < SUCCESS_RADIUS_M)[0]
     reach_time = float((below[0] + 1) * timestep_s) if below.size else math.nan
     rate = np.diff(error_m) / timestep_s
@@ -74,6 +83,10 @@ def episode_metrics(
                                 else math.nan),
         refused_energy_j=(float(np.sum(refused_energy_j)) if refused_energy_j is not None
                           else math.nan),
+        return_error=float(sums[0]),
+        return_torque_total=float(sums[1]),
+        return_torque_task=float(sums[2]),
+        return_force=float(sums[3]),
     )
 
 
@@ -96,6 +109,10 @@ class MetricSummaries:
     overshoot_m: Summary
     oscillation_count: Summary
     unstable_rate: Summary
+    return_error: Summary
+    return_torque_total: Summary
+    return_torque_task: Summary
+    return_force: Summary
     filter_active_fraction: Summary | None = None
     refused_energy_j: Summary | None = None
 

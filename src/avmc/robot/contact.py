@@ -8,8 +8,18 @@ the unit normal n (from the sphere centre toward the closest point of the capsul
     f = max(0, k delta - b v_n),   F = f n,
 
 with v_n the normal velocity of the arm's contact point (positive = separating), applied to the arm
-body at the middle of the overlap as the generalised force J^T F. F_rep is the sum of |F| over
-all contacts [N]. The distance agrees with MuJoCo's ``mj_geomDistance`` (tests/test_contact.py).
+body at the middle of the overlap as the generalised force J^T F. The distance agrees with
+MuJoCo's ``mj_geomDistance`` (tests/test_contact.py).
+
+The arm's capsules overlap at its joints (link 5 and link 6, the wrist and the hand, ...). A
+sphere pressed where two capsules overlap meets one surface, not two: a contact whose deepest
+point lies inside another capsule that penetrates at least as deep is part of that capsule's
+contact and is not counted again, neither in the physics nor in F_rep. What is counted:
+
+* ``F_k`` = the net force obstacle k exerts on the arm, the vector sum of its counted contacts;
+* ``F_rep`` = sum_k |F_k| [N], the paper's repulsive force at this step (one obstacle by
+  default: the magnitude of its force). A sphere pinched from opposite sides would show a small
+  net force; with obstacles a few centimetres wide beside the target we have not seen it.
 """
 
 from __future__ import annotations
@@ -87,49 +97,93 @@ def capsule_sphere_penetration(
 
 
 @njit(cache=True)
+def _inside_capsule(point, capsule_center, capsule_axis, half_length, radius):
+    """Whether ``point`` lies inside (or on) a capsule (1 um tolerance)."""  # pragma: no cover
+    t = 0.0
+    for c in range(3):
+        t += (point[c] - capsule_center[c]) * capsule_axis[c]
+    t = min(max(t, -half_length), half_length)
+    dist2 = 0.0
+    for c in range(3):
+        d = capsule_center[c] + t * capsule_axis[c] - point[c]
+        dist2 += d * d
+    return dist2 <= (radius + 1e-6) ** 2
+
+
+@njit(cache=True)
 def obstacle_reaction(
     geom_xpos, geom_xmat, geom_ids, radius, half_length, chain,
     center, obstacle_radius, stiffness, damping, xaxis, xanchor, qvel, qfrc_out,
+    obstacle_force_out,
 ):  # pragma: no cover - numba
-    """Add every contact's J^T F to qfrc_out and return F_rep = sum |F| [N]."""
+    """Add every counted contact's J^T F to qfrc_out, write each obstacle's net force on the arm
+    into obstacle_force_out (K, 3) and return F_rep = sum_k |F_k| [N] (module docstring)."""
     nv = qvel.shape[0]
+    n_geoms = geom_ids.shape[0]
     jac = np.empty((3, nv))
-    normal = np.empty(3)
-    axis = np.empty(3)
+    axes = np.empty((n_geoms, 3))
+    normals = np.empty((n_geoms, 3))
+    deepest = np.empty((n_geoms, 3))
+    depth = np.empty(n_geoms)
     point = np.empty(3)
-    total = 0.0
-    for g in range(geom_ids.shape[0]):
-        gid = geom_ids[g]
+    for g in range(n_geoms):
         for c in range(3):
-            axis[c] = geom_xmat[gid, 3 * c + 2]  # the geom's z axis (third column)
-        for k in range(center.shape[0]):
-            depth = capsule_sphere_penetration(geom_xpos[gid], axis, half_length[g], radius[g],
-                                               center[k], obstacle_radius[k], normal)
-            if depth <= 0.0:
+            axes[g, c] = geom_xmat[geom_ids[g], 3 * c + 2]  # the geom's z axis (third column)
+    total = 0.0
+    for k in range(center.shape[0]):
+        for c in range(3):
+            obstacle_force_out[k, c] = 0.0
+        for g in range(n_geoms):
+            depth[g] = capsule_sphere_penetration(geom_xpos[geom_ids[g]], axes[g],
+                                                  half_length[g], radius[g], center[k],
+                                                  obstacle_radius[k], normals[g])
+            for c in range(3):  # the point of the geom's surface deepest inside the sphere
+                deepest[g, c] = center[k, c] + (obstacle_radius[k] - depth[g]) * normals[g, c]
+        for g in range(n_geoms):
+            if depth[g] <= 0.0:
+                continue
+            shadowed = False
+            for h in range(n_geoms):
+                if h == g or depth[h] <= 0.0 or depth[h] < depth[g] or (
+                        depth[h] == depth[g] and h > g):
+                    continue
+                if _inside_capsule(deepest[g], geom_xpos[geom_ids[h]], axes[h], half_length[h],
+                                   radius[h]):
+                    shadowed = True  # the same contact as h's, counted once (with h)
+                    break
+            if shadowed:
                 continue
             for c in range(3):
-                point[c] = center[k, c] + (obstacle_radius[k] - 0.5 * depth) * normal[c]
+                point[c] = center[k, c] + (obstacle_radius[k] - 0.5 * depth[g]) * normals[g, c]
             point_jacobian(point, chain[g], xaxis, xanchor, jac)
             normal_speed = 0.0
             for c in range(3):
                 for j in range(nv):
-                    normal_speed += normal[c] * jac[c, j] * qvel[j]
-            f = stiffness[k] * depth - damping[k] * normal_speed
+                    normal_speed += normals[g, c] * jac[c, j] * qvel[j]
+            f = stiffness[k] * depth[g] - damping[k] * normal_speed
             if f <= 0.0:
                 continue
             for j in range(nv):
-                qfrc_out[j] += f * (normal[0] * jac[0, j] + normal[1] * jac[1, j]
-                                    + normal[2] * jac[2, j])
-            total += f
+                qfrc_out[j] += f * (normals[g, 0] * jac[0, j] + normals[g, 1] * jac[1, j]
+                                    + normals[g, 2] * jac[2, j])
+            for c in range(3):
+                obstacle_force_out[k, c] += f * normals[g, c]
+        total += np.sqrt(obstacle_force_out[k, 0] ** 2 + obstacle_force_out[k, 1] ** 2
+                         + obstacle_force_out[k, 2] ** 2)
     return total
 
 
 def apply_obstacle_forces(
-    views: DataViews, geoms: ContactGeoms, obstacles: ObstacleSet, qfrc_out: np.ndarray
+    views: DataViews, geoms: ContactGeoms, obstacles: ObstacleSet, qfrc_out: np.ndarray,
+    obstacle_force_out: np.ndarray | None = None,
 ) -> float:
-    """Add the obstacles' reaction to ``qfrc_out`` (nv,) and return F_rep = sum |F| [N]."""
+    """Add the obstacles' reaction to ``qfrc_out`` (nv,) and return F_rep [N]; each obstacle's
+    net force on the arm goes into ``obstacle_force_out`` (K, 3) when given."""
+    if obstacle_force_out is None:
+        obstacle_force_out = np.empty((obstacles.radius_m.size, 3))
     return obstacle_reaction(
         views.geom_xpos, views.geom_xmat, geoms.geom_ids, geoms.radius_m, geoms.half_length_m,
         geoms.chain, obstacles.center_m, obstacles.radius_m, obstacles.stiffness_n_per_m,
         obstacles.damping_n_s_per_m, views.xaxis, views.xanchor, views.qvel, qfrc_out,
+        obstacle_force_out,
     )

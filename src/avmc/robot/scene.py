@@ -7,7 +7,7 @@ and the environment drives it through :meth:`Scene.reset` and :meth:`Scene.step`
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -95,9 +95,10 @@ def scene_xml(n_obstacles: int = 1, torque_limit: str = "paper") -> str:
 class StepResult:
     """What one physics step did: the obstacle reaction and whether it stayed stable."""
 
-    force_rep_n: float
+    force_rep_n: float  # sum over obstacles of |F_k|
     unstable: bool
     reason: str = ""
+    obstacle_force_n: list[float] = field(default_factory=list)  # |F_k| of each obstacle
 
 
 class Scene:
@@ -120,6 +121,7 @@ class Scene:
                                 for i in range(n_obstacles)]
         self._obstacle_geom = [self.model.geom(f"obstacle{i}_geom").id for i in range(n_obstacles)]
         self.obstacles = ObstacleSet.from_spheres(())
+        self.obstacle_force_n = np.zeros((0, 3))
         self.target_m = np.zeros(3)
         # Views into mjData (stable for its lifetime); reading them through data.* costs a wrapper.
         self.views = DataViews.of(self.data)
@@ -153,6 +155,8 @@ class Scene:
                 data.mocap_pos[mocap] = (0.0, 0.0, -1.0)
                 model.geom_rgba[geom, 3] = 0.0
         self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
+        self.obstacle_force_n = np.zeros((len(scenario.obstacles), 3))  # F_k of the last step
+        self._no_force = [0.0] * len(scenario.obstacles)
         mujoco.mj_step1(model, data)
 
     def set_state(self, qpos_rad: np.ndarray, qvel_rad_s: np.ndarray) -> None:
@@ -180,11 +184,13 @@ class Scene:
         self._ctrl[:] = motor_torque_nm
         self._qfrc_applied[:] = 0.0
         force = apply_obstacle_forces(self.views, self.contact_geoms, self.obstacles,
-                                      self._qfrc_applied)
+                                      self._qfrc_applied, self.obstacle_force_n)
         mujoco.mj_step2(model, data)
         mujoco.mj_step1(model, data)
         unstable, reason = self._instability()
-        return StepResult(force, unstable, reason)
+        per_obstacle = np.sqrt((self.obstacle_force_n**2).sum(axis=1)).tolist() if force else \
+            list(self._no_force)
+        return StepResult(force, unstable, reason, per_obstacle)
 
     def _instability(self) -> tuple[bool, str]:
         # MuJoCo resets the state after a bad position, velocity or acceleration and counts a
