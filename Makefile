@@ -10,7 +10,7 @@ RUNS   ?= runs
 # MuJoCo's offscreen renderer without a display (works without a GPU here).
 export MUJOCO_GL ?= egl
 
-.PHONY: run test test-fast install bench lint clean
+.PHONY: run test test-fast install bench lint docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,11 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/train_speed.py
+
+# The numbers in the docs, from runs (after `make run`, and `make run SCALE=full` if you have it)
+docs: $(STAMP)
+	$(BIN)/avmc docs baselines --out docs/baselines.md
+	$(BIN)/avmc docs study --study quick=$(RUNS)/quick $(if $(wildcard $(RUNS)/full/REPORT.md),full=$(RUNS)/full) --out docs/study.md README.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

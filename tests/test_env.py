@@ -45,7 +45,7 @@ def test_same_seed_same_trajectory():
 
 
 def test_observation_layout_and_reward_terms():
-    env = ReachEnv()
+    env = ReachEnv(node_reference="shared", torque_term="total")  # the literal reading
     scenario = sample_scenarios(1, 0)[0]
     obs, info = env.reset(options={"scenario": scenario})
     data, target = env.scene.data, np.array(scenario.target_m)
@@ -160,3 +160,23 @@ def test_the_torque_term_charges_the_reading_and_reports_both(term):
         assert episode.episode_return == pytest.approx(
             episode.return_error + charged + episode.return_force)
         assert episode.return_torque_total < episode.return_torque_task < 0  # gravity costs
+
+
+def test_observation_extras_a_real_robot_has():
+    env = ReachEnv(observe_contact_force=True, observe_joint_torques=True, observe_time=True)
+    layout = env.layout
+    assert env.observation_space.shape == (30 + 3 + 7 + 1,) == (layout.size,)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs[layout.time][0] == 0.0 and not obs[layout.torques].any()
+    action = np.ones(8, dtype=np.float32)
+    action[6] = -1.0  # alpha 0: the stiff hand goes straight for the target, past the obstacle
+    touched = False
+    for t in range(1, 301):
+        obs, *_ = env.step(action)
+        assert obs[layout.time][0] == pytest.approx(t / 600)
+        np.testing.assert_allclose(obs[layout.torques], env.last_torque_nm, rtol=1e-6)
+        hand = env.scene.hand_contact_force_n()
+        np.testing.assert_allclose(obs[layout.contact], hand, rtol=1e-5, atol=1e-5)
+        touched |= bool(np.linalg.norm(hand) > 0)
+    assert touched

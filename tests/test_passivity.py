@@ -85,10 +85,12 @@ def test_stiffness_rate_limit_and_logged_figures():
                                                 "initial_energy_j": 100.0,
                                                 "max_energy_j": 100.0})
     env.reset(seed=0)
-    n = env.action_space.shape[0]
+    n, k = env.action_space.shape[0], env.configuration.n_nodes
     env.step(-np.ones(n, dtype=np.float32))
     before = env.last_gains.stiffness_n_per_m.copy()
-    _, _, _, _, info = env.step(np.ones(n, dtype=np.float32))
+    stiffer = np.ones(n, dtype=np.float32)
+    stiffer[2 * k :] = -1.0  # alpha stays 0: the end-effector's stretched spring gets stiffer
+    _, _, _, _, info = env.step(stiffer)
     step = 2400.0 * env.scene.timestep_s  # 10 N/m per step
     np.testing.assert_allclose(env.last_gains.stiffness_n_per_m - before, step)
     assert info["filter_active"] and info["tank_energy_j"] < 100.0
@@ -110,13 +112,15 @@ def _final_error(**config) -> float:
 
 
 def test_disturbances_act_on_the_arm():
-    calm = _final_error(n_obstacles=0)
-    payload = _final_error(n_obstacles=0, disturbances={"payload_kg": 2.0})
-    # 2 kg uncompensated on a ~300 N/m end-effector spring sags ~ 2 * 9.81 / 300 = 6.5 cm
+    calm = _final_error(configuration="E", n_obstacles=0)
+    payload = _final_error(configuration="E", n_obstacles=0, disturbances={"payload_kg": 2.0})
+    # 2 kg uncompensated on the 300 N/m end-effector spring sags ~ 2 * 9.81 / 300 = 6.5 cm
     assert payload > calm + 0.03
-    friction = _final_error(n_obstacles=0, disturbances={"joint_friction_nm": 3.0})
+    friction = _final_error(configuration="E", n_obstacles=0,
+                            disturbances={"joint_friction_nm": 3.0})
     assert friction > calm + 0.005  # dry friction leaves a steady-state error
-    pushed = _final_error(n_obstacles=0, disturbances={"push_impulse_n_s": 3.0})
+    pushed = _final_error(configuration="E", n_obstacles=0,
+                          disturbances={"push_impulse_n_s": 3.0})
     assert pushed != calm
 
 

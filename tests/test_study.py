@@ -77,8 +77,9 @@ def test_identities_cover_scale_task_advisor_and_reading():
     assert "train/ours/E/seed-0" in changed and "train/ppo/E/seed-0" not in changed
     assert "eval/ours/E/seed-0/stage-3" in changed  # through its dependency
     assert "eval/hand-tuned/E" not in changed
-    posture = identities(Study(SCALES["smoke"], StudySettings(env={"node_reference": "ik"})))
-    assert all(smoke[i] != posture[i] for i in smoke)
+    literal = identities(Study(SCALES["smoke"], StudySettings(reading="literal")))
+    unchanged = {i for i in smoke if smoke[i] == literal[i]}
+    assert unchanged == {i for i in smoke if i.startswith("sweep/")}  # they cover every reading
 
 
 @pytest.mark.slow
@@ -123,8 +124,13 @@ def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     claims = json.loads((out / "claims.json").read_text())
     assert len(claims) >= 10
     assert all(c["verdict"] in ("reproduced", "not reproduced", "inconclusive") for c in claims)
-    rows = [line for line in report.splitlines() if line.startswith("| ") and "**" in line]
+    section = report.split("## Claims")[1].split("### Seed level")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "**" in line]
     assert len(rows) == len(claims)
+    readings = report.split("## Readings of the paper")[1].split("## Figures")[0]
+    from avmc.envs.readings import READINGS
+
+    assert all(f" {name}" in readings for name in READINGS)  # a column per reading
     assert re.search(rf"\d+ run now, {len(finished)} already finished, 0 failed", report)
     assert "episode.mp4" in report and "### Seed level" in report
     # rerunning finishes at once: every job is skipped

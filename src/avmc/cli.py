@@ -25,6 +25,7 @@ from pydantic import ValidationError
 
 from avmc.control.configuration import CONFIGURATIONS, NodeConfiguration
 from avmc.control.references import NODE_REFERENCES
+from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
 from avmc.errors import InputError, validation_message
 
 # what an OSError may say that is the machine's, not a bug: one line, exit 1
@@ -102,24 +103,30 @@ def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) ->
                    default=nodes_default,
                    help=f"node configuration: {', '.join(CONFIGURATIONS)} (default "
                         f"{nodes_default or '4-6-E, or the one a trained policy was trained on'})")
+    p.add_argument("--reading", choices=tuple(READINGS), default=None,
+                   help=f"the reading of the paper's text (docs/design-choices.md; default: a "
+                        f"trained run's own, else {DEFAULT_READING}): where links 4 and 6 are "
+                        f"pulled and which torque eq. 9 charges")
     p.add_argument("--node-reference", choices=NODE_REFERENCES, default=None,
-                   help="where links 4 and 6 are pulled (the readings of eq. 1, "
-                        "docs/design-choices.md; default: a trained run's own, else the "
-                        "default reading)")
+                   help="where links 4 and 6 are pulled (overrides the reading's)")
     p.add_argument("--torque-term", choices=("total", "task"), default=None,
-                   help="the torque eq. 9 charges: total (with gravity) or task")
+                   help="the torque eq. 9 charges: total (with gravity) or task (overrides "
+                        "the reading's)")
     p.add_argument("--torque-limit", choices=("paper", "franka"), default=None,
                    help="torque limits (default: a trained run's own, else paper)")
     p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
                    help="passivity filter (default: a trained run's own, else none)")
 
 
-def env_overrides(args: argparse.Namespace) -> dict:
-    """The env settings given on the command line (None: not given)."""
-    return {k: v for k, v in (("node_reference", args.node_reference),
-                              ("torque_term", args.torque_term),
-                              ("torque_limit", args.torque_limit),
-                              ("safety_filter", args.safety_filter)) if v is not None}
+def env_overrides(args: argparse.Namespace, reading: bool = True) -> dict:
+    """The env settings given on the command line: the reading's, then the single flags."""
+    explicit = {k: v for k, v in (("node_reference", args.node_reference),
+                                  ("torque_term", args.torque_term),
+                                  ("torque_limit", args.torque_limit),
+                                  ("safety_filter", args.safety_filter)) if v is not None}
+    if reading and args.reading is not None:
+        return {**reading_settings(args.reading), **explicit}
+    return explicit
 
 
 def llm_options(p: argparse.ArgumentParser) -> None:
@@ -311,6 +318,15 @@ def cmd_plot_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot_actions(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import prepare_output_file
+    from avmc.experiments.plots import plot_actions
+
+    out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
+    print(f"actions over training -> {plot_actions([Path(p) for p in args.runs], out)}")
+    return 0
+
+
 def cmd_certify(args: argparse.Namespace) -> int:
     from avmc.rl.certificate import certify_run
 
@@ -351,9 +367,71 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from avmc.experiments.study import SCALES, Study, StudySettings, reproduce
 
     settings = StudySettings(args.llm, args.task, args.llm_model, args.llm_base_url,
-                             env_overrides(args))
+                             args.reading or DEFAULT_READING, env_overrides(args, reading=False))
     reproduce(Path(args.out), Study(SCALES[args.scale], settings), args.executor, args.jobs,
               args.ray_address)
+    return 0
+
+
+def cmd_schedule(args: argparse.Namespace) -> int:
+    from avmc.envs.reach import EnvConfig
+    from avmc.evaluation.records import write_json
+    from avmc.experiments.schedules import LAWS, headroom
+
+    laws = _items(args.law)
+    unknown = [law for law in laws if law not in LAWS]
+    if unknown:
+        raise UsageError(f"--law: unknown gain law {unknown[0]!r}; allowed: {', '.join(LAWS)}")
+    env = EnvConfig(**env_overrides(args), configuration=args.nodes)
+    out = _out_dir(args.out)
+    rows = headroom(env.configuration, laws, args.trials, args.episodes, args.seed,
+                    env.model_dump(mode="json"))
+    path = write_json(out / "headroom.json", rows)
+    print(f"{len(rows)} gain laws -> {path}")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import write_json, write_text
+    from avmc.experiments.sweeps import fixed_gain_sweep, sweep_table
+
+    names = list(READINGS) if "all" in _items(args.reading) else _items(args.reading)
+    unknown = [n for n in names if n not in READINGS]
+    if unknown or not names:
+        raise UsageError(f"--reading: unknown reading {unknown[0] if unknown else ''!r}; "
+                         f"allowed: all, {', '.join(READINGS)}")
+    out = _out_dir(args.out)
+    start = time.perf_counter()
+    sweeps = {}
+    for name in names:
+        sweeps[name] = fixed_gain_sweep(name, args.episodes)
+        write_json(out / f"sweep-{name}.json", sweeps[name].model_dump())
+    path = write_text(out / "mechanism.md", "\n".join(sweep_table(sweeps)) + "\n")
+    print(f"{len(names)} readings x {args.episodes} episodes per cell in "
+          f"{time.perf_counter() - start:.0f} s -> {path}")
+    return 0
+
+
+def cmd_docs_baselines(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import prepare_output_file
+    from avmc.experiments.docs import write_baselines_doc
+
+    out = prepare_output_file(Path(args.out), (".md",), "--out")
+    print(f"baselines -> {write_baselines_doc(out, args.episodes, args.seed)}")
+    return 0
+
+
+def cmd_docs_study(args: argparse.Namespace) -> int:
+    from avmc.experiments.docs import update_study_doc
+
+    studies = {}
+    for item in _items(args.study):
+        scale, _, folder = item.partition("=")
+        if not folder:
+            raise UsageError(f"--study: expected SCALE=FOLDER, got {item!r}")
+        studies[scale] = Path(folder)
+    for target in args.out:
+        print(f"study sections -> {update_study_doc(Path(target), studies)}")
     return 0
 
 
@@ -460,6 +538,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
     q.add_argument("--out", default="curves.png")
     q.set_defaults(func=cmd_plot_curves)
+    q = plots.add_parser("actions", help="the gains, alpha, beta and std the policy chose over "
+                                         "training (updates.csv)")
+    q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
+    q.add_argument("--out", default="actions.png")
+    q.set_defaults(func=cmd_plot_actions)
 
     p = sub.add_parser("advise", help="print the Guidance the advisor would return")
     llm_options(p)
@@ -509,6 +592,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster")
     run_options(p, "study folder", seed=False)
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("schedule", help="tune state-dependent gain laws (CMA-ES) and evaluate "
+                                        "them: the headroom of adaptation")
+    env_options(p, nodes_default="4-6-E")
+    p.add_argument("--law", nargs="+", default=["constant", "distance"],
+                   help="one or more of constant, distance, distance-speed, time, "
+                        "distance-time, contact")
+    p.add_argument("--trials", type=_positive_int, default=400)
+    p.add_argument("--episodes", type=_positive_int, default=30, help="held-out episodes")
+    run_options(p, "output folder (headroom.json)")
+    p.set_defaults(func=cmd_schedule)
+
+    p = sub.add_parser("sweep", help="the paper's mechanism claims under fixed gains, per "
+                                     "reading")
+    p.add_argument("--reading", nargs="+", default=["all"],
+                   help=f"one or more of {', '.join(READINGS)}, or all (default)")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="held-out episodes per cell")
+    run_options(p, "output folder (sweep-<reading>.json, mechanism.md)", seed=False)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("docs", help="regenerate the numbers in the docs from runs")
+    docs = p.add_subparsers(dest="page", required=True, parser_class=_Parser)
+    q = docs.add_parser("baselines", help="docs/baselines.md, evaluated now")
+    q.add_argument("--episodes", type=_positive_int, default=50)
+    q.add_argument("--seed", type=_seed, default=0)
+    q.add_argument("--out", default="docs/baselines.md")
+    q.set_defaults(func=cmd_docs_baselines)
+    q = docs.add_parser("study", help="the marked study sections of docs/study.md, README.md")
+    q.add_argument("--study", nargs="+", required=True, help="SCALE=FOLDER of finished studies")
+    q.add_argument("--out", nargs="+", default=["docs/study.md"])
+    q.set_defaults(func=cmd_docs_study)
 
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     env_options(p)

@@ -11,6 +11,9 @@ index            observation                                  unit
 9i + 6..8        r_i - p_i, node i's spring stretch            m
 9k + 0..2        target p_tar                                 m
 (option)         each obstacle's centre and radius            m
+(option)         contact force on the hand (a wrist sensor)   N
+(option)         joint torques tau of the last step           N m
+(option)         time in the episode t / T                    -
 ===============  ===========================================  ======
 
 r_i is node i's reference under ``node_reference`` (``control/references.py``); for E it is
@@ -45,7 +48,10 @@ never pays.
 
 Version history:
 
-* v0: the paper's task in MuJoCo (this package's first release).
+* v0: the paper's task in MuJoCo (this package's first release); since then, without a new id
+  (every setting is recorded in a run's config): the readings of eqs. 1 and 9 as settings, the
+  default ``posture-task`` (docs/design-choices.md); F_rep counted once per obstacle; the
+  optional observations of a real robot (contact force, joint torques, time).
 """
 
 from __future__ import annotations
@@ -157,6 +163,11 @@ class EnvConfig(BaseModel):
     gain_scale: Literal["log", "linear"] = "log"
     n_obstacles: int = Field(1, ge=0, le=8)
     obstacle_observation: bool = False
+    # what a real robot also measures (off by default: eq. 5 is the paper's observation):
+    # the contact force at the hand (a wrist sensor), the joint torques tau, time in episode
+    observe_contact_force: bool = False
+    observe_joint_torques: bool = False
+    observe_time: bool = False
     safety_filter: Literal["none", "tank"] = "none"  # the passivity filter (control/passivity.py)
     tank: TankSettings = TankSettings()
     disturbances: Disturbances = Disturbances()
@@ -222,7 +233,11 @@ class ReachEnv(gym.Env):
         self._override = np.array(override, dtype=float) if override is not None else None
         k = self.configuration.n_nodes
         self.layout = ObservationLayout(
-            k, n_obstacles=self.config.n_obstacles if self.config.obstacle_observation else 0)
+            k, n_obstacles=self.config.n_obstacles if self.config.obstacle_observation else 0,
+            contact_force=self.config.observe_contact_force,
+            joint_torques=self.scene.model.nv if self.config.observe_joint_torques else 0,
+            episode_time=self.config.observe_time)
+        self._extras = self.layout.size > self.layout.core_size
         obs_dim = self.layout.size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
@@ -407,14 +422,26 @@ class ReachEnv(gym.Env):
         )
         if self._noisy:
             self._add_sensor_noise(obs)
+        if self._extras:
+            self._observe_extras(obs)
+        self._last_obs = obs
+        return obs
+
+    def _observe_extras(self, obs: np.ndarray) -> None:
+        """The optional observations after eq. 5 (ObservationLayout has their order)."""
+        layout = self.layout
         if self.config.obstacle_observation:
             obstacles = self.scene.obstacles
             n = obstacles.radius_m.size
             extra = np.zeros((self.config.n_obstacles, 4))
             extra[:n, :3], extra[:n, 3] = obstacles.center_m, obstacles.radius_m
-            obs[self.layout.obstacles] = extra.ravel()
-        self._last_obs = obs
-        return obs
+            obs[layout.obstacles] = extra.ravel()
+        if self.config.observe_contact_force:
+            obs[layout.contact] = self.scene.hand_contact_force_n()
+        if self.config.observe_joint_torques:
+            obs[layout.torques] = self.last_torque_nm
+        if self.config.observe_time:
+            obs[layout.time] = self._steps / self.config.episode_steps
 
     def _apply_model_disturbances(self) -> None:
         model, d = self.scene.model, self.disturbances

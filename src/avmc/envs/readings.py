@@ -34,7 +34,7 @@ READINGS: dict[str, dict[str, str]] = {
     "ik": {"node_reference": "ik", "torque_term": "total"},
     "ik-task": {"node_reference": "ik", "torque_term": "task"},
 }
-DEFAULT_READING = "literal"
+DEFAULT_READING = "posture-task"
 
 
 def reading_settings(name: str) -> dict[str, str]:

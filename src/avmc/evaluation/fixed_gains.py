@@ -27,6 +27,7 @@ import numpy as np
 
 from avmc.control.gains import GainBox
 from avmc.envs.reach import EnvConfig, ReachEnv
+from avmc.envs.readings import DEFAULT_READING
 from avmc.errors import InputError
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_json
@@ -66,28 +67,33 @@ def _shipped_text() -> str:
     return resources.files("avmc.assets").joinpath(BEST_FIXED_FILE).read_text()
 
 
-def shipped_best_fixed_digest() -> str:
-    """SHA-256 of the shipped best-fixed gains (part of a study job's identity)."""
-    return hashlib.sha256(_shipped_text().encode()).hexdigest()
+def shipped_best_fixed_digest(reading: str, configuration: str) -> str:
+    """SHA-256 of the shipped best-fixed gains of one reading and configuration (part of a
+    study job's identity)."""
+    import json
+
+    record = json.loads(_shipped_text()).get(reading, {}).get(configuration)
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def load_fixed_gains(path: Path | None, configuration: str, reading: str | None = None) -> dict:
+def load_fixed_gains(path: Path | None, configuration: str, reading: str = DEFAULT_READING
+                     ) -> dict:
     """A fixed-gain record {"configuration", "action" and/or "gains", ...}.
 
     ``path``: a file written by ``avmc tune-baseline``, a hand-written gain file, or None for the
-    shipped best-fixed gains of ``configuration`` (and of ``reading`` where they depend on it).
+    shipped best-fixed gains of ``configuration`` under ``reading`` (each reading has its own:
+    they are the best constant gains of that reading's reward and physics).
     """
     import json
 
     if path is None:
         records = json.loads(_shipped_text())
-        key = configuration if reading is None else f"{reading}/{configuration}"
-        if key not in records and configuration in records and reading is None:
-            key = configuration
-        if key not in records:
-            raise InputError(f"no shipped best-fixed gains for {key!r}; run "
-                             f"'avmc tune-baseline --nodes {configuration}'")
-        return records[key]
+        record = records.get(reading, {}).get(configuration)
+        if record is None:
+            raise InputError(f"no shipped best-fixed gains for {configuration} under the "
+                             f"reading {reading!r}; run 'avmc tune-baseline --reading {reading} "
+                             f"--nodes {configuration}' and pass its file as --controller")
+        return record
     record = read_json(Path(path), "gain file")
     if not isinstance(record, dict) or "configuration" not in record or not (
         "action" in record or "gains" in record
@@ -130,7 +136,7 @@ def fixed_gain_action(record: dict, box: GainBox, name: str = "gain file") -> np
     return action
 
 
-def fixed_gain_factory(name: str, configuration: str, reading: str | None = None):
+def fixed_gain_factory(name: str, configuration: str, reading: str = DEFAULT_READING):
     """(policy factory taking the env, description) of ``hand-tuned``, ``best-fixed`` or a
     gain file; the file is read and checked now, before any episode runs."""
     if name == "hand-tuned":

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from avmc.envs.reach import EnvConfig, ReachEnv
+from avmc.envs.readings import reading_of
 from avmc.errors import InputError
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.fixed_gains import FIXED_CONTROLLERS, fixed_gain_factory
@@ -56,7 +57,8 @@ def resolve_controller(name: str, configuration: str | None = None,
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     if not is_trained(name):
         env = EnvConfig(**{**overrides, "configuration": configuration or "4-6-E"})
-        factory, described = fixed_gain_factory(name, env.configuration)
+        factory, described = fixed_gain_factory(name, env.configuration,
+                                                reading_of(env.model_dump()))
         return ResolvedController(name, [factory], [described], env.model_dump(mode="json"))
     from avmc.rl.policy import load_policy, trained_run_folders
 

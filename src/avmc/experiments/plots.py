@@ -15,7 +15,8 @@ from avmc.errors import InputError
 from avmc.evaluation.records import read_json, read_learning_curve
 from avmc.evaluation.stats import column_mean_ci
 
-__all__ = ["binned", "colours", "new_figure", "plot_learning_curves", "save_figure"]
+__all__ = ["binned", "colours", "new_figure", "plot_actions", "plot_learning_curves",
+           "save_figure"]
 
 CURVE_PANELS = (
     ("return", "episode return"),
@@ -114,3 +115,56 @@ def plot_learning_curves(runs: list[Path], out: Path, n_bins: int = 30) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Learning curves (mean and 95 % CI over seeds)")
     return save_figure(fig, out, dpi=120)
+
+
+def _updates(folder: Path) -> dict[str, np.ndarray]:
+    from avmc.evaluation.records import read_csv_rows
+
+    rows = read_csv_rows(Path(folder) / "updates.csv")
+    if not rows:
+        raise InputError(f"{Path(folder) / 'updates.csv'} has no update yet (a run made before "
+                         f"avmc logged its actions?)")
+    return {k: np.array([float(r[k]) if r[k] not in ("", None) else np.nan for r in rows])
+            for k in rows[0]}
+
+
+def plot_actions(runs: list[Path], out: Path) -> Path:
+    """What the policy does over training: the mean of every gain, alpha and beta per update
+    (mean and 95 % CI over seeds), the policy's std and the value function's explained
+    variance; one line per algorithm/configuration."""
+    groups: dict[str, list[dict[str, np.ndarray]]] = {}
+    for run in runs:
+        folders = [Path(run)] if (Path(run) / "updates.csv").exists() else sorted(
+            p for p in Path(run).glob("seed-*") if (p / "updates.csv").exists())
+        if not folders:
+            raise InputError(f"{run} holds no updates.csv")
+        for folder in folders:
+            groups.setdefault(_label(folder), []).append(_updates(folder))
+    names = sorted({k[: -len("_mean")] for curves in groups.values() for c in curves
+                    for k in c if k.endswith("_mean")},
+                   key=lambda n: (n[:2] != "Kp", n[:2] != "Kd", n))
+    panels = [*names, "policy_std", "train_explained_variance"]
+    ncols = 4
+    nrows = -(-len(panels) // ncols)
+    fig, axes = new_figure(nrows, ncols, figsize=(4.2 * ncols, 3.0 * nrows))
+    for index, panel in enumerate(panels):
+        ax = axes[index // ncols, index % ncols]
+        key = panel if panel in ("policy_std", "train_explained_variance") else f"{panel}_mean"
+        for label, curves in sorted(groups.items()):
+            usable = [c for c in curves if key in c]
+            if not usable:
+                continue
+            length = min(len(c["timesteps"]) for c in usable)
+            samples = np.array([c[key][:length] for c in usable])
+            band(ax, usable[0]["timesteps"][:length], samples, f"{label} (n={len(usable)})")
+        unit = " (N/m)" if panel.startswith("Kp") else " (N s/m)" if panel.startswith("Kd") else ""
+        ax.set(title=panel.replace("train_", "") + unit, xlabel="environment steps")
+        if panel[:2] in ("Kp", "Kd"):
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    for index in range(len(panels), nrows * ncols):
+        axes[index // ncols, index % ncols].set_visible(False)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("What the policy does over training (mean over each rollout; 95 % CI over "
+                 "seeds)")
+    return save_figure(fig, out, dpi=110)

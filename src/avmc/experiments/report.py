@@ -20,10 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
+from avmc.envs.readings import DEFAULT_READING, reading_settings
 from avmc.evaluation.records import read_json, read_learning_curve, write_json, write_text
-from avmc.evaluation.stats import Summary, bootstrap_iqm, welch
+from avmc.evaluation.stats import Summary, bootstrap_iqm
 from avmc.experiments.jobs import RunSummary, job_dir
 from avmc.experiments.plots import band, binned, colours, new_figure, save_figure
 from avmc.experiments.study import (
@@ -32,15 +32,18 @@ from avmc.experiments.study import (
     STAGES,
     Study,
 )
+from avmc.experiments.sweeps import GAIN_SETS, SweepResult, sweep_table
+from avmc.experiments.verdicts import both, compare, minor, slope, threshold
 
 __all__ = ["ABLATION", "both", "Claim", "claims", "compare", "fig3", "fig4", "fig5", "fig6",
            "fig7", "fig8", "FIGURES", "fmt", "learning_curve", "Results", "SECTIONS",
            "seed_level_rows", "slope", "threshold", "write_report"]
 
 FIGURES = ("fig3_error_vs_time.png", "fig4_baseline_vs_ours.png", "fig5_learning_curves.png",
-           "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png")
-SECTIONS = ("Setup", "Claims", "Figures", "Advisor", "Videos", "Differences from the paper",
-            "Jobs")
+           "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png",
+           "fig9_readings.png")
+SECTIONS = ("Setup", "Claims", "Readings of the paper", "Figures", "Advisor", "Videos",
+            "Differences from the paper", "Jobs")
 
 
 @dataclass(frozen=True)
@@ -83,54 +86,6 @@ class Results:
 
 def fmt(x: np.ndarray, unit: str = "", digits: int = 3) -> str:
     return Summary.of(x).text(unit, digits)
-
-
-def compare(a: np.ndarray, b: np.ndarray, lower_is_claimed: bool = True) -> tuple[str, str]:
-    """Verdict and test text for "a is lower than b" (or higher)."""
-    t, p = welch(a, b)
-    if not math.isfinite(p):
-        return "inconclusive", "too few values"
-    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
-    claimed = (a.mean() < b.mean()) if lower_is_claimed else (a.mean() > b.mean())
-    text = f"Welch t = {t:.2f}, p = {p:.3g}"
-    if not claimed:
-        return "not reproduced", text
-    return ("reproduced" if p < 0.05 else "inconclusive"), text
-
-
-def both(*verdicts: tuple[str, str]) -> tuple[str, str]:
-    order = ("not reproduced", "inconclusive", "reproduced")
-    worst = min((v for v, _ in verdicts), key=order.index)
-    return worst, "; ".join(t for _, t in verdicts)
-
-
-def threshold(x: np.ndarray, level: float, above: bool = True) -> tuple[str, str]:
-    summary = Summary.of(x)
-    if summary.n < 2:
-        return "inconclusive", "too few values"
-    low, high = summary.mean - summary.ci95, summary.mean + summary.ci95
-    text = f"95 % CI [{low:.1f}, {high:.1f}] vs {level:g}"
-    if (low > level) if above else (high < level):
-        return "reproduced", text
-    if (high < level) if above else (low > level):
-        return "not reproduced", text
-    return "inconclusive", text
-
-
-def slope(grid: list[float], values: np.ndarray, axis: int, positive: bool) -> tuple[str, str]:
-    """Least-squares slope of cell means against alpha (axis 0) or beta (axis 1)."""
-    g = np.asarray(grid)
-    x = np.repeat(g, len(g)) if axis == 0 else np.tile(g, len(g))
-    y = np.asarray(values).ravel()
-    ok = np.isfinite(y)
-    if ok.sum() < 3:
-        return "inconclusive", "too few cells"
-    fit = stats.linregress(x[ok], y[ok])
-    text = f"slope {fit.slope:.3g} per unit, p = {fit.pvalue:.3g}"
-    claimed = fit.slope > 0 if positive else fit.slope < 0
-    if not claimed:
-        return "not reproduced", text
-    return ("reproduced" if fit.pvalue < 0.05 else "inconclusive"), text
 
 
 # ----------------------------------------------------------------------------- claims
@@ -187,16 +142,12 @@ def claims(r: Results, heat) -> list[Claim]:
             ("peak_force_n", False, "Large α favours safety (F_rep falls with α)"),
         ):
             values = heat.cells(key)
-            v, t = slope(grid, values, 0, positive)
+            v, t = slope(grid, values, positive)
             rows.append(Claim(text, "Fig. 7", f"α = 0: {np.nanmean(values[0]):.3g}, α = 1: "
                               f"{np.nanmean(values[-1]):.3g} (mean over β)", t, v))
-        err = heat.cells("final_error_m")
-        range_alpha = float(np.nanmax(np.nanmean(err, 1)) - np.nanmin(np.nanmean(err, 1)))
-        range_beta = float(np.nanmax(np.nanmean(err, 0)) - np.nanmin(np.nanmean(err, 0)))
-        rows.append(Claim("β matters less than α (final error)", "β minor",
-                          f"range over β {range_beta:.3f} m vs over α {range_alpha:.3f} m",
-                          "descriptive: ranges of the marginal means",
-                          "reproduced" if range_beta < range_alpha else "not reproduced"))
+        v, t = minor(heat.cells("final_error_m"))
+        rows.append(Claim("β matters less than α (final error)", "β minor", t + " m",
+                          "descriptive: ranges of the marginal means", v))
     return rows
 
 
@@ -352,6 +303,78 @@ def fig8(r: Results, out: Path) -> None:
     save_figure(fig, out)
 
 
+def fig9(sweeps: dict[str, SweepResult], out: Path) -> None:
+    """Final error, peak F_rep and return against alpha (4-6-E, beta 0.5) under the readings:
+    the node reference decides the physics (one line each), the torque term only the return
+    (solid: task, dashed: total)."""
+    fig, axes = new_figure(3, 2, figsize=(11, 9.5), sharex=True)
+    cycle = colours()
+    references = list(dict.fromkeys(reading_settings(n)["node_reference"] for n in sweeps))
+    for col, gain_set in enumerate(GAIN_SETS):
+        for reading, sweep in sweeps.items():
+            settings = reading_settings(reading)
+            colour = cycle[references.index(settings["node_reference"]) % len(cycle)]
+            middle = sweep.betas.index(0.5) if 0.5 in sweep.betas else 0
+            style = "-" if settings["torque_term"] == "task" else "--"
+            rows = [("episode_return", reading)]
+            if settings["torque_term"] == "task" or not any(
+                    reading_settings(o) == {**settings, "torque_term": "task"} for o in sweeps):
+                rows = [("final_error_m", settings["node_reference"]),
+                        ("peak_force_n", settings["node_reference"]), *rows]
+            for key, label in rows:
+                row = ("final_error_m", "peak_force_n", "episode_return").index(key)
+                axes[row, col].plot(sweep.alphas, sweep.cells(gain_set, key)[:, middle],
+                                    style if key == "episode_return" else "-", marker="o",
+                                    ms=3, color=colour, label=label)
+        kp, kd = GAIN_SETS[gain_set]
+        axes[0, col].set_title(f"Fig. 9: readings, {gain_set} gains (Kp {kp:g}, Kd {kd:g})")
+        axes[0, col].set_ylabel("final error (m)")
+        axes[1, col].set_ylabel("peak F_rep (N)")
+        axes[2, col].set_ylabel("episode return")
+        axes[2, col].set_xlabel("α (4-6-E, β = 0.5)")
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, title="node reference")
+    axes[2, 0].legend(fontsize=7, title="reading")
+    save_figure(fig, out)
+
+
+# ----------------------------------------------------------------------------- readings
+def trained_mechanism(r: Results, heat) -> list[str]:
+    """The trained study's verdict on each of MECHANISM_CLAIMS (its own reading)."""
+    c4, e = "4-6-E", "E"
+    err = {c: r.final("ours", c) for c in CONFIGURATIONS}
+    force = {c: r.final("ours", c, "peak_force_n") for c in CONFIGURATIONS}
+    verdicts = [
+        both(compare(err[e], err["6-E"]), compare(err[e], err[c4]))[0],
+        both(compare(force[e], force["6-E"], False), compare(force[e], force[c4], False))[0],
+        compare(force[c4], force[e])[0],
+        compare(r.final("ours", c4, "reach_time_s"), r.final("ours", e, "reach_time_s"))[0],
+    ]
+    if heat is None:
+        return verdicts + ["–"] * 4
+    for key, positive in (("final_error_m", True), ("return", False), ("peak_force_n", False)):
+        verdicts.append(slope(heat.grid, heat.cells(key), positive)[0])
+    verdicts.append(minor(heat.cells("final_error_m"))[0])
+    return verdicts
+
+
+def readings_section(study: Study, sweeps: dict[str, SweepResult], trained: list[str]
+                     ) -> list[str]:
+    """The mechanism claims under every reading (fixed gains) beside the trained study's."""
+    chosen = study.settings.reading
+    lines = ["## Readings of the paper", "",
+             "The paper's text leaves open where links 4 and 6 are pulled (eq. 1) and which "
+             "torque eq. 9 charges; `envs/readings.py` names the readings, docs/design-choices.md "
+             f"says why `{DEFAULT_READING}` is the default. This study ran under `{chosen}`. "
+             "Each cell judges one of the paper's mechanism claims from fixed-gain sweeps "
+             "(experiments/sweeps.py, `avmc sweep`: the same constant gains on every node, "
+             f"held-out scenarios, {study.scale.heatmap_episodes} episodes per cell). The last "
+             "column is the trained study's own verdict (ours; the 4-6-E heatmap).", ""]
+    lines += sweep_table(sweeps, chosen, trained)
+    return lines
+
+
 # ----------------------------------------------------------------------------- seed level
 def seed_level_rows(r: Results) -> list[str]:
     """IQM over seeds of each method's per-seed mean, with 95 % stratified-bootstrap CIs."""
@@ -387,6 +410,9 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
     fig6(r, figures / FIGURES[3])
     fig7(heat, retrained, figures / FIGURES[4])
     fig8(r, figures / FIGURES[5])
+    sweeps = {job.reading: result for job in study.sweeps()
+              if (result := study.result(root, job)) is not None}
+    fig9(sweeps, figures / FIGURES[6])
     rows = claims(r, heat)
     lines = [f"# avmc study — scale `{scale.name}`", ""]
     lines += ["## Setup", "",
@@ -401,6 +427,9 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
               "(log-uniform).",
               "* Gains: Kp 20–1500 N/m, Kd 2–120 N s/m (log-uniform in the action), α, β in "
               "[0, 1]; torque limits: the paper's.",
+              f"* Reading of the paper's text: `{study.settings.reading}` "
+              f"({_reading_text(study.settings.reading)}; docs/design-choices.md); the "
+              "mechanism claims under every reading are in \"Readings of the paper\".",
               f"* Advisor: `{llm}`; heatmap grid α, β ∈ {list(scale.heatmap_grid)}, "
               f"{scale.heatmap_episodes} episodes per cell"
               + ("; also retrained per cell." if scale.retrain_heatmap else "."),
@@ -418,6 +447,7 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
               "bootstrap interval (2000 resamples of the seeds), as rliable reports it. With "
               "few seeds the interval is wide; that is the honest width.", ""]
     lines += seed_level_rows(r)
+    lines += [""] + readings_section(study, sweeps, trained_mechanism(r, heat))
     lines += ["", "## Figures", ""]
     lines += [f"![{name}](figures/{name})" for name in FIGURES]
     lines += ["", "## Advisor", ""]
@@ -441,6 +471,8 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
     lines += ["", "## Differences from the paper", "",
               "* MuJoCo instead of Webots; our own Panda MJCF (Franka DH, published inertias).",
               "* Compliant obstacles as explicit penalty springs; our scenario distribution.",
+              f"* The reading `{study.settings.reading}` of eqs. 1 and 9 "
+              "(docs/design-choices.md, where the literal reading is one flag away).",
               "* Lyapunov PPO is our definition (the paper publishes none): critic on the cost-"
               "to-go, descent violation, dual ascent, GAE of the violation (docs/training.md).",
               f"* Advisor `{llm}`" + (" (rules + sentence encoder) instead of GPT-4o."
@@ -460,6 +492,16 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
     path = write_text(root / "REPORT.md", "\n".join(lines) + "\n")
     write_json(root / "claims.json", [c.__dict__ for c in rows])
     return path
+
+
+def _reading_text(name: str) -> str:
+    settings = reading_settings(name)
+    where = {"shared": "every node pulled to the target (eq. 1 as written)",
+             "posture": "links 4 and 6 sprung to their start positions, E to the target",
+             "ik": "links 4 and 6 sprung to an IK solution that reaches the target"}
+    torque = {"total": "eq. 9 charges τ of eq. 4, gravity torque included",
+              "task": "eq. 9 charges τ_task of eq. 3"}
+    return f"{where[settings['node_reference']]}; {torque[settings['torque_term']]}"
 
 
 def _stage_text(call: dict) -> str:

@@ -26,9 +26,11 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import shipped_best_fixed_digest
 from avmc.experiments.jobs import Job, job_dir, read_result
+from avmc.experiments.sweeps import SweepJob
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_TASK", "EVAL_SEED", "METHODS", "SCALES", "EvalJob",
            "EvalResult", "HeatmapJob", "HeatmapResult", "Scale", "Study", "StudySettings",
@@ -75,7 +77,16 @@ class StudySettings:
     task: str = DEFAULT_TASK
     llm_model: str | None = None
     llm_base_url: str | None = None
-    env: dict = field(default_factory=dict)  # env settings every job uses (e.g. a reading)
+    reading: str = DEFAULT_READING  # envs/readings.py
+    env: dict = field(default_factory=dict)  # other env settings every job uses
+
+    def __post_init__(self) -> None:
+        reading_settings(self.reading)  # an unknown name fails here, before any job
+
+    @property
+    def env_config(self) -> dict:
+        """The env settings of every job: the reading's, then the explicit ones."""
+        return {**reading_settings(self.reading), **self.env}
 
 
 # ----------------------------------------------------------------------------- results
@@ -336,15 +347,16 @@ class Study:
                     "base_url": s.llm_base_url, "prompt": PROMPT_VERSION}
                    if METHODS[method][1] else None)
         return TrainJob(method, configuration, seed, scale.steps, scale.rollout_steps,
-                        scale.n_envs, scale.eval_episodes, dict(s.env), advisor,
+                        scale.n_envs, scale.eval_episodes, s.env_config, advisor,
                         coordination_override)
 
     def evaluation(self, method: str, configuration: str, seed: int | None = None,
                    stage: int | None = None) -> EvalJob:
         """The held-out evaluation of a baseline (``seed`` unused) or of one trained seed."""
-        env = dict(self.settings.env)
+        env = self.settings.env_config
         if method in BASELINES:
-            digest = shipped_best_fixed_digest() if method == "best-fixed" else None
+            digest = (shipped_best_fixed_digest(self.settings.reading, configuration)
+                      if method == "best-fixed" else None)
             return EvalJob(configuration, self.scale.eval_episodes * len(self.scale.seeds), env,
                            baseline=method, gains_digest=digest)
         return EvalJob(configuration, self.scale.eval_episodes, env,
@@ -378,7 +390,7 @@ class Study:
                 for b in grid]
 
     def videos(self) -> list[VideoJob]:
-        seed, env = self.scale.seeds[0], dict(self.settings.env)
+        seed, env = self.scale.seeds[0], self.settings.env_config
         return [VideoJob("hand-tuned-4-6-E", "4-6-E", env, baseline="hand-tuned"),
                 VideoJob("ours-4-6-E", "4-6-E", env,
                          train=self.train("ours", "4-6-E", seed).id, stage=STAGES[-1]),
@@ -397,7 +409,14 @@ class Study:
         jobs += self.heatmap_cells()
         jobs += [h for h in (self.heatmap(), self.heatmap(retrained=True)) if h is not None]
         jobs += self.videos()
+        jobs += self.sweeps()
         return jobs
+
+    def sweeps(self) -> list[SweepJob]:
+        """The fixed-gain mechanism sweep of every reading (experiments/sweeps.py)."""
+        env = {k: v for k, v in self.settings.env.items()
+               if k not in ("node_reference", "torque_term")}
+        return [SweepJob(reading, self.scale.heatmap_episodes, env) for reading in READINGS]
 
     def result(self, root: Path, job: Job):
         """The validated result of ``job`` in the study folder ``root``, or None."""

@@ -41,6 +41,13 @@ class TrainConfig(BaseModel):
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
     log_std_init: float = Field(-1.0, ge=-10, le=2)  # initial std 0.37: std 1 saturates the box
+    # exploration: i.i.d. Gaussian noise per step (False) or generalized state-dependent
+    # exploration (gSDE, Raffin et al. 2022), its noise redrawn every sde_sample_freq steps
+    use_sde: bool = False
+    sde_sample_freq: int = Field(-1, ge=-1)
+    # where the policy's mean action starts (the action net's bias; its weights start near 0):
+    # None keeps SB3's (action 0), or numbers in [-1, 1] in the action layout
+    initial_action: tuple[float, ...] | None = None
     # engineering
     n_envs: int = Field(8, ge=1)
     normalize_observations: bool = True
@@ -51,6 +58,16 @@ class TrainConfig(BaseModel):
     eval_episodes: int = Field(5, ge=1)
     lyapunov: LyapunovSettings = LyapunovSettings()
     guidance: Guidance | None = None  # the advisor's reward shaping and gain priors (eq. 11)
+
+    @model_validator(mode="after")
+    def _initial_action_fits(self) -> TrainConfig:
+        action = self.initial_action
+        if action is not None:
+            n = self.env.gain_box().action_dim
+            if len(action) != n or not all(-1.0 <= a <= 1.0 for a in action):
+                raise ValueError(f"initial_action must be {n} numbers in [-1, 1] for "
+                                 f"{self.env.configuration}, got {list(action)}")
+        return self
 
     @model_validator(mode="after")
     def _divisible(self) -> TrainConfig:

@@ -6,6 +6,8 @@ A run folder holds::
     manifest.json      command, versions, git commit, seed, timings (updated at checkpoints)
     status.json        {"state": "running" | "finished", "num_timesteps", "checkpoint", ...}
     curve.csv          one row per finished training episode
+    updates.csv        one row per PPO update: the gains, alpha and beta the policy chose, its
+                       std, the advantage scale, explained variance, KL (``ActionLog``)
     evaluations.csv    one row per evaluation on held-out scenarios
     checkpoints/       model_<steps>.zip, vecnormalize_<steps>.pkl, state_<steps>.pkl
     model.zip, vecnormalize.pkl   the final policy
@@ -101,6 +103,8 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
         ent_coef=config.ent_coef,
         vf_coef=config.vf_coef,
         max_grad_norm=config.max_grad_norm,
+        use_sde=config.use_sde,
+        sde_sample_freq=config.sde_sample_freq,
         policy_kwargs=dict(net_arch=dict(pi=list(config.hidden_units),
                                          vf=list(config.hidden_units)),
                            activation_fn=th.nn.Tanh, log_std_init=config.log_std_init),
@@ -110,8 +114,13 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
         verbose=0,
     )
     if config.algo == "lyapunov-ppo":
-        return LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov)
-    return PPO(**kwargs)
+        model = LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov)
+    else:
+        model = PPO(**kwargs)
+    if config.initial_action is not None:  # SB3 starts the action net's weights at gain 0.01
+        with th.no_grad():
+            model.policy.action_net.bias[:] = th.tensor(config.initial_action)
+    return model
 
 
 # ----------------------------------------------------------------------------- callbacks
@@ -161,6 +170,67 @@ class LearningCurve(BaseCallback):
                 self.episode += 1
                 self.peak[i], self.reach[i], self.steps[i] = 0.0, math.nan, 0
         return True
+
+
+class ActionLog(BaseCallback):
+    """One updates.csv row per PPO update: what the policy did in the rollout (the mean and
+    spread of every gain in SI units, alpha and beta, clipped into the box as the controller saw
+    them), the policy's std, the scale of the reward advantage, and what SB3 logged about the
+    update (explained variance, KL, clip fraction, losses). The same numbers go to TensorBoard
+    under ``actions/``."""
+
+    TRAIN_KEYS = ("explained_variance", "approx_kl", "clip_fraction", "entropy_loss",
+                  "policy_gradient_loss", "value_loss", "std")
+
+    def __init__(self, path: Path, config: TrainConfig) -> None:
+        super().__init__()
+        self.box = config.env.gain_box()
+        names = self.box.action_names()
+        self.fields = ("timesteps", *[f"{n}_{stat}" for n in names for stat in ("mean", "std")],
+                       "policy_std", "advantage_std", *[f"train_{k}" for k in self.TRAIN_KEYS])
+        self.log = CsvLog(path, self.fields)
+        self.pending: dict | None = None
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.rollout_buffer
+        actions = np.clip(buffer.actions.reshape(-1, buffer.actions.shape[-1]), -1.0, 1.0)
+        values = np.empty_like(actions, dtype=float)
+        for i, action in enumerate(actions):
+            self.box.fill(action, values[i])
+        row = {"timesteps": self.num_timesteps}
+        for j, name in enumerate(self.box.action_names()):
+            row[f"{name}_mean"], row[f"{name}_std"] = values[:, j].mean(), values[:, j].std()
+            self.logger.record(f"actions/{name}_mean", row[f"{name}_mean"])
+        row["policy_std"] = _policy_std(self.model)
+        row["advantage_std"] = float(buffer.advantages.std())
+        self.logger.record("actions/policy_std", row["policy_std"])
+        self.pending = row
+
+    def _write(self) -> None:
+        if self.pending is None:
+            return
+        logged = self.model.logger.name_to_value
+        for key in self.TRAIN_KEYS:
+            self.pending[f"train_{key}"] = logged.get(f"train/{key}", math.nan)
+        self.log.append(self.pending)
+        self.pending = None
+
+    def _on_rollout_start(self) -> None:
+        self._write()  # the last update's figures are in the logger now
+
+    def _on_training_end(self) -> None:
+        self._write()
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def _policy_std(model: PPO) -> float:
+    """Mean action std of the policy (the state-independent part for gSDE)."""
+    with th.no_grad():
+        if model.use_sde:
+            return float(model.policy.action_dist.get_std(model.policy.log_std).mean())
+        return float(th.exp(model.policy.log_std).mean())
 
 
 class Checkpointer(BaseCallback):
@@ -446,8 +516,16 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
     warm = str(warm_start) if warm_start is not None else previous.get("warm_start")
     timestep = run.venv.unwrapped.envs[0].unwrapped.scene.timestep_s
     run.curve = LearningCurve(run_dir / "curve.csv", first_episode, timestep, curve_state)
+    if checkpoint is not None:  # like the curve, the update log continues from the checkpoint
+        updates = [r for r in read_csv_rows(run_dir / "updates.csv")
+                   if int(r["timesteps"]) <= checkpoint]
+        if updates:
+            write_csv_rows(run_dir / "updates.csv", list(updates[0]), updates)
+    else:
+        (run_dir / "updates.csv").unlink(missing_ok=True)
     callbacks = CallbackList([
         run.curve,
+        ActionLog(run_dir / "updates.csv", config),
         Checkpointer(run, config.checkpoint_every, start_steps),
         HeldOutEvaluation(run_dir, config, last_eval),
         Progress(config.total_steps, f"{config.algo} {config.env.configuration} "

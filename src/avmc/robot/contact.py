@@ -114,10 +114,11 @@ def _inside_capsule(point, capsule_center, capsule_axis, half_length, radius):
 def obstacle_reaction(
     geom_xpos, geom_xmat, geom_ids, radius, half_length, chain,
     center, obstacle_radius, stiffness, damping, xaxis, xanchor, qvel, qfrc_out,
-    obstacle_force_out,
+    obstacle_force_out, geom_force_out,
 ):  # pragma: no cover - numba
     """Add every counted contact's J^T F to qfrc_out, write each obstacle's net force on the arm
-    into obstacle_force_out (K, 3) and return F_rep = sum_k |F_k| [N] (module docstring)."""
+    into obstacle_force_out (K, 3) and the force on each arm geom into geom_force_out (G, 3),
+    and return F_rep = sum_k |F_k| [N] (module docstring)."""
     nv = qvel.shape[0]
     n_geoms = geom_ids.shape[0]
     jac = np.empty((3, nv))
@@ -130,6 +131,9 @@ def obstacle_reaction(
         for c in range(3):
             axes[g, c] = geom_xmat[geom_ids[g], 3 * c + 2]  # the geom's z axis (third column)
     total = 0.0
+    for g in range(n_geoms):
+        for c in range(3):
+            geom_force_out[g, c] = 0.0
     for k in range(center.shape[0]):
         for c in range(3):
             obstacle_force_out[k, c] = 0.0
@@ -168,6 +172,7 @@ def obstacle_reaction(
                                     + normals[g, 2] * jac[2, j])
             for c in range(3):
                 obstacle_force_out[k, c] += f * normals[g, c]
+                geom_force_out[g, c] += f * normals[g, c]
         total += np.sqrt(obstacle_force_out[k, 0] ** 2 + obstacle_force_out[k, 1] ** 2
                          + obstacle_force_out[k, 2] ** 2)
     return total
@@ -175,15 +180,18 @@ def obstacle_reaction(
 
 def apply_obstacle_forces(
     views: DataViews, geoms: ContactGeoms, obstacles: ObstacleSet, qfrc_out: np.ndarray,
-    obstacle_force_out: np.ndarray | None = None,
+    obstacle_force_out: np.ndarray | None = None, geom_force_out: np.ndarray | None = None,
 ) -> float:
     """Add the obstacles' reaction to ``qfrc_out`` (nv,) and return F_rep [N]; each obstacle's
-    net force on the arm goes into ``obstacle_force_out`` (K, 3) when given."""
+    net force on the arm goes into ``obstacle_force_out`` (K, 3) and the force on each geom into
+    ``geom_force_out`` (G, 3) when given."""
     if obstacle_force_out is None:
         obstacle_force_out = np.empty((obstacles.radius_m.size, 3))
+    if geom_force_out is None:
+        geom_force_out = np.empty((geoms.geom_ids.size, 3))
     return obstacle_reaction(
         views.geom_xpos, views.geom_xmat, geoms.geom_ids, geoms.radius_m, geoms.half_length_m,
         geoms.chain, obstacles.center_m, obstacles.radius_m, obstacles.stiffness_n_per_m,
         obstacles.damping_n_s_per_m, views.xaxis, views.xanchor, views.qvel, qfrc_out,
-        obstacle_force_out,
+        obstacle_force_out, geom_force_out,
     )

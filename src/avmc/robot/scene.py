@@ -25,6 +25,8 @@ ARM_CONTACT_GEOMS = (
     "link0_geom", "link1_geom", "link2_geom", "link3_geom", "link4_geom", "link5_geom",
     "link6_geom", "link7_geom", "hand_geom", "finger_left_geom", "finger_right_geom",
 )
+# what a wrist force sensor would measure: the contact forces on the hand and its fingers
+HAND_GEOMS = ("hand_geom", "finger_left_geom", "finger_right_geom")
 STIFFNESS_COLOUR_RANGE_N_PER_M = (300.0, 5000.0)
 # Physically absurd joint speed [rad/s]: beyond it the step is declared unstable.
 UNSTABLE_SPEED_RAD_S = 50.0
@@ -116,6 +118,8 @@ class Scene:
         self.n_obstacle_slots = n_obstacles
         ids = [self.model.geom(name).id for name in ARM_CONTACT_GEOMS]
         self.contact_geoms = ContactGeoms.from_model(self.model, ids)
+        self.geom_force_n = np.zeros((len(ids), 3))  # each contact geom's force, last step
+        self._hand_rows = np.array([ARM_CONTACT_GEOMS.index(n) for n in HAND_GEOMS])
         self._target_mocap = self.model.body("target").mocapid[0]
         self._obstacle_mocap = [self.model.body(f"obstacle{i}").mocapid[0]
                                 for i in range(n_obstacles)]
@@ -156,6 +160,7 @@ class Scene:
                 model.geom_rgba[geom, 3] = 0.0
         self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
         self.obstacle_force_n = np.zeros((len(scenario.obstacles), 3))  # F_k of the last step
+        self.geom_force_n[:] = 0.0
         self._no_force = [0.0] * len(scenario.obstacles)
         mujoco.mj_step1(model, data)
 
@@ -164,6 +169,10 @@ class Scene:
         self.data.qpos[:] = qpos_rad
         self.data.qvel[:] = qvel_rad_s
         mujoco.mj_step1(self.model, self.data)
+
+    def hand_contact_force_n(self) -> np.ndarray:
+        """The obstacles' force on the hand and fingers at the last step (3,) [N]."""
+        return self.geom_force_n[self._hand_rows].sum(axis=0)
 
     def integration_state(self) -> np.ndarray:
         """Everything MuJoCo integrates from (time, qpos, qvel, warm start, ...), a copy."""
@@ -184,7 +193,8 @@ class Scene:
         self._ctrl[:] = motor_torque_nm
         self._qfrc_applied[:] = 0.0
         force = apply_obstacle_forces(self.views, self.contact_geoms, self.obstacles,
-                                      self._qfrc_applied, self.obstacle_force_n)
+                                      self._qfrc_applied, self.obstacle_force_n,
+                                      self.geom_force_n)
         mujoco.mj_step2(model, data)
         mujoco.mj_step1(model, data)
         unstable, reason = self._instability()

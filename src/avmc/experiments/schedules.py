@@ -1,0 +1,167 @@
+"""Scheduled gains: how much can adapting the gains gain at all? References between the best
+constant gains and a learned policy.
+
+A gain law maps what the policy observes to an action: each action component is
+
+    a_k = clip(c_k0 + sum_j c_kj s_j, -1, 1)
+
+with features s_j scaled to about [-0.5, 0.5] (the end-effector's distance to the target, its
+speed, the time in the episode, the contact force at the hand). Laws of growing richness, each
+tuned exactly like best-fixed (CMA-ES over the coefficients, the mean eq. 9 return on training
+scenarios, the first trial at the hand-tuned gains), and evaluated on held-out scenarios, bound
+what state-dependent gains can add over constant ones: if the richest law gains nothing over
+``constant``, a learned policy can only match best-fixed, not beat it.
+
+=================  ==============================================  ======================
+law                features                                        the policy must see
+=================  ==============================================  ======================
+constant           none (best-fixed)                               -
+distance           |p_tar - p_E| / 0.6 m - 0.5                     eq. 5
+distance-speed     + |pdot_E| / 1 m/s - 0.5                        eq. 5
+time               t / T - 0.5                                     observe_time
+distance-time      distance, time                                  observe_time
+contact            distance, |F_hand| / 40 N - 0.5                 observe_contact_force
+=================  ==============================================  ======================
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from avmc.envs.observation import ObservationLayout
+from avmc.envs.reach import EnvConfig, ReachEnv
+from avmc.errors import InputError
+from avmc.evaluation.episode import Policy, run_episode
+from avmc.evaluation.fixed_gains import hand_tuned_action
+from avmc.robot.scenario import sample_scenarios
+
+__all__ = ["FEATURES", "LAWS", "GainLaw", "headroom", "law_env", "tune_gain_law"]
+
+# feature name -> (what the env must observe, extra env settings)
+FEATURES = {
+    "distance": {},
+    "speed": {},
+    "time": {"observe_time": True},
+    "contact": {"observe_contact_force": True},
+}
+LAWS = {
+    "constant": (),
+    "distance": ("distance",),
+    "distance-speed": ("distance", "speed"),
+    "time": ("time",),
+    "distance-time": ("distance", "time"),
+    "contact": ("distance", "contact"),
+}
+DISTANCE_SCALE_M = 0.6
+SPEED_SCALE_M_S = 1.0
+FORCE_SCALE_N = 40.0
+
+
+def law_env(law: str, env_config: dict | None = None) -> dict:
+    """The env settings a law needs (the observations its features read)."""
+    if law not in LAWS:
+        raise InputError(f"unknown gain law {law!r}; allowed: {', '.join(LAWS)}")
+    settings = dict(env_config or {})
+    for feature in LAWS[law]:
+        settings.update(FEATURES[feature])
+    return settings
+
+
+@dataclass(frozen=True)
+class GainLaw:
+    """A tuned law: ``coefficients`` (n_action, 1 + n_features), the offsets first."""
+
+    law: str
+    layout: ObservationLayout
+    coefficients: np.ndarray
+
+    def features(self, obs: np.ndarray) -> np.ndarray:
+        ee = self.layout.end_effector
+        values = []
+        for feature in LAWS[self.law]:
+            if feature == "distance":
+                x = np.linalg.norm(obs[self.layout.error(ee)]) / DISTANCE_SCALE_M
+            elif feature == "speed":
+                x = np.linalg.norm(obs[self.layout.velocity(ee)]) / SPEED_SCALE_M_S
+            elif feature == "time":
+                x = float(obs[self.layout.time][0])  # t / T in [0, 1]
+            else:
+                x = np.linalg.norm(obs[self.layout.contact]) / FORCE_SCALE_N
+            values.append(min(x, 1.0) - 0.5)
+        return np.array(values)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        s = np.concatenate([[1.0], self.features(obs)])
+        return np.clip(self.coefficients @ s, -1.0, 1.0).astype(np.float32)
+
+    def record(self) -> dict:
+        return {"law": self.law, "coefficients": self.coefficients.tolist()}
+
+
+def _mean_return(env: ReachEnv, policy: Policy, scenarios) -> float:
+    return float(np.mean([run_episode(env, policy, s).reward.sum() for s in scenarios]))
+
+
+def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
+                  episodes_per_trial: int = 8) -> tuple[GainLaw, dict]:
+    """CMA-ES over the law's coefficients on training scenarios (as best-fixed is tuned);
+    returns the law and a record of the search."""
+    try:
+        import optuna
+    except ImportError:  # pragma: no cover - an install without the extra
+        raise InputError("tuning needs the 'tune' extra: pip install 'avmc[tune]'") from None
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    settings = law_env(law, env_config)
+    env = ReachEnv(**settings)
+    box, layout = env.gain_box, env.layout
+    n_features = len(LAWS[law])
+    scenarios = sample_scenarios(episodes_per_trial, seed, "train", env.distribution)
+    names = box.action_names()
+    keys = [f"{n}.{j}" for n in names for j in range(1 + n_features)]
+    sampler = optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    study = optuna.create_study(direction="maximize", sampler=sampler)
+    start_action = hand_tuned_action(box)
+    study.enqueue_trial({k: (float(start_action[i // (1 + n_features)])
+                             if i % (1 + n_features) == 0 else 0.0)
+                         for i, k in enumerate(keys)})
+
+    def law_of(params: dict) -> GainLaw:
+        c = np.array([params[k] for k in keys]).reshape(len(names), 1 + n_features)
+        return GainLaw(law, layout, c)
+
+    def objective(trial) -> float:
+        params = {k: trial.suggest_float(k, -1.0 if k.endswith(".0") else -2.0,
+                                         1.0 if k.endswith(".0") else 2.0) for k in keys}
+        return _mean_return(env, law_of(params), scenarios)
+
+    started = time.perf_counter()
+    study.optimize(objective, n_trials=trials)
+    best = law_of(study.best_params)
+    return best, {"law": law, "env": EnvConfig(**settings).model_dump(mode="json"),
+                  "train_mean_return": study.best_value, "trials": trials,
+                  "episodes_per_trial": episodes_per_trial, "seed": seed,
+                  "wall_time_s": time.perf_counter() - started, **best.record()}
+
+
+def headroom(configuration: str, laws: list[str], trials: int, episodes: int, seed: int = 0,
+             env_config: dict | None = None, log=print) -> list[dict]:
+    """Each law tuned on training scenarios and evaluated on ``episodes`` held-out ones: the
+    rows of the headroom table (per-episode returns included, for tests between rows)."""
+    from avmc.evaluation.evaluate import evaluate
+
+    rows = []
+    for law in laws:
+        settings = {**(env_config or {}), "configuration": configuration}
+        tuned, record = tune_gain_law(law, settings, trials, seed)
+        result = evaluate(tuned, law_env(law, settings), episodes, seed)
+        s = result.summary
+        rows.append({**record, "held_out": s.to_dict(),
+                     "returns": result.values("episode_return")})
+        log(f"{law}: train return {record['train_mean_return']:.2f}, held-out "
+            f"{s.episode_return.text(digits=2)}, final error {s.final_error_m.mean:.3f} m, "
+            f"peak F_rep {s.peak_force_n.mean:.1f} N ({record['wall_time_s']:.0f} s)")
+    return rows
