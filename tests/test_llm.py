@@ -14,7 +14,6 @@ import pytest
 from avmc.cli import main
 from avmc.envs.reach import ReachEnv
 from avmc.llm.advisors import OfflineAdvisor, OpenAIAdvisor, make_advisor
-from avmc.llm.encoder import cue_priorities
 from avmc.llm.guidance import (
     LABELS,
     Guidance,
@@ -23,6 +22,7 @@ from avmc.llm.guidance import (
     guidance_from_answer,
     guidance_json_schema,
 )
+from avmc.llm.reader import load_reader
 from avmc.llm.shaping import ShapedReward, gain_limits, predicates
 from avmc.robot.scenario import sample_scenarios
 
@@ -226,7 +226,7 @@ def test_missing_key_fails_before_any_training(monkeypatch, tmp_path, capsys):
 def test_schema_export_names_the_fields():
     schema = guidance_json_schema()
     assert set(schema["properties"]) == {"labels", "weights", "thresholds", "gain_priors",
-                                         "rationale"}
+                                         "rationale", "priorities", "priority_source"}
 
 
 # ----------------------------------------------------------------------------- offline advisor
@@ -237,8 +237,8 @@ def test_encoder_orders_priorities_sensibly():
     assert (fragile.weights["unsafe"] / fragile.weights["inefficient"]
             > 2 * fast.weights["unsafe"] / fast.weights["inefficient"])
     assert fragile.thresholds.force_n < fast.thresholds.force_n  # a fragile obstacle: lower F*
-    safety = cue_priorities("the obstacle is fragile — never press on it")
-    assert safety.safety > max(safety.compliance, safety.efficiency)
+    safety = load_reader().read("the obstacle is fragile — never press on it")
+    assert safety.label == "safety" and not safety.unsure
 
 
 def test_offline_rules_follow_the_feedback():
@@ -435,3 +435,111 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
         assert "other settings" in err and word in err and err.count("\n") == 1
     assert {p: p.stat().st_mtime for p in out.rglob("*")
             if p.is_file() and p.name != ".lock"} == mtimes
+
+
+# ----------------------------------------------------------------------------- the task reader
+def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
+    """Measured when the reader was frozen (docs/advisor.md): the largest lambda on the label
+    for 0.938 of the validation texts and 0.783 of the test texts written afterwards; the
+    safety text of a pair has the higher safety/efficiency ratio in 1.00 and 0.95 of the pairs.
+    The margins allow for another machine's float arithmetic."""
+    from avmc.llm.corpus import load
+    from avmc.llm.reader import reader_scores
+
+    reader = load_reader()
+    validation = reader_scores(reader, load("heldout"), load("pairs"))
+    test = reader_scores(reader, load("test2"), load("test2_pairs"))
+    assert validation["largest_lambda_on_label"] >= 0.88
+    assert test["largest_lambda_on_label"] >= 0.72
+    assert validation["pairs_safety_ratio_higher"] >= 0.9
+    assert test["pairs_safety_ratio_higher"] >= 0.9
+
+
+@pytest.mark.parametrize("asked, dismissed, cue", [
+    ("Speed is what matters most.", "Speed doesn't matter.", "efficiency"),
+    ("Safety is what matters most.", "Safety doesn't matter here.", "safety"),
+    ("Smoothness is what matters most.", "Smoothness doesn't matter.", "compliance"),
+])
+def test_saying_x_does_not_matter_flips_x(asked, dismissed, cue):
+    reader = load_reader()
+    yes = reader.read(asked)
+    no = reader.read(f"{dismissed} Reach the target.")
+    assert yes.label == cue and not yes.unsure
+    assert no.priorities[cue] < 0.5 * yes.priorities[cue]
+    assert no.unsure or max(no.priorities, key=no.priorities.get) != cue
+
+
+def test_the_priority_override_wins_over_the_text():
+    advisor = OfflineAdvisor(LIMITS, priority={"safety": 0.0, "compliance": 0.0,
+                                               "efficiency": 1.0})
+    guidance = advisor.advise("The vase next to the target is fragile; never touch it.", None,
+                              1).parsed()
+    assert guidance.priority_source == "user" and guidance.priorities["efficiency"] == 1.0
+    assert guidance.weights["inefficient"] > guidance.weights["unsafe"]
+    assert "--priority" in guidance.rationale
+
+
+def test_an_unsure_reading_gives_equal_priorities_and_says_so():
+    call = OfflineAdvisor(LIMITS).advise("Reach the target.", None, 1)
+    guidance = call.parsed()
+    assert guidance.priority_source == "neutral"
+    assert len(set(guidance.weights.values())) == 1  # equal lambdas
+    assert call.explanation["reading"]["unsure"] and "equal priorities" in guidance.rationale
+
+
+def test_batch_mode_prints_one_guidance_per_line(tmp_path, capsys):
+    tasks = ["Never press on the glass.", "Reach the target.", "Hurry, touching the pad is fine."]
+    path = tmp_path / "tasks.txt"
+    path.write_text("\n".join(tasks) + "\n\n")
+    assert main(["advise", "--tasks-file", str(path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [json.loads(line)["task"] for line in lines] == tasks
+    assert json.loads(lines[0])["priorities"]["safety"] > 0.5
+    assert main(["advise", "--tasks-file", str(tmp_path / "missing.txt")]) == 2
+
+
+# ----------------------------------------------------------------------------- local servers
+LLAMA_CPP_500 = (500, 'Either "json_schema" or "grammar" can be specified, but not both')
+
+
+def test_a_llama_cpp_server_that_answers_500_to_json_schema(chat):
+    server, advisor = chat(LLAMA_CPP_500, (200, json.dumps(GOOD)))
+    call = advisor.advise(TASK, None, 1)
+    assert not call.fallback and call.parsed() == Guidance(**GOOD)
+    assert [r["body"].get("response_format", {}).get("type") for r in server.requests] == \
+        ["json_schema", "json_object"]
+    assert call.attempts == 1  # the format failed, not the answer
+
+
+def test_an_ollama_like_server_that_ignores_the_format(chat):
+    prose = "Sure! Based on the feedback, here is my guidance:\n" + json.dumps(GOOD) + "\nBye."
+    _, advisor = chat((200, prose))
+    assert advisor.advise(TASK, None, 1).parsed() == Guidance(**GOOD)
+
+
+def test_a_vllm_like_server_with_guided_json(chat):
+    server, advisor = chat((200, json.dumps(GOOD)))
+    assert advisor.advise(TASK, None, 1).parsed() == Guidance(**GOOD)
+    assert server.requests[0]["body"]["response_format"]["json_schema"]["name"] == "guidance"
+
+
+def test_the_classify_protocol_maps_a_one_word_answer_to_a_guidance(chat):
+    from avmc.llm.feedback import Feedback
+
+    answer = {"priority": "safety", "labels": {"rigid": False, "unsafe": True,
+                                               "inefficient": False}}
+    server, advisor = chat((200, json.dumps(answer)), (200, "the priority is speed"),
+                           (200, json.dumps({**answer, "priority": "efficiency"})),
+                           protocol="classify")
+    stage_one = advisor.advise(TASK, None, 1).parsed()
+    assert stage_one.priority_source == "llm" and stage_one.priorities["safety"] == 0.6
+    assert stage_one.weights["unsafe"] > stage_one.weights["inefficient"]
+    schema = server.requests[0]["body"]["response_format"]["json_schema"]
+    assert schema["name"] == "classify"
+    assert "balanced" in schema["schema"]["properties"]["priority"]["enum"]
+    feedback = Feedback(1, {}, {"peak_force_n": 40.0, "kp_e_mean_n_per_m": 100.0,
+                                "oscillation_count": 0.0, "overshoot_m": 0.0,
+                                "reach_time_s": 0.2, "success_rate": 1.0})
+    later = advisor.advise("another task", feedback, 2)  # a prose answer is retried
+    assert later.attempts == 2 and later.parsed().labels == answer["labels"]
+    assert later.parsed().priorities["efficiency"] == 0.6

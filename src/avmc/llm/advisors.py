@@ -24,7 +24,6 @@ from typing import Protocol
 
 from avmc.errors import InputError
 from avmc.evaluation.records import read_json, write_json
-from avmc.llm.encoder import cue_priorities
 from avmc.llm.feedback import Feedback
 from avmc.llm.guidance import (
     LABELS,
@@ -43,6 +42,8 @@ __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LA
            "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
 
 PROMPT_VERSION = "advisor-v1"
+OFFLINE_MODEL = "rules+reader(all-MiniLM-L6-v2)"
+PRIORITY_FLOOR = 0.02  # a priority of 0 (--priority safety) would put a threshold at infinity
 DEFAULT_MODEL = "gpt-4o"
 BASE_WEIGHT = 0.05  # lambda of a label at equal cue priorities: ~ the error term at 0.22 m
 CUE_OF_LABEL = {"unsafe": "safety", "rigid": "compliance", "inefficient": "efficiency"}
@@ -80,52 +81,153 @@ class Advisor(Protocol):
     def describe(self) -> dict: ...
 
 
-def load_prompt(name: str) -> str:
-    return resources.files("avmc.llm").joinpath("prompts", f"{PROMPT_VERSION}.{name}.md") \
+PROTOCOLS = {"guidance": PROMPT_VERSION, "classify": "classify-v1"}
+# the priorities a one-word classification stands for (a confident reading's shape)
+CLASSIFIED_PRIORITY = 0.6
+
+
+def load_prompt(name: str, protocol: str = "guidance") -> str:
+    return resources.files("avmc.llm").joinpath("prompts", f"{PROTOCOLS[protocol]}.{name}.md") \
         .read_text()
 
 
-def build_messages(task: str, feedback: Feedback | None, stage: int) -> list[dict]:
-    """System and user messages from the versioned templates."""
+def build_messages(task: str, feedback: Feedback | None, stage: int,
+                   protocol: str = "guidance") -> list[dict]:
+    """System and user messages from the versioned templates of a protocol: ``guidance``
+    (the model writes the whole Guidance) or ``classify`` (it names the task's priority and
+    the labels it sees; the offline rules make the Guidance)."""
     previous = feedback.previous.model_dump_json() if feedback and feedback.previous else "none"
-    user = load_prompt("user").format(
+    user = load_prompt("user", protocol).format(
         task=task.strip(), stage=stage,
         feedback=feedback.text() if feedback is not None else "none yet (first stage)",
         previous_guidance=previous,
     )
-    return [{"role": "system", "content": load_prompt("system")},
+    return [{"role": "system", "content": load_prompt("system", protocol)},
             {"role": "user", "content": user}]
 
 
+CLASSIFICATION_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "priority": {"type": "string", "enum": ["safety", "compliance", "efficiency",
+                                                "balanced"]},
+        "labels": {"type": "object", "properties": {k: {"type": "boolean"} for k in LABELS},
+                   "required": list(LABELS), "additionalProperties": False},
+    },
+    "required": ["priority", "labels"],
+    "additionalProperties": False,
+}
+
+
+def classification_from_answer(text: str) -> tuple[dict[str, float], dict[str, bool], str]:
+    """(priorities, labels, the priority named) of a ``classify`` answer; GuidanceError if it
+    is not one."""
+    from avmc.llm.guidance import extract_json
+    from avmc.llm.reader import LABELS as CUES
+
+    data = extract_json(text)
+    priority = data.get("priority")
+    labels = data.get("labels")
+    if priority not in (*CUES, "balanced"):
+        raise GuidanceError(f"schema violation at priority: expected one of "
+                            f"{', '.join(CUES)}, balanced; got {priority!r}"[:200])
+    if not isinstance(labels, dict) or set(labels) != set(LABELS) or not all(
+            isinstance(v, bool) for v in labels.values()):
+        raise GuidanceError(f"schema violation at labels: name each of {', '.join(LABELS)} "
+                            f"with true or false; got {labels!r}"[:200])
+    if priority == "balanced":
+        priorities = dict.fromkeys(CUES, 1.0 / len(CUES))
+    else:
+        rest = (1.0 - CLASSIFIED_PRIORITY) / (len(CUES) - 1)
+        priorities = {c: CLASSIFIED_PRIORITY if c == priority else rest for c in CUES}
+    return priorities, labels, priority
+
+
 # ----------------------------------------------------------------------------- offline
+def parse_priority(text: str | None) -> dict[str, float] | None:
+    """``--priority``: one cue (``safety``) or weights (``safety=0.6,efficiency=0.4``),
+    normalised to sum 1; None for none. InputError names what is allowed."""
+    if text is None or not text.strip():
+        return None
+    from avmc.llm.reader import LABELS as CUES
+
+    if "=" not in text:
+        if text.strip() not in CUES:
+            raise InputError(f"--priority: unknown priority {text!r}; allowed: "
+                             f"{', '.join(CUES)}, or weights like safety=0.6,efficiency=0.4")
+        return {c: float(c == text.strip()) for c in CUES}
+    weights = dict.fromkeys(CUES, 0.0)
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = -1.0
+        if name.strip() not in CUES or not math.isfinite(number) or number < 0:
+            raise InputError(f"--priority: expected priority=weight with priorities "
+                             f"{', '.join(CUES)} and weights >= 0, got {item!r}")
+        weights[name.strip()] = number
+    total = sum(weights.values())
+    if total <= 0:
+        raise InputError("--priority: the weights must not all be 0")
+    return {c: w / total for c, w in weights.items()}
+
+
 @dataclass
 class OfflineAdvisor:
-    """Deterministic rules from metrics to labels and thresholds; the task's cue priorities
-    (sentence encoder, eq. 10) scale the weights and thresholds."""
+    """Deterministic rules from metrics to labels and thresholds; the task's priorities (the
+    trained task reader on the sentence encoder, eq. 10, ``llm/reader.py``) scale the weights
+    and thresholds. ``priority`` (from ``--priority``) overrides the reading of the text; an
+    unsure reading gives equal priorities, the neutral baseline."""
 
     gain_limits: dict[str, tuple[float, float]]
+    priority: dict[str, float] | None = None
 
     def describe(self) -> dict:
         """What decides this advisor's answers (for a refinement's identity)."""
-        return {"backend": "offline", "model": "rules+all-MiniLM-L6-v2", "prompt": PROMPT_VERSION}
+        return {"backend": "offline", "model": OFFLINE_MODEL, "prompt": PROMPT_VERSION,
+                "priority": self.priority}
 
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
-        start = time.perf_counter()
-        guidance, explanation = self.guidance(task, feedback)
-        guidance, notes = clamp_guidance(guidance, self.gain_limits)
-        return AdvisorCall("offline", "rules+all-MiniLM-L6-v2", build_messages(task, feedback,
-                           stage), None, guidance.model_dump(mode="json"), notes,
-                           time.perf_counter() - start, explanation=explanation)
+        return self.advise_many([task], feedback, stage)[0]
 
-    def guidance(self, task: str, feedback: Feedback | None) -> tuple[Guidance, dict]:
-        cues = cue_priorities(task).as_dict()
+    def advise_many(self, tasks: list[str], feedback: Feedback | None, stage: int
+                    ) -> list[AdvisorCall]:
+        """One call per task, the encoder run once for all (``avmc advise --tasks-file``)."""
+        start = time.perf_counter()
+        priorities = self.read_tasks(tasks)
+        calls = []
+        for task, (cues, source, reading) in zip(tasks, priorities, strict=True):
+            guidance, explanation = self.guidance(task, feedback, cues, source, reading)
+            guidance, notes = clamp_guidance(guidance, self.gain_limits)
+            calls.append(AdvisorCall("offline", OFFLINE_MODEL,
+                                     build_messages(task, feedback, stage), None,
+                                     guidance.model_dump(mode="json"), notes,
+                                     (time.perf_counter() - start) / len(tasks),
+                                     explanation=explanation))
+        return calls
+
+    def read_tasks(self, tasks: list[str]) -> list[tuple[dict, str, dict | None]]:
+        """(priorities, where they came from, the reading) of each task."""
+        if self.priority is not None:
+            return [(dict(self.priority), "user", None) for _ in tasks]
+        from avmc.llm.reader import load_reader
+
+        readings = load_reader().read_many(tasks)
+        return [(r.priorities, "neutral" if r.unsure else "task", asdict(r)) for r in readings]
+
+    def guidance(self, task: str, feedback: Feedback | None, cues: dict[str, float] | None = None,
+                 source: str = "task", reading: dict | None = None) -> tuple[Guidance, dict]:
+        if cues is None:
+            cues, source, reading = self.read_tasks([task])[0]
         n = len(cues)
-        # a cue at priority 1/3 keeps the default; K* and F* shrink as their cue grows
-        thresholds = Thresholds(
-            stiffness_n_per_m=800.0 / (n * cues["compliance"]) ** 0.5,
-            force_n=20.0 / (n * cues["safety"]) ** 0.5,
-            time_s=0.5 / (n * cues["efficiency"]) ** 0.5,
-        )
+
+        def scale(cue: str) -> float:  # a cue at priority 1/3 keeps the default threshold
+            return (n * max(cues[cue], PRIORITY_FLOOR)) ** 0.5
+
+        # K*, F* and t* shrink as their cue grows (the clamps bound them)
+        thresholds = Thresholds(stiffness_n_per_m=800.0 / scale("compliance"),
+                                force_n=20.0 / scale("safety"), time_s=0.5 / scale("efficiency"))
         weights = {label: BASE_WEIGHT * n * cues[CUE_OF_LABEL[label]] for label in LABELS}
         rules: dict[str, str] = {}
         if feedback is None:
@@ -161,11 +263,16 @@ class OfflineAdvisor:
                     rules[label] += f"; persists, step rate {rate:.2f} -> weight x{1 + rate:.2f}"
         weights = {k: min(max(v, WEIGHT_BOUNDS[0]), WEIGHT_BOUNDS[1]) for k, v in weights.items()}
         present = [label for label in LABELS if labels[label]]
-        rationale = (f"cues {', '.join(f'{k} {v:.2f}' for k, v in cues.items())}; labels "
-                     f"{', '.join(present) or 'none'}")
+        why = {"user": "given by --priority", "neutral": (reading or {}).get("note", "unsure"),
+               "task": (reading or {}).get("note", "read from the task"),
+               "llm": (reading or {}).get("note", "named by the model")}[source]
+        rationale = (f"priorities {', '.join(f'{k} {v:.2f}' for k, v in cues.items())} "
+                     f"({why}); labels {', '.join(present) or 'none'}")
         guidance = Guidance(labels=labels, weights=weights, thresholds=thresholds,
-                            gain_priors=GainPriors(), rationale=rationale)
-        return guidance, {"cue_priorities": cues, "rules": rules}
+                            gain_priors=GainPriors(), rationale=rationale,
+                            priorities=cues, priority_source=source)
+        return guidance, {"cue_priorities": cues, "priority_source": source, "reading": reading,
+                          "rules": rules}
 
 
 # ----------------------------------------------------------------------------- openai
@@ -215,12 +322,18 @@ class OpenAIAdvisor:
     backoff_s: float = 0.5
     cache_dir: Path | None = None
     structured_output: bool = True
+    protocol: str = "guidance"  # or "classify" (PROTOCOLS): what the model is asked to write
     log: Callable[[str], None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise InputError(f"unknown advisor protocol {self.protocol!r}; allowed: "
+                             f"{', '.join(PROTOCOLS)}")
 
     def settings(self) -> dict:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens,
                 "base_url": self.base_url, "structured_output": self.structured_output,
-                "prompt": PROMPT_VERSION}
+                "prompt": PROTOCOLS[self.protocol], "protocol": self.protocol}
 
     def describe(self) -> dict:
         """What decides this advisor's answers (for a refinement's identity)."""
@@ -259,12 +372,25 @@ class OpenAIAdvisor:
         require_api_key()
         return OpenAI(base_url=self.base_url, timeout=self.timeout_s, max_retries=0)
 
+    def _parse(self, answer: str, task: str, feedback: Feedback | None
+               ) -> tuple[Guidance, list[str]]:
+        """The Guidance an answer stands for (GuidanceError if it is not a valid answer)."""
+        if self.protocol == "guidance":
+            return guidance_from_answer(answer, self.gain_limits)
+        priorities, labels, named = classification_from_answer(answer)
+        offline = OfflineAdvisor(self.gain_limits)
+        guidance, _ = offline.guidance(task, feedback, priorities, "llm",
+                                       {"note": f"the model named {named}"})
+        if feedback is not None:  # the model's judgement of the feedback, not the rules'
+            guidance = guidance.model_copy(update={"labels": labels})
+        return clamp_guidance(guidance, self.gain_limits)
+
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
-        messages = build_messages(task, feedback, stage)
+        messages = build_messages(task, feedback, stage, self.protocol)
         cached = self._cache / f"{self.cache_key(messages)}.json"
         if cached.exists():
             entry = read_json(cached, "advisor cache entry")
-            guidance, notes = guidance_from_answer(entry["raw_answer"], self.gain_limits)
+            guidance, notes = self._parse(entry["raw_answer"], task, feedback)
             return AdvisorCall("openai", self.model, messages, entry["raw_answer"],
                                guidance.model_dump(mode="json"), notes, 0.0,
                                entry.get("prompt_tokens"), entry.get("completion_tokens"),
@@ -287,7 +413,7 @@ class OpenAIAdvisor:
                 f"format {mode}; giving up in {left:.0f} s)")
             try:
                 answer, usage = self._ask(client, messages, mode, min(self.timeout_s, left))
-                guidance, notes = guidance_from_answer(answer, self.gain_limits)
+                guidance, notes = self._parse(answer, task, feedback)
             except GuidanceError as err:
                 errors.append(f"attempt {attempt}: {err}")
                 attempt, retries_left = attempt + 1, self.http_retries
@@ -332,8 +458,10 @@ class OpenAIAdvisor:
              ) -> tuple[str, dict]:
         kwargs = {}
         if mode == "json_schema":
+            schema = (guidance_json_schema() if self.protocol == "guidance"
+                      else CLASSIFICATION_SCHEMA)
             kwargs["response_format"] = {"type": "json_schema", "json_schema": {
-                "name": "guidance", "schema": guidance_json_schema()}}
+                "name": self.protocol, "schema": schema}}
         elif mode == "json_object":
             kwargs["response_format"] = {"type": "json_object"}
         response = client.with_options(timeout=timeout_s).chat.completions.create(
@@ -355,11 +483,17 @@ class OpenAIAdvisor:
 
 def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,
                  model: str | None = None, base_url: str | None = None,
-                 cache_dir: Path | None = None) -> Advisor:
+                 cache_dir: Path | None = None, priority: str | None = None,
+                 protocol: str = "guidance") -> Advisor:
+    """An advisor by backend name; ``priority`` (``--priority``) overrides the offline
+    reading of the task text; ``protocol`` is the openai backend's."""
     if backend == "offline":
-        return OfflineAdvisor(gain_limits)
+        return OfflineAdvisor(gain_limits, parse_priority(priority))
     if backend == "openai":
         require_api_key()
+        if priority is not None:
+            raise InputError("--priority steers the offline advisor; with --llm openai the "
+                             "model reads the task")
         return OpenAIAdvisor(gain_limits, model=model or DEFAULT_MODEL, base_url=base_url,
-                             cache_dir=cache_dir)
+                             cache_dir=cache_dir, protocol=protocol)
     raise InputError(f"unknown advisor backend {backend!r}; allowed: offline, openai")

@@ -65,6 +65,10 @@ class Guidance(BaseModel):
     thresholds: Thresholds = Thresholds()
     gain_priors: GainPriors = GainPriors()
     rationale: str = ""
+    # the task's priorities the weights were scaled by, and where they came from: "task" (read
+    # from the text), "user" (--priority), "neutral" (the reader was unsure: equal), "llm"
+    priorities: dict[str, float] | None = None
+    priority_source: Literal["task", "user", "neutral", "llm"] | None = None
 
     def present(self) -> list[Label]:
         return [label for label in LABELS if self.labels.get(label, False)]
@@ -121,7 +125,8 @@ def clamp_guidance(
         rationale = rationale[:RATIONALE_MAX_CHARS]
         notes.append(f"rationale cut to {RATIONALE_MAX_CHARS} characters")
     clamped = Guidance(labels=labels, weights=weights, thresholds=thresholds,
-                       gain_priors=GainPriors(**priors), rationale=rationale)
+                       gain_priors=GainPriors(**priors), rationale=rationale,
+                       priorities=guidance.priorities, priority_source=guidance.priority_source)
     return clamped, notes
 
 
