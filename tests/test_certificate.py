@@ -1,4 +1,7 @@
-"""The certificate checks find a violation planted in a deliberately broken critic."""
+"""Certificate checks: known answers on hand-made systems, the physical candidate on the arm, a
+planted violation in a broken critic, and the counterexample-guided critic training."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -6,11 +9,79 @@ import pytest
 from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
 from avmc.evaluation.fixed_gains import hand_tuned_action
-from avmc.rl.certificate import check_certificate
+from avmc.rl.certificate import check_certificate, search_counterexamples
 
 LAYOUT = ObservationLayout(3)
 POSITION, ERROR = LAYOUT.position(-1), LAYOUT.error(-1)
 CENTER, SIGMA = np.array([0.35, 0.0, 0.45]), 0.05
+
+
+# ----------------------------------------------------------------------------- hand-made systems
+DT, K, D = 0.01, 4.0, 1.0  # a damped oscillator x'' = -K x - D v (semi-implicit Euler)
+
+
+def damped(state):
+    x, v = state
+    v = v + DT * (-K * x - D * v)
+    return np.array([x + DT * v, v])
+
+
+def unstable(state):  # x'' = +K x: a saddle, it runs away
+    x, v = state
+    v = v + DT * K * x
+    return np.array([x + DT * v, v])
+
+
+def energy(state):
+    x, v = state
+    return 0.5 * v * v + 0.5 * K * x * x + 0.1 * x * v  # strict with the small cross term
+
+
+def delta(step, rate=0.002):  # below DT * the smallest decay rate of V (0.004)
+    def violation(state):
+        return energy(step(state)) - energy(state) + rate * float(state @ state)
+    return violation
+
+
+def perturb(state, rng):
+    return state + rng.normal(0.0, 0.05, 2)
+
+
+def test_a_known_lyapunov_function_passes_the_checker():
+    rng = np.random.default_rng(0)
+    starts = [rng.uniform(-1, 1, 2) for _ in range(200)]
+    assert all(delta(damped)(s) <= 0.0 for s in starts)
+    assert search_counterexamples(delta(damped), perturb, starts[:20], rng) == []
+
+
+def test_an_unstable_system_fails_with_a_counterexample():
+    rng = np.random.default_rng(0)
+    starts = [rng.uniform(-1, 1, 2) for _ in range(20)]
+    found = search_counterexamples(delta(unstable), perturb, starts, rng)
+    assert found and found[0][0] > 0.0
+    violation, state = found[0]
+    assert delta(unstable)(state) == pytest.approx(violation)
+
+
+# ----------------------------------------------------------------------------- the arm
+def _hand_tuned(env: ReachEnv):
+    action = hand_tuned_action(env.gain_box).astype(np.float32)
+    return lambda obs: action
+
+
+def test_the_physical_candidate_decreases_at_constant_gains_without_contact():
+    """Stored energy never grows over one step from sampled states (no obstacles, hand-tuned
+    gains held): the dampers only dissipate."""
+    env_config = {"configuration": "4-6-E", "n_obstacles": 0}
+    policy = _hand_tuned(ReachEnv(**env_config))
+    report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)), env_config, 0.1,
+                               rollout_episodes=2, workspace_states=200, counterexamples=3,
+                               refine_rounds=5, seed=0)
+    physical = report.candidates["physical"]
+    assert "learned" not in report.candidates
+    assert report.workspace_region_share > 0.9 and report.rollout_region_share > 0.2
+    assert physical.workspace_rate == 1.0 and physical.rollout_rate == 1.0
+    assert physical.counterexamples == []
 
 
 def healthy(obs):
@@ -26,18 +97,45 @@ def cost(obs):
 
 
 def check(critic):
-    action = hand_tuned_action(ReachEnv().gain_box).astype(np.float32)
-    return check_certificate(lambda obs: action, critic, cost, {"configuration": "4-6-E"}, 0.1,
+    policy = _hand_tuned(ReachEnv())
+    return check_certificate(policy, critic, cost, {"configuration": "4-6-E"}, 0.1,
                              rollout_episodes=2, workspace_states=300, seed=0)
 
 
 @pytest.mark.slow
 def test_counterexample_search_finds_the_planted_violation():
     report, reference = check(broken), check(healthy)
-    assert report.counterexamples and reference.counterexamples
-    top = report.counterexamples[:5]
-    for c in top:  # found where it was planted ...
+    found = report.candidates["learned"].counterexamples
+    assert found and reference.candidates["learned"].counterexamples
+    for c in found[:5]:  # found where it was planted ...
         assert np.linalg.norm(np.array(c.end_effector_m) - CENTER) < 2 * SIGMA
     # ... and far stronger than anything the healthy critic shows
-    assert top[0].violation > 10 * reference.counterexamples[0].violation
+    assert found[0].violation > 10 * reference.candidates["learned"].counterexamples[0].violation
     assert report.n_workspace_states == 300 and 0.0 <= report.decrease_rate_workspace <= 1.0
+
+
+@pytest.mark.slow
+def test_counterexample_guided_training_lowers_the_violation(tmp_path):
+    """A Lyapunov PPO critic trained on its falsifier's counterexamples violates eq. 7 on
+    fewer fresh workspace states than the same critic trained on the rollout alone."""
+    from avmc.rl.config import build_config
+    from avmc.rl.train import build_model, make_vec_env
+
+    rates = {}
+    for guided in (False, True):
+        config = build_config({
+            "algo": "lyapunov-ppo", "total_steps": 2048, "n_envs": 4, "rollout_steps": 1024,
+            "batch_size": 256, "n_epochs": 1, "eval_every": 10**9, "seed": 0,
+            "env": {"configuration": "E"},
+            "lyapunov": {"falsify_every": 1 if guided else 0, "falsify_states": 256,
+                         "critic_epochs": 20}})
+        model = build_model(config, make_vec_env(config, 0), Path(tmp_path / str(guided)))
+        model.tensorboard_log = None
+        model.learn(2048)
+        for _ in range(15):  # more critic rounds on the same rollout (and new counterexamples)
+            if guided:
+                model.falsify(256)
+            model.train_lyapunov_critic()
+        # the same fresh states for both: the share that violates eq. 7
+        rates[guided] = model.falsify(512, rng=np.random.default_rng(123), keep=False)
+    assert rates[True] < rates[False] - 0.04  # measured here: 0.90 against 0.99

@@ -254,7 +254,8 @@ def test_short_training_moves_a_bad_stiffness_toward_better_gains(tmp_path):
     from avmc.rl.train import train_run
 
     overrides = {"total_steps": 32768, "env": {"configuration": "E"}, "rollout_steps": 1024,
-                 "eval_every": 10**9, "seed": 0, "initial_action": (0.9, -0.9)}
+                 "eval_every": 10**9, "seed": 0, "initial_action": (0.9, -0.9),
+                 "log_std_init": -1.0}  # the exploration of the 8-seed measurement
     config = build_config(overrides)
     untrained = build_model(config, make_vec_env(config, 0), tmp_path / "unused")
 

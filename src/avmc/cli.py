@@ -138,6 +138,13 @@ def llm_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--llm-model", default=None, help="chat model (default gpt-4o)")
     p.add_argument("--llm-base-url", default=None,
                    help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1")
+    p.add_argument("--llm-protocol", choices=("guidance", "classify"), default="guidance",
+                   help="what the model writes: the whole Guidance, or only the task's "
+                        "priority and the labels (the offline rules do the rest; for small "
+                        "local models)")
+    p.add_argument("--priority", default=None,
+                   help="override the offline reading of the task: safety, compliance, "
+                        "efficiency, or weights like safety=0.6,efficiency=0.4")
 
 
 def training_options(p: argparse.ArgumentParser, algo_default: str | None) -> None:
@@ -334,9 +341,14 @@ def cmd_certify(args: argparse.Namespace) -> int:
     out = _out_dir(args.out)
     report, saved, path = certify_run(Path(args.controller), out, args.episodes, args.states,
                                       args.seed, env_overrides(args))
-    print(f"{path}: decrease satisfied on {report.decrease_rate_rollouts:.2f} of rollout "
-          f"transitions and {report.decrease_rate_workspace:.2f} of {report.n_workspace_states} "
-          f"workspace states; {len(report.counterexamples)} counterexamples -> {saved}")
+    for name, c in report.candidates.items():
+        print(f"{path} [{name}: {c.condition}]: holds on {c.rollout_rate:.3f} of the rollout "
+              f"transitions and {c.workspace_rate:.3f} of the workspace states in the region "
+              f"({report.rollout_region_share:.2f} and {report.workspace_region_share:.2f} of "
+              f"them); {len(c.counterexamples)} counterexamples")
+    from avmc.experiments.plots import plot_certificate
+
+    print(f"-> {saved}, {plot_certificate(report, out / 'certificate.png')}")
     return 0
 
 
@@ -391,6 +403,28 @@ def cmd_schedule(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_reader(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import prepare_output_file, write_json
+    from avmc.llm.corpus import load
+    from avmc.llm.reader import TaskReader, reader_scores, save_weights, train_reader
+
+    out = prepare_output_file(Path(args.out), (".npz",), "--out")
+    weights, record = train_reader(args.seed, args.texts)
+    reader = TaskReader(weights)
+    record["validation"] = reader_scores(reader, load("heldout"), load("pairs"))
+    record["validation_2"] = reader_scores(reader, load("test"), load("test_pairs"))
+    record["test"] = reader_scores(reader, load("test2"), load("test2_pairs"))
+    save_weights(weights, out)
+    report = write_json(out.with_suffix(".json"), record)
+    for split in ("validation", "validation_2", "test"):
+        s = record[split]
+        print(f"{split}: largest lambda on the label for {s['largest_lambda_on_label']:.3f} of "
+              f"{s['n']} texts; safety ratio higher in {s['pairs_safety_ratio_higher']:.2f} of "
+              f"{s['pairs_n']} pairs")
+    print(f"-> {out}, {report}")
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import write_json, write_text
     from avmc.experiments.sweeps import fixed_gain_sweep, sweep_table
@@ -440,7 +474,8 @@ def _make_advisor(args: argparse.Namespace, env_config):
     from avmc.llm.shaping import gain_limits
 
     return make_advisor(args.llm, gain_limits(env_config.gain_box()), model=args.llm_model,
-                        base_url=args.llm_base_url)
+                        base_url=args.llm_base_url, priority=args.priority,
+                        protocol=args.llm_protocol)
 
 
 def cmd_advise(args: argparse.Namespace) -> int:
@@ -458,6 +493,8 @@ def cmd_advise(args: argparse.Namespace) -> int:
         env_config = EnvConfig(configuration=args.nodes or "4-6-E")
     advisor = _make_advisor(args, env_config)
     stage = 1 if feedback is None else feedback.stage + 1
+    if args.tasks_file is not None:
+        return _advise_batch(args, advisor, feedback, stage)
     call = advisor.advise(args.task, feedback, stage)
     if args.json:
         record = call.parsed().model_dump(mode="json")
@@ -475,6 +512,28 @@ def cmd_advise(args: argparse.Namespace) -> int:
         print(f"rationale: {guidance.rationale}")
         if args.explain:
             print(json.dumps(call.explanation, indent=2))
+    return 0
+
+
+def _advise_batch(args: argparse.Namespace, advisor, feedback, stage: int) -> int:
+    """One JSON Guidance per line of --tasks-file, in order (the encoder loads once)."""
+    import json
+
+    path = Path(args.tasks_file)
+    try:
+        tasks = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"--tasks-file {path} cannot be read: {err}") from None
+    if not tasks:
+        raise InputError(f"--tasks-file {path} holds no task (one per line)")
+    many = getattr(advisor, "advise_many", None)
+    calls = many(tasks, feedback, stage) if many else [advisor.advise(t, feedback, stage)
+                                                       for t in tasks]
+    for task, call in zip(tasks, calls, strict=True):
+        record = {"task": task, **call.parsed().model_dump(mode="json")}
+        if args.explain:
+            record["explanation"] = call.explanation
+        print(json.dumps(record))
     return 0
 
 
@@ -552,6 +611,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="held-out episodes evaluated for --feedback")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--json", action="store_true", help="print the Guidance as JSON")
+    p.add_argument("--tasks-file", default=None,
+                   help="a file of tasks, one per line: print one JSON Guidance per line")
     p.add_argument("--explain", action="store_true",
                    help="also the cue priorities and the rule behind each label")
     p.set_defaults(func=cmd_advise)
@@ -611,6 +672,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_int, default=10, help="held-out episodes per cell")
     run_options(p, "output folder (sweep-<reading>.json, mechanism.md)", seed=False)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("train-reader", help="train the offline advisor's task reader on the "
+                                            "corpus (llm/corpus) and score it")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--texts", type=_positive_int, default=3000, help="generated training texts")
+    p.add_argument("--out", default="src/avmc/llm/reader.npz")
+    p.set_defaults(func=cmd_train_reader)
 
     p = sub.add_parser("docs", help="regenerate the numbers in the docs from runs")
     docs = p.add_subparsers(dest="page", required=True, parser_class=_Parser)

@@ -80,11 +80,12 @@ from avmc.control.gains import (
 )
 from avmc.control.passivity import EnergyTank, TankSettings
 from avmc.control.references import NodeReference, NodeReferences
-from avmc.control.vmc import NodeKinematics, VirtualModelController
+from avmc.control.vmc import NodeKinematics, VirtualModelController, spring_energy
 from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
 from avmc.envs.readings import DEFAULT_READING, READINGS
 from avmc.errors import InputError, validation_message
-from avmc.robot.kinematics import node_kinematics
+from avmc.robot.contact import apply_obstacle_forces
+from avmc.robot.kinematics import DataViews, node_kinematics
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
 from avmc.robot.scene import Scene, default_camera
 
@@ -129,7 +130,10 @@ class Disturbances(BaseModel):
     * a push: one impulse on the hand per episode, at a uniformly random time in [0.2, 2.0] s and
       a random horizontal direction, applied as a force over one step;
     * a payload on the hand: its mass is added to the hand body and its weight is not
-      compensated (the hand's gravity compensation covers only the hand's own mass);
+      compensated (the hand's gravity compensation covers only the hand's own mass); either
+      the same in every episode (``payload_kg``) or drawn with each scenario, uniform in
+      ``payload_range_kg`` (the adaptive task: the best gains differ from episode to episode,
+      and the sag the payload causes is what a policy can sense);
     * dry friction on every joint (MuJoCo ``frictionloss``);
     * Gaussian noise on the node positions and velocities the controller and the policy measure
       (the Jacobians stay exact; metrics use the true state).
@@ -139,10 +143,18 @@ class Disturbances(BaseModel):
 
     push_impulse_n_s: float = Field(0.0, ge=0)
     payload_kg: float = Field(0.0, ge=0, le=10)
+    payload_range_kg: tuple[float, float] | None = None
     joint_friction_nm: float = Field(0.0, ge=0)
     position_noise_m: float = Field(0.0, ge=0)
     velocity_noise_m_s: float = Field(0.0, ge=0)
 
+
+    @model_validator(mode="after")
+    def _payload_range(self) -> Disturbances:
+        r = self.payload_range_kg
+        if r is not None and not 0.0 <= r[0] <= r[1] <= 10.0:
+            raise ValueError(f"payload_range_kg must satisfy 0 <= low <= high <= 10, got {r}")
+        return self
 
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
@@ -214,7 +226,9 @@ class ReachEnv(gym.Env):
             raise ValueError(f"unknown render_mode {render_mode!r}; allowed: rgb_array")
         self.render_mode = render_mode
         self.configuration = NodeConfiguration.parse(self.config.configuration)
-        self.distribution = ScenarioDistribution(n_obstacles=self.config.n_obstacles)
+        self.distribution = ScenarioDistribution(
+            n_obstacles=self.config.n_obstacles,
+            payload_range_kg=self.config.disturbances.payload_range_kg)
         self.scene = Scene(self.config.n_obstacles, self.config.torque_limit)
         self.controller = VirtualModelController.compile(
             self.scene.model, self.configuration, self.scene.torque_limit_nm
@@ -258,6 +272,7 @@ class ReachEnv(gym.Env):
         self.error_m = float("nan")
         self._last_obs = np.zeros(obs_dim, dtype=np.float32)
         self._renderer: mujoco.Renderer | None = None
+        self._energy_scratch: mujoco.MjData | None = None
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -272,6 +287,7 @@ class ReachEnv(gym.Env):
         if scenario is None:
             scenario = sample_scenario(self.distribution, self.np_random)
         self.scenario = scenario
+        self._set_payload(self.disturbances.payload_kg + scenario.payload_kg)
         self.scene.reset(scenario)
         self.references_m = self.node_references.at_reset(self.scene.model, self.scene.data,
                                                           self.scene.target_m)
@@ -376,6 +392,7 @@ class ReachEnv(gym.Env):
     def restore(self, snapshot: dict) -> None:
         """Continue the episode of a :meth:`snapshot` (of an env with the same settings)."""
         self.scenario = snapshot["scenario"]
+        self._set_payload(self.disturbances.payload_kg + self.scenario.payload_kg)
         self.scene.reset(self.scenario)
         self.scene.restore_integration_state(snapshot["physics"])
         self.references_m = snapshot["references_m"].copy()
@@ -389,6 +406,35 @@ class ReachEnv(gym.Env):
         self.np_random.bit_generator.state = snapshot["rng"]
         self.error_m = snapshot["error_m"]
         self._last_obs = snapshot["last_obs"].copy()
+
+    def stored_energy_j(self, gains: VMCGains | None = None,
+                        state: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        """The closed loop's stored energy [J] under ``gains`` (default: the last applied), now
+        or at ``state`` = (qpos, qvel) of this episode (evaluated on a scratch copy): the arm's
+        kinetic energy, the weighted virtual springs (eq. 1, each node to its reference) and the
+        obstacles' penalty springs. Gravity is compensated, so it stores nothing; with constant
+        gains and no saturation the virtual dampers and the joint friction can only remove
+        energy (the physical Lyapunov candidate, rl/certificate.py)."""
+        gains = gains if gains is not None else self.last_gains
+        if gains is None:
+            raise RuntimeError("no gains yet: step() once or pass gains")
+        model, data, views = self.scene.model, self.scene.data, self.scene.views
+        if state is not None:
+            if self._energy_scratch is None:
+                self._energy_scratch = mujoco.MjData(model)
+            data = self._energy_scratch
+            data.qpos[:], data.qvel[:] = state
+            mujoco.mj_forward(model, data)
+            views = DataViews.of(data)
+        m_qdot = np.empty(model.nv)
+        mujoco.mj_mulM(model, data, m_qdot, data.qvel)
+        weights = self.configuration.weights(gains.coordination)
+        positions = data.site_xpos[self.controller.site_ids]
+        springs = spring_energy(weights, gains.stiffness_n_per_m, self.references_m, positions)
+        obstacles = np.zeros(self.scene.obstacles.radius_m.size)
+        apply_obstacle_forces(views, self.scene.contact_geoms, self.scene.obstacles,
+                              np.zeros(model.nv), energy_out=obstacles)
+        return float(0.5 * data.qvel @ m_qdot + springs + obstacles.sum())
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -446,12 +492,18 @@ class ReachEnv(gym.Env):
     def _apply_model_disturbances(self) -> None:
         model, d = self.scene.model, self.disturbances
         self._hand = model.body("hand").id
-        if d.payload_kg > 0:
-            mass = float(model.body_mass[self._hand])
-            model.body_mass[self._hand] = mass + d.payload_kg
-            model.body_gravcomp[self._hand] = mass / (mass + d.payload_kg)
+        self._hand_mass_kg = float(model.body_mass[self._hand])
+        self.payload_kg = 0.0
+        self._set_payload(d.payload_kg)
         if d.joint_friction_nm > 0:
             model.dof_frictionloss[:] = d.joint_friction_nm
+
+    def _set_payload(self, payload_kg: float) -> None:
+        """An uncompensated mass on the hand: gravity compensation covers the hand alone."""
+        model, mass = self.scene.model, self._hand_mass_kg
+        model.body_mass[self._hand] = mass + payload_kg
+        model.body_gravcomp[self._hand] = mass / (mass + payload_kg)
+        self.payload_kg = payload_kg
 
     def _add_sensor_noise(self, obs: np.ndarray) -> None:
         """Noisy node positions and velocities for the controller and the observation."""

@@ -15,8 +15,8 @@ from avmc.errors import InputError
 from avmc.evaluation.records import read_json, read_learning_curve
 from avmc.evaluation.stats import column_mean_ci
 
-__all__ = ["binned", "colours", "new_figure", "plot_actions", "plot_learning_curves",
-           "save_figure"]
+__all__ = ["binned", "colours", "new_figure", "plot_actions", "plot_certificate",
+           "plot_learning_curves", "save_figure"]
 
 CURVE_PANELS = (
     ("return", "episode return"),
@@ -168,3 +168,33 @@ def plot_actions(runs: list[Path], out: Path) -> Path:
     fig.suptitle("What the policy does over training (mean over each rollout; 95 % CI over "
                  "seeds)")
     return save_figure(fig, out, dpi=110)
+
+
+def plot_certificate(report, out: Path) -> Path:
+    """Where each candidate holds and fails on the workspace states: error against speed."""
+    from avmc.rl.certificate import holds
+
+    names = list(report.candidates)
+    fig, axes = new_figure(1, len(names), figsize=(5.5 * len(names), 4.2))
+    samples = report.workspace_samples
+    for ax, name in zip(axes[0], names, strict=True):
+        for label, pick, style in (
+            ("outside the region", lambda s: s["where"] != "inside", dict(c="0.75", s=8)),
+            ("holds", lambda s, n=name: s["where"] == "inside" and holds(n, s[f"change_{n}"]),
+             dict(c="tab:green", s=10)),
+            ("violated", lambda s, n=name: s["where"] == "inside"
+             and not holds(n, s[f"change_{n}"]), dict(c="tab:red", s=14)),
+        ):
+            chosen = [s for s in samples if pick(s)]
+            ax.scatter([s["error_m"] for s in chosen], [s["speed_m_s"] for s in chosen],
+                       label=f"{label} ({len(chosen)})", **style)
+        found = report.candidates[name].counterexamples
+        ax.scatter([c.error_m for c in found], [c.speed_m_s for c in found], marker="x",
+                   c="k", s=40, label=f"counterexamples ({len(found)})")
+        rates = report.candidates[name]
+        ax.set(xlabel="end-effector error (m)", ylabel="end-effector speed (m/s)",
+               title=f"{name}: holds on {rates.workspace_rate:.0%} (workspace), "
+                     f"{rates.rollout_rate:.0%} (rollouts)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return save_figure(fig, out)

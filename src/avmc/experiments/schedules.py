@@ -106,9 +106,12 @@ def _mean_return(env: ReachEnv, policy: Policy, scenarios) -> float:
 
 
 def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
-                  episodes_per_trial: int = 8) -> tuple[GainLaw, dict]:
+                  episodes_per_trial: int = 8, start: np.ndarray | None = None
+                  ) -> tuple[GainLaw, dict]:
     """CMA-ES over the law's coefficients on training scenarios (as best-fixed is tuned);
-    returns the law and a record of the search."""
+    returns the law and a record of the search. ``start``: an action the search starts from
+    (offsets; slopes 0), e.g. the tuned constant law's: a richer law then begins where the
+    simpler one ended and can only do better on the training scenarios."""
     try:
         import optuna
     except ImportError:  # pragma: no cover - an install without the extra
@@ -122,12 +125,14 @@ def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
     scenarios = sample_scenarios(episodes_per_trial, seed, "train", env.distribution)
     names = box.action_names()
     keys = [f"{n}.{j}" for n in names for j in range(1 + n_features)]
-    sampler = optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    start_action = hand_tuned_action(box) if start is None else np.asarray(start, dtype=float)
+    x0 = {k: (float(start_action[i // (1 + n_features)]) if i % (1 + n_features) == 0 else 0.0)
+          for i, k in enumerate(keys)}
+    sampler = optuna.samplers.CmaEsSampler(
+        x0=x0 if start is not None else None, sigma0=0.3 if start is not None else None,
+        seed=seed, warn_independent_sampling=False)
     study = optuna.create_study(direction="maximize", sampler=sampler)
-    start_action = hand_tuned_action(box)
-    study.enqueue_trial({k: (float(start_action[i // (1 + n_features)])
-                             if i % (1 + n_features) == 0 else 0.0)
-                         for i, k in enumerate(keys)})
+    study.enqueue_trial(x0)
 
     def law_of(params: dict) -> GainLaw:
         c = np.array([params[k] for k in keys]).reshape(len(names), 1 + n_features)
@@ -153,10 +158,14 @@ def headroom(configuration: str, laws: list[str], trials: int, episodes: int, se
     rows of the headroom table (per-episode returns included, for tests between rows)."""
     from avmc.evaluation.evaluate import evaluate
 
-    rows = []
-    for law in laws:
+    rows, start = [], None
+    for law in ["constant", *[law for law in laws if law != "constant"]]:
         settings = {**(env_config or {}), "configuration": configuration}
-        tuned, record = tune_gain_law(law, settings, trials, seed)
+        tuned, record = tune_gain_law(law, settings, trials, seed, start=start)
+        if law == "constant":  # the richer laws start where the constant one ended
+            start = tuned.coefficients[:, 0]
+            if "constant" not in laws:
+                continue
         result = evaluate(tuned, law_env(law, settings), episodes, seed)
         s = result.summary
         rows.append({**record, "held_out": s.to_dict(),

@@ -44,8 +44,10 @@ BASELINES = ("hand-tuned", "best-fixed")
 STAGES = (1, 2, 3)
 EVAL_SEED = 0
 HEATMAP_CONFIGURATION = "4-6-E"
-DEFAULT_TASK = ("Reach the target beside the compliant obstacle accurately and quickly, "
-                "without pressing hard on the obstacle.")
+# the paper's task (Sec. 3.1): "approach randomized targets while prioritizing safety by
+# avoiding extremely nearby obstacles of varying stiffness"
+DEFAULT_TASK = ("Approach the randomised target while prioritising safety: avoid pressing hard "
+                "on the obstacle of varying stiffness right next to it.")
 
 
 @dataclass(frozen=True)

@@ -1,22 +1,38 @@
-"""Checks of a Lyapunov certificate: does the descent condition hold for the trained policy?
+"""Certificate checks: does a Lyapunov candidate decrease along the closed loop where it should?
 
-The condition (eq. 7, ``rl/lyapunov.py``): Delta(o) = L(o') - L(o) + c * cost(o) <= 0, with o' the
-observation one control step after o under the policy. We check it
+Two candidates, checked the same way:
 
-* on fresh deterministic rollouts (held-out scenarios), and
-* on states sampled across the workspace: a held-out scenario's target and obstacle, its start
-  pose perturbed by up to +-``joint_spread_rad`` per joint (within the joint limits) and random
-  joint velocities;
+* ``learned``: the Lyapunov critic L_phi of a Lyapunov PPO run, against the descent condition of
+  eq. 7, Delta = L(o') - L(o) + c cost(o) <= 0 (``rl/lyapunov.py``);
+* ``physical``: the closed loop's stored energy V = kinetic + weighted virtual springs (eq. 1) +
+  obstacle springs (``ReachEnv.stored_energy_j``), evaluated at the gains the policy applied in
+  that step, against V(s') - V(s) <= 0. Gravity is compensated and the virtual dampers, the joint
+  friction and the obstacles' dampers only dissipate, so with the gains of the step held the
+  energy cannot grow (up to integration error and torque saturation) whatever the policy does;
+  what can add energy is a gain *change* between steps, which the passivity filter pays from
+  its tank (``control/passivity.py``). Energy alone does not decrease strictly (at rest off the
+  goal its change is 0): it certifies passivity, and with LaSalle's invariance principle
+  convergence at constant gains; the strict, eq. 7 kind of decrease is the learned critic's job.
 
-and search for counterexamples: the sampled states with the largest violation, each refined by a
-few rounds of random local search (perturbing q and qdot, keeping what raises Delta). Each is
-reported with where it is: end-effector position, error, speed.
+Where the condition is asked (:class:`Region`): outside a small ball around the goal (where
+noise, not the policy, decides the sign of a tiny Delta) and away from states where an obstacle
+blocks the way (it touches the arm, or the straight segment from the hand to the target passes
+through the sphere grown by the hand capsule's radius, 3 cm): there the hand cannot go straight
+on, and a function of the task error need not decrease. Every rate is reported inside the
+region, with the region's share.
+
+States checked: every transition of fresh deterministic rollouts (held-out scenarios), and states
+sampled across the workspace (a held-out scenario's target and obstacle, its start pose
+perturbed by up to +-0.5 rad per joint, random joint speeds) stepped once under the policy. The
+worst violations are pushed further by local random search (counterexamples), each reported
+with where it is.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,22 +40,66 @@ import numpy as np
 from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
 from avmc.evaluation.episode import Policy
-from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.records import write_json
 from avmc.rl.lyapunov import descent_violation
 from avmc.robot import panda
-from avmc.robot.scenario import sample_scenarios
+from avmc.robot.scenario import sample_scenarios, sample_workspace_state
 
-__all__ = ["CertificateReport", "certify_run", "check_certificate", "Counterexample",
-           "sample_state"]
+__all__ = ["CANDIDATES", "CandidateReport", "CertificateReport", "Counterexample", "Region",
+           "certify_run", "check_certificate", "holds", "search_counterexamples"]
 
 Critic = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> L (n,)
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
+CANDIDATES = ("learned", "physical")
+ENERGY_TOLERANCE_J = 1e-9
+
+
+@dataclass(frozen=True)
+class Region:
+    """The states where a decrease is asked (module docstring)."""
+
+    goal_radius_m: float = 0.02
+    goal_speed_m_s: float = 0.05
+    blocked_margin_m: float = 0.03  # the hand capsule's radius: its straight path meets the sphere
+
+    def classify(self, env: ReachEnv, obs: np.ndarray) -> str:
+        """"goal", "blocked" or "inside" for the env's current state (``obs`` its observation)."""
+        layout = env.layout
+        ee = layout.end_effector
+        hand = obs[layout.position(ee)].astype(float)
+        error = float(np.linalg.norm(obs[layout.error(ee)]))
+        speed = float(np.linalg.norm(obs[layout.velocity(ee)]))
+        if error < self.goal_radius_m and speed < self.goal_speed_m_s:
+            return "goal"
+        if _touching(env):
+            return "blocked"
+        target = env.scene.target_m
+        obstacles = env.scene.obstacles
+        for center, radius in zip(obstacles.center_m, obstacles.radius_m, strict=True):
+            if _segment_distance(hand, target, center) < radius + self.blocked_margin_m:
+                return "blocked"
+        return "inside"
+
+
+def _touching(env: ReachEnv) -> bool:
+    energy = np.zeros(env.scene.obstacles.radius_m.size)
+    from avmc.robot.contact import apply_obstacle_forces
+
+    apply_obstacle_forces(env.scene.views, env.scene.contact_geoms, env.scene.obstacles,
+                          np.zeros(env.scene.model.nv), energy_out=energy)
+    return bool(energy.sum() > 0.0)
+
+
+def _segment_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip((p - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(a + t * ab - p))
 
 
 @dataclass(frozen=True)
 class Counterexample:
-    violation: float  # Delta > 0
+    candidate: str
+    violation: float  # Delta > 0 (learned: in L's units; physical: in J)
     end_effector_m: list[float]
     error_m: float
     speed_m_s: float
@@ -49,55 +109,122 @@ class Counterexample:
 
 
 @dataclass(frozen=True)
+class CandidateReport:
+    """One candidate's decrease rates (inside the region) and violation sizes."""
+
+    candidate: str
+    condition: str
+    rollout_rate: float
+    workspace_rate: float
+    rollout_rate_all: float  # over every transition, the region ignored
+    workspace_rate_all: float
+    mean_violation: float  # over the violating states in the region
+    max_violation: float
+    counterexamples: list[Counterexample] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
 class CertificateReport:
-    decrease_rate_rollouts: float
-    decrease_rate_workspace: float
+    candidates: dict[str, CandidateReport]
+    region: dict
     n_rollout_transitions: int
     n_workspace_states: int
-    counterexamples: list[Counterexample]
+    rollout_region_share: float  # transitions inside the region
+    workspace_region_share: float
+    rollout_excluded: dict[str, float]  # share of transitions at the goal / blocked
+    workspace_excluded: dict[str, float]
+    safety_filter: str
+    workspace_samples: list[dict] = field(default_factory=list)  # for the figure
+
+    # the learned candidate's figures under the names earlier reports used
+    @property
+    def decrease_rate_rollouts(self) -> float:
+        return self._first("rollout_rate")
+
+    @property
+    def decrease_rate_workspace(self) -> float:
+        return self._first("workspace_rate")
+
+    @property
+    def counterexamples(self) -> list[Counterexample]:
+        return [c for report in self.candidates.values() for c in report.counterexamples]
+
+    def _first(self, key: str) -> float:
+        report = self.candidates.get("learned") or next(iter(self.candidates.values()))
+        return getattr(report, key)
 
     def save(self, out_dir: Path) -> Path:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        return write_json(out_dir / "certificate.json", asdict(self))
+        return write_json(Path(out_dir) / "certificate.json", asdict(self))
 
 
-class _OneStep:
-    """Delta of single transitions from chosen states, in one env."""
+class _Checker:
+    """Transitions from chosen states in one env, with every candidate's change."""
 
-    def __init__(self, env_config: dict, policy: Policy, critic: Critic, cost: Cost,
-                 descent_rate: float, n_scenarios: int, seed: int) -> None:
+    def __init__(self, env_config: dict, policy: Policy, critic: Critic | None, cost: Cost,
+                 descent_rate: float, region: Region) -> None:
         self.env = ReachEnv(**env_config)
         self.policy, self.critic, self.cost, self.c = policy, critic, cost, descent_rate
-        self.scenarios = sample_scenarios(n_scenarios, seed, "eval", self.env.distribution)
-        self.n_nodes = self.env.configuration.n_nodes
+        self.region = region
+        self.layout = ObservationLayout(self.env.configuration.n_nodes)
 
-    def violation(self, index: int, qpos: np.ndarray, qvel: np.ndarray) -> tuple[float, dict]:
+    def transition(self, obs: np.ndarray) -> tuple[dict, np.ndarray, bool]:
+        """Step once from the env's current state; (change per candidate, next obs, done)."""
         env = self.env
-        env.reset(options={"scenario": self.scenarios[index]})
-        obs = env.set_state(qpos, qvel).copy()
-        next_obs, *_ = env.step(np.asarray(self.policy(obs), dtype=np.float32))
-        pair = np.stack([obs, next_obs]).astype(float)
-        values = self.critic(pair)
-        delta = float(descent_violation(values[0], values[1], self.cost(pair[:1])[0], self.c))
-        layout = ObservationLayout(self.n_nodes)
-        ee = layout.end_effector
-        where = {"end_effector_m": obs[layout.position(ee)].tolist(),
-                 "error_m": float(np.linalg.norm(obs[layout.error(ee)])),
-                 "speed_m_s": float(np.linalg.norm(obs[layout.velocity(ee)]))}
-        return delta, where
+        state = (env.scene.data.qpos.copy(), env.scene.data.qvel.copy())
+        where = self.region.classify(env, obs)
+        next_obs, _, terminated, truncated, _ = env.step(
+            np.asarray(self.policy(obs), dtype=np.float32))
+        gains = env.last_gains
+        change = {"physical": env.stored_energy_j(gains)
+                  - env.stored_energy_j(gains, state=state)}
+        if self.critic is not None:
+            pair = np.stack([obs, next_obs]).astype(float)
+            values = self.critic(pair)
+            change["learned"] = float(descent_violation(values[0], values[1],
+                                                        self.cost(pair[:1])[0], self.c))
+        return {"change": change, "where": where}, next_obs, terminated or truncated
+
+    def from_state(self, scenario, q: np.ndarray, qd: np.ndarray) -> tuple[dict, np.ndarray]:
+        self.env.reset(options={"scenario": scenario})
+        obs = self.env.set_state(q, qd).copy()
+        result, _, _ = self.transition(obs)
+        return result, obs
+
+    def where(self, obs: np.ndarray) -> dict:
+        ee = self.layout.end_effector
+        return {"end_effector_m": obs[self.layout.position(ee)].astype(float).tolist(),
+                "error_m": float(np.linalg.norm(obs[self.layout.error(ee)])),
+                "speed_m_s": float(np.linalg.norm(obs[self.layout.velocity(ee)]))}
 
 
-def sample_state(rng: np.random.Generator, start_q: np.ndarray, spread_rad: float,
-                 speed_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
-    q = np.clip(start_q + rng.uniform(-spread_rad, spread_rad, start_q.size),
-                panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD)
-    return q, rng.normal(0.0, speed_rad_s, start_q.size)
+def search_counterexamples(violation: Callable[[object], float],
+                           perturb: Callable[[object, np.random.Generator], object],
+                           starts: list, rng: np.random.Generator, rounds: int = 20
+                           ) -> list[tuple[float, object]]:
+    """From each start, keep a random perturbation whenever it raises the violation (a local
+    random search, the falsifier of Neural Lyapunov Control in its simplest form); returns
+    (violation, state) of the states that violate (> 0), worst first. Works for any system:
+    ``violation(state)`` is Delta of one step from ``state``."""
+    found = []
+    for state in starts:
+        worst = violation(state)
+        for _ in range(rounds):
+            candidate = perturb(state, rng)
+            value = violation(candidate)
+            if value > worst:
+                state, worst = candidate, value
+        if worst > 0.0:
+            found.append((float(worst), state))
+    return sorted(found, key=lambda f: -f[0])
+
+
+def holds(candidate: str, change: float) -> bool:
+    return change <= (ENERGY_TOLERANCE_J if candidate == "physical" else 0.0)
 
 
 def check_certificate(
     policy: Policy,
-    critic: Critic,
+    critic: Critic | None,
     cost: Cost,
     env_config: dict,
     descent_rate: float,
@@ -108,70 +235,129 @@ def check_certificate(
     refine_rounds: int = 20,
     joint_spread_rad: float = 0.5,
     joint_speed_rad_s: float = 0.5,
+    region: Region | None = None,
     seed: int = 0,
 ) -> CertificateReport:
-    """Decrease-satisfaction rates and the worst counterexamples found (module docstring)."""
+    """Decrease rates of every candidate (``learned`` needs ``critic``) and the worst
+    counterexamples found (module docstring)."""
+    region = region or Region()
     rng = np.random.default_rng(seed)
+    checker = _Checker(env_config, policy, critic, cost, descent_rate, region)
+    candidates = [c for c in CANDIDATES if c != "learned" or critic is not None]
+    scenarios = sample_scenarios(max(rollout_episodes, workspace_states // 10, 1), seed, "eval",
+                                 checker.env.distribution)
     # 1. fresh deterministic rollouts
-    rollouts = evaluate(policy, env_config, rollout_episodes, seed)
-    satisfied = []
-    for trace in rollouts.traces:
-        obs = trace.observations.astype(float)
-        values = critic(obs)
-        delta = descent_violation(values[:-1], values[1:], cost(obs[:-1]), descent_rate)
-        satisfied.extend((delta <= 0.0).tolist())
-    # 2. states across the workspace
-    one = _OneStep(env_config, policy, critic, cost, descent_rate, max(workspace_states // 10, 1),
-                   seed)
+    rollout = []
+    for scenario in scenarios[:rollout_episodes]:
+        obs, _ = checker.env.reset(options={"scenario": scenario})
+        done = False
+        while not done:
+            result, obs, done = checker.transition(obs)
+            rollout.append(result)
+    # 2. states across the workspace, one step each
     samples = []
     for _ in range(workspace_states):
-        index = int(rng.integers(len(one.scenarios)))
-        q, qd = sample_state(rng, np.asarray(one.scenarios[index].start_q_rad), joint_spread_rad,
-                             joint_speed_rad_s)
-        delta, _ = one.violation(index, q, qd)
-        samples.append((delta, index, q, qd))
-    rate = float(np.mean([d <= 0.0 for d, *_ in samples]))
-    # 3. counterexamples: the worst samples, pushed further by local random search
-    found = []
-    for delta, index, q, qd in sorted(samples, key=lambda s: -s[0])[:counterexamples]:
-        for _ in range(refine_rounds):
-            q2 = np.clip(q + rng.uniform(-0.05, 0.05, q.size), panda.JOINT_LOWER_RAD,
-                         panda.JOINT_UPPER_RAD)
-            qd2 = qd + rng.normal(0.0, 0.1, qd.size)
-            d2, _ = one.violation(index, q2, qd2)
-            if d2 > delta:
-                delta, q, qd = d2, q2, qd2
-        if delta > 0.0:
-            delta, where = one.violation(index, q, qd)
-            found.append(Counterexample(delta, where["end_effector_m"], where["error_m"],
-                                        where["speed_m_s"], q.tolist(), qd.tolist(), index))
-    return CertificateReport(float(np.mean(satisfied)) if satisfied else float("nan"), rate,
-                             len(satisfied), len(samples),
-                             sorted(found, key=lambda c: -c.violation))
+        index = int(rng.integers(len(scenarios)))
+        q, qd = sample_workspace_state(rng, np.asarray(scenarios[index].start_q_rad),
+                                       joint_spread_rad, joint_speed_rad_s)
+        result, obs = checker.from_state(scenarios[index], q, qd)
+        samples.append({**result, "index": index, "q": q, "qd": qd, **checker.where(obs)})
+    reports = {}
+    for candidate in candidates:
+        def violation(state, name=candidate) -> float:
+            index, q, qd = state
+            result, _ = checker.from_state(scenarios[index], q, qd)
+            if result["where"] != "inside":
+                return -math.inf  # outside the region nothing is asked
+            change = result["change"][name]
+            return change - ENERGY_TOLERANCE_J if name == "physical" else change
+
+        def perturb(state, generator) -> tuple:
+            index, q, qd = state
+            return (index, np.clip(q + generator.uniform(-0.05, 0.05, q.size),
+                                   panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD),
+                    qd + generator.normal(0.0, 0.1, qd.size))
+
+        inside = [s for s in samples if s["where"] == "inside"]
+        starts = [(s["index"], s["q"], s["qd"]) for s in
+                  sorted(inside, key=lambda s, n=candidate: -s["change"][n])[:counterexamples]]
+        found = []
+        for worst, (index, q, qd) in search_counterexamples(violation, perturb, starts, rng,
+                                                             refine_rounds):
+            _, obs = checker.from_state(scenarios[index], q, qd)
+            found.append(Counterexample(candidate, worst, **checker.where(obs),
+                                        qpos_rad=q.tolist(), qvel_rad_s=qd.tolist(),
+                                        scenario_index=index))
+        reports[candidate] = _candidate_report(candidate, rollout, samples, found)
+    return CertificateReport(
+        candidates=reports, region=asdict(region), n_rollout_transitions=len(rollout),
+        n_workspace_states=len(samples),
+        rollout_region_share=_share(rollout, "inside"),
+        workspace_region_share=_share(samples, "inside"),
+        rollout_excluded={k: _share(rollout, k) for k in ("goal", "blocked")},
+        workspace_excluded={k: _share(samples, k) for k in ("goal", "blocked")},
+        safety_filter=checker.env.config.safety_filter,
+        workspace_samples=[{"error_m": s["error_m"], "speed_m_s": s["speed_m_s"],
+                            "end_effector_m": s["end_effector_m"], "where": s["where"],
+                            **{f"change_{c}": s["change"][c] for c in candidates}}
+                           for s in samples])
+
+
+def _share(items: list[dict], where: str) -> float:
+    return float(np.mean([i["where"] == where for i in items])) if items else math.nan
+
+
+def _rate(items: list[dict], candidate: str) -> float:
+    if not items:
+        return math.nan
+    return float(np.mean([holds(candidate, i["change"][candidate]) for i in items]))
+
+
+def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
+                      found: list[Counterexample]) -> CandidateReport:
+    inside_rollout = [r for r in rollout if r["where"] == "inside"]
+    inside_samples = [s for s in samples if s["where"] == "inside"]
+    violations = [i["change"][candidate] for i in inside_rollout + inside_samples
+                  if not holds(candidate, i["change"][candidate])]
+    condition = ("L(o') - L(o) + c cost(o) <= 0 (eq. 7)" if candidate == "learned"
+                 else "V(s') - V(s) <= 0 at the step's gains (passivity)")
+    return CandidateReport(
+        candidate=candidate, condition=condition,
+        rollout_rate=_rate(inside_rollout, candidate),
+        workspace_rate=_rate(inside_samples, candidate),
+        rollout_rate_all=_rate(rollout, candidate),
+        workspace_rate_all=_rate(samples, candidate),
+        mean_violation=float(np.mean(violations)) if violations else 0.0,
+        max_violation=float(np.max(violations)) if violations else 0.0,
+        counterexamples=found)
 
 
 def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int,
                 env_overrides: dict | None = None) -> tuple[CertificateReport, Path, Path]:
-    """Check the descent condition of a Lyapunov PPO run (or the first seed of a run folder)
-    and save the report; returns (report, its file, the run checked)."""
-    from avmc.errors import InputError
+    """Check both candidates of a trained run (the learned one if it is Lyapunov PPO; the
+    first seed of a run folder) and save certificate.json; returns (report,
+    its file, the run checked); ``experiments.plots.plot_certificate`` draws it."""
     from avmc.rl.lyapunov import LyapunovPPO, task_cost
     from avmc.rl.policy import load_model, load_policy, trained_run_folders
 
     path = trained_run_folders(Path(path))[0]
     model, vec_normalize, config = load_model(path)
     policy, _ = load_policy(path)
-    if not isinstance(model, LyapunovPPO):
-        raise InputError(f"{path} has no Lyapunov critic (trained with --algo "
-                         f"{config.get('algo', 'ppo')}); certify a lyapunov-ppo run")
+    critic = None
+    if isinstance(model, LyapunovPPO):
+        def critic(raw):
+            obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
+            return model.lyapunov_values(obs)
 
-    def critic(raw):
-        obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
-        return model.lyapunov_values(obs)
+        settings, n_nodes = model.lyapunov, model.n_nodes
+    else:
+        from avmc.envs.reach import EnvConfig
+        from avmc.rl.lyapunov import LyapunovSettings
 
+        settings = LyapunovSettings()
+        n_nodes = EnvConfig(**config.get("env", {})).n_nodes
     env_config = {**config.get("env", {}), **(env_overrides or {})}
     report = check_certificate(
-        policy, critic, lambda raw: task_cost(raw, model.n_nodes, model.lyapunov), env_config,
-        model.lyapunov.descent_rate, rollout_episodes=episodes, workspace_states=states,
-        seed=seed)
+        policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env_config,
+        settings.descent_rate, rollout_episodes=episodes, workspace_states=states, seed=seed)
     return report, report.save(Path(out_dir)), path

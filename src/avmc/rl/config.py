@@ -6,6 +6,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -14,7 +15,7 @@ from avmc.errors import InputError, validation_message
 from avmc.llm.guidance import Guidance
 from avmc.rl.lyapunov import LyapunovSettings
 
-__all__ = ["Algorithm", "TrainConfig", "build_config", "read_overrides"]
+__all__ = ["Algorithm", "TrainConfig", "build_config", "initial_action", "read_overrides"]
 
 Algorithm = Literal["ppo", "lyapunov-ppo"]
 
@@ -30,6 +31,8 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, ge=0)
     # PPO, the paper's Table 1; "rollout_steps" is per update, whatever the number of envs.
     learning_rate: float = Field(3e-4, gt=0)
+    # "constant" (the paper's) or "linear": decayed to 0 over the run (CleanRL's anneal_lr)
+    learning_rate_schedule: Literal["constant", "linear"] = "constant"
     gamma: float = Field(0.99, gt=0, le=1)
     gae_lambda: float = Field(0.95, ge=0, le=1)
     clip_range: float = Field(0.2, gt=0)
@@ -40,14 +43,18 @@ class TrainConfig(BaseModel):
     ent_coef: float = Field(0.0, ge=0)
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
-    log_std_init: float = Field(-1.0, ge=-10, le=2)  # initial std 0.37: std 1 saturates the box
+    # initial action std exp(-2.5) = 0.08 (about +-19 % on a log-scaled gain); SB3's 1 saturates
+    # the box, and more noise drifts a policy away from good gains (docs/training.md)
+    log_std_init: float = Field(-2.5, ge=-10, le=2)
     # exploration: i.i.d. Gaussian noise per step (False) or generalized state-dependent
     # exploration (gSDE, Raffin et al. 2022), its noise redrawn every sde_sample_freq steps
     use_sde: bool = False
     sde_sample_freq: int = Field(-1, ge=-1)
     # where the policy's mean action starts (the action net's bias; its weights start near 0):
-    # None keeps SB3's (action 0), or numbers in [-1, 1] in the action layout
-    initial_action: tuple[float, ...] | None = None
+    # "best-fixed" (the shipped best constant gains of the configuration and reading: a
+    # residual policy around the strongest baseline), "zero" (SB3's action 0), or numbers in
+    # [-1, 1] in the action layout
+    initial_action: Literal["best-fixed", "zero"] | tuple[float, ...] = "best-fixed"
     # engineering
     n_envs: int = Field(8, ge=1)
     normalize_observations: bool = True
@@ -62,7 +69,7 @@ class TrainConfig(BaseModel):
     @model_validator(mode="after")
     def _initial_action_fits(self) -> TrainConfig:
         action = self.initial_action
-        if action is not None:
+        if not isinstance(action, str):
             n = self.env.gain_box().action_dim
             if len(action) != n or not all(-1.0 <= a <= 1.0 for a in action):
                 raise ValueError(f"initial_action must be {n} numbers in [-1, 1] for "
@@ -98,6 +105,20 @@ def read_overrides(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise InputError(f"config file {path} must hold a table of settings")
     return data
+
+
+def initial_action(config: TrainConfig) -> np.ndarray | None:
+    """The action the policy starts at (None: SB3's own initialisation, action 0)."""
+    if config.initial_action == "zero":
+        return None
+    if config.initial_action == "best-fixed":
+        from avmc.envs.readings import reading_of
+        from avmc.evaluation.fixed_gains import fixed_gain_action, load_fixed_gains
+
+        env = config.env
+        record = load_fixed_gains(None, env.configuration, reading_of(env.model_dump()))
+        return fixed_gain_action(record, env.gain_box(), "best-fixed")
+    return np.asarray(config.initial_action, dtype=float)
 
 
 def build_config(overrides: dict[str, Any], source: str | None = None) -> TrainConfig:

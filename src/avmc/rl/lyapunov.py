@@ -5,8 +5,12 @@ LAC/SPPO, built on Stable-Baselines3 by subclassing :class:`~stable_baselines3.P
 
 * cost c_t = |e_E|^2 / s_e^2 + |v_E|^2 / s_v^2 on the task part of the observation (end-effector
   error and velocity; s_e = 0.3 m, s_v = 1 m/s, so c ~ 1 at the start), zero at the goal o*;
-* a Lyapunov critic L_phi(o) >= 0 (2 x 128 Tanh MLP, Softplus output) regressed on TD(lambda)
-  targets of the discounted cost-to-go, plus a term pinning L(o*) to 0;
+* a Lyapunov critic L_phi(o) >= 0 (2 x 128 Tanh MLP, Softplus output) trained to be a
+  Lyapunov function: regressed on TD(lambda) targets of the total (undiscounted, by default)
+  cost-to-go, a term pinning L(o*) to 0, and the descent condition itself as a hinge loss on
+  the rollout's transitions and on counterexamples that a falsifier finds every few updates by
+  stepping sampled workspace states under the policy (Neural Lyapunov Control, Chang et al.
+  2019, learns with such a falsifier);
 * the violation of the descent condition (eq. 7) with the critic frozen during the rollout,
   Delta_t = L(o_{t+1}) - L(o_t) + c c_t (c = 0.1);
 * a Lagrange multiplier lambda_L >= 0 raised by dual ascent on mean(Delta) and PPO's advantage
@@ -44,6 +48,19 @@ class LyapunovSettings(BaseModel):
     critic_learning_rate: float = Field(3e-4, gt=0)
     critic_epochs: int = Field(10, ge=1)
     pin_weight: float = Field(1.0, ge=0)
+    # L is regressed on the cost-to-go with this discount: 1 (the total future cost) gives
+    # L(o') - L(o) = -c(o) along converging trajectories, eq. 7 with margin 1 - c; PPO's 0.99
+    # would ask a parked or slow policy for what a discounted sum cannot give
+    critic_gamma: float = Field(1.0, gt=0, le=1)
+    # the descent condition as a loss on the critic itself: a hinge on Delta over the rollout's
+    # transitions and the falsifier's counterexamples (0: the critic is a value only)
+    descent_weight: float = Field(1.0, ge=0)
+    # counterexample-guided training: every falsify_every updates, falsify_states workspace
+    # states are stepped once under the policy; those that violate eq. 7 are kept (up to
+    # counterexample_buffer) and trained on (0: off)
+    falsify_every: int = Field(2, ge=0)
+    falsify_states: int = Field(256, ge=1)
+    counterexample_buffer: int = Field(4096, ge=1)
     multiplier_learning_rate: float = Field(0.05, gt=0)
     multiplier_init: float = Field(0.0, ge=0)
     multiplier_max: float = Field(10.0, gt=0)
@@ -166,12 +183,16 @@ class LyapunovPPO(PPO):
         *args: Any,
         n_nodes: int | None = None,
         lyapunov: LyapunovSettings | None = None,
+        env_config: dict | None = None,
         **kwargs: Any,
     ) -> None:
         self.n_nodes = n_nodes
         self.lyapunov = lyapunov or LyapunovSettings()
         self.multiplier = self.lyapunov.multiplier_init
         self.last_lyapunov_stats: dict[str, float] = {}
+        self.env_config = env_config  # the falsifier's env (training settings)
+        self.counterexamples = np.zeros((0, 2, 0))  # raw (o, o') pairs that violated eq. 7
+        self.lyapunov_updates = 0
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -223,7 +244,9 @@ class LyapunovPPO(PPO):
         mean_violation = float(violation[valid].mean()) if valid.any() else 0.0
         self.multiplier = dual_ascent(self.multiplier, mean_violation, self.lyapunov)
         self._lyapunov_targets = lambda_returns(costs, values, last_values, starts, last_starts,
-                                                self.gamma, self.gae_lambda)
+                                                self.lyapunov.critic_gamma, self.gae_lambda)
+        next_obs = np.concatenate([obs[1:], last_obs[None]], axis=0)
+        self._transitions = (obs[valid], next_obs[valid], costs[valid])  # for the descent loss
         buffer.advantages[:] = combine_advantages(
             buffer.advantages, violation_advantage(self._lyapunov_targets, values),
             self.multiplier)
@@ -238,29 +261,100 @@ class LyapunovPPO(PPO):
 
     def train(self) -> None:
         super().train()
+        settings = self.lyapunov
+        self.lyapunov_updates += 1
+        if settings.falsify_every and self.lyapunov_updates % settings.falsify_every == 0 \
+                and self.env_config is not None:
+            found = self.falsify(settings.falsify_states)
+            self.logger.record("lyapunov/falsifier_violation_rate", found)
         loss = self.train_lyapunov_critic()
         for key, value in self.last_lyapunov_stats.items():
             self.logger.record(f"lyapunov/{key}", value)
         self.logger.record("lyapunov/critic_loss", loss)
+        self.logger.record("lyapunov/counterexamples", len(self.counterexamples))
+
+    def falsify(self, n_states: int, rng: np.random.Generator | None = None,
+                keep: bool = True) -> float:
+        """Step ``n_states`` workspace states once under the deterministic policy; keep those
+        that violate eq. 7 under the current critic as counterexamples (unless ``keep`` is
+        False); returns their share."""
+        from avmc.envs.reach import ReachEnv
+        from avmc.robot.scenario import sample_scenarios, sample_workspace_state
+
+        if getattr(self, "_falsifier_env", None) is None:
+            self._falsifier_env = ReachEnv(**self.env_config)
+            self._falsifier_scenarios = sample_scenarios(32, self.seed or 0, "train",
+                                                        self._falsifier_env.distribution)
+        env, scenarios = self._falsifier_env, self._falsifier_scenarios
+        self._falsify_calls = getattr(self, "_falsify_calls", 0) + 1
+        rng = rng or np.random.default_rng([self.seed or 0, int(self.num_timesteps),
+                                            self._falsify_calls])
+        starts = []
+        for _ in range(n_states):
+            scenario = scenarios[int(rng.integers(len(scenarios)))]
+            q, qd = sample_workspace_state(rng, np.asarray(scenario.start_q_rad))
+            starts.append((scenario, q, qd))
+        raw_now = []
+        for scenario, q, qd in starts:
+            env.reset(options={"scenario": scenario})
+            raw_now.append(env.set_state(q, qd).copy())
+        raw_now = np.array(raw_now, dtype=float)
+        actions, _ = self.policy.predict(self.policy_observations(raw_now), deterministic=True)
+        raw_next = np.empty_like(raw_now)
+        for i, ((scenario, q, qd), action) in enumerate(zip(starts, actions, strict=True)):
+            env.reset(options={"scenario": scenario})
+            env.set_state(q, qd)
+            raw_next[i] = env.step(np.asarray(action, dtype=np.float32))[0]
+        cost = task_cost(raw_now, self.n_nodes, self.lyapunov)
+        delta = descent_violation(self.lyapunov_values(self.policy_observations(raw_now)),
+                                  self.lyapunov_values(self.policy_observations(raw_next)),
+                                  cost, self.lyapunov.descent_rate)
+        bad = delta > 0.0
+        if not keep:
+            return float(bad.mean())
+        pairs = np.stack([raw_now[bad], raw_next[bad]], axis=1)
+        kept = (np.concatenate([self.counterexamples, pairs]) if len(self.counterexamples)
+                else pairs)
+        self.counterexamples = kept[-self.lyapunov.counterexample_buffer:]
+        return float(bad.mean())
 
     def train_lyapunov_critic(self) -> float:
-        """Regress L on the TD(lambda) targets and pin L(o*) to 0; returns the last loss."""
-        obs = th.as_tensor(self.rollout_buffer.observations.reshape(-1, self._obs_dim),
-                           dtype=th.float32, device=self.device)
-        goal = th.as_tensor(self._goal_obs.reshape(-1, self._obs_dim), dtype=th.float32,
-                            device=self.device)
+        """Fit L to the cost-to-go (TD(lambda), ``critic_gamma``), pin L(o*) to 0 and hinge
+        the descent condition over the rollout's transitions and the counterexamples; returns
+        the last loss."""
+        def tensor(x):
+            return th.as_tensor(np.asarray(x).reshape(-1, self._obs_dim), dtype=th.float32,
+                                device=self.device)
+
+        settings = self.lyapunov
+        obs = tensor(self.rollout_buffer.observations)
+        goal = tensor(self._goal_obs)
         target = th.as_tensor(self._lyapunov_targets.reshape(-1), dtype=th.float32,
                               device=self.device)
-        n = obs.shape[0]
+        now, after, cost = self._transitions
+        if len(self.counterexamples):  # raw pairs, normalised with today's statistics
+            extra = self.counterexamples
+            now = np.concatenate([now, self.policy_observations(extra[:, 0])])
+            after = np.concatenate([after, self.policy_observations(extra[:, 1])])
+            cost = np.concatenate([cost, task_cost(extra[:, 0], self.n_nodes, settings)])
+        now, after = tensor(now), tensor(after)
+        cost = th.as_tensor(cost, dtype=th.float32, device=self.device)
+        n, m = obs.shape[0], now.shape[0]
         generator = th.Generator().manual_seed(int(self.num_timesteps))
         loss_value = float("nan")
-        for _ in range(self.lyapunov.critic_epochs):
+        for _ in range(settings.critic_epochs):
             order = th.randperm(n, generator=generator)
+            pairs = th.randint(0, max(m, 1), (n,), generator=generator)
             for start in range(0, n, self.batch_size):
                 idx = order[start : start + self.batch_size]
                 fit = th.mean((self.lyapunov_critic(obs[idx]) - target[idx]) ** 2)
                 pin = th.mean(self.lyapunov_critic(goal[idx]) ** 2)
-                loss = fit + self.lyapunov.pin_weight * pin
+                loss = fit + settings.pin_weight * pin
+                if settings.descent_weight > 0 and m:
+                    j = pairs[start : start + self.batch_size]
+                    delta = (self.lyapunov_critic(after[j]) - self.lyapunov_critic(now[j])
+                             + settings.descent_rate * cost[j])
+                    loss = loss + settings.descent_weight * th.mean(th.relu(delta))
                 self.lyapunov_optimizer.zero_grad()
                 loss.backward()
                 self.lyapunov_optimizer.step()
@@ -272,4 +366,5 @@ class LyapunovPPO(PPO):
         return int(np.prod(self.observation_space.shape))
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs"]
+        return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs",
+                "_transitions", "_falsifier_env", "_falsifier_scenarios"]

@@ -31,6 +31,7 @@ import pickle
 import random
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -57,7 +58,7 @@ from avmc.evaluation.records import (
     write_json,
 )
 from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
-from avmc.rl.config import TrainConfig
+from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 
@@ -90,10 +91,13 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
 
 
 def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
+    rate = config.learning_rate
     kwargs = dict(
         policy="MlpPolicy",
         env=venv,
-        learning_rate=config.learning_rate,
+        # SB3 calls a schedule with the progress remaining, 1 -> 0 over the run
+        learning_rate=rate if config.learning_rate_schedule == "constant"
+        else LinearSchedule(rate),
         n_steps=config.rollout_steps // config.n_envs,
         batch_size=config.batch_size,
         n_epochs=config.n_epochs,
@@ -114,13 +118,25 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
         verbose=0,
     )
     if config.algo == "lyapunov-ppo":
-        model = LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov)
+        model = LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov,
+                            env_config=config.env.model_dump(mode="json"))
     else:
         model = PPO(**kwargs)
-    if config.initial_action is not None:  # SB3 starts the action net's weights at gain 0.01
+    start = initial_action(config)
+    if start is not None:  # SB3 starts the action net's weights at gain 0.01: the bias decides
         with th.no_grad():
-            model.policy.action_net.bias[:] = th.tensor(config.initial_action)
+            model.policy.action_net.bias[:] = th.as_tensor(start, dtype=th.float32)
     return model
+
+
+@dataclass(frozen=True)
+class LinearSchedule:
+    """A learning rate that falls linearly from ``start`` to 0 over the run (picklable)."""
+
+    start: float
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.start * progress_remaining
 
 
 # ----------------------------------------------------------------------------- callbacks

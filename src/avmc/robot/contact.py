@@ -114,11 +114,12 @@ def _inside_capsule(point, capsule_center, capsule_axis, half_length, radius):
 def obstacle_reaction(
     geom_xpos, geom_xmat, geom_ids, radius, half_length, chain,
     center, obstacle_radius, stiffness, damping, xaxis, xanchor, qvel, qfrc_out,
-    obstacle_force_out, geom_force_out,
+    obstacle_force_out, geom_force_out, energy_out,
 ):  # pragma: no cover - numba
     """Add every counted contact's J^T F to qfrc_out, write each obstacle's net force on the arm
-    into obstacle_force_out (K, 3) and the force on each arm geom into geom_force_out (G, 3),
-    and return F_rep = sum_k |F_k| [N] (module docstring)."""
+    into obstacle_force_out (K, 3), the force on each arm geom into geom_force_out (G, 3) and
+    each obstacle's stored spring energy sum 1/2 k delta^2 into energy_out (K,) [J], and return
+    F_rep = sum_k |F_k| [N] (module docstring)."""
     nv = qvel.shape[0]
     n_geoms = geom_ids.shape[0]
     jac = np.empty((3, nv))
@@ -135,6 +136,7 @@ def obstacle_reaction(
         for c in range(3):
             geom_force_out[g, c] = 0.0
     for k in range(center.shape[0]):
+        energy_out[k] = 0.0
         for c in range(3):
             obstacle_force_out[k, c] = 0.0
         for g in range(n_geoms):
@@ -157,6 +159,7 @@ def obstacle_reaction(
                     break
             if shadowed:
                 continue
+            energy_out[k] += 0.5 * stiffness[k] * depth[g] * depth[g]  # the spring's energy
             for c in range(3):
                 point[c] = center[k, c] + (obstacle_radius[k] - 0.5 * depth[g]) * normals[g, c]
             point_jacobian(point, chain[g], xaxis, xanchor, jac)
@@ -181,6 +184,7 @@ def obstacle_reaction(
 def apply_obstacle_forces(
     views: DataViews, geoms: ContactGeoms, obstacles: ObstacleSet, qfrc_out: np.ndarray,
     obstacle_force_out: np.ndarray | None = None, geom_force_out: np.ndarray | None = None,
+    energy_out: np.ndarray | None = None,
 ) -> float:
     """Add the obstacles' reaction to ``qfrc_out`` (nv,) and return F_rep [N]; each obstacle's
     net force on the arm goes into ``obstacle_force_out`` (K, 3) and the force on each geom into
@@ -189,9 +193,11 @@ def apply_obstacle_forces(
         obstacle_force_out = np.empty((obstacles.radius_m.size, 3))
     if geom_force_out is None:
         geom_force_out = np.empty((geoms.geom_ids.size, 3))
+    if energy_out is None:
+        energy_out = np.empty(obstacles.radius_m.size)
     return obstacle_reaction(
         views.geom_xpos, views.geom_xmat, geoms.geom_ids, geoms.radius_m, geoms.half_length_m,
         geoms.chain, obstacles.center_m, obstacles.radius_m, obstacles.stiffness_n_per_m,
         obstacles.damping_n_s_per_m, views.xaxis, views.xanchor, views.qvel, qfrc_out,
-        obstacle_force_out, geom_force_out,
+        obstacle_force_out, geom_force_out, energy_out,
     )

@@ -24,8 +24,8 @@ import numpy as np
 from avmc.errors import InputError
 from avmc.robot import panda
 
-__all__ = ["CompliantSphere", "sample_scenario", "sample_scenarios", "Scenario",
-           "ScenarioDistribution", "split_rng", "SPLITS"]
+__all__ = ["CompliantSphere", "sample_scenario", "sample_scenarios", "sample_workspace_state",
+           "Scenario", "ScenarioDistribution", "split_rng", "SPLITS"]
 
 SPLITS = ("train", "eval")
 
@@ -47,6 +47,7 @@ class Scenario:
     start_q_rad: tuple[float, ...]
     target_m: tuple[float, float, float]
     obstacles: tuple[CompliantSphere, ...] = ()
+    payload_kg: float = 0.0  # an uncompensated mass on the hand (the adaptive task)
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,9 @@ class ScenarioDistribution:
     reference_mass_kg: float = 1.0
     start_clearance_m: float = 0.08
     floor_clearance_m: float = 0.02
+    # a payload per episode, uniform in this range (None: none, and no draw, so that the
+    # paper's scenario streams stay as they are)
+    payload_range_kg: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.n_obstacles < 0:
@@ -103,7 +107,9 @@ def sample_scenario(dist: ScenarioDistribution, rng: np.random.Generator) -> Sce
         target = rng.uniform(dist.target_low_m, dist.target_high_m)
         obstacles = _sample_obstacles(dist, rng, target, arm_points)
         if obstacles is not None:
-            return Scenario(tuple(q0.tolist()), tuple(target.tolist()), obstacles)
+            payload = (float(rng.uniform(*dist.payload_range_kg))
+                       if dist.payload_range_kg is not None else 0.0)
+            return Scenario(tuple(q0.tolist()), tuple(target.tolist()), obstacles, payload)
 
 
 def _sample_obstacles(
@@ -148,3 +154,13 @@ def sample_scenarios(
     rng = split_rng(seed, split)
     dist = dist or ScenarioDistribution()
     return [sample_scenario(dist, rng) for _ in range(n)]
+
+
+def sample_workspace_state(rng: np.random.Generator, start_q_rad: np.ndarray,
+                           spread_rad: float = 0.5, speed_rad_s: float = 0.5
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """A joint state around a start pose: each joint within +-``spread_rad`` (clipped to its
+    limits), joint speeds normal with std ``speed_rad_s`` (certificate checks, falsifier)."""
+    q = np.clip(start_q_rad + rng.uniform(-spread_rad, spread_rad, start_q_rad.size),
+                panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD)
+    return q, rng.normal(0.0, speed_rad_s, start_q_rad.size)

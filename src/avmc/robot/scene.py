@@ -126,6 +126,7 @@ class Scene:
         self._obstacle_geom = [self.model.geom(f"obstacle{i}_geom").id for i in range(n_obstacles)]
         self.obstacles = ObstacleSet.from_spheres(())
         self.obstacle_force_n = np.zeros((0, 3))
+        self.obstacle_energy_j = np.zeros(0)
         self.target_m = np.zeros(3)
         # Views into mjData (stable for its lifetime); reading them through data.* costs a wrapper.
         self.views = DataViews.of(self.data)
@@ -160,6 +161,7 @@ class Scene:
                 model.geom_rgba[geom, 3] = 0.0
         self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
         self.obstacle_force_n = np.zeros((len(scenario.obstacles), 3))  # F_k of the last step
+        self.obstacle_energy_j = np.zeros(len(scenario.obstacles))  # their springs' energy
         self.geom_force_n[:] = 0.0
         self._no_force = [0.0] * len(scenario.obstacles)
         mujoco.mj_step1(model, data)
@@ -194,7 +196,7 @@ class Scene:
         self._qfrc_applied[:] = 0.0
         force = apply_obstacle_forces(self.views, self.contact_geoms, self.obstacles,
                                       self._qfrc_applied, self.obstacle_force_n,
-                                      self.geom_force_n)
+                                      self.geom_force_n, self.obstacle_energy_j)
         mujoco.mj_step2(model, data)
         mujoco.mj_step1(model, data)
         unstable, reason = self._instability()
