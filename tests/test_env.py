@@ -1,5 +1,7 @@
 """ReachEnv: the Gymnasium contract, determinism, reward bookkeeping and graceful failure."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -7,8 +9,9 @@ from gymnasium.utils.env_checker import check_env
 
 import avmc
 from avmc.envs.reach import ReachEnv
+from avmc.errors import InputError
 from avmc.robot import panda
-from avmc.robot.scenario import sample_scenarios
+from avmc.robot.scenario import ScenarioDistribution, sample_scenarios
 
 SHAPES = {"E": (12, 2), "6-E": (21, 5), "4-6-E": (30, 8)}
 
@@ -180,3 +183,91 @@ def test_observation_extras_a_real_robot_has():
         np.testing.assert_allclose(obs[layout.contact], hand, rtol=1e-5, atol=1e-5)
         touched |= bool(np.linalg.norm(hand) > 0)
     assert touched
+
+
+def test_control_every_holds_the_action_over_physics_steps():
+    """A policy period of 10 physics steps is 10 steps of the same action: same state, the
+    rewards summed, the episode as long in seconds (60 policy steps for 600 physics steps)."""
+    scenario = sample_scenarios(1, 3)[0]
+    fine, held = ReachEnv(), ReachEnv(control_every=10)
+    fine.reset(options={"scenario": scenario})
+    held.reset(options={"scenario": scenario})
+    assert held.step_s == pytest.approx(10 * fine.step_s)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        action = rng.uniform(-1, 1, fine.action_space.shape).astype(np.float32)
+        rewards, errors, peak = [], [], 0.0
+        for _ in range(10):
+            _, r, *_, info_fine = fine.step(action)
+            rewards.append(r)
+            errors.append(info_fine["reward_error"])
+            peak = max(peak, info_fine["force_rep_n"])
+        obs_held, r_held, _, _, info_held = held.step(action)
+        np.testing.assert_allclose(held.scene.data.qpos, fine.scene.data.qpos, atol=1e-12)
+        assert r_held == pytest.approx(sum(rewards))
+        assert info_held["reward_error"] == pytest.approx(sum(errors))
+        assert info_held["force_rep_n"] == pytest.approx(peak)
+    held.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        *_, truncated, _ = held.step(np.zeros(8, dtype=np.float32))
+        steps += 1
+    assert steps == 60 and held.elapsed_steps == 600
+    with pytest.raises(ValueError):
+        ReachEnv(control_every=0)
+
+
+def test_fragile_obstacles_cost_what_they_are_drawn_and_observed():
+    """The fragile family: each obstacle's cost is drawn log-uniform in the range, observed as
+    log10(cost) / 2 and charged in eq. 9's force term; without the range nothing changes."""
+    env = ReachEnv(obstacle_cost_range=(0.01, 100.0), observe_obstacle_cost=True)
+    assert env.observation_space.shape == (31,)
+    costs = []
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        cost = env.scenario.obstacles[0].cost_scale
+        assert 0.01 <= cost <= 100.0
+        assert obs[env.layout.obstacle_costs][0] == pytest.approx(0.5 * np.log10(cost))
+        costs.append(cost)
+    assert min(costs) < 0.1 and max(costs) > 10  # spread over the four decades
+    action = np.ones(8, dtype=np.float32)
+    action[6] = -1.0  # alpha 0: the stiff hand presses on the obstacle
+    env.reset(seed=1)
+    cost, pressed = env.scenario.obstacles[0].cost_scale, False
+    for _ in range(300):
+        _, _, terminated, _, info = env.step(action)
+        force = info["force_rep_n"]
+        assert info["reward_force"] == pytest.approx(-env.config.lambda_force * cost * force**2)
+        pressed |= force > 1.0
+    assert pressed
+    plain = ReachEnv()
+    assert plain.reset(seed=1)[1]["error_m"] > 0
+    assert plain.scenario.obstacles[0].cost_scale == 1.0
+    # the paper's scenario stream stays the same when no cost is drawn
+    assert sample_scenarios(3, 5) == sample_scenarios(3, 5, dist=ScenarioDistribution())
+    for bad in ({"obstacle_cost_range": (0.0, 1.0)}, {"obstacle_cost_range": (2.0, 1.0)},
+                {"observe_obstacle_cost": True, "n_obstacles": 0}):
+        with pytest.raises(ValueError):
+            ReachEnv(**bad)
+    with pytest.raises(InputError):
+        ScenarioDistribution(obstacle_cost_range=(-1.0, 1.0))
+
+
+def test_a_drawn_payload_is_carried_by_the_scenario():
+    """``payload_range_kg`` draws the payload with the scenario: held-out evaluation sees the
+    same payloads whichever policy runs, and an uncompensated payload makes the hand sag."""
+    dist = ScenarioDistribution(n_obstacles=0, payload_range_kg=(0.0, 4.0))
+    first, again = sample_scenarios(20, 0, dist=dist), sample_scenarios(20, 0, dist=dist)
+    assert first == again
+    payloads = [s.payload_kg for s in first]
+    assert all(0.0 <= p <= 4.0 for p in payloads) and max(payloads) - min(payloads) > 1.0
+    errors = []
+    for payload_kg in (0.0, 4.0):  # one scenario, two payloads
+        scenario = dataclasses.replace(first[0], payload_kg=payload_kg)
+        env = ReachEnv(configuration="E", n_obstacles=0,
+                       disturbances={"payload_range_kg": (0.0, 4.0)})
+        env.reset(options={"scenario": scenario})
+        for _ in range(600):
+            *_, info = env.step(np.zeros(2, dtype=np.float32))
+        errors.append(info["error_m"])
+    assert errors[1] > errors[0] + 0.01

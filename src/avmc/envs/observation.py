@@ -34,13 +34,15 @@ NODE_BLOCK = 9
 class ObservationLayout:
     """Slices of the observation for k nodes and the optional extras, in this order:
     obstacles (centre, radius: 4 per obstacle slot), contact wrench at the hand (force, 3),
-    joint torques (nv), time in the episode (1)."""
+    joint torques (nv), time in the episode (1), each obstacle's cost of pressing (1 per
+    slot)."""
 
     n_nodes: int
     n_obstacles: int = 0  # obstacle slots observed (0: off)
     contact_force: bool = False
     joint_torques: int = 0  # number of joints observed (0: off)
     episode_time: bool = False
+    obstacle_cost: int = 0  # obstacle slots whose cost of pressing is observed (0: off)
 
     def position(self, node: int) -> slice:
         return self._node(node, POSITION)
@@ -86,8 +88,13 @@ class ObservationLayout:
         return slice(start, start + (1 if self.episode_time else 0))
 
     @property
+    def obstacle_costs(self) -> slice:
+        start = self.time.stop
+        return slice(start, start + self.obstacle_cost)
+
+    @property
     def size(self) -> int:
-        return self.time.stop
+        return self.obstacle_costs.stop
 
     def names(self, node_names: tuple[str, ...]) -> list[str]:
         """A name per entry, e.g. ``p_E.x``, ``v_4.z``, ``e_6.y``, ``p_tar.x``."""
@@ -105,6 +112,7 @@ class ObservationLayout:
         names += [f"tau_{j + 1}" for j in range(self.joint_torques)]
         if self.episode_time:
             names.append("t")
+        names += [f"obstacle{k}.cost" for k in range(self.obstacle_cost)]
         return names
 
     def _node(self, node: int, offset: int) -> slice:

@@ -14,6 +14,7 @@ index            observation                                  unit
 (option)         contact force on the hand (a wrist sensor)   N
 (option)         joint torques tau of the last step           N m
 (option)         time in the episode t / T                    -
+(option)         each obstacle's cost, log10(cost) / 2         -
 ===============  ===========================================  ======
 
 r_i is node i's reference under ``node_reference`` (``control/references.py``); for E it is
@@ -91,6 +92,9 @@ from avmc.robot.scene import Scene, default_camera
 
 __all__ = ["Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv", "write_observation"]
 
+# the reward terms a held action sums over its physics steps
+HELD_SUMS = ("reward_error", "reward_torque", "reward_torque_total", "reward_torque_task",
+             "reward_force")
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
 
@@ -180,6 +184,13 @@ class EnvConfig(BaseModel):
     observe_contact_force: bool = False
     observe_joint_torques: bool = False
     observe_time: bool = False
+    # the policy's period in physics steps: its gains are held for this many 1/240 s steps
+    # (1: every step, the paper's; the controller runs every step whatever it is)
+    control_every: int = Field(1, ge=1, le=60)
+    # the "fragile" task family (docs/training.md): each obstacle's cost of being pressed,
+    # drawn per episode log-uniform in this range, and shown to the policy (log10(cost) / 2)
+    obstacle_cost_range: tuple[float, float] | None = None
+    observe_obstacle_cost: bool = False
     safety_filter: Literal["none", "tank"] = "none"  # the passivity filter (control/passivity.py)
     tank: TankSettings = TankSettings()
     disturbances: Disturbances = Disturbances()
@@ -199,6 +210,11 @@ class EnvConfig(BaseModel):
             if len(override) != n or not all(0.0 <= c <= 1.0 for c in override):
                 raise ValueError(f"coordination_override must be {n} numbers in [0, 1] for "
                                  f"{self.configuration}, got {override}")
+        costs = self.obstacle_cost_range
+        if costs is not None and not 0.0 < costs[0] <= costs[1]:
+            raise ValueError(f"obstacle_cost_range must satisfy 0 < low <= high, got {costs}")
+        if self.observe_obstacle_cost and self.n_obstacles == 0:
+            raise ValueError("observe_obstacle_cost needs n_obstacles >= 1")
         return self
 
     @property
@@ -228,7 +244,8 @@ class ReachEnv(gym.Env):
         self.configuration = NodeConfiguration.parse(self.config.configuration)
         self.distribution = ScenarioDistribution(
             n_obstacles=self.config.n_obstacles,
-            payload_range_kg=self.config.disturbances.payload_range_kg)
+            payload_range_kg=self.config.disturbances.payload_range_kg,
+            obstacle_cost_range=self.config.obstacle_cost_range)
         self.scene = Scene(self.config.n_obstacles, self.config.torque_limit)
         self.controller = VirtualModelController.compile(
             self.scene.model, self.configuration, self.scene.torque_limit_nm
@@ -250,7 +267,8 @@ class ReachEnv(gym.Env):
             k, n_obstacles=self.config.n_obstacles if self.config.obstacle_observation else 0,
             contact_force=self.config.observe_contact_force,
             joint_torques=self.scene.model.nv if self.config.observe_joint_torques else 0,
-            episode_time=self.config.observe_time)
+            episode_time=self.config.observe_time,
+            obstacle_cost=self.config.n_obstacles if self.config.observe_obstacle_cost else 0)
         self._extras = self.layout.size > self.layout.core_size
         obs_dim = self.layout.size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
@@ -259,6 +277,8 @@ class ReachEnv(gym.Env):
         self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)
         self._ee = k - 1  # the end-effector is the last node
         self._charge_total_torque = self.config.torque_term == "total"
+        self._hold = self.config.control_every
+        self._weighted_force = self.config.obstacle_cost_range is not None
         self.scenario: Scenario | None = None
         self.nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)),
                                     np.empty((3 * k, self.scene.model.nv)))
@@ -315,6 +335,39 @@ class ReachEnv(gym.Env):
                              f"got {action.shape}")
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
+        if self._hold == 1:
+            return self._physics_step()
+        return self._held_steps(action)
+
+    def _held_steps(self, action: np.ndarray):
+        """``control_every`` physics steps with the same action: rewards summed, F_rep its
+        largest, the rest of the last step's."""
+        total, summed = 0.0, dict.fromkeys(HELD_SUMS, 0.0)
+        peak, per_obstacle, refused = 0.0, None, 0.0
+        for sub in range(self._hold):
+            if sub:  # the passivity filter changed the gains of the step before in place
+                self.gain_box.fill(action, self._gain_values)
+            obs, reward, terminated, truncated, info = self._physics_step()
+            total += reward
+            if terminated:
+                return obs, total, True, False, info
+            for key in HELD_SUMS:
+                summed[key] += info[key]
+            peak = max(peak, info["force_rep_n"])
+            forces = info["obstacle_force_n"]
+            per_obstacle = forces if per_obstacle is None else [max(a, b) for a, b in
+                                                                zip(per_obstacle, forces,
+                                                                    strict=True)]
+            refused += info.get("filter_refused_j", 0.0)
+            if truncated:
+                break
+        info.update(summed, force_rep_n=peak, obstacle_force_n=per_obstacle)
+        if self.tank is not None:
+            info["filter_refused_j"] = refused
+        return obs, total, False, truncated, info
+
+    def _physics_step(self):
+        """One 1/240 s step with the gains in ``self._gains`` (eqs. 2-4, 9)."""
         gains, out = self._gains, self._out
         if self._override is not None:
             gains.coordination[:] = self._override
@@ -343,7 +396,12 @@ class ReachEnv(gym.Env):
         torque_total = -lambda_torque * float(out.squared_norms[0])
         torque_task = -lambda_torque * float(out.squared_norms[1])
         reward_torque = torque_total if self._charge_total_torque else torque_task
-        reward_force = -self.config.lambda_force * result.force_rep_n**2
+        if self._weighted_force:  # each obstacle's force counted at its own cost
+            weighted = float(np.sqrt(self.scene.obstacles.cost_scale)
+                             @ np.asarray(result.obstacle_force_n))
+            reward_force = -self.config.lambda_force * weighted**2
+        else:
+            reward_force = -self.config.lambda_force * result.force_rep_n**2
         info = {
             "error_m": error,
             "force_rep_n": result.force_rep_n,
@@ -452,7 +510,13 @@ class ReachEnv(gym.Env):
     # ------------------------------------------------------------------ helpers
     @property
     def elapsed_steps(self) -> int:
+        """Physics steps since the reset."""
         return self._steps
+
+    @property
+    def step_s(self) -> float:
+        """The duration of one env.step [s]: ``control_every`` physics steps."""
+        return self.scene.timestep_s * self.config.control_every
 
     def _observe(self) -> np.ndarray:
         """Refresh node kinematics and the end-effector error; return the observation (eq. 5).
@@ -488,6 +552,10 @@ class ReachEnv(gym.Env):
             obs[layout.torques] = self.last_torque_nm
         if self.config.observe_time:
             obs[layout.time] = self._steps / self.config.episode_steps
+        if self.config.observe_obstacle_cost:
+            costs = np.ones(self.config.n_obstacles)
+            costs[: self.scene.obstacles.cost_scale.size] = self.scene.obstacles.cost_scale
+            obs[layout.obstacle_costs] = 0.5 * np.log10(costs)
 
     def _apply_model_disturbances(self) -> None:
         model, d = self.scene.model, self.disturbances

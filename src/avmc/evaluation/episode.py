@@ -48,7 +48,7 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     must have ``render_mode="rgb_array"``).
     """
     obs, _ = env.reset(options={"scenario": scenario})
-    steps = env.config.episode_steps
+    steps = -(-env.config.episode_steps // env.config.control_every)  # env steps
     error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
     terms = np.zeros((steps, len(REWARD_TERMS)))
     gains = np.full((steps, env.gain_box.action_dim), np.nan)
@@ -79,7 +79,7 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
             unstable = bool(info.get("unstable") or info.get("invalid_action"))
             break
     n = t + 1
-    time_s = env.scene.timestep_s * np.arange(1, n + 1)
+    time_s = env.step_s * np.arange(1, n + 1)
     filter_arrays = (tank[:n], active[:n], refused[:n]) if filtered else (None, None, None)
     return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], terms[:n], gains[:n],
                         torque[:n], unstable, observations[: n + 1], *filter_arrays,

@@ -95,7 +95,7 @@ def evaluate(
     scenarios = sample_scenarios(n_episodes, seed, "eval", env.distribution)
     traces = [run_episode(env, act, s) for s in scenarios]
     env.close()
-    episodes = [trace_metrics(t, env.scene.timestep_s) for t in traces]
+    episodes = [trace_metrics(t, env.step_s) for t in traces]
     return Evaluation(env.config.model_dump(mode="json"), episodes, traces,
                       env.gain_box.action_names())
 

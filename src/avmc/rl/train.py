@@ -530,7 +530,7 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
     previous = _read_manifest(run_dir) if checkpoint is not None else {}
     segments = [*previous.get("segments", []), {"from_steps": start_steps, "action": action}]
     warm = str(warm_start) if warm_start is not None else previous.get("warm_start")
-    timestep = run.venv.unwrapped.envs[0].unwrapped.scene.timestep_s
+    timestep = run.venv.unwrapped.envs[0].unwrapped.step_s
     run.curve = LearningCurve(run_dir / "curve.csv", first_episode, timestep, curve_state)
     if checkpoint is not None:  # like the curve, the update log continues from the checkpoint
         updates = [r for r in read_csv_rows(run_dir / "updates.csv")

@@ -65,6 +65,7 @@ class ObstacleSet:
     radius_m: np.ndarray  # (K,)
     stiffness_n_per_m: np.ndarray  # (K,)
     damping_n_s_per_m: np.ndarray  # (K,)
+    cost_scale: np.ndarray  # (K,) what pressing on each costs, relative to lambda_F
 
     @classmethod
     def from_spheres(cls, spheres) -> ObstacleSet:
@@ -73,6 +74,7 @@ class ObstacleSet:
             np.array([s.radius_m for s in spheres], dtype=float),
             np.array([s.stiffness_n_per_m for s in spheres], dtype=float),
             np.array([s.damping_n_s_per_m for s in spheres], dtype=float),
+            np.array([s.cost_scale for s in spheres], dtype=float),
         )
 
 

@@ -38,6 +38,9 @@ class CompliantSphere:
     radius_m: float
     stiffness_n_per_m: float
     damping_n_s_per_m: float
+    # how much pressing on it costs, relative to eq. 9's lambda_F (1: the paper's task); the
+    # "fragile" task family draws it per obstacle and lets the policy see it
+    cost_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,8 @@ class ScenarioDistribution:
     # a payload per episode, uniform in this range (None: none, and no draw, so that the
     # paper's scenario streams stay as they are)
     payload_range_kg: tuple[float, float] | None = None
+    # each obstacle's cost scale, log-uniform in this range (None: 1, and no draw)
+    obstacle_cost_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.n_obstacles < 0:
@@ -82,6 +87,9 @@ class ScenarioDistribution:
             raise InputError("obstacle radius and stiffness must be positive")
         if np.any(np.asarray(self.target_low_m) > np.asarray(self.target_high_m)):
             raise InputError("target_low_m must not exceed target_high_m")
+        costs = self.obstacle_cost_range
+        if costs is not None and not 0.0 < costs[0] <= costs[1]:
+            raise InputError(f"obstacle_cost_range must satisfy 0 < low <= high, got {costs}")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -134,9 +142,11 @@ def _sample_obstacles(
         if np.min(np.linalg.norm(arm_points - center, axis=1)) < radius + dist.start_clearance_m:
             continue
         damping = 2.0 * dist.damping_ratio * np.sqrt(stiffness * dist.reference_mass_kg)
+        cost = (float(np.exp(rng.uniform(*np.log(dist.obstacle_cost_range))))
+                if dist.obstacle_cost_range is not None else 1.0)
         obstacles.append(
-            CompliantSphere(tuple(center.tolist()), float(radius), stiffness, float(damping))
-        )
+            CompliantSphere(tuple(center.tolist()), float(radius), stiffness, float(damping),
+                            cost))
     return tuple(obstacles) if len(obstacles) == dist.n_obstacles else None
 
 
