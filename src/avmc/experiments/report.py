@@ -23,13 +23,16 @@ import numpy as np
 
 from avmc.envs.readings import DEFAULT_READING, reading_settings
 from avmc.evaluation.records import read_json, read_learning_curve, write_json, write_text
-from avmc.evaluation.stats import Summary, bootstrap_iqm
+from avmc.evaluation.stats import Summary, bootstrap_iqm, welch
 from avmc.experiments.jobs import RunSummary, job_dir
 from avmc.experiments.plots import band, binned, colours, new_figure, save_figure
 from avmc.experiments.study import (
     CONFIGURATIONS,
+    FAMILIES,
+    FAMILY_METHODS,
     METHODS,
     STAGES,
+    EvalResult,
     Study,
 )
 from avmc.experiments.sweeps import GAIN_SETS, SweepResult, sweep_table
@@ -42,8 +45,9 @@ __all__ = ["ABLATION", "both", "Claim", "claims", "compare", "fig3", "fig4", "fi
 FIGURES = ("fig3_error_vs_time.png", "fig4_baseline_vs_ours.png", "fig5_learning_curves.png",
            "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png",
            "fig9_readings.png")
-SECTIONS = ("Setup", "Claims", "Readings of the paper", "Figures", "Advisor", "Videos",
-            "Differences from the paper", "Jobs")
+SECTIONS = ("Setup", "Claims", "Readings of the paper", "Adaptation headroom",
+            "Stability certificate", "Figures", "Advisor", "Videos", "Differences from the paper",
+            "Jobs")
 
 
 @dataclass(frozen=True)
@@ -375,6 +379,91 @@ def readings_section(study: Study, sweeps: dict[str, SweepResult], trained: list
     return lines
 
 
+# ----------------------------------------------------------------------------- headroom
+def headroom_section(r: Results) -> list[str]:
+    """Best constant gains, each gain law, and the learned policies, per task family."""
+    study, root = r.study, r.root
+    lines = ["## Adaptation headroom", "",
+             "How much can adapting the gains gain at all? Each gain law (experiments/"
+             "schedules.py) is tuned like best-fixed (CMA-ES, "
+             f"{study.scale.schedule_trials} trials × {study.scale.schedule_episodes_per_trial} "
+             "training scenarios; `constant` *is* best-fixed, tuned here for the family) and "
+             "evaluated on the held-out scenarios; the learned policies start at the "
+             "family's constant gains. `paper` is the paper's task (its learned rows are the "
+             "study's own 4-6-E policies); `fragile` is ours: each obstacle's cost of being "
+             "pressed (the λ_F scale) log-uniform in 0.01–100 and shown to the policy, so that "
+             "the best gains differ from episode to episode. Return: mean ± 95 % CI over "
+             "episodes; Welch against the family's constant gains.", ""]
+    for name, family in FAMILIES.items():
+        constant_job = study.schedule(name, "constant")
+        constant = study.result(root, constant_job)
+        if constant is None:
+            continue
+        base = constant.values("episode_return")
+        lines += [f"**{name}** ({family.configuration})", "",
+                  "| controller | return | final error (m) | peak F_rep (N) | vs constant |",
+                  "|---|---|---|---|---|"]
+        best_law, best_mean = "constant", float(np.nanmean(base))
+        rows = [(f"law `{law}`", study.result(root, study.schedule(name, law)))
+                for law in family.laws]
+        for method in FAMILY_METHODS:
+            parts = [study.result(root, job) for job in study.family_evaluations(name, method)]
+            parts = [x for x in parts if x is not None]
+            if parts:
+                rows.append((f"learned `{method}`", _pooled(parts)))
+        for label, result in rows:
+            if result is None:
+                continue
+            ret = result.values("episode_return")
+            t, p_value = welch(ret, base)
+            versus = "–" if label == "law `constant`" else (
+                f"{np.nanmean(ret) - np.nanmean(base):+.2f}, p = {p_value:.3g}")
+            lines.append(f"| {label} | {fmt(ret, '', 2)} | "
+                         f"{fmt(result.values('final_error_m'), '', 3)} | "
+                         f"{fmt(result.values('peak_force_n'), '', 1)} | {versus} |")
+            if label.startswith("law") and np.nanmean(ret) > best_mean:
+                best_law, best_mean = label, float(np.nanmean(ret))
+        gap = best_mean - float(np.nanmean(base))
+        learned = {lbl: res for lbl, res in rows if lbl.startswith("learned") and res}
+        ours = learned.get("learned `ours`")
+        verdict = (f"best law {best_law}: {gap:+.2f} over the constant gains")
+        if ours is not None and gap > 0:
+            closed = (float(np.nanmean(ours.values("episode_return"))) - best_mean + gap) / gap
+            verdict += f"; ours closes {closed:.0%} of that gap"
+        lines += ["", verdict + ".", ""]
+    return lines
+
+
+def _pooled(results: list) -> EvalResult:
+    keys = results[0].episodes.keys()
+    return EvalResult(summary={}, episodes={k: [v for x in results for v in x.episodes[k]]
+                                           for k in keys})
+
+
+def certificate_section(r: Results) -> list[str]:
+    """The certificate checks beside the paper's stability claim."""
+    lines = ["## Stability certificate", "",
+             "The paper: \"Lyapunov-based RL enforces theoretical stability constraints\". "
+             "Checked (rl/certificate.py, `avmc certify`) on fresh held-out rollouts and on "
+             "sampled workspace states, inside the stated region (outside a 2 cm ball around "
+             "the goal, not where an obstacle blocks the way): the learned critic against eq. 7, "
+             "the closed loop's stored energy (kinetic + virtual springs + obstacle springs) "
+             "against non-increase at the step's gains.", "",
+             "| policy | candidate | rollouts | workspace | region share (rollouts, workspace) "
+             "| mean / max violation | counterexamples |", "|---|---|---|---|---|---|---|"]
+    for job in r.study.certifications():
+        result = r.study.result(r.root, job)
+        if result is None:
+            continue
+        for name, c in result.candidates.items():
+            lines.append(f"| `{job.train}` | {name} | {c['rollout_rate']:.3f} | "
+                         f"{c['workspace_rate']:.3f} | {result.rollout_region_share:.2f}, "
+                         f"{result.workspace_region_share:.2f} | {c['mean_violation']:.3g} / "
+                         f"{c['max_violation']:.3g} | {len(c['counterexamples'])} |")
+        lines.append(f"| | figure | [certificate.png](jobs/{job.id}/certificate.png) | | | | |")
+    return lines
+
+
 # ----------------------------------------------------------------------------- seed level
 def seed_level_rows(r: Results) -> list[str]:
     """IQM over seeds of each method's per-seed mean, with 95 % stratified-bootstrap CIs."""
@@ -448,6 +537,8 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
               "few seeds the interval is wide; that is the honest width.", ""]
     lines += seed_level_rows(r)
     lines += [""] + readings_section(study, sweeps, trained_mechanism(r, heat))
+    lines += [""] + headroom_section(r)
+    lines += [""] + certificate_section(r)
     lines += ["", "## Figures", ""]
     lines += [f"![{name}](figures/{name})" for name in FIGURES]
     lines += ["", "## Advisor", ""]

@@ -21,6 +21,8 @@ distance-speed     + |pdot_E| / 1 m/s - 0.5                        eq. 5
 time               t / T - 0.5                                     observe_time
 distance-time      distance, time                                  observe_time
 contact            distance, |F_hand| / 40 N - 0.5                 observe_contact_force
+fragility          log10(the obstacle's cost) / 2                  observe_obstacle_cost
+distance-fragility distance, fragility                             observe_obstacle_cost
 =================  ==============================================  ======================
 """
 
@@ -46,6 +48,7 @@ FEATURES = {
     "speed": {},
     "time": {"observe_time": True},
     "contact": {"observe_contact_force": True},
+    "fragility": {"observe_obstacle_cost": True},
 }
 LAWS = {
     "constant": (),
@@ -54,6 +57,8 @@ LAWS = {
     "time": ("time",),
     "distance-time": ("distance", "time"),
     "contact": ("distance", "contact"),
+    "fragility": ("fragility",),
+    "distance-fragility": ("distance", "fragility"),
 }
 DISTANCE_SCALE_M = 0.6
 SPEED_SCALE_M_S = 1.0
@@ -88,6 +93,9 @@ class GainLaw:
                 x = np.linalg.norm(obs[self.layout.velocity(ee)]) / SPEED_SCALE_M_S
             elif feature == "time":
                 x = float(obs[self.layout.time][0])  # t / T in [0, 1]
+            elif feature == "fragility":  # log10(cost) / 2 of the first obstacle: [-0.5, 0.5]
+                values.append(float(obs[self.layout.obstacle_costs][0]))
+                continue
             else:
                 x = np.linalg.norm(obs[self.layout.contact]) / FORCE_SCALE_N
             values.append(min(x, 1.0) - 0.5)
@@ -153,7 +161,8 @@ def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
 
 
 def headroom(configuration: str, laws: list[str], trials: int, episodes: int, seed: int = 0,
-             env_config: dict | None = None, log=print) -> list[dict]:
+             env_config: dict | None = None, log=print, episodes_per_trial: int = 8
+             ) -> list[dict]:
     """Each law tuned on training scenarios and evaluated on ``episodes`` held-out ones: the
     rows of the headroom table (per-episode returns included, for tests between rows)."""
     from avmc.evaluation.evaluate import evaluate
@@ -161,7 +170,8 @@ def headroom(configuration: str, laws: list[str], trials: int, episodes: int, se
     rows, start = [], None
     for law in ["constant", *[law for law in laws if law != "constant"]]:
         settings = {**(env_config or {}), "configuration": configuration}
-        tuned, record = tune_gain_law(law, settings, trials, seed, start=start)
+        tuned, record = tune_gain_law(law, settings, trials, seed, episodes_per_trial,
+                                      start=start)
         if law == "constant":  # the richer laws start where the constant one ended
             start = tuned.coefficients[:, 0]
             if "constant" not in laws:

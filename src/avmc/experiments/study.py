@@ -20,7 +20,7 @@ result by asking :class:`Study` for the job, never by spelling its id.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,14 +61,45 @@ class Scale:
     retrain_heatmap: bool
     rollout_steps: int = 2048
     n_envs: int = 8
+    # the headroom of adaptation (experiments/schedules.py) and the certificate checks
+    schedule_trials: int = 100
+    schedule_episodes_per_trial: int = 8
+    certify_episodes: int = 3
+    certify_states: int = 200
 
 
 SCALES = {
     "smoke": Scale("smoke", (0,), 3 * 1024, 3, (0.0, 0.5, 1.0), 2, False, rollout_steps=1024,
-                   n_envs=4),
+                   n_envs=4, schedule_trials=3, schedule_episodes_per_trial=2,
+                   certify_episodes=1, certify_states=20),
     "quick": Scale("quick", (0, 1), 184_320, 20, (0.0, 0.25, 0.5, 0.75, 1.0), 10, False),
-    "full": Scale("full", (0, 1, 2, 3, 4), 300_000, 50, (0.0, 0.25, 0.5, 0.75, 1.0), 20, True),
+    "full": Scale("full", (0, 1, 2, 3, 4), 300_000, 50, (0.0, 0.25, 0.5, 0.75, 1.0), 20, True,
+                  schedule_trials=400, schedule_episodes_per_trial=16, certify_episodes=10,
+                  certify_states=1000),
 }
+
+
+@dataclass(frozen=True)
+class Family:
+    """A task family for the headroom of adaptation: env settings (on top of the study's), the
+    configuration, the gain laws tried, and whether policies are trained in it (the paper's
+    family reuses the study's own 4-6-E policies)."""
+
+    env: dict
+    configuration: str
+    laws: tuple[str, ...]
+    train: bool
+
+
+FAMILIES = {
+    "paper": Family({}, "4-6-E", ("constant", "distance", "distance-speed", "time", "contact"),
+                    False),
+    # ours: every obstacle's cost of being pressed (lambda_F scale) log-uniform in 0.01-100 and
+    # shown to the policy, so that the best gains differ from episode to episode
+    "fragile": Family({"obstacle_cost_range": (0.01, 100.0), "observe_obstacle_cost": True},
+                      "E", ("constant", "fragility", "distance-fragility"), True),
+}
+FAMILY_METHODS = ("ppo", "ours")
 
 
 @dataclass(frozen=True)
@@ -160,12 +191,19 @@ class TrainJob(Job):
     env: dict = field(default_factory=dict)
     advisor: dict | None = None  # llm, task, model, base_url, prompt (refined methods)
     coordination_override: tuple[float, ...] | None = None
+    family: str = "paper"  # the task family (FAMILIES); its env settings are in ``env``
+    start_from: str | None = None  # a ScheduleJob whose constant action the policy starts at
 
     @property
     def id(self) -> str:
         if self.coordination_override is not None:
             return "train/fixed-ab/" + "-".join(f"{c:g}" for c in self.coordination_override)
-        return f"train/{self.method}/{self.configuration}/seed-{self.seed}"
+        family = "" if self.family == "paper" else f"{self.family}/"
+        return f"train/{family}{self.method}/{self.configuration}/seed-{self.seed}"
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.start_from,) if self.start_from else ()
 
     def run(self, folder: Path, root: Path) -> TrainResult:
         from avmc.rl.config import build_config
@@ -175,10 +213,14 @@ class TrainJob(Job):
         env = {**self.env, "configuration": self.configuration}
         if self.coordination_override is not None:
             env["coordination_override"] = tuple(self.coordination_override)
+        start = {}
+        if self.start_from is not None:  # the best constant gains of this family
+            tuned = read_result(root, ScheduleJob.of_id(self.start_from))
+            start = {"initial_action": tuple(c[0] for c in tuned.coefficients)}
         config = build_config({"algo": algo, "seed": self.seed, "total_steps": self.steps,
                                "rollout_steps": self.rollout_steps, "n_envs": self.n_envs,
                                "eval_every": 10**9, "eval_episodes": 2,
-                               "checkpoint_every": 10 * self.rollout_steps, "env": env})
+                               "checkpoint_every": 10 * self.rollout_steps, "env": env, **start})
         if not refined:
             status = train_run(folder / "run", config, resume=(folder / "run").exists())
             return TrainResult(policy=str(folder / "run"), steps=status["num_timesteps"])
@@ -248,6 +290,104 @@ def source_policy(root: Path, baseline: str | None, train: str | None, stage: in
 
     policy, config = load_policy(policy_folder(root, train, stage))
     return (lambda env: policy), config["env"]
+
+
+class ScheduleResult(EvalResult):
+    law: str
+    coefficients: list[list[float]]
+    train_mean_return: float
+
+
+@dataclass(frozen=True)
+class ScheduleJob(Job):
+    """A gain law (experiments/schedules.py) tuned on training scenarios like best-fixed, then
+    evaluated on the held-out ones: how much adapting the gains can gain in a task family."""
+
+    kind = "schedule"
+    Result = ScheduleResult
+
+    family: str
+    law: str
+    configuration: str
+    trials: int
+    episodes_per_trial: int
+    episodes: int  # held-out
+    env: dict = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return f"schedule/{self.family}/{self.law}"
+
+    @classmethod
+    def of_id(cls, job_id: str) -> ScheduleJob:
+        """A stand-in with the id only, to read a finished job's result by its id."""
+        _, family, law = job_id.split("/")
+        return cls(family, law, "", 0, 0, 0)
+
+    @property
+    def needs(self) -> tuple[str, ...]:  # a richer law starts where the constant one ended
+        return () if self.law == "constant" else (f"schedule/{self.family}/constant",)
+
+    def run(self, folder: Path, root: Path) -> ScheduleResult:
+        from avmc.experiments.schedules import law_env, tune_gain_law
+
+        settings = {**self.env, "configuration": self.configuration}
+        start = None
+        if self.law != "constant":
+            constant = read_result(root, ScheduleJob.of_id(self.needs[0]))
+            start = np.array([c[0] for c in constant.coefficients])
+        law, record = tune_gain_law(self.law, settings, self.trials, EVAL_SEED + 1,
+                                    self.episodes_per_trial, start=start)
+        result = evaluate(law, law_env(self.law, settings), self.episodes, EVAL_SEED)
+        result.save(folder)
+        return ScheduleResult(summary=result.summary.to_dict(),
+                              episodes={k: result.values(k) for k in EPISODE_KEYS},
+                              law=self.law, coefficients=record["coefficients"],
+                              train_mean_return=record["train_mean_return"])
+
+
+class CertifyResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    candidates: dict[str, dict]
+    rollout_region_share: float
+    workspace_region_share: float
+    n_rollout_transitions: int
+    n_workspace_states: int
+
+
+@dataclass(frozen=True)
+class CertifyJob(Job):
+    """The certificate checks (rl/certificate.py) of one trained policy."""
+
+    kind = "certify"
+    Result = CertifyResult
+
+    train: str
+    episodes: int
+    states: int
+    stage: int | None = None
+
+    @property
+    def id(self) -> str:
+        return "certify/" + self.train.removeprefix("train/")
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.train,)
+
+    def run(self, folder: Path, root: Path) -> CertifyResult:
+        from dataclasses import asdict
+
+        from avmc.experiments.plots import plot_certificate
+        from avmc.rl.certificate import certify_run
+
+        report, _, _ = certify_run(policy_folder(root, self.train, self.stage), folder,
+                                   self.episodes, self.states, EVAL_SEED)
+        plot_certificate(report, folder / "certificate.png")
+        record = asdict(report)
+        record.pop("workspace_samples")
+        return CertifyResult(**record)
 
 
 @dataclass(frozen=True)
@@ -412,7 +552,53 @@ class Study:
         jobs += [h for h in (self.heatmap(), self.heatmap(retrained=True)) if h is not None]
         jobs += self.videos()
         jobs += self.sweeps()
+        jobs += self.schedules()
+        for family in FAMILIES:
+            for method in FAMILY_METHODS:
+                for seed in self.scale.seeds:
+                    if FAMILIES[family].train:
+                        jobs.append(self.family_train(family, method, seed))
+                        jobs.append(self.family_evaluation(family, method, seed))
+        jobs += self.certifications()
         return jobs
+
+    def schedules(self) -> list[ScheduleJob]:
+        """Every gain law of every family, tuned and evaluated (the headroom table)."""
+        scale = self.scale
+        return [ScheduleJob(name, law, family.configuration, scale.schedule_trials,
+                            scale.schedule_episodes_per_trial,
+                            scale.eval_episodes * len(scale.seeds),
+                            {**self.settings.env_config, **family.env})
+                for name, family in FAMILIES.items() for law in family.laws]
+
+    def schedule(self, family: str, law: str) -> ScheduleJob:
+        return next(j for j in self.schedules() if j.family == family and j.law == law)
+
+    def family_train(self, family: str, method: str, seed: int) -> TrainJob:
+        """A policy trained in a task family, starting at its tuned constant gains."""
+        f = FAMILIES[family]
+        job = self.train(method, f.configuration, seed)
+        return replace(job, env={**job.env, **f.env}, family=family,
+                       start_from=self.schedule(family, "constant").id)
+
+    def family_evaluation(self, family: str, method: str, seed: int) -> EvalJob:
+        train = self.family_train(family, method, seed)
+        return EvalJob(train.configuration, self.scale.eval_episodes, train.env, train=train.id,
+                       stage=STAGES[-1] if METHODS[method][1] else None)
+
+    def family_evaluations(self, family: str, method: str) -> list[EvalJob]:
+        """A method's held-out evaluations in a family (the study's own for "paper")."""
+        if not FAMILIES[family].train:
+            return self.evaluations(method, FAMILIES[family].configuration)
+        return [self.family_evaluation(family, method, s) for s in self.scale.seeds]
+
+    def certifications(self) -> list[CertifyJob]:
+        """The certificate checks of ours and of the Lyapunov ablation (4-6-E, first seed)."""
+        seed = self.scale.seeds[0]
+        return [CertifyJob(self.train(method, HEATMAP_CONFIGURATION, seed).id,
+                           self.scale.certify_episodes, self.scale.certify_states,
+                           STAGES[-1] if METHODS[method][1] else None)
+                for method in ("ours", "lyapunov")]
 
     def sweeps(self) -> list[SweepJob]:
         """The fixed-gain mechanism sweep of every reading (experiments/sweeps.py)."""
