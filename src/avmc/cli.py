@@ -25,6 +25,7 @@ from pydantic import ValidationError
 
 from avmc.control.configuration import CONFIGURATIONS, NodeConfiguration
 from avmc.control.references import NODE_REFERENCES
+from avmc.envs.families import FAMILY_SETTINGS, family_settings
 from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
 from avmc.errors import InputError, validation_message
 
@@ -116,17 +117,22 @@ def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) ->
                    help="torque limits (default: a trained run's own, else paper)")
     p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
                    help="passivity filter (default: a trained run's own, else none)")
+    p.add_argument("--family", choices=tuple(FAMILY_SETTINGS), default=None,
+                   help="task family (docs/training.md; default: a trained run's own, else "
+                        "paper): fragile draws each obstacle's cost of being pressed")
 
 
 def env_overrides(args: argparse.Namespace, reading: bool = True) -> dict:
-    """The env settings given on the command line: the reading's, then the single flags."""
+    """The env settings given on the command line: the family's, the reading's, then the single
+    flags."""
+    family = family_settings(args.family) if getattr(args, "family", None) else {}
     explicit = {k: v for k, v in (("node_reference", args.node_reference),
                                   ("torque_term", args.torque_term),
                                   ("torque_limit", args.torque_limit),
                                   ("safety_filter", args.safety_filter)) if v is not None}
     if reading and args.reading is not None:
-        return {**reading_settings(args.reading), **explicit}
-    return explicit
+        return {**family, **reading_settings(args.reading), **explicit}
+    return {**family, **explicit}
 
 
 def llm_options(p: argparse.ArgumentParser) -> None:
@@ -397,7 +403,7 @@ def cmd_schedule(args: argparse.Namespace) -> int:
     env = EnvConfig(**env_overrides(args), configuration=args.nodes)
     out = _out_dir(args.out)
     rows = headroom(env.configuration, laws, args.trials, args.episodes, args.seed,
-                    env.model_dump(mode="json"))
+                    env.model_dump(mode="json"), episodes_per_trial=args.episodes_per_trial)
     path = write_json(out / "headroom.json", rows)
     print(f"{len(rows)} gain laws -> {path}")
     return 0
@@ -659,8 +665,11 @@ def build_parser() -> argparse.ArgumentParser:
     env_options(p, nodes_default="4-6-E")
     p.add_argument("--law", nargs="+", default=["constant", "distance"],
                    help="one or more of constant, distance, distance-speed, time, "
-                        "distance-time, contact")
+                        "distance-time, contact, fragility, distance-fragility "
+                        "(experiments/schedules.py)")
     p.add_argument("--trials", type=_positive_int, default=400)
+    p.add_argument("--episodes-per-trial", type=_positive_int, default=8,
+                   help="training scenarios per CMA-ES trial")
     p.add_argument("--episodes", type=_positive_int, default=30, help="held-out episodes")
     run_options(p, "output folder (headroom.json)")
     p.set_defaults(func=cmd_schedule)
@@ -687,7 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=_seed, default=0)
     q.add_argument("--out", default="docs/baselines.md")
     q.set_defaults(func=cmd_docs_baselines)
-    q = docs.add_parser("study", help="the marked study sections of docs/study.md, README.md")
+    q = docs.add_parser("study", help="the marked study sections of docs/study.md")
     q.add_argument("--study", nargs="+", required=True, help="SCALE=FOLDER of finished studies")
     q.add_argument("--out", nargs="+", default=["docs/study.md"])
     q.set_defaults(func=cmd_docs_study)

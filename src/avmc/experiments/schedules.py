@@ -29,6 +29,7 @@ distance-fragility distance, fragility                             observe_obsta
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,9 +137,11 @@ def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
     start_action = hand_tuned_action(box) if start is None else np.asarray(start, dtype=float)
     x0 = {k: (float(start_action[i // (1 + n_features)]) if i % (1 + n_features) == 0 else 0.0)
           for i, k in enumerate(keys)}
-    sampler = optuna.samplers.CmaEsSampler(
-        x0=x0 if start is not None else None, sigma0=0.3 if start is not None else None,
-        seed=seed, warn_independent_sampling=False)
+    with warnings.catch_warnings():  # x0/sigma0: deprecated in optuna 4.9, kept until 6
+        warnings.simplefilter("ignore", FutureWarning)
+        sampler = optuna.samplers.CmaEsSampler(
+            x0=x0 if start is not None else None, sigma0=0.3 if start is not None else None,
+            seed=seed, warn_independent_sampling=False)
     study = optuna.create_study(direction="maximize", sampler=sampler)
     study.enqueue_trial(x0)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from avmc.envs.families import family_settings
 from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import shipped_best_fixed_digest
@@ -91,13 +92,11 @@ class Family:
     train: bool
 
 
-FAMILIES = {
-    "paper": Family({}, "4-6-E", ("constant", "distance", "distance-speed", "time", "contact"),
-                    False),
-    # ours: every obstacle's cost of being pressed (lambda_F scale) log-uniform in 0.01-100 and
-    # shown to the policy, so that the best gains differ from episode to episode
-    "fragile": Family({"obstacle_cost_range": (0.01, 100.0), "observe_obstacle_cost": True},
-                      "E", ("constant", "fragility", "distance-fragility"), True),
+FAMILIES = {  # envs/families.py
+    "paper": Family(family_settings("paper"), "4-6-E",
+                    ("constant", "distance", "distance-speed", "time", "contact"), False),
+    "fragile": Family(family_settings("fragile"), "E",
+                      ("constant", "fragility", "distance-fragility"), True),
 }
 FAMILY_METHODS = ("ppo", "ours")
 
