@@ -45,7 +45,7 @@ bench: $(STAMP)
 # The numbers in the docs, from runs (after `make run`, and `make run SCALE=full` if you have it)
 docs: $(STAMP)
 	$(BIN)/avmc docs baselines --out docs/baselines.md
-	$(BIN)/avmc docs study --study quick=$(RUNS)/quick $(if $(wildcard $(RUNS)/full/REPORT.md),full=$(RUNS)/full) --out docs/study.md README.md
+	$(BIN)/avmc docs study --study quick=$(RUNS)/quick $(if $(wildcard $(RUNS)/full/REPORT.md),full=$(RUNS)/full) --out docs/study.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -136,3 +136,13 @@ def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     # rerunning finishes at once: every job is skipped
     assert main(["reproduce", "--scale", "smoke", "--out", str(out)]) == 0
     assert "0 run now" in (out / "REPORT.md").read_text()
+    # the docs' marked sections are regenerated from the report, the rest of the page kept
+    page = tmp_path / "study.md"
+    marked = [f"<!-- avmc:begin smoke {name} -->\nold\n<!-- avmc:end smoke {name} -->"
+              for name in ("claims", "headroom", "certificate")]
+    page.write_text("# Our page\n\n" + "\n\nprose\n\n".join(marked) + "\n")
+    assert main(["docs", "study", "--study", f"smoke={out}", "--out", str(page)]) == 0
+    text = page.read_text()
+    assert text.startswith("# Our page") and text.count("prose") == 2 and "old" not in text
+    assert "avmc reproduce --scale smoke" in text and text.count("| ") > len(claims)
+    assert main(["docs", "study", "--study", f"smoke={tmp_path}", "--out", str(page)]) == 2

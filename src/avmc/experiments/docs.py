@@ -93,9 +93,14 @@ def _report_section(report: str, heading: str) -> list[str]:
     return match.group(1).strip("\n").splitlines()
 
 
+STUDY_SECTIONS = {"readings": "Readings of the paper", "headroom": "Adaptation headroom",
+                  "certificate": "Stability certificate"}
+
+
 def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
-    """Replace the sections ``<scale> claims`` and ``<scale> readings`` of ``path`` with those
-    of each finished study (scale name -> study folder)."""
+    """Replace the marked sections ``<scale> claims`` and, where the page has them,
+    ``<scale> readings|headroom|certificate`` of ``path`` with those of each finished study
+    (scale name -> study folder)."""
     path = Path(path)
     text = path.read_text()
     for scale, folder in studies.items():
@@ -110,6 +115,7 @@ def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
                                [f"`avmc reproduce --scale {scale}`, reading "
                                 f"`{study['settings']['reading']}`, {wall:.1f} min wall on this "
                                 "machine (the study's own timing).", "", *claims])
-        text = replace_section(text, f"{scale} readings",
-                               _report_section(body, "Readings of the paper"))
+        for name, heading in STUDY_SECTIONS.items():
+            if f"<!-- avmc:begin {scale} {name} -->" in text:
+                text = replace_section(text, f"{scale} {name}", _report_section(body, heading))
     return write_text(path, text)
