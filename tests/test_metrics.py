@@ -49,3 +49,18 @@ def test_summarise_has_every_key():
     for key in ("final_error_m", "reach_time_s", "success_rate", "peak_force_n", "mean_force_n",
                 "contact_fraction", "return", "torque_rms_nm"):
         assert set(keys[key]) == {"mean", "ci95", "n"}
+
+
+def test_paired_test_sees_a_shift_that_welch_misses():
+    """Two controllers on the same scenarios: the scenario-to-scenario spread is shared, so the
+    paired test finds a small consistent difference that Welch's test cannot."""
+    from avmc.evaluation.stats import paired, welch
+
+    rng = np.random.default_rng(0)
+    scenario = rng.normal(0.0, 5.0, 40)  # how hard each scenario is
+    a = scenario + rng.normal(0.0, 0.3, 40)
+    b = scenario + 0.5 + rng.normal(0.0, 0.3, 40)
+    assert paired(b, a)[1] < 1e-6 < 0.5 < welch(b, a)[1]
+    assert np.isnan(paired(a, a)[1])  # no spread: NaN, not p = 0
+    with pytest.raises(ValueError):
+        paired(a, b[:10])

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-__all__ = ["Summary", "bootstrap_iqm", "column_mean_ci", "iqm", "welch"]
+__all__ = ["Summary", "bootstrap_iqm", "column_mean_ci", "iqm", "paired", "welch"]
 
 CONFIDENCE = 0.95
 
@@ -80,6 +80,20 @@ def welch(a, b) -> tuple[float, float]:
     if a.size < 2 or b.size < 2:
         return math.nan, math.nan
     t, p = stats.ttest_ind(a, b, equal_var=False)
+    return float(t), float(p)
+
+
+def paired(a, b) -> tuple[float, float]:
+    """The paired two-sided t-test of a - b, episode by episode on the same scenarios (pairs
+    with a non-finite value dropped): (t, p); NaN with fewer than two pairs or no spread."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples must have one shape, got {a.shape} and {b.shape}")
+    d = (a - b)[np.isfinite(a - b)]
+    if d.size < 2 or not np.any(d != d[0]):
+        return math.nan, math.nan
+    t, p = stats.ttest_1samp(d, 0.0)
     return float(t), float(p)
 
 

@@ -109,7 +109,7 @@ def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
             raise InputError(f"{folder} holds no finished study (no REPORT.md)")
         body = report.read_text()
         study = read_json(Path(folder) / "study.json", "study record")
-        wall = study["manifest"]["wall_time_s"] / 60
+        wall = study.get("wall_time_total_s", study["manifest"]["wall_time_s"]) / 60
         claims = _report_section(body, "Claims")
         text = replace_section(text, f"{scale} claims",
                                [f"`avmc reproduce --scale {scale}`, reading "
@@ -117,5 +117,8 @@ def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
                                 "machine (the study's own timing).", "", *claims])
         for name, heading in STUDY_SECTIONS.items():
             if f"<!-- avmc:begin {scale} {name} -->" in text:
-                text = replace_section(text, f"{scale} {name}", _report_section(body, heading))
+                # links into the study folder do not resolve from the docs: left out
+                lines = [line for line in _report_section(body, heading)
+                         if "](jobs/" not in line and "](figures/" not in line]
+                text = replace_section(text, f"{scale} {name}", lines)
     return write_text(path, text)

@@ -23,7 +23,7 @@ import numpy as np
 
 from avmc.envs.readings import DEFAULT_READING, reading_settings
 from avmc.evaluation.records import read_json, read_learning_curve, write_json, write_text
-from avmc.evaluation.stats import Summary, bootstrap_iqm, welch
+from avmc.evaluation.stats import Summary, bootstrap_iqm, paired, welch
 from avmc.experiments.jobs import RunSummary, job_dir
 from avmc.experiments.plots import band, binned, colours, new_figure, save_figure
 from avmc.experiments.study import (
@@ -393,7 +393,10 @@ def headroom_section(r: Results) -> list[str]:
              "study's own 4-6-E policies); `fragile` is ours: each obstacle's cost of being "
              "pressed (the λ_F scale) log-uniform in 0.01–100 and shown to the policy, so that "
              "the best gains differ from episode to episode. Return: mean ± 95 % CI over "
-             "episodes; Welch against the family's constant gains.", ""]
+             "episodes. Against the family's constant gains: a law paired episode by episode "
+             "(the same held-out scenarios), a learned policy by Welch (pooled over seeds). "
+             "The share of the headroom a learned policy claims is given only where the best "
+             "law's gain is significant.", ""]
     for name, family in FAMILIES.items():
         constant_job = study.schedule(name, "constant")
         constant = study.result(root, constant_job)
@@ -403,7 +406,7 @@ def headroom_section(r: Results) -> list[str]:
         lines += [f"**{name}** ({family.configuration})", "",
                   "| controller | return | final error (m) | peak F_rep (N) | vs constant |",
                   "|---|---|---|---|---|"]
-        best_law, best_mean = "constant", float(np.nanmean(base))
+        best_law, best_mean, best_p = "constant", float(np.nanmean(base)), math.nan
         rows = [(f"law `{law}`", study.result(root, study.schedule(name, law)))
                 for law in family.laws]
         for method in FAMILY_METHODS:
@@ -415,21 +418,30 @@ def headroom_section(r: Results) -> list[str]:
             if result is None:
                 continue
             ret = result.values("episode_return")
-            t, p_value = welch(ret, base)
+            is_law = label.startswith("law") and len(ret) == len(base)
+            test, p_value = ("paired", paired(ret, base)[1]) if is_law else (
+                "Welch", welch(ret, base)[1])
             versus = "–" if label == "law `constant`" else (
-                f"{np.nanmean(ret) - np.nanmean(base):+.2f}, p = {p_value:.3g}")
+                f"{np.nanmean(ret) - np.nanmean(base):+.2f}, {test} p = {p_value:.3g}")
             lines.append(f"| {label} | {fmt(ret, '', 2)} | "
                          f"{fmt(result.values('final_error_m'), '', 3)} | "
                          f"{fmt(result.values('peak_force_n'), '', 1)} | {versus} |")
             if label.startswith("law") and np.nanmean(ret) > best_mean:
-                best_law, best_mean = label, float(np.nanmean(ret))
+                best_law, best_mean, best_p = label, float(np.nanmean(ret)), p_value
         gap = best_mean - float(np.nanmean(base))
         learned = {lbl: res for lbl, res in rows if lbl.startswith("learned") and res}
-        ours = learned.get("learned `ours`")
-        verdict = (f"best law {best_law}: {gap:+.2f} over the constant gains")
-        if ours is not None and gap > 0:
-            closed = (float(np.nanmean(ours.values("episode_return"))) - best_mean + gap) / gap
-            verdict += f"; ours closes {closed:.0%} of that gap"
+        if gap <= 0:
+            verdict = "no law beats the constant gains: nothing to adapt on these scenarios"
+        elif not best_p < 0.05:
+            verdict = (f"best: {best_law}, {gap:+.2f} over the constant gains, not significant "
+                       f"(p = {best_p:.3g}): no headroom measured at this scale")
+        else:
+            verdict = f"best: {best_law}, {gap:+.2f} over the constant gains (p = {best_p:.3g})"
+            for label, result in learned.items():
+                ret = result.values("episode_return")
+                closed = (float(np.nanmean(ret)) - best_mean + gap) / gap
+                verdict += (f"; {label.removeprefix('learned ')} claims {closed:.0%} of it "
+                            f"(its own gain: Welch p = {welch(ret, base)[1]:.3g})")
         lines += ["", verdict + ".", ""]
     return lines
 
@@ -486,7 +498,8 @@ def seed_level_rows(r: Results) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- the report
-def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -> Path:
+def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
+                 total_wall_s: float | None = None) -> Path:
     root, scale, llm = Path(root), study.scale, study.settings.llm
     figures = root / "figures"
     r = Results(root, study)
@@ -523,7 +536,9 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float) -
               f"{scale.heatmap_episodes} episodes per cell"
               + ("; also retrained per cell." if scale.retrain_heatmap else "."),
               f"* Machine: {platform.machine()}, {platform.system()}, Python "
-              f"{platform.python_version()}; wall time {wall_s / 60:.1f} min.", ""]
+              f"{platform.python_version()}; wall time {wall_s / 60:.1f} min"
+              + (f" ({total_wall_s / 60:.1f} min with the earlier invocations)."
+                 if total_wall_s is not None and total_wall_s > wall_s + 1.0 else "."), ""]
     lines += ["## Claims", "",
               "Mean ± 95 % CI (Student t) over seeds × episodes; tests as in "
               "`avmc.experiments.report`.", "",
