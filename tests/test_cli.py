@@ -27,6 +27,16 @@ def test_eval_writes_metrics_and_traces(tmp_path, controller):
     assert traces["torque_nm"].shape == (3, 600, 7)
 
 
+def test_reward_weights_and_family_reach_the_env(tmp_path):
+    out = tmp_path / "ev"
+    assert main(["eval", "--controller", "hand-tuned", "--nodes", "E", "--episodes", "1",
+                 "--lambda-torque", "1e-6", "--lambda-force", "0", "--family", "fragile",
+                 "--out", str(out)]) == 0
+    env = json.loads((out / "metrics.json").read_text())["env_config"]
+    assert env["lambda_torque"] == 1e-6 and env["lambda_force"] == 0.0
+    assert env["obstacle_cost_range"] == [0.01, 100.0] and env["observe_obstacle_cost"]
+
+
 def test_tune_baseline_then_eval_its_file(tmp_path):
     assert main(["tune-baseline", "--config", "E", "--trials", "3", "--episodes-per-trial", "1",
                  "--out", str(tmp_path)]) == 0
@@ -70,6 +80,9 @@ def test_render_gif(tmp_path):
     (["eval", "--episodes", "nan", "--out", "x"], "positive integer"),
     (["eval", "--seed", "-1", "--out", "x"], "seed >= 0"),
     (["render", "--out", "clip.avi"], ".mp4, .gif or .png"),
+    (["eval", "--lambda-torque=-1e-4", "--out", "x"], "number >= 0"),
+    (["eval", "--lambda-force", "inf", "--out", "x"], "number >= 0"),
+    (["eval", "--family", "glass", "--out", "x"], "invalid choice"),
     (["fly"], "invalid choice"),
 ])
 def test_bad_arguments_give_one_line(capsys, argv, message):

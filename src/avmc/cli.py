@@ -60,6 +60,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
 def _seed(text: str) -> int:
     try:
         value = int(text)
@@ -117,6 +127,10 @@ def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) ->
                    help="torque limits (default: a trained run's own, else paper)")
     p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
                    help="passivity filter (default: a trained run's own, else none)")
+    p.add_argument("--lambda-torque", type=_non_negative_float, default=None,
+                   help="eq. 9's torque weight (default: a trained run's own, else 1e-4)")
+    p.add_argument("--lambda-force", type=_non_negative_float, default=None,
+                   help="eq. 9's force weight (default: a trained run's own, else 1e-4)")
     p.add_argument("--family", choices=tuple(FAMILY_SETTINGS), default=None,
                    help="task family (docs/training.md; default: a trained run's own, else "
                         "paper): fragile draws each obstacle's cost of being pressed")
@@ -129,7 +143,10 @@ def env_overrides(args: argparse.Namespace, reading: bool = True) -> dict:
     explicit = {k: v for k, v in (("node_reference", args.node_reference),
                                   ("torque_term", args.torque_term),
                                   ("torque_limit", args.torque_limit),
-                                  ("safety_filter", args.safety_filter)) if v is not None}
+                                  ("safety_filter", args.safety_filter),
+                                  ("lambda_torque", getattr(args, "lambda_torque", None)),
+                                  ("lambda_force", getattr(args, "lambda_force", None)))
+                if v is not None}
     if reading and args.reading is not None:
         return {**family, **reading_settings(args.reading), **explicit}
     return {**family, **explicit}
