@@ -69,6 +69,27 @@ EVAL_FIELDS = ("timesteps", "return", "final_error_m", "success_rate", "peak_for
 
 
 # ----------------------------------------------------------------------------- building blocks
+class FreshInfoVecEnv(DummyVecEnv):
+    """DummyVecEnv without its per-step ``deepcopy`` of the infos.
+
+    ReachEnv (and Monitor, ShapedReward above it) build a new info dict of new values on every
+    step, so the copy protects nothing here; it cost about 6 % of a PPO training step.
+    """
+
+    def step_wait(self):
+        for i in range(self.num_envs):
+            obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = \
+                self.envs[i].step(self.actions[i])
+            self.buf_dones[i] = terminated or truncated
+            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                self.buf_infos[i]["terminal_observation"] = obs
+                obs, self.reset_infos[i] = self.envs[i].reset()
+            self._save_obs(i, obs)
+        return (self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones),
+                list(self.buf_infos))
+
+
 def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
     """``n_envs`` Monitor-wrapped ReachEnvs in one process (cheaper than subprocesses here)."""
     env_kwargs = config.env.model_dump()
@@ -83,7 +104,7 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
             return env
         return init
 
-    venv: VecEnv = DummyVecEnv([factory(i) for i in range(config.n_envs)])
+    venv: VecEnv = FreshInfoVecEnv([factory(i) for i in range(config.n_envs)])
     if config.normalize_observations or config.normalize_rewards:
         venv = VecNormalize(venv, norm_obs=config.normalize_observations,
                             norm_reward=config.normalize_rewards, gamma=config.gamma)
