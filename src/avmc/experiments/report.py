@@ -421,8 +421,13 @@ def headroom_section(r: Results) -> list[str]:
             is_law = label.startswith("law") and len(ret) == len(base)
             test, p_value = ("paired", paired(ret, base)[1]) if is_law else (
                 "Welch", welch(ret, base)[1])
-            versus = "–" if label == "law `constant`" else (
-                f"{np.nanmean(ret) - np.nanmean(base):+.2f}, {test} p = {p_value:.3g}")
+            if label == "law `constant`":
+                versus = "–"
+            elif is_law and np.array_equal(ret, base):  # its tuning kept the constant gains
+                versus = "+0.00: the constant gains (tuning found nothing better)"
+            else:
+                versus = (f"{np.nanmean(ret) - np.nanmean(base):+.2f}, "
+                          f"{test} p = {p_value:.3g}")
             lines.append(f"| {label} | {fmt(ret, '', 2)} | "
                          f"{fmt(result.values('final_error_m'), '', 3)} | "
                          f"{fmt(result.values('peak_force_n'), '', 1)} | {versus} |")
