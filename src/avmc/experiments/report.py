@@ -409,11 +409,14 @@ def headroom_section(r: Results) -> list[str]:
         best_law, best_mean, best_p = "constant", float(np.nanmean(base)), math.nan
         rows = [(f"law `{law}`", study.result(root, study.schedule(name, law)))
                 for law in family.laws]
+        seed_means = {}  # learned label -> each seed's mean held-out return
         for method in FAMILY_METHODS:
             parts = [study.result(root, job) for job in study.family_evaluations(name, method)]
             parts = [x for x in parts if x is not None]
             if parts:
                 rows.append((f"learned `{method}`", _pooled(parts)))
+                seed_means[f"learned `{method}`"] = [
+                    float(np.nanmean(x.values("episode_return"))) for x in parts]
         for label, result in rows:
             if result is None:
                 continue
@@ -446,7 +449,14 @@ def headroom_section(r: Results) -> list[str]:
                 ret = result.values("episode_return")
                 closed = (float(np.nanmean(ret)) - best_mean + gap) / gap
                 verdict += (f"; {label.removeprefix('learned ')} claims {closed:.0%} of it "
-                            f"(its own gain: Welch p = {welch(ret, base)[1]:.3g})")
+                            f"(its own gain: Welch p = {welch(ret, base)[1]:.3g}")
+                means = np.asarray(seed_means.get(label, []))
+                if means.size > 1:  # the seed as the unit: t over seed means vs the constant's
+                    above = int(np.sum(means > np.nanmean(base)))
+                    p_seed = paired(means, np.full(means.size, np.nanmean(base)))[1]
+                    verdict += (f"; seed level: {above} of {means.size} seeds above the "
+                                f"constant's mean, t-test over seed means p = {p_seed:.3g}")
+                verdict += ")"
         lines += ["", verdict + ".", ""]
     return lines
 
