@@ -56,6 +56,11 @@ def test_the_cli_is_imported_by_nothing():
     assert not users
 
 
+# what a clone does not have: the starting design and the paper's folder beside the repository
+# (spelt in pieces, so that this file does not name them itself)
+OUTSIDE_NAMES = ("DESIGN" + ".md", ".." + "/shared", "shared" + "/seeds")
+
+
 def test_no_file_points_outside_the_repository():
     tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
                              check=True).stdout.split()
@@ -63,10 +68,10 @@ def test_no_file_points_outside_the_repository():
     for name in tracked:
         path = ROOT / name
         if path.suffix not in (".py", ".md", ".toml", ".txt", ".yaml", ".yml", "") \
-                or not path.is_file() or name in ("docs/design.md", "tests/test_architecture.py"):
+                or not path.is_file():
             continue
         text = path.read_text(errors="ignore")
-        for word in ("DESIGN.md", "../shared", "shared/seeds"):
+        for word in OUTSIDE_NAMES:
             if word in text:
                 offenders.append(f"{name}: {word}")
     assert not offenders
