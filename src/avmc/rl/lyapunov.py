@@ -343,12 +343,12 @@ class LyapunovPPO(PPO):
         n, m = obs.shape[0], now.shape[0]
         generator = th.Generator().manual_seed(int(self.num_timesteps))
         loss_value = float("nan")
+        hinge = settings.descent_weight > 0 and m > 0
         for _ in range(settings.critic_epochs):
             order = th.randperm(n, generator=generator)
             pairs = th.randint(0, max(m, 1), (n,), generator=generator)
             for start in range(0, n, self.batch_size):
                 idx = order[start : start + self.batch_size]
-                hinge = settings.descent_weight > 0 and m
                 j = pairs[start : start + self.batch_size]
                 # one forward pass over every input of the minibatch (o, o*, and the pairs)
                 parts = [obs[idx], goal[idx], *((after[j], now[j]) if hinge else ())]
