@@ -1,4 +1,4 @@
-"""Certificate checks: known answers on hand-made systems, the physical candidate on the arm, a
+"""Certificate checks: known answers on hand-made systems, the energy candidates on the arm, a
 planted violation in a broken critic, and the counterexample-guided critic training."""
 
 from pathlib import Path
@@ -77,11 +77,50 @@ def test_the_physical_candidate_decreases_at_constant_gains_without_contact():
     report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)), env_config, 0.1,
                                rollout_episodes=2, workspace_states=200, counterexamples=3,
                                refine_rounds=5, seed=0)
-    physical = report.candidates["physical"]
+    physical, strict = report.candidates["physical"], report.candidates["strict"]
     assert "learned" not in report.candidates
     assert report.workspace_region_share > 0.9 and report.rollout_region_share > 0.2
-    assert physical.workspace_rate == 1.0 and physical.rollout_rate == 1.0
-    assert physical.counterexamples == []
+    for energy in (physical, strict):  # the strict energy falls at every in-region state
+        assert energy.workspace_rate == 1.0 and energy.rollout_rate == 1.0
+        assert energy.rollout_rate_along == 1.0  # constant gains: nothing to charge
+        assert energy.counterexamples == []
+
+
+def test_the_strict_candidate_fails_when_its_cross_term_dominates():
+    """eps far above the arm's time constants (5 s): eps d2U/dt2 decides the sign, and the
+    check catches it: the condition is not true by construction."""
+    env_config = {"configuration": "4-6-E", "n_obstacles": 0}
+    policy = _hand_tuned(ReachEnv(**env_config))
+    report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)), env_config, 0.1,
+                               rollout_episodes=2, workspace_states=20, counterexamples=3,
+                               refine_rounds=5, cross_time_s=5.0, seed=0)
+    assert report.candidates["strict"].rollout_rate < 0.7  # measured: 0.44 (0.02 s: 1.0)
+    assert report.candidates["physical"].rollout_rate == 1.0
+
+
+@pytest.mark.parametrize("safety_filter", ["none", "tank"])
+def test_gain_changes_are_charged_along_the_rollout(safety_filter):
+    """A policy that pumps its stiffness (stiff, soft, stiff, ...) injects energy between
+    steps: at each step's own gains the energy still falls, along the trajectory it does not;
+    with the passivity filter the tank pays for it, and V + tank never grows."""
+    env_config = {"configuration": "E", "n_obstacles": 0, "safety_filter": safety_filter}
+    env = ReachEnv(**env_config)
+    stiff, soft = (hand_tuned_action(env.gain_box).astype(np.float32) for _ in range(2))
+    stiff[0], soft[0] = 1.0, -1.0
+    calls = iter(range(10**6))
+
+    def pumping(obs):
+        return stiff if next(calls) % 2 else soft
+
+    report = check_certificate(pumping, None, lambda raw: np.zeros(len(raw)), env_config, 0.1,
+                               rollout_episodes=1, workspace_states=10, counterexamples=1,
+                               refine_rounds=1, seed=0)
+    physical = report.candidates["physical"]
+    assert physical.rollout_rate == 1.0
+    if safety_filter == "none":
+        assert physical.rollout_rate_along < 0.75  # measured: 0.52
+    else:
+        assert physical.rollout_rate_along >= 0.99  # measured: 1.0
 
 
 def healthy(obs):

@@ -369,6 +369,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
               f"transitions and {c.workspace_rate:.3f} of the workspace states in the region "
               f"({report.rollout_region_share:.2f} and {report.workspace_region_share:.2f} of "
               f"them); {len(c.counterexamples)} counterexamples")
+        if c.rollout_rate_along == c.rollout_rate_along:  # energy candidates
+            print(f"  along the rollouts, gain changes charged: {c.rollout_rate_along:.3f}")
     from avmc.experiments.plots import plot_certificate
 
     print(f"-> {saved}, {plot_certificate(report, out / 'certificate.png')}")
@@ -649,9 +651,10 @@ def build_parser() -> argparse.ArgumentParser:
     run_options(p, "refinement folder")
     p.set_defaults(func=cmd_refine)
 
-    p = sub.add_parser("certify", help="check a Lyapunov PPO run's descent condition")
+    p = sub.add_parser("certify", help="check Lyapunov candidates of a trained run")
     env_options(p)
-    p.add_argument("--controller", required=True, help="a lyapunov-ppo run folder or model")
+    p.add_argument("--controller", required=True,
+                   help="a run folder (the learned critic is checked if it is lyapunov-ppo)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="fresh rollouts")
     p.add_argument("--states", type=_positive_int, default=1000, help="workspace states")
     run_options(p, "output folder (certificate.json)")

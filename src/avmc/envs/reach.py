@@ -90,7 +90,8 @@ from avmc.robot.kinematics import DataViews, node_kinematics
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
 from avmc.robot.scene import Scene, default_camera
 
-__all__ = ["Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv", "write_observation"]
+__all__ = ["CROSS_TIME_S", "Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv",
+           "write_observation"]
 
 # the reward terms a held action sums over its physics steps
 HELD_SUMS = ("reward_error", "reward_torque", "reward_torque_total", "reward_torque_task",
@@ -159,6 +160,11 @@ class Disturbances(BaseModel):
         if r is not None and not 0.0 <= r[0] <= r[1] <= 10.0:
             raise ValueError(f"payload_range_kg must satisfy 0 <= low <= high <= 10, got {r}")
         return self
+
+# eps [s] of the strict energy V + eps dU/dt (stored_energy_j), the default of the certificate
+# checks: well below the largest that decreases on every checked state (docs/stability.md)
+CROSS_TIME_S = 0.02
+
 
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
@@ -466,13 +472,19 @@ class ReachEnv(gym.Env):
         self._last_obs = snapshot["last_obs"].copy()
 
     def stored_energy_j(self, gains: VMCGains | None = None,
-                        state: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+                        state: tuple[np.ndarray, np.ndarray] | None = None,
+                        cross_time_s: float = 0.0) -> float:
         """The closed loop's stored energy [J] under ``gains`` (default: the last applied), now
         or at ``state`` = (qpos, qvel) of this episode (evaluated on a scratch copy): the arm's
         kinetic energy, the weighted virtual springs (eq. 1, each node to its reference) and the
         obstacles' penalty springs. Gravity is compensated, so it stores nothing; with constant
         gains and no saturation the virtual dampers and the joint friction can only remove
-        energy (the physical Lyapunov candidate, rl/certificate.py)."""
+        energy (the physical Lyapunov candidate, rl/certificate.py).
+
+        ``cross_time_s`` = eps > 0 adds the cross term eps dU/dt = eps sum_i w_i Kp_i
+        (p_i - r_i) . pdot_i of the virtual springs' potential U: the classic strict Lyapunov
+        function of PD control with gravity compensation (Koditschek 1984), whose change
+        -eps |grad U|^2_{M^-1} also decreases at rest off the goal."""
         gains = gains if gains is not None else self.last_gains
         if gains is None:
             raise RuntimeError("no gains yet: step() once or pass gains")
@@ -492,7 +504,13 @@ class ReachEnv(gym.Env):
         obstacles = np.zeros(self.scene.obstacles.radius_m.size)
         apply_obstacle_forces(views, self.scene.contact_geoms, self.scene.obstacles,
                               np.zeros(model.nv), energy_out=obstacles)
-        return float(0.5 * data.qvel @ m_qdot + springs + obstacles.sum())
+        energy = 0.5 * data.qvel @ m_qdot + springs + obstacles.sum()
+        if cross_time_s:
+            nodes = self.controller.node_kinematics(model, data)
+            stretch = positions - self.references_m  # p_i - r_i
+            power = weights * gains.stiffness_n_per_m * (stretch * nodes.velocity_m_s).sum(1)
+            energy += cross_time_s * power.sum()  # eps dU/dt
+        return float(energy)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":

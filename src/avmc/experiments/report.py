@@ -474,20 +474,26 @@ def certificate_section(r: Results) -> list[str]:
              "Checked (rl/certificate.py, `avmc certify`) on fresh held-out rollouts and on "
              "sampled workspace states, inside the stated region (outside a 2 cm ball around "
              "the goal, not where an obstacle blocks the way): the learned critic against eq. 7, "
-             "the closed loop's stored energy (kinetic + virtual springs + obstacle springs) "
-             "against non-increase at the step's gains.", "",
-             "| policy | candidate | rollouts | workspace | region share (rollouts, workspace) "
-             "| mean / max violation | counterexamples |", "|---|---|---|---|---|---|---|"]
+             "the closed loop's stored energy V (kinetic + virtual springs + obstacle springs) "
+             "against non-increase at the step's gains, and the strict energy V + eps dU/dt "
+             "against a strict decrease; *along* charges the gain change between steps too.", "",
+             "| policy | candidate | rollouts | workspace | along (rollouts) "
+             "| region share (rollouts, workspace) | mean / max violation | counterexamples |",
+             "|---|---|---|---|---|---|---|---|"]
     for job in r.study.certifications():
         result = r.study.result(r.root, job)
         if result is None:
             continue
         for name, c in result.candidates.items():
+            along = c.get("rollout_rate_along")  # None (NaN in JSON) for the learned critic
+            along = "–" if along is None or math.isnan(along) else f"{along:.3f}"
             lines.append(f"| `{job.train}` | {name} | {c['rollout_rate']:.3f} | "
-                         f"{c['workspace_rate']:.3f} | {result.rollout_region_share:.2f}, "
+                         f"{c['workspace_rate']:.3f} | {along} | "
+                         f"{result.rollout_region_share:.2f}, "
                          f"{result.workspace_region_share:.2f} | {c['mean_violation']:.3g} / "
                          f"{c['max_violation']:.3g} | {len(c['counterexamples'])} |")
-        lines.append(f"| | figure | [certificate.png](jobs/{job.id}/certificate.png) | | | | |")
+        lines.append(f"| | figure | [certificate.png](jobs/{job.id}/certificate.png) "
+                     "| | | | | |")
     return lines
 
 

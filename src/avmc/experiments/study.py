@@ -27,6 +27,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from avmc.envs.families import family_settings
+from avmc.envs.reach import CROSS_TIME_S
 from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import shipped_best_fixed_digest
@@ -366,6 +367,7 @@ class CertifyJob(Job):
     episodes: int
     states: int
     stage: int | None = None
+    cross_time_s: float = CROSS_TIME_S  # eps of the strict energy candidate
 
     @property
     def id(self) -> str:
@@ -382,7 +384,8 @@ class CertifyJob(Job):
         from avmc.rl.certificate import certify_run
 
         report, _, _ = certify_run(policy_folder(root, self.train, self.stage), folder,
-                                   self.episodes, self.states, EVAL_SEED)
+                                   self.episodes, self.states, EVAL_SEED,
+                                   cross_time_s=self.cross_time_s)
         plot_certificate(report, folder / "certificate.png")
         record = asdict(report)
         record.pop("workspace_samples")

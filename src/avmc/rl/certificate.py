@@ -1,6 +1,6 @@
 """Certificate checks: does a Lyapunov candidate decrease along the closed loop where it should?
 
-Two candidates, checked the same way:
+Three candidates, checked the same way:
 
 * ``learned``: the Lyapunov critic L_phi of a Lyapunov PPO run, against the descent condition of
   eq. 7, Delta = L(o') - L(o) + c cost(o) <= 0 (``rl/lyapunov.py``);
@@ -12,7 +12,16 @@ Two candidates, checked the same way:
   what can add energy is a gain *change* between steps, which the passivity filter pays from
   its tank (``control/passivity.py``). Energy alone does not decrease strictly (at rest off the
   goal its change is 0): it certifies passivity, and with LaSalle's invariance principle
-  convergence at constant gains; the strict, eq. 7 kind of decrease is the learned critic's job.
+  convergence at constant gains;
+* ``strict``: V_eps = V + eps dU/dt, U the weighted virtual springs' potential (Koditschek's
+  cross term for PD control with gravity compensation; ``ReachEnv.stored_energy_j``), against
+  V_eps(s') - V_eps(s) < 0 at the step's gains: its change adds -eps |grad U|^2_{M^-1}, which
+  is negative wherever the springs pull, at rest too, so it decreases strictly off the goal.
+
+For the two energy candidates the rollouts are also checked *along* the trajectory, with the
+gain change between steps charged, V(s', g_t) - V(s, g_t-1): what a gain-adapting policy
+adds. With the passivity filter on, the tank's energy T is part of the storage there
+(V + T, the filtered loop's storage function): the filter pays every increase from T.
 
 Where the condition is asked (:class:`Region`): outside a small ball around the goal (where
 noise, not the policy, decides the sign of a tiny Delta) and away from states where an obstacle
@@ -30,6 +39,7 @@ with where it is.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -37,21 +47,27 @@ from pathlib import Path
 
 import numpy as np
 
+from avmc.control.gains import VMCGains
 from avmc.envs.observation import ObservationLayout
-from avmc.envs.reach import ReachEnv
+from avmc.envs.reach import CROSS_TIME_S, ReachEnv
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import write_json
 from avmc.rl.lyapunov import descent_violation
 from avmc.robot import panda
 from avmc.robot.scenario import sample_scenarios, sample_workspace_state
 
-__all__ = ["CANDIDATES", "CandidateReport", "CertificateReport", "Counterexample", "Region",
-           "certify_run", "check_certificate", "holds", "search_counterexamples"]
+__all__ = ["CANDIDATES", "CROSS_TIME_S", "CandidateReport", "CertificateReport", "Counterexample",
+           "Region", "certify_run", "check_certificate", "holds", "search_counterexamples"]
 
 Critic = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> L (n,)
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
-CANDIDATES = ("learned", "physical")
+CANDIDATES = ("learned", "physical", "strict")
 ENERGY_TOLERANCE_J = 1e-9
+# what one step's change must not exceed, and the condition in words
+TOLERANCE = {"learned": 0.0, "physical": ENERGY_TOLERANCE_J, "strict": -ENERGY_TOLERANCE_J}
+CONDITIONS = {"learned": "L(o') - L(o) + c cost(o) <= 0 (eq. 7)",
+              "physical": "V(s') - V(s) <= 0 at the step's gains (passivity)",
+              "strict": "V_eps(s') - V_eps(s) < 0 at the step's gains, V_eps = V + eps dU/dt"}
 
 
 @dataclass(frozen=True)
@@ -118,6 +134,9 @@ class CandidateReport:
     workspace_rate: float
     rollout_rate_all: float  # over every transition, the region ignored
     workspace_rate_all: float
+    # energy candidates: along the rollout, the gain change between steps charged too,
+    # V(s', g_t) - V(s, g_t-1) (+ the tank's change with the filter on); NaN for the learned one
+    rollout_rate_along: float
     mean_violation: float  # over the violating states in the region
     max_violation: float
     counterexamples: list[Counterexample] = field(default_factory=list)
@@ -161,10 +180,11 @@ class _Checker:
     """Transitions from chosen states in one env, with every candidate's change."""
 
     def __init__(self, env_config: dict, policy: Policy, critic: Critic | None, cost: Cost,
-                 descent_rate: float, region: Region) -> None:
+                 descent_rate: float, region: Region, cross_time_s: float) -> None:
         self.env = ReachEnv(**env_config)
         self.policy, self.critic, self.cost, self.c = policy, critic, cost, descent_rate
-        self.region = region
+        self.region, self.eps = region, cross_time_s
+        self.previous_gains: VMCGains | None = None  # of the step before, along a rollout
         self.layout = ObservationLayout(self.env.configuration.n_nodes)
 
     def transition(self, obs: np.ndarray) -> tuple[dict, np.ndarray, bool]:
@@ -172,20 +192,37 @@ class _Checker:
         env = self.env
         state = (env.scene.data.qpos.copy(), env.scene.data.qvel.copy())
         where = self.region.classify(env, obs)
+        tank_before = env.tank.energy_j if env.tank is not None else 0.0
         next_obs, _, terminated, truncated, _ = env.step(
             np.asarray(self.policy(obs), dtype=np.float32))
-        gains = env.last_gains
-        change = {"physical": env.stored_energy_j(gains)
-                  - env.stored_energy_j(gains, state=state)}
+        gains = copy.deepcopy(env.last_gains)  # env reuses its buffer
+        # along: the gains of the step before, and with the filter on its tank is part of the
+        # stored energy; an episode's first action sets the initial system (and fills the
+        # tank): nothing to charge
+        first = self.previous_gains is None
+        before = gains if first else self.previous_gains
+        tank_change = 0.0 if first or env.tank is None else env.tank.energy_j - tank_before
+        change, along = {}, {}
+        for name, eps in (("physical", 0.0), ("strict", self.eps)):
+            after = env.stored_energy_j(gains, cross_time_s=eps)
+            change[name] = after - env.stored_energy_j(gains, state=state, cross_time_s=eps)
+            along[name] = (after - env.stored_energy_j(before, state=state, cross_time_s=eps)
+                           + tank_change)
+        self.previous_gains = gains
         if self.critic is not None:
             pair = np.stack([obs, next_obs]).astype(float)
             values = self.critic(pair)
             change["learned"] = float(descent_violation(values[0], values[1],
                                                         self.cost(pair[:1])[0], self.c))
-        return {"change": change, "where": where}, next_obs, terminated or truncated
+        return ({"change": change, "along": along, "where": where}, next_obs,
+                terminated or truncated)
+
+    def reset(self, scenario) -> np.ndarray:
+        self.previous_gains = None
+        return self.env.reset(options={"scenario": scenario})[0]
 
     def from_state(self, scenario, q: np.ndarray, qd: np.ndarray) -> tuple[dict, np.ndarray]:
-        self.env.reset(options={"scenario": scenario})
+        self.reset(scenario)
         obs = self.env.set_state(q, qd).copy()
         result, _, _ = self.transition(obs)
         return result, obs
@@ -219,7 +256,10 @@ def search_counterexamples(violation: Callable[[object], float],
 
 
 def holds(candidate: str, change: float) -> bool:
-    return change <= (ENERGY_TOLERANCE_J if candidate == "physical" else 0.0)
+    """Whether one step's change satisfies the candidate's condition: the learned critic's
+    Delta of eq. 7 <= 0; the energy does not grow (within integration error); the strict energy
+    falls (by more than that error)."""
+    return change <= TOLERANCE[candidate]
 
 
 def check_certificate(
@@ -236,21 +276,21 @@ def check_certificate(
     joint_spread_rad: float = 0.5,
     joint_speed_rad_s: float = 0.5,
     region: Region | None = None,
+    cross_time_s: float = CROSS_TIME_S,
     seed: int = 0,
 ) -> CertificateReport:
     """Decrease rates of every candidate (``learned`` needs ``critic``) and the worst
     counterexamples found (module docstring)."""
     region = region or Region()
     rng = np.random.default_rng(seed)
-    checker = _Checker(env_config, policy, critic, cost, descent_rate, region)
+    checker = _Checker(env_config, policy, critic, cost, descent_rate, region, cross_time_s)
     candidates = [c for c in CANDIDATES if c != "learned" or critic is not None]
     scenarios = sample_scenarios(max(rollout_episodes, workspace_states // 10, 1), seed, "eval",
                                  checker.env.distribution)
     # 1. fresh deterministic rollouts
     rollout = []
     for scenario in scenarios[:rollout_episodes]:
-        obs, _ = checker.env.reset(options={"scenario": scenario})
-        done = False
+        obs, done = checker.reset(scenario), False
         while not done:
             result, obs, done = checker.transition(obs)
             rollout.append(result)
@@ -270,7 +310,7 @@ def check_certificate(
             if result["where"] != "inside":
                 return -math.inf  # outside the region nothing is asked
             change = result["change"][name]
-            return change - ENERGY_TOLERANCE_J if name == "physical" else change
+            return change - TOLERANCE[name]
 
         def perturb(state, generator) -> tuple:
             index, q, qd = state
@@ -307,10 +347,10 @@ def _share(items: list[dict], where: str) -> float:
     return float(np.mean([i["where"] == where for i in items])) if items else math.nan
 
 
-def _rate(items: list[dict], candidate: str) -> float:
-    if not items:
+def _rate(items: list[dict], candidate: str, key: str = "change") -> float:
+    if not items or candidate not in items[0][key]:
         return math.nan
-    return float(np.mean([holds(candidate, i["change"][candidate]) for i in items]))
+    return float(np.mean([holds(candidate, i[key][candidate]) for i in items]))
 
 
 def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
@@ -319,22 +359,22 @@ def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
     inside_samples = [s for s in samples if s["where"] == "inside"]
     violations = [i["change"][candidate] for i in inside_rollout + inside_samples
                   if not holds(candidate, i["change"][candidate])]
-    condition = ("L(o') - L(o) + c cost(o) <= 0 (eq. 7)" if candidate == "learned"
-                 else "V(s') - V(s) <= 0 at the step's gains (passivity)")
     return CandidateReport(
-        candidate=candidate, condition=condition,
+        candidate=candidate, condition=CONDITIONS[candidate],
         rollout_rate=_rate(inside_rollout, candidate),
         workspace_rate=_rate(inside_samples, candidate),
         rollout_rate_all=_rate(rollout, candidate),
         workspace_rate_all=_rate(samples, candidate),
+        rollout_rate_along=_rate(inside_rollout, candidate, "along"),
         mean_violation=float(np.mean(violations)) if violations else 0.0,
         max_violation=float(np.max(violations)) if violations else 0.0,
         counterexamples=found)
 
 
 def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int,
-                env_overrides: dict | None = None) -> tuple[CertificateReport, Path, Path]:
-    """Check both candidates of a trained run (the learned one if it is Lyapunov PPO; the
+                env_overrides: dict | None = None, cross_time_s: float = CROSS_TIME_S
+                ) -> tuple[CertificateReport, Path, Path]:
+    """Check every candidate of a trained run (the learned one if it is Lyapunov PPO; the
     first seed of a run folder) and save certificate.json; returns (report,
     its file, the run checked); ``experiments.plots.plot_certificate`` draws it."""
     from avmc.rl.lyapunov import LyapunovPPO, task_cost
@@ -359,5 +399,6 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     env_config = {**config.get("env", {}), **(env_overrides or {})}
     report = check_certificate(
         policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env_config,
-        settings.descent_rate, rollout_episodes=episodes, workspace_states=states, seed=seed)
+        settings.descent_rate, rollout_episodes=episodes, workspace_states=states,
+        cross_time_s=cross_time_s, seed=seed)
     return report, report.save(Path(out_dir)), path
