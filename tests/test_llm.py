@@ -439,20 +439,29 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 # ----------------------------------------------------------------------------- the task reader
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
-    """Measured when the reader was frozen (docs/advisor.md): the largest lambda on the label
-    for 0.938 of the validation texts and 0.783 of the test texts written afterwards; the
-    safety text of a pair has the higher safety/efficiency ratio in 1.00 and 0.95 of the pairs.
-    The margins allow for another machine's float arithmetic."""
-    from avmc.llm.corpus import load
+    """Measured when the reader was frozen (docs/advisor.md): on the test split, written before
+    it was trained and never trained on, the largest lambda falls on the label for 0.933 of the
+    texts and the safety text of a pair has the higher safety/efficiency ratio in 0.95 of the
+    pairs (the issue's goals: 0.85 and 0.90). The margins allow for another machine's float
+    arithmetic moving a text or two across the confidence bar."""
+    from avmc.llm.corpus import HANDWRITTEN, TEST, load
     from avmc.llm.reader import reader_scores
 
     reader = load_reader()
-    validation = reader_scores(reader, load("heldout"), load("pairs"))
-    test = reader_scores(reader, load("test2"), load("test2_pairs"))
-    assert validation["largest_lambda_on_label"] >= 0.88
-    assert test["largest_lambda_on_label"] >= 0.72
-    assert validation["pairs_safety_ratio_higher"] >= 0.9
+    test = reader_scores(reader, load(TEST[0]), load(TEST[1]))
+    assert test["largest_lambda_on_label"] >= 0.85
     assert test["pairs_safety_ratio_higher"] >= 0.9
+    for texts, pairs in HANDWRITTEN:  # what it was trained on, it reads (0.95-1.00)
+        fit = reader_scores(reader, load(texts), load(pairs))
+        assert fit["largest_lambda_on_label"] >= 0.9 and fit["pairs_safety_ratio_higher"] >= 0.9
+
+
+def test_no_test_text_is_in_the_training_material():
+    from avmc.llm.corpus import TEST, handwritten_training, load, pair_texts, training_corpus
+
+    test = {i["text"].lower() for i in load(TEST[0]) + pair_texts(load(TEST[1]))}
+    trained = {i["text"].lower() for i in handwritten_training() + training_corpus(3000, 0)}
+    assert len(test) == 100 and not test & trained
 
 
 @pytest.mark.parametrize("asked, dismissed, cue", [

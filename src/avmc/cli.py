@@ -430,18 +430,29 @@ def cmd_schedule(args: argparse.Namespace) -> int:
 
 def cmd_train_reader(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import prepare_output_file, write_json
-    from avmc.llm.corpus import load
+    from avmc.llm.corpus import HANDWRITTEN, TEST, load
     from avmc.llm.reader import TaskReader, reader_scores, save_weights, train_reader
 
+    if args.cross_validate:
+        from avmc.llm.reader import cross_validate_reader
+
+        print("weight  text_l2  " + "  ".join(f"{t:>14}" for t, _ in HANDWRITTEN)
+              + "            mean  (texts / pairs)")
+        for row in cross_validate_reader(seed=args.seed, texts=args.texts):
+            cells = "  ".join(f"{a:>8.3f} / {p:.2f}" for a, p in row["held_out"].values())
+            print(f"{row['handwritten_weight']:>6}  {row['text_l2']:>7g}  {cells}  "
+                  f"{row['mean'][0]:>8.3f} / {row['mean'][1]:.2f}")
+        return 0
     out = prepare_output_file(Path(args.out), (".npz",), "--out")
-    weights, record = train_reader(args.seed, args.texts)
+    weights, record = train_reader(args.seed, args.texts,
+                                   handwritten_weight=args.handwritten_weight)
     reader = TaskReader(weights)
-    record["validation"] = reader_scores(reader, load("heldout"), load("pairs"))
-    record["validation_2"] = reader_scores(reader, load("test"), load("test_pairs"))
-    record["test"] = reader_scores(reader, load("test2"), load("test2_pairs"))
+    for texts, pairs in HANDWRITTEN:  # trained on: a check of the fit, not a score
+        record[f"train_{texts}"] = reader_scores(reader, load(texts), load(pairs))
+    record["test"] = reader_scores(reader, load(TEST[0]), load(TEST[1]))
     save_weights(weights, out)
     report = write_json(out.with_suffix(".json"), record)
-    for split in ("validation", "validation_2", "test"):
+    for split in [f"train_{texts}" for texts, _ in HANDWRITTEN] + ["test"]:
         s = record[split]
         print(f"{split}: largest lambda on the label for {s['largest_lambda_on_label']:.3f} of "
               f"{s['n']} texts; safety ratio higher in {s['pairs_safety_ratio_higher']:.2f} of "
@@ -706,6 +717,10 @@ def build_parser() -> argparse.ArgumentParser:
                                             "corpus (llm/corpus) and score it")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--texts", type=_positive_int, default=3000, help="generated training texts")
+    p.add_argument("--handwritten-weight", type=int, default=30,
+                   help="repetitions of each hand-written training text (0: generated only)")
+    p.add_argument("--cross-validate", action="store_true",
+                   help="print the leave-one-set-out scores that chose the weight; train nothing")
     p.add_argument("--out", default="src/avmc/llm/reader.npz")
     p.set_defaults(func=cmd_train_reader)
 

@@ -4,7 +4,8 @@ Eq. 10 embeds the task, z = Enc(T) (all-MiniLM-L6-v2, ``llm/encoder.py``). One m
 vector carries the topic of a text, not its polarity ("speed does not matter" lies next to
 "speed matters"), and a text often states its priority in one clause and dismisses another in
 the next. So the reader has two stages, both multinomial logistic regressions on the encoder's
-embeddings, trained on the project's corpus (``llm/corpus``) by ``avmc train-reader``:
+embeddings, trained on the project's corpus (``llm/corpus``: generated texts and the
+hand-written sets already read as tests) by ``avmc train-reader``:
 
 1. every clause of the text (split at sentence ends, ",", ";", ":" and "but", "however", "so",
    "though", "as long as", ...) is read as asking for a priority (``safety+``), dismissing one
@@ -32,8 +33,9 @@ import numpy as np
 from avmc.errors import InputError
 from avmc.llm.corpus import CLASSES, LABELS
 
-__all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses", "load_reader",
-           "reader_scores", "save_weights", "train_reader"]
+__all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
+           "cross_validate_reader", "load_reader", "reader_scores", "save_weights",
+           "train_reader"]
 
 CLAUSE_CLASSES = (*[f"{c}+" for c in LABELS], *[f"{c}-" for c in LABELS], "neutral")
 CONFIDENT = 0.4  # below this the reader says it is unsure (chosen on the validation split)
@@ -157,11 +159,10 @@ def load_reader() -> TaskReader:
         return TaskReader({k: data[k] for k in data.files})
 
 
-def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3,
-                 text_l2: float = 3e-3) -> tuple[dict[str, np.ndarray], dict]:
-    """Train both stages on the generated corpus only; (weights, a record with the corpus
-    sizes and the training accuracy)."""
-    from avmc.llm.corpus import clause_corpus, training_corpus
+def _clause_stage(seed: int, clause_l2: float) -> tuple[TaskReader, float, int]:
+    """The reader with its clause stage trained (text stage empty), its training accuracy and
+    the number of clauses."""
+    from avmc.llm.corpus import clause_corpus
     from avmc.llm.encoder import embed
 
     clause_items = clause_corpus(seed)
@@ -170,16 +171,77 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3,
     clause_w, clause_b = fit_logistic(cx, cy, len(CLAUSE_CLASSES), clause_l2)
     reader = TaskReader({"clause_w": clause_w, "clause_b": clause_b,
                          "text_w": np.zeros((len(CLASSES), 1)), "text_b": np.zeros(len(CLASSES))})
-    corpus = training_corpus(texts, seed)
-    x, _, _ = reader.features([d["text"] for d in corpus])
-    y = np.array([CLASSES.index(d["label"]) for d in corpus])
-    text_w, text_b = fit_logistic(x, y, len(CLASSES), text_l2)
-    weights = {"clause_w": clause_w, "clause_b": clause_b, "text_w": text_w, "text_b": text_b}
-    train_accuracy = float(np.mean(_softmax(x @ text_w.T + text_b).argmax(1) == y))
-    clause_accuracy = float(np.mean(_softmax(cx @ clause_w.T + clause_b).argmax(1) == cy))
-    return weights, {"seed": seed, "texts": len(corpus), "clauses": len(clause_items),
+    accuracy = float(np.mean(_softmax(cx @ clause_w.T + clause_b).argmax(1) == cy))
+    return reader, accuracy, len(clause_items)
+
+
+def _labels(items: list[dict]) -> np.ndarray:
+    return np.array([CLASSES.index(d["label"]) for d in items])
+
+
+def _fit_text_stage(x_generated: np.ndarray, y_generated: np.ndarray, x_written: np.ndarray,
+                    y_written: np.ndarray, weight: int, l2: float
+                    ) -> tuple[np.ndarray, np.ndarray, float]:
+    """(W, b, training accuracy) of the text stage, each hand-written row repeated ``weight``
+    times."""
+    x = np.vstack([x_generated] + [x_written] * weight)
+    y = np.concatenate([y_generated] + [y_written] * weight)
+    w, b = fit_logistic(x, y, len(CLASSES), l2)
+    return w, b, float(np.mean(_softmax(x @ w.T + b).argmax(1) == y))
+
+
+def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3,
+                 text_l2: float = 1e-3, handwritten_weight: int = 30
+                 ) -> tuple[dict[str, np.ndarray], dict]:
+    """Train the clause stage on the generated clauses and the text stage on the generated
+    texts plus the hand-written training sets, each of those repeated ``handwritten_weight``
+    times (0: generated only; 30 and text_l2 1e-3 won :func:`cross_validate_reader`,
+    docs/advisor.md); (weights, a record with the corpus sizes and the training accuracy)."""
+    from avmc.llm.corpus import handwritten_training, training_corpus
+
+    reader, clause_accuracy, n_clauses = _clause_stage(seed, clause_l2)
+    generated, written = training_corpus(texts, seed), handwritten_training()
+    x, _, _ = reader.features([d["text"] for d in generated + written])
+    text_w, text_b, train_accuracy = _fit_text_stage(
+        x[: len(generated)], _labels(generated), x[len(generated):], _labels(written),
+        handwritten_weight, text_l2)
+    weights = {**reader.w, "text_w": text_w, "text_b": text_b}
+    return weights, {"seed": seed, "texts": len(generated), "handwritten_texts": len(written),
+                     "handwritten_weight": handwritten_weight, "clauses": n_clauses,
                      "train_accuracy": train_accuracy, "clause_train_accuracy": clause_accuracy,
                      "clause_l2": clause_l2, "text_l2": text_l2}
+
+
+def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[float, ...] = (
+        1e-3, 3e-3), seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3) -> list[dict]:
+    """Leave one hand-written training set out: for each (weight, text_l2), train on the
+    generated texts and the other sets, score on the one left out (the test split is not
+    touched); one row per setting, with the scores per left-out set and their mean."""
+    from avmc.llm.corpus import HANDWRITTEN, handwritten_training, load, training_corpus
+
+    reader, _, _ = _clause_stage(seed, clause_l2)
+    generated = training_corpus(texts, seed)
+    x_generated, _, _ = reader.features([d["text"] for d in generated])
+    sets = {texts_name: handwritten_training(((texts_name, pairs),))
+            for texts_name, pairs in HANDWRITTEN}
+    features = {name: reader.features([d["text"] for d in items])[0]
+                for name, items in sets.items()}
+    rows = []
+    for weight in weights:
+        for l2 in l2s:
+            scores = {}
+            for held, held_pairs in HANDWRITTEN:
+                others = [n for n in sets if n != held]
+                w, b, _ = _fit_text_stage(
+                    x_generated, _labels(generated), np.vstack([features[n] for n in others]),
+                    np.concatenate([_labels(sets[n]) for n in others]), weight, l2)
+                s = reader_scores(TaskReader({**reader.w, "text_w": w, "text_b": b}),
+                                  load(held), load(held_pairs))
+                scores[held] = (s["largest_lambda_on_label"], s["pairs_safety_ratio_higher"])
+            rows.append({"handwritten_weight": weight, "text_l2": l2, "held_out": scores,
+                         "mean": [float(np.mean([v[k] for v in scores.values()]))
+                                  for k in (0, 1)]})
+    return rows
 
 
 def save_weights(weights: dict[str, np.ndarray], path: Path) -> Path:

@@ -1,23 +1,20 @@
 """Labelled task descriptions for the offline advisor's task reader (``llm/reader.py``).
 
-Three sets, each line a JSON object:
+Each line of a ``.jsonl`` set is a JSON object:
 
 * ``train`` (:func:`training_corpus`): generated here from phrase lists by a seeded program, a
   few thousand texts: emphasis of one priority (safety, compliance, efficiency), dismissals of
   another ("X doesn't matter", "touching it is fine", "take your time"), orderings stated first or
   last ("A matters, B more"), domain words without a cue word ("a nurse stands there", "the
-  line is paid per part"), and mixtures. The reader is trained on these only.
-* ``heldout.jsonl`` (80 texts) and ``pairs.jsonl`` (20 safety-first / speed-first versions of
-  one scene): written by hand apart from the generator, before the reader was trained; used to
-  choose the reader's few settings and to add phrasings the generator lacked (a validation
-  split), never to train on.
-* ``test.jsonl`` (60) and ``test_pairs.jsonl`` (20): written after a first reader was frozen and
-  read once for it (0.850 and 0.90); that reader failed plain dismissals ("safety doesn't matter
-  here" read as safety), so the generator gained plain-word dismissals, clauses split at
-  commas, and the confidence bar moved to 0.4 (on ``heldout``): these became a second
-  validation split;
-* ``test2.jsonl`` (60) and ``test2_pairs.jsonl`` (20): written after the final reader was
-  frozen, and read once to report its accuracy (docs/advisor.md).
+  line is paid per part"), and mixtures.
+* hand-written sets, written apart from the generator, each after the reader of its day was
+  frozen and read once to score it (docs/advisor.md has the history): ``heldout.jsonl`` (80
+  texts) and ``pairs.jsonl`` (20 safety-first / speed-first versions of one scene), ``test`` and
+  ``test_pairs`` (60, 20), ``test2`` and ``test2_pairs`` (60, 20). Once read they are burnt as
+  tests: today's reader is trained on them too (:func:`handwritten_training`, each text
+  weighted by repetition, the weight chosen by leave-one-set-out cross-validation).
+* ``test3.jsonl`` (60) and ``test3_pairs.jsonl`` (20): written before today's reader was
+  trained, never trained or tuned on: its test split.
 
 The label is the dominant priority: ``safety`` (the obstacle, people, damage), ``compliance``
 (smooth, soft, no oscillation or rigidity) or ``efficiency`` (speed, time, accuracy).
@@ -30,10 +27,14 @@ from importlib import resources
 
 import numpy as np
 
-__all__ = ["CLASSES", "LABELS", "clause_corpus", "load", "training_corpus"]
+__all__ = ["CLASSES", "HANDWRITTEN", "LABELS", "TEST", "clause_corpus", "handwritten_training",
+           "load", "pair_texts", "training_corpus"]
 
 LABELS = ("safety", "compliance", "efficiency")
 CLASSES = (*LABELS, "balanced")  # what the reader tells apart
+# the hand-written (texts, pairs) sets the reader trains on, and its test split
+HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"))
+TEST = ("test3", "test3_pairs")
 
 OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop", "lab flask",
            "ceramic bowl", "test tube rack", "fixture", "drone", "sample holder", "screen",
@@ -188,9 +189,20 @@ def training_corpus(n: int = 3000, seed: int = 0) -> list[dict]:
 
 
 def load(name: str) -> list[dict]:
-    """A shipped set: "heldout", "pairs", "test", "test_pairs", "test2" or "test2_pairs"."""
+    """A shipped set (``HANDWRITTEN`` and ``TEST`` name them)."""
     text = resources.files("avmc.llm.corpus").joinpath(f"{name}.jsonl").read_text()
     return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def pair_texts(pairs: list[dict]) -> list[dict]:
+    """Both texts of each safety-first / speed-first pair as labelled texts."""
+    return ([{"text": p["safety"], "label": "safety"} for p in pairs]
+            + [{"text": p["speed"], "label": "efficiency"} for p in pairs])
+
+
+def handwritten_training(sets: tuple[tuple[str, str], ...] = HANDWRITTEN) -> list[dict]:
+    """The hand-written sets the reader trains on, pairs as two labelled texts each."""
+    return [item for texts, pairs in sets for item in load(texts) + pair_texts(load(pairs))]
 
 
 def clause_corpus(seed: int = 0, copies: int = 4) -> list[dict]:
