@@ -1,7 +1,8 @@
 """Training throughput, measured in one run on this machine.
 
-Prints ``ppo: N steps/s`` and ``lyapunov-ppo: N steps/s`` (end-to-end ``learn`` on 4-6-E with the
-default training config), ``env-only: N steps/s`` (the same vectorised envs with random actions)
+Prints ``ppo: N steps/s``, ``lyapunov-ppo: N steps/s`` and ``lyapunov-ppo (energy): N steps/s``
+(end-to-end ``learn`` on 4-6-E with the default training config; the last with the energy
+candidate), ``env-only: N steps/s`` (the same vectorised envs with random actions)
 and ``ceiling: N steps/s`` (SB3 PPO with the same settings on a trivially cheap env of the same
 shapes: the learner's limit here). Usage:
 
@@ -52,12 +53,15 @@ def main() -> None:
     args = parser.parse_args()
     rates = {}
     with TemporaryDirectory() as tmp:
-        for algo in ("ppo", "lyapunov-ppo"):
-            config = build_config({"algo": algo})
+        variants = {"ppo": {"algo": "ppo"}, "lyapunov-ppo": {"algo": "lyapunov-ppo"},
+                    "lyapunov-ppo (energy)": {"algo": "lyapunov-ppo",
+                                              "lyapunov": {"candidate": "energy"}}}
+        for name, overrides in variants.items():
+            config = build_config(overrides)
             th.set_num_threads(config.torch_threads)
             model = build_model(config, make_vec_env(config, 0), Path(tmp))
             model.tensorboard_log = None
-            rates[algo] = learn_rate(model, args.steps)
+            rates[name] = learn_rate(model, args.steps)
 
         config = build_config({})
         venv = make_vec_env(config, 0)
@@ -73,7 +77,7 @@ def main() -> None:
         model = build_model(config, cheap, Path(tmp))
         model.tensorboard_log = None
         rates["ceiling"] = learn_rate(model, args.steps)
-    for name in ("ppo", "lyapunov-ppo", "env-only", "ceiling"):
+    for name in rates:
         print(f"{name}: {rates[name]:.0f} steps/s")
 
 

@@ -22,6 +22,7 @@ from avmc.rl.lyapunov import (
     combine_advantages,
     descent_violation,
     dual_ascent,
+    energy_descent,
     goal_observation,
     lambda_returns,
     task_cost,
@@ -133,6 +134,54 @@ def test_constraint_on_a_synthetic_rollout():
     reward = np.array([3.0, 2.0, 1.0, 0.0]) * 1e-3  # tiny reward advantages still count fully
     np.testing.assert_allclose(combine_advantages(reward, np.arange(4.0), 1.0),
                                combine_advantages(reward * 1e3, np.arange(4.0), 1.0), rtol=1e-4)
+
+
+def test_energy_descent_charges_gain_changes_and_cuts_at_episode_starts():
+    energies = np.array([[3.0, 1.0], [2.5, 1.2], [2.0, 5.0]])  # (n, e) after each step
+    starts = np.array([[0.0, 1.0], [0.0, 0.0], [1.0, 0.0]])
+    delta = energy_descent(energies, np.array([3.5, np.nan]), starts)
+    np.testing.assert_allclose(delta, [[-0.5, 0.0], [-0.5, 0.2], [0.0, 3.8]])
+    # a missing energy (an aborted step) is no violation
+    assert energy_descent(np.array([[np.nan]]), np.array([1.0]), np.zeros((1, 1)))[0, 0] == 0.0
+
+
+def test_env_reports_the_strict_energy_after_each_step():
+    from avmc.envs.reach import CROSS_TIME_S, ReachEnv
+
+    env = ReachEnv(configuration="E", report_stored_energy=True)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    assert info["stored_energy_j"] == pytest.approx(
+        env.stored_energy_j(cross_time_s=CROSS_TIME_S), rel=1e-12)
+    plain = ReachEnv(configuration="E")
+    plain.reset(seed=0)
+    assert "stored_energy_j" not in plain.step(np.zeros(plain.action_space.shape,
+                                                        dtype=np.float32))[4]
+
+
+def test_energy_candidate_trains_on_the_injected_energy(tmp_path):
+    """Lyapunov PPO with the energy candidate: the env's energies reach the constraint, the
+    exploration's gain changes inject energy on a share of the steps and lambda_L rises;
+    no falsifier runs; the certificate check of the run has no learned candidate."""
+    from avmc.rl.certificate import certify_run
+
+    config_file = _write_fast_config(tmp_path / "fast.yaml", 1024)
+    import yaml
+
+    config = yaml.safe_load(config_file.read_text())
+    config["lyapunov"] = {"candidate": "energy", "multiplier_learning_rate": 0.5}
+    config_file.write_text(yaml.safe_dump(config))
+    assert main(["train", "--algo", "lyapunov-ppo", "--config-file", str(config_file),
+                 "--out", str(tmp_path / "run")]) == 0
+    row = _curve(tmp_path / "run" / "seed-0")[-1]
+    assert float(row["lyapunov_multiplier"]) > 0.0
+    assert 0.0 < float(row["decrease_rate_batch"]) < 1.0
+    from avmc.rl.policy import load_model
+
+    model, _, _ = load_model(tmp_path / "run" / "seed-0")
+    assert model.energy_candidate and len(model.counterexamples) == 0
+    report, _, _ = certify_run(tmp_path / "run", tmp_path / "cert", 1, 5, 0)
+    assert set(report.candidates) == {"physical", "strict"}
 
 
 @pytest.mark.parametrize("content, suffix, message", [

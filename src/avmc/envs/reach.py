@@ -202,6 +202,9 @@ class EnvConfig(BaseModel):
     disturbances: Disturbances = Disturbances()
     # alpha, beta, ... held at these values whatever the policy asks (the Fig. 7 heatmaps)
     coordination_override: tuple[float, ...] | None = None
+    # info["stored_energy_j"] after each step: the strict energy V + eps dU/dt at the step's
+    # gains (+ the tank's energy with the filter on); what Lyapunov PPO's energy candidate reads
+    report_stored_energy: bool = False
 
     @field_validator("configuration")
     @classmethod
@@ -341,9 +344,11 @@ class ReachEnv(gym.Env):
                              f"got {action.shape}")
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
-        if self._hold == 1:
-            return self._physics_step()
-        return self._held_steps(action)
+        result = self._physics_step() if self._hold == 1 else self._held_steps(action)
+        if self.config.report_stored_energy and not result[2]:  # not after an abort
+            tank = self.tank.energy_j if self.tank is not None else 0.0
+            result[4]["stored_energy_j"] = self.stored_energy_j(cross_time_s=CROSS_TIME_S) + tank
+        return result
 
     def _held_steps(self, action: np.ndarray):
         """``control_every`` physics steps with the same action: rewards summed, F_rep its

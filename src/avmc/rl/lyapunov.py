@@ -17,11 +17,20 @@ LAC/SPPO, built on Stable-Baselines3 by subclassing :class:`~stable_baselines3.P
   replaced by (norm(A_R) - lambda_L * norm(A_Delta)) / (1 + lambda_L), A_Delta the
   action-dependent part of Delta (see :func:`violation_advantage`);
 * the decrease-satisfaction rate, the fraction of transitions with Delta_t <= 0.
+
+With ``candidate="energy"`` the function asked to decrease is not learned: it is the closed
+loop's strict energy V_eps = V + eps dU/dt (``ReachEnv.stored_energy_j``, docs/stability.md),
+which falls at every step's own gains whatever the policy does. What the policy can break is
+its decrease *along* the trajectory, Delta_t = V_eps(s_{t+1}, g_t) - V_eps(s_t, g_{t-1}): the
+energy a gain change injects. The critic then values that injected energy (discounted, PPO's
+gamma), its GAE is A_Delta, and lambda_L rises while more than ``energy_violation_budget`` of
+the steps inject energy (dual ascent on the rate minus the budget). No falsifier, no hinge: the
+certificate is V_eps itself, checked by ``avmc certify``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch as th
@@ -32,7 +41,8 @@ from torch import nn
 
 from avmc.envs.observation import ObservationLayout
 
-__all__ = ["combine_advantages", "descent_violation", "dual_ascent", "goal_observation",
+__all__ = ["combine_advantages", "descent_violation", "dual_ascent", "energy_descent",
+           "goal_observation",
            "lambda_returns", "LyapunovCritic", "LyapunovPPO", "LyapunovSettings", "standardise",
            "task_cost", "violation_advantage"]
 
@@ -64,6 +74,11 @@ class LyapunovSettings(BaseModel):
     multiplier_learning_rate: float = Field(0.05, gt=0)
     multiplier_init: float = Field(0.0, ge=0)
     multiplier_max: float = Field(10.0, gt=0)
+    # which function must decrease (module docstring): the learned critic (eq. 7) or the
+    # closed loop's strict energy along the trajectory; with "energy", the share of steps
+    # that may inject energy
+    candidate: Literal["learned", "energy"] = "learned"
+    energy_violation_budget: float = Field(0.05, ge=0, lt=1)
 
 
 # ----------------------------------------------------------------------------- pure pieces
@@ -120,6 +135,17 @@ def descent_violation(
     """Delta = L(o_{t+1}) - L(o_t) + c * c_t; the descent condition (eq. 7) holds where
     Delta <= 0."""
     return value_next - value_now + descent_rate * cost  # eq. 7
+
+
+def energy_descent(energies: np.ndarray, last_energies: np.ndarray,
+                   episode_starts: np.ndarray) -> np.ndarray:
+    """Delta_t = V(s_{t+1}, g_t) - V(s_t, g_{t-1}) from the energies after each step (n, e) and
+    those after the step before the rollout (e,); 0 at an episode's first step (its action sets
+    the initial system) and where an energy is missing (NaN)."""
+    before = np.concatenate([np.asarray(last_energies)[None], energies[:-1]], axis=0)
+    delta = energies - before
+    delta[np.asarray(episode_starts) > 0.5] = 0.0
+    return np.nan_to_num(delta, nan=0.0)
 
 
 def dual_ascent(multiplier: float, mean_violation: float, settings: LyapunovSettings) -> float:
@@ -193,6 +219,8 @@ class LyapunovPPO(PPO):
         self.env_config = env_config  # the falsifier's env (training settings)
         self.counterexamples = np.zeros((0, 2, 0))  # raw (o, o') pairs that violated eq. 7
         self.lyapunov_updates = 0
+        self._step_energies: list[list[float]] = []  # energy candidate: V_eps after each step
+        self._last_energies: np.ndarray | None = None
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -224,11 +252,57 @@ class LyapunovPPO(PPO):
             return self.lyapunov_critic(tensor).cpu().numpy()
 
     # -- rollout post-processing and training
+    @property
+    def energy_candidate(self) -> bool:
+        return self.lyapunov.candidate == "energy"
+
     def collect_rollouts(self, env, callback, rollout_buffer: RolloutBuffer, n_rollout_steps):
+        self._step_energies = []
         ok = super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
         if ok:
-            self._apply_constraint(rollout_buffer)
+            if self.energy_candidate:
+                self._apply_energy_constraint(rollout_buffer)
+            else:
+                self._apply_constraint(rollout_buffer)
         return ok
+
+    def _update_info_buffer(self, infos: list[dict], dones: np.ndarray | None = None) -> None:
+        super()._update_info_buffer(infos, dones)
+        if self.energy_candidate:  # SB3 calls this once per rollout step, after env.step
+            self._step_energies.append([info.get("stored_energy_j", np.nan) for info in infos])
+
+    def _apply_energy_constraint(self, buffer: RolloutBuffer) -> None:
+        """The energy candidate's constraint (module docstring)."""
+        energies = np.asarray(self._step_energies, dtype=float)  # (n, e)
+        if energies.shape != buffer.episode_starts.shape:
+            raise RuntimeError("the energy candidate needs info['stored_energy_j'] from every "
+                               "step: train with EnvConfig.report_stored_energy")
+        last = (self._last_energies if self._last_energies is not None
+                else np.full(energies.shape[1], np.nan))
+        starts = buffer.episode_starts
+        delta = energy_descent(energies, last, starts)
+        self._last_energies = energies[-1].copy()
+        injected = np.maximum(delta, 0.0)
+        obs, last_obs = buffer.observations, np.asarray(self._last_obs)
+        values, last_values = self.lyapunov_values(obs), self.lyapunov_values(last_obs)
+        last_starts = np.asarray(self._last_episode_starts, dtype=np.float32)
+        self._lyapunov_targets = lambda_returns(injected, values, last_values, starts,
+                                                last_starts, self.gamma, self.gae_lambda)
+        counted = starts < 0.5  # an episode's first step is not charged
+        rate = float(np.mean(delta[counted] > 0.0)) if counted.any() else 0.0
+        settings = self.lyapunov
+        self.multiplier = dual_ascent(self.multiplier, rate - settings.energy_violation_budget,
+                                      settings)
+        buffer.advantages[:] = combine_advantages(
+            buffer.advantages, violation_advantage(self._lyapunov_targets, values),
+            self.multiplier)
+        self._transitions = None
+        self.last_lyapunov_stats = {
+            "multiplier": self.multiplier,
+            "mean_violation": float(injected[counted].mean()) if counted.any() else 0.0,
+            "decrease_rate_batch": 1.0 - rate,
+            "mean_cost": float(injected.mean()),
+        }
 
     def _apply_constraint(self, buffer: RolloutBuffer) -> None:
         obs = buffer.observations  # (n, e, obs_dim), policy space
@@ -265,7 +339,7 @@ class LyapunovPPO(PPO):
         settings = self.lyapunov
         self.lyapunov_updates += 1
         if settings.falsify_every and self.lyapunov_updates % settings.falsify_every == 0 \
-                and self.env_config is not None:
+                and self.env_config is not None and not self.energy_candidate:
             found = self.falsify(settings.falsify_states)
             self.logger.record("lyapunov/falsifier_violation_rate", found)
         loss = self.train_lyapunov_critic()
@@ -329,9 +403,11 @@ class LyapunovPPO(PPO):
 
         settings = self.lyapunov
         obs = tensor(self.rollout_buffer.observations)
-        goal = tensor(self._goal_obs)
         target = th.as_tensor(self._lyapunov_targets.reshape(-1), dtype=th.float32,
                               device=self.device)
+        if self.energy_candidate:  # a value of the injected energy: the fit alone
+            return self._fit_critic(obs, target)
+        goal = tensor(self._goal_obs)
         now, after, cost = self._transitions
         if len(self.counterexamples):  # raw pairs, normalised with today's statistics
             extra = self.counterexamples
@@ -365,10 +441,26 @@ class LyapunovPPO(PPO):
                 loss_value = float(loss.item())
         return loss_value
 
+    def _fit_critic(self, obs: th.Tensor, target: th.Tensor) -> float:
+        """Regress the critic on ``target`` alone (the energy candidate's value of injection)."""
+        n = obs.shape[0]
+        generator = th.Generator().manual_seed(int(self.num_timesteps))
+        loss_value = float("nan")
+        for _ in range(self.lyapunov.critic_epochs):
+            order = th.randperm(n, generator=generator)
+            for start in range(0, n, self.batch_size):
+                idx = order[start : start + self.batch_size]
+                loss = th.mean((self.lyapunov_critic(obs[idx]) - target[idx]) ** 2)
+                self.lyapunov_optimizer.zero_grad()
+                loss.backward()
+                self.lyapunov_optimizer.step()
+                loss_value = float(loss.item())
+        return loss_value
+
     @property
     def _obs_dim(self) -> int:
         return int(np.prod(self.observation_space.shape))
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs",
-                "_transitions", "_falsifier_env", "_falsifier_scenarios"]
+                "_transitions", "_falsifier_env", "_falsifier_scenarios", "_step_energies"]

@@ -93,6 +93,8 @@ class FreshInfoVecEnv(DummyVecEnv):
 def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
     """``n_envs`` Monitor-wrapped ReachEnvs in one process (cheaper than subprocesses here)."""
     env_kwargs = config.env.model_dump()
+    if config.algo == "lyapunov-ppo" and config.lyapunov.candidate == "energy":
+        env_kwargs["report_stored_energy"] = True  # what the energy constraint reads
 
     def factory(rank: int):
         def init():
