@@ -47,9 +47,10 @@ docs: $(STAMP)
 	$(BIN)/avmc docs baselines --out docs/baselines.md
 	$(BIN)/avmc docs study --study quick=$(RUNS)/quick $(if $(wildcard $(RUNS)/full/REPORT.md),full=$(RUNS)/full) --out docs/study.md
 
+# The code is formatted by hand (aligned continuations), not by `ruff format`: lint is ruff's
+# rules, the same check `make test` starts with.
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/ruff format --check src tests benchmarks
 
 clean:
 	rm -rf $(VENV) $(RUNS) .pytest_cache
