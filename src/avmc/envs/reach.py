@@ -287,6 +287,7 @@ class ReachEnv(gym.Env):
         self._ee = k - 1  # the end-effector is the last node
         self._charge_total_torque = self.config.torque_term == "total"
         self._hold = self.config.control_every
+        self._report_energy = self.config.report_stored_energy
         self._weighted_force = self.config.obstacle_cost_range is not None
         self.scenario: Scenario | None = None
         self.nodes = NodeKinematics(np.empty((k, 3)), np.empty((k, 3)),
@@ -345,7 +346,7 @@ class ReachEnv(gym.Env):
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
         result = self._physics_step() if self._hold == 1 else self._held_steps(action)
-        if self.config.report_stored_energy and not result[2]:  # not after an abort
+        if self._report_energy and not result[2]:  # not after an abort
             tank = self.tank.energy_j if self.tank is not None else 0.0
             result[4]["stored_energy_j"] = self.stored_energy_j(cross_time_s=CROSS_TIME_S) + tank
         return result

@@ -384,14 +384,12 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     model, vec_normalize, config = load_model(path)
     policy, _ = load_policy(path)
     critic = None
-    if isinstance(model, LyapunovPPO) and not model.energy_candidate:
-        def critic(raw):  # (with the energy candidate the critic values injection: not an L)
-            obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
-            return model.lyapunov_values(obs)
-
+    if isinstance(model, LyapunovPPO):
         settings, n_nodes = model.lyapunov, model.n_nodes
-    elif isinstance(model, LyapunovPPO):
-        settings, n_nodes = model.lyapunov, model.n_nodes
+        if not model.energy_candidate:  # (that candidate's critic values injection: no L)
+            def critic(raw):
+                obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
+                return model.lyapunov_values(obs)
     else:
         from avmc.envs.reach import EnvConfig
         from avmc.rl.lyapunov import LyapunovSettings

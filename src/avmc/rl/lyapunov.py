@@ -394,9 +394,10 @@ class LyapunovPPO(PPO):
         return float(bad.mean())
 
     def train_lyapunov_critic(self) -> float:
-        """Fit L to the cost-to-go (TD(lambda), ``critic_gamma``), pin L(o*) to 0 and hinge
-        the descent condition over the rollout's transitions and the counterexamples; returns
-        the last loss."""
+        """Fit L to its targets (TD(lambda); the cost-to-go, ``critic_gamma``, or with the
+        energy candidate the injected energy); for the learned candidate also pin L(o*) to 0
+        and hinge the descent condition over the rollout's transitions and the
+        counterexamples; returns the last loss."""
         def tensor(x):
             return th.as_tensor(np.asarray(x).reshape(-1, self._obs_dim), dtype=th.float32,
                                 device=self.device)
@@ -405,52 +406,39 @@ class LyapunovPPO(PPO):
         obs = tensor(self.rollout_buffer.observations)
         target = th.as_tensor(self._lyapunov_targets.reshape(-1), dtype=th.float32,
                               device=self.device)
-        if self.energy_candidate:  # a value of the injected energy: the fit alone
-            return self._fit_critic(obs, target)
-        goal = tensor(self._goal_obs)
-        now, after, cost = self._transitions
-        if len(self.counterexamples):  # raw pairs, normalised with today's statistics
-            extra = self.counterexamples
-            now = np.concatenate([now, self.policy_observations(extra[:, 0])])
-            after = np.concatenate([after, self.policy_observations(extra[:, 1])])
-            cost = np.concatenate([cost, task_cost(extra[:, 0], self.n_nodes, settings)])
-        now, after = tensor(now), tensor(after)
-        cost = th.as_tensor(cost, dtype=th.float32, device=self.device)
-        n, m = obs.shape[0], now.shape[0]
+        learned = not self.energy_candidate  # the energy candidate's critic is a value only
+        if learned:
+            goal = tensor(self._goal_obs)
+            now, after, cost = self._transitions
+            if len(self.counterexamples):  # raw pairs, normalised with today's statistics
+                extra = self.counterexamples
+                now = np.concatenate([now, self.policy_observations(extra[:, 0])])
+                after = np.concatenate([after, self.policy_observations(extra[:, 1])])
+                cost = np.concatenate([cost, task_cost(extra[:, 0], self.n_nodes, settings)])
+            now, after = tensor(now), tensor(after)
+            cost = th.as_tensor(cost, dtype=th.float32, device=self.device)
+        n, m = obs.shape[0], now.shape[0] if learned else 0
         generator = th.Generator().manual_seed(int(self.num_timesteps))
         loss_value = float("nan")
-        hinge = settings.descent_weight > 0 and m > 0
+        hinge = learned and settings.descent_weight > 0 and m > 0
         for _ in range(settings.critic_epochs):
             order = th.randperm(n, generator=generator)
-            pairs = th.randint(0, max(m, 1), (n,), generator=generator)
+            if learned:
+                pairs = th.randint(0, max(m, 1), (n,), generator=generator)
             for start in range(0, n, self.batch_size):
                 idx = order[start : start + self.batch_size]
-                j = pairs[start : start + self.batch_size]
                 # one forward pass over every input of the minibatch (o, o*, and the pairs)
-                parts = [obs[idx], goal[idx], *((after[j], now[j]) if hinge else ())]
+                parts = [obs[idx]]
+                if learned:
+                    j = pairs[start : start + self.batch_size]
+                    parts += [goal[idx], *((after[j], now[j]) if hinge else ())]
                 values = th.split(self.lyapunov_critic(th.cat(parts)), [len(x) for x in parts])
-                fit = th.mean((values[0] - target[idx]) ** 2)
-                pin = th.mean(values[1] ** 2)
-                loss = fit + settings.pin_weight * pin
+                loss = th.mean((values[0] - target[idx]) ** 2)
+                if learned:
+                    loss = loss + settings.pin_weight * th.mean(values[1] ** 2)
                 if hinge:
                     delta = values[2] - values[3] + settings.descent_rate * cost[j]
                     loss = loss + settings.descent_weight * th.mean(th.relu(delta))
-                self.lyapunov_optimizer.zero_grad()
-                loss.backward()
-                self.lyapunov_optimizer.step()
-                loss_value = float(loss.item())
-        return loss_value
-
-    def _fit_critic(self, obs: th.Tensor, target: th.Tensor) -> float:
-        """Regress the critic on ``target`` alone (the energy candidate's value of injection)."""
-        n = obs.shape[0]
-        generator = th.Generator().manual_seed(int(self.num_timesteps))
-        loss_value = float("nan")
-        for _ in range(self.lyapunov.critic_epochs):
-            order = th.randperm(n, generator=generator)
-            for start in range(0, n, self.batch_size):
-                idx = order[start : start + self.batch_size]
-                loss = th.mean((self.lyapunov_critic(obs[idx]) - target[idx]) ** 2)
                 self.lyapunov_optimizer.zero_grad()
                 loss.backward()
                 self.lyapunov_optimizer.step()
