@@ -301,6 +301,7 @@ def test_predicates():
 
 # ----------------------------------------------------------------------------- refinement
 TINY = 'n_envs = 4\nrollout_steps = 1024\nbatch_size = 256\neval_episodes = 1\n'
+QUICK_START = ("--start-trials", "3", "--start-episodes", "2")  # a small shaped-optimum search
 
 
 @pytest.mark.slow
@@ -308,7 +309,8 @@ def test_three_stage_refinement_with_the_offline_advisor(tmp_path, capsys):
     overrides = tmp_path / "tiny.toml"
     overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
     out = tmp_path / "refine"
-    args = ["refine", "--stages", "3", "--steps", "6144", "--eval-episodes", "2",
+    args = ["refine", *QUICK_START, "--stages", "3", "--steps", "6144", "--eval-episodes",
+            "2",
             "--config-file", str(overrides), "--task", "the obstacle is fragile", "--out",
             str(out)]
     assert main(args) == 0
@@ -364,8 +366,9 @@ def test_refinement_with_the_openai_backend_writes_no_key(monkeypatch, tmp_path,
         overrides = tmp_path / "tiny.toml"
         overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
         out = tmp_path / "refine"
-        assert main(["refine", "--stages", "3", "--steps", "3072", "--eval-episodes", "1",
-                     "--config-file", str(overrides), "--llm", "openai", "--llm-base-url",
+        assert main(["refine", *QUICK_START, "--stages", "3", "--steps", "3072",
+                     "--eval-episodes", "1", "--config-file", str(overrides), "--llm", "openai",
+                     "--llm-base-url",
                      server.url, "--llm-model", "scripted", "--out", str(out)]) == 0
     finally:
         server.close()
@@ -403,8 +406,9 @@ def test_a_key_that_the_server_echoes_reaches_no_file(monkeypatch, tmp_path):
         overrides = tmp_path / "tiny.toml"
         overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
         out = tmp_path / "refine"
-        assert main(["refine", "--stages", "3", "--steps", "3072", "--eval-episodes", "1",
-                     "--config-file", str(overrides), "--llm", "openai", "--llm-base-url",
+        assert main(["refine", *QUICK_START, "--stages", "3", "--steps", "3072",
+                     "--eval-episodes", "1", "--config-file", str(overrides), "--llm", "openai",
+                     "--llm-base-url",
                      server.url, "--llm-model", "scripted", "--out", str(out)]) == 0
     finally:
         server.close()
@@ -422,7 +426,7 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
     overrides = tmp_path / "tiny.toml"
     overrides.write_text(TINY + "[env]\nepisode_steps = 200\n")
     out = tmp_path / "refine"
-    base = ["refine", "--steps", "3072", "--eval-episodes", "1", "--config-file",
+    base = ["refine", *QUICK_START, "--steps", "3072", "--eval-episodes", "1", "--config-file",
             str(overrides), "--out", str(out)]
     assert main([*base, "--stages", "3", "--task", "reach fast"]) == 0
     capsys.readouterr()

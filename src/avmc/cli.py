@@ -574,7 +574,7 @@ def _advise_batch(args: argparse.Namespace, advisor, feedback, stage: int) -> in
 
 
 def cmd_refine(args: argparse.Namespace) -> int:
-    from avmc.experiments.refine import refine
+    from avmc.experiments.refine import StageStart, refine
     from avmc.rl.config import build_config
 
     overrides, source = _training_overrides(args)
@@ -583,8 +583,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
         raise UsageError("--task must describe the task")
     advisor = _make_advisor(args, config.env)  # fails here, before any work, without a key
     out = _out_dir(args.out, "refinement folder")
+    start = StageStart(args.start, args.start_trials, args.start_episodes)
     results = refine(out, config, args.stages, args.task, advisor,
-                     eval_episodes=args.eval_episodes, eval_seed=args.seed)
+                     eval_episodes=args.eval_episodes, eval_seed=args.seed, start=start)
     print(f"{len(results)} stages -> {out / 'refine.json'}")
     return 0
 
@@ -659,6 +660,13 @@ def build_parser() -> argparse.ArgumentParser:
     training_options(p, algo_default="lyapunov-ppo")
     p.add_argument("--stages", type=_positive_int, default=3)
     p.add_argument("--eval-episodes", type=_positive_int, default=30)
+    p.add_argument("--start", choices=("shaped-optimum", "config"), default="shaped-optimum",
+                   help="where Stage 1's policy starts: the best constant gains under its "
+                        "shaped reward (default), or the training config's initial_action")
+    p.add_argument("--start-trials", type=_positive_int, default=60,
+                   help="CMA-ES trials of the shaped-optimum search")
+    p.add_argument("--start-episodes", type=_positive_int, default=32,
+                   help="training scenarios per trial of the shaped-optimum search")
     run_options(p, "refinement folder")
     p.set_defaults(func=cmd_refine)
 

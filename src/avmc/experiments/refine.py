@@ -2,9 +2,17 @@
 description alone; the advisor reads each stage's feedback and returns the next stage's Guidance.
 
 Stages warm-start from the previous stage's policy and share the step budget, so a refined run
-costs the same environment steps as a conventional one. A refinement folder holds::
+costs the same environment steps as a conventional one. Stage 1's policy starts at the *shaped
+optimum* (``start="shaped-optimum"``, the default): the best constant gains under Stage 1's
+shaped reward R^LLM (eq. 11), found by CMA-ES from the config's own start (best-fixed by
+default) within the Guidance's gain priors, on training scenarios. This is our reading of the
+paper's "structured priors": the text moves the start of learning, not only its reward, since
+PPO from a start does not travel far in this budget (docs/advisor.md, "From text to
+behaviour"). ``start="config"`` starts where the training config says. A refinement folder
+holds::
 
     refinement.json    what decides the refinement (task, stages, advisor, training config)
+    start.json         the shaped optimum Stage 1 starts at (its search and gains)
     refine.json        per stage: steps, Guidance, advisor backend/fallback, held-out metrics
     llm/stage-<s>.json the advisor call that produced stage s's Guidance (prompt, answer, ...)
     stage-<s>/         a training run folder (see avmc.rl.train), plus evaluation/ (metrics.json,
@@ -17,8 +25,10 @@ task, advisor, stage count or training config is refused before any work, naming
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
+
+import numpy as np
 
 from avmc.envs.reach import EnvConfig
 from avmc.errors import InputError
@@ -27,11 +37,29 @@ from avmc.evaluation.records import differences, folder_lock, read_json, write_j
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
 from avmc.llm.guidance import Guidance
-from avmc.rl.config import TrainConfig
+from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.policy import load_policy
 from avmc.rl.train import train_run
 
-__all__ = ["feedback_of_run", "refine", "stage_budgets", "StageResult"]
+__all__ = ["feedback_of_run", "refine", "stage_budgets", "StageResult", "StageStart",
+           "START_MODES"]
+
+START_MODES = ("shaped-optimum", "config")
+
+
+@dataclass(frozen=True)
+class StageStart:
+    """Where Stage 1's policy starts, and the budget of the shaped-optimum search."""
+
+    mode: str = "shaped-optimum"
+    trials: int = 60  # CMA-ES trials
+    episodes: int = 32  # training scenarios per trial (contact is rare: 8 is too noisy)
+
+    def __post_init__(self) -> None:
+        if self.mode not in START_MODES:
+            raise InputError(f"unknown start {self.mode!r}; allowed: {', '.join(START_MODES)}")
+        if self.trials < 1 or self.episodes < 1:
+            raise InputError("the shaped-optimum search needs >= 1 trial and >= 1 episode")
 
 
 @dataclass(frozen=True)
@@ -78,27 +106,61 @@ def _check_identity(out: Path, spec: dict) -> None:
 
 
 def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advisor,
-           eval_episodes: int = 30, eval_seed: int = 0, log=print) -> list[StageResult]:
+           eval_episodes: int = 30, eval_seed: int = 0, log=print,
+           start: StageStart = StageStart()) -> list[StageResult]:
     """Run (or continue) a refinement in ``out``; returns each stage's result."""
     out = Path(out)
     budgets = stage_budgets(config.total_steps, stages, config.rollout_steps)
     spec = {"task": task, "stages": stages, "advisor": advisor.describe(),
             "config": config.model_dump(mode="json"), "eval_episodes": eval_episodes,
             "eval_seed": eval_seed}
+    if start != StageStart("config"):  # folders made before the start existed stay valid
+        spec["start"] = asdict(start)
     with folder_lock(out, "refinement folder"):
         _check_identity(out, spec)
         return _refine_locked(out, config, budgets, task, advisor, eval_episodes, eval_seed,
-                              log)
+                              log, start)
+
+
+def shaped_optimum(config: TrainConfig, guidance: Guidance, start: StageStart) -> dict:
+    """The best constant gains under ``guidance``'s shaped reward (eq. 11), searched from the
+    config's own start within the Guidance's gain priors, on training scenarios of the config's
+    seed (never the held-out ones)."""
+    from avmc.experiments.tuning import tune_fixed_gains
+
+    first = initial_action(config)
+    if first is None:
+        first = np.zeros(config.env.gain_box().action_dim)
+    return tune_fixed_gains(config.env.configuration, start.trials, config.seed, start.episodes,
+                            config.env.model_dump(), guidance=guidance, start=first)
+
+
+def _stage_one_config(out: Path, config: TrainConfig, guidance: Guidance, start: StageStart,
+                      log) -> tuple[TrainConfig, dict | None]:
+    """Stage 1's config with its start, and the start's record (``start.json``, reused)."""
+    if start.mode == "config":
+        return config, None
+    path = out / "start.json"
+    if path.exists():
+        record = read_json(path, "shaped-optimum record")
+    else:
+        record = shaped_optimum(config, guidance, start)
+        write_json(path, record)
+    gains = ", ".join(f"{k} {v:.3g}" for k, v in record["gains"].items())
+    log(f"stage 1 starts at the shaped optimum: {gains} (train shaped return "
+        f"{record['train_mean_return']:.2f}, {record['trials']} trials)")
+    return config.model_copy(update={"initial_action": tuple(record["action"])}), record
 
 
 def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str,
                    advisor: Advisor, eval_episodes: int, eval_seed: int,
-                   log) -> list[StageResult]:
+                   log, start: StageStart) -> list[StageResult]:
     stages = len(budgets)
     n_nodes = config.env.n_nodes
     results: list[StageResult] = []
     feedback: Feedback | None = None
     previous_dir: Path | None = None
+    start_record: dict | None = None
     for stage, steps in enumerate(budgets, start=1):
         call = _advise(advisor, out / "llm" / f"stage-{stage}.json", task, feedback, stage)
         guidance = call.parsed()
@@ -106,8 +168,11 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
         log(f"stage {stage}/{stages}: {steps} steps, labels {guidance.present() or 'none'} "
             f"({how}{', cached' if call.cache_hit else ''})")
         stage_dir = out / f"stage-{stage}"
-        stage_config = config.model_copy(update={"total_steps": steps, "guidance": guidance,
-                                                 "seed": config.seed + stage - 1})
+        base = config
+        if stage == 1:
+            base, start_record = _stage_one_config(out, config, guidance, start, log)
+        stage_config = base.model_copy(update={"total_steps": steps, "guidance": guidance,
+                                               "seed": config.seed + stage - 1})
         unfinished = (stage_dir / "status.json").exists()
         train_run(stage_dir, stage_config, resume=unfinished,
                   warm_start=previous_dir if not unfinished else None)
@@ -124,11 +189,12 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
                             evaluation_feedback(evaluation, guidance, n_nodes),
                             previous=guidance)
         previous_dir = stage_dir
-    _write_summary(out, task, results)
+    _write_summary(out, task, results, start_record)
     return results
 
 
-def _write_summary(out: Path, task: str, results: list[StageResult]) -> None:
+def _write_summary(out: Path, task: str, results: list[StageResult],
+                   start: dict | None = None) -> None:
     keys = ("final_error_m", "reach_time_s", "success_rate", "peak_force_n", "oscillation_count",
             "return")
     record = {"task": task, "stages": [{
@@ -140,6 +206,10 @@ def _write_summary(out: Path, task: str, results: list[StageResult]) -> None:
                     "notes": r.call.notes, "errors": r.call.errors},
         "evaluation": {k: r.evaluation.summary.to_dict()[k] for k in keys},
     } for r in results]}
+    if start is not None:
+        record["start"] = {"mode": "shaped-optimum", "action": start["action"],
+                           "gains": start["gains"],
+                           "train_shaped_return": start["train_mean_return"]}
     write_json(out / "refine.json", record)
 
 

@@ -36,6 +36,7 @@ from avmc.experiments.study import (
     Study,
 )
 from avmc.experiments.sweeps import GAIN_SETS, SweepResult, sweep_table
+from avmc.experiments.text_behaviour import fig_text_behaviour, text_section
 from avmc.experiments.verdicts import both, compare, minor, slope, threshold
 
 __all__ = ["ABLATION", "both", "Claim", "claims", "compare", "fig3", "fig4", "fig5", "fig6",
@@ -44,10 +45,10 @@ __all__ = ["ABLATION", "both", "Claim", "claims", "compare", "fig3", "fig4", "fi
 
 FIGURES = ("fig3_error_vs_time.png", "fig4_baseline_vs_ours.png", "fig5_learning_curves.png",
            "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png",
-           "fig9_readings.png")
+           "fig9_readings.png", "fig10_text_behaviour.png")
 SECTIONS = ("Setup", "Claims", "Readings of the paper", "Adaptation headroom",
-            "Stability certificate", "Figures", "Advisor", "Videos", "Differences from the paper",
-            "Jobs")
+            "Stability certificate", "From text to behaviour", "Figures", "Advisor", "Videos",
+            "Differences from the paper", "Jobs")
 
 
 @dataclass(frozen=True)
@@ -110,10 +111,22 @@ def claims(r: Results, heat) -> list[Claim]:
     v, t = compare(ours_err, ppo_err)
     rows.append(Claim("Ours has a lower final error than conventional RL (4-6-E)",
                       "lower (Fig. 5)", f"{fmt(ours_err, ' m')} vs {fmt(ppo_err, ' m')}", t, v))
+    ours_f, ppo_f = r.final("ours", c4, "peak_force_n"), r.final("ppo", c4, "peak_force_n")
+    v, t = compare(ours_f, ppo_f)
+    rows.append(Claim("Ours presses the obstacle less than conventional RL (4-6-E, peak F_rep: "
+                      "the priority of the study's safety-first task)", "implied (Sec. 3.1)",
+                      f"{fmt(ours_f, ' N', 1)} vs {fmt(ppo_f, ' N', 1)}; success "
+                      f"{np.nanmean(r.final('ours', c4, 'success')):.2f} vs "
+                      f"{np.nanmean(r.final('ppo', c4, 'success')):.2f}", t, v))
     s1 = r.episodes("ours", c4, 1)
     v, t = compare(ours_err, s1)
     rows.append(Claim("Refinement improves the policy from Stage 1 to Stage 3", "Fig. 3",
                       f"{fmt(ours_err, ' m')} vs {fmt(s1, ' m')}", t, v))
+    s1_f = r.episodes("ours", c4, 1, "peak_force_n")
+    v, t = compare(ours_f, s1_f)
+    rows.append(Claim("Refinement lowers peak F_rep from Stage 1 to Stage 3 (the task's "
+                      "priority)", "Fig. 3", f"{fmt(ours_f, ' N', 1)} vs {fmt(s1_f, ' N', 1)}",
+                      t, v))
     e_err = r.final("ours", "E")
     v, t = both(compare(e_err, r.final("ours", "6-E")), compare(e_err, r.final("ours", c4)))
     rows.append(Claim("E has the lowest final error of the three configurations", "lowest",
@@ -138,6 +151,12 @@ def claims(r: Results, heat) -> list[Claim]:
                       f"both {fmt(ours_err, ' m')}, Lyapunov only "
                       f"{fmt(r.final('lyapunov', c4), ' m')}, advisor only "
                       f"{fmt(r.final('advisor', c4), ' m')}", t, v))
+    lyap_f, adv_f = (r.final(m, c4, "peak_force_n") for m in ("lyapunov", "advisor"))
+    v, t = both(compare(ours_f, lyap_f), compare(ours_f, adv_f))
+    rows.append(Claim("Complementary benefits on the task's priority: Lyapunov + advisor "
+                      "presses less than either alone (4-6-E peak F_rep)", "implied",
+                      f"both {fmt(ours_f, ' N', 1)}, Lyapunov only {fmt(lyap_f, ' N', 1)}, "
+                      f"advisor only {fmt(adv_f, ' N', 1)}", t, v))
     if heat is not None:
         grid = heat.grid
         for key, positive, text in (
@@ -575,6 +594,8 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
     lines += [""] + readings_section(study, sweeps, trained_mechanism(r, heat))
     lines += [""] + headroom_section(r)
     lines += [""] + certificate_section(r)
+    fig_text_behaviour(root, study, figures / FIGURES[7])
+    lines += [""] + text_section(root, study, f"figures/{FIGURES[7]}")
     lines += ["", "## Figures", ""]
     lines += [f"![{name}](figures/{name})" for name in FIGURES]
     lines += ["", "## Advisor", ""]

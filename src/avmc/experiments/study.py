@@ -35,8 +35,9 @@ from avmc.experiments.jobs import Job, job_dir, read_result
 from avmc.experiments.sweeps import SweepJob
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_TASK", "EVAL_SEED", "METHODS", "SCALES", "EvalJob",
-           "EvalResult", "HeatmapJob", "HeatmapResult", "Scale", "Study", "StudySettings",
-           "TrainJob", "TrainResult", "VideoJob", "policy_folder"]
+           "EvalResult", "HeatmapJob", "HeatmapResult", "OptimumJob", "OptimumResult", "Scale",
+           "Study", "StudySettings", "TEXT_CONFIGURATION", "TEXTS", "TrainJob", "TrainResult",
+           "VideoJob", "policy_folder", "study_advisor"]
 
 CONFIGURATIONS = ("E", "6-E", "4-6-E")
 METHODS = {"ppo": ("ppo", False), "lyapunov": ("lyapunov-ppo", False),
@@ -50,6 +51,17 @@ HEATMAP_CONFIGURATION = "4-6-E"
 # avoiding extremely nearby obstacles of varying stiffness"
 DEFAULT_TASK = ("Approach the randomised target while prioritising safety: avoid pressing hard "
                 "on the obstacle of varying stiffness right next to it.")
+# "From text to behaviour": one scene (the paper's: a compliant obstacle beside the target),
+# one text per priority, each refined on TEXT_CONFIGURATION with the study's seeds
+TEXTS = {
+    "safety": "A person's hand rests right beside the target: never press on it, even if the "
+              "reach takes longer.",
+    "compliance": "Keep the arm soft and compliant: low stiffness, no rigid or jerky motion "
+                  "near the target.",
+    "efficiency": "Reach the target as fast as possible; bumping the foam block next to it is "
+                  "harmless.",
+}
+TEXT_CONFIGURATION = "E"
 
 
 @dataclass(frozen=True)
@@ -68,12 +80,15 @@ class Scale:
     schedule_episodes_per_trial: int = 8
     certify_episodes: int = 3
     certify_states: int = 200
+    # the shaped-optimum search a refinement's Stage 1 starts from (experiments/refine.py)
+    start_trials: int = 60
+    start_episodes: int = 32
 
 
 SCALES = {
     "smoke": Scale("smoke", (0,), 3 * 1024, 3, (0.0, 0.5, 1.0), 2, False, rollout_steps=1024,
                    n_envs=4, schedule_trials=3, schedule_episodes_per_trial=2,
-                   certify_episodes=1, certify_states=20),
+                   certify_episodes=1, certify_states=20, start_trials=3, start_episodes=2),
     "quick": Scale("quick", (0, 1), 184_320, 20, (0.0, 0.25, 0.5, 0.75, 1.0), 10, False),
     "full": Scale("full", (0, 1, 2, 3, 4), 300_000, 50, (0.0, 0.25, 0.5, 0.75, 1.0), 20, True,
                   schedule_trials=400, schedule_episodes_per_trial=16, certify_episodes=10,
@@ -193,13 +208,17 @@ class TrainJob(Job):
     coordination_override: tuple[float, ...] | None = None
     family: str = "paper"  # the task family (FAMILIES); its env settings are in ``env``
     start_from: str | None = None  # a ScheduleJob whose constant action the policy starts at
+    # a refinement's Stage 1 start: (mode, trials, episodes) of experiments/refine.StageStart
+    stage_start: tuple[str, int, int] = ("config", 0, 0)
+    text: str | None = None  # a TEXTS name: a "text to behaviour" run of that text
 
     @property
     def id(self) -> str:
         if self.coordination_override is not None:
             return "train/fixed-ab/" + "-".join(f"{c:g}" for c in self.coordination_override)
         family = "" if self.family == "paper" else f"{self.family}/"
-        return f"train/{family}{self.method}/{self.configuration}/seed-{self.seed}"
+        text = "" if self.text is None else f"text-{self.text}/"
+        return f"train/{family}{text}{self.method}/{self.configuration}/seed-{self.seed}"
 
     @property
     def needs(self) -> tuple[str, ...]:
@@ -224,22 +243,68 @@ class TrainJob(Job):
         if not refined:
             status = train_run(folder / "run", config, resume=(folder / "run").exists())
             return TrainResult(policy=str(folder / "run"), steps=status["num_timesteps"])
-        from avmc.experiments.refine import refine
-        from avmc.llm.advisors import make_advisor
-        from avmc.llm.shaping import gain_limits
+        from avmc.experiments.refine import StageStart, refine
 
         a = self.advisor or {}
-        advisor = make_advisor(a["llm"], gain_limits(config.env.gain_box()),
-                               model=a.get("model"), base_url=a.get("base_url"))
-        results = refine(folder / "refine", config, len(STAGES), a["task"], advisor,
-                         eval_episodes=self.eval_episodes, eval_seed=1000 + self.seed,
-                         log=lambda *_: None)
+        results = refine(folder / "refine", config, len(STAGES), a["task"],
+                         study_advisor(a, config.env), eval_episodes=self.eval_episodes,
+                         eval_seed=1000 + self.seed, log=lambda *_: None,
+                         start=StageStart(*self.stage_start))
         return TrainResult(
             policy=str(folder / "refine" / f"stage-{STAGES[-1]}"),
             steps=int(sum(r.steps for r in results)),
             advisor=[{"stage": r.stage, "backend": r.call.backend, "fallback": r.call.fallback,
                       "labels": r.call.parsed().present(), "weights": r.call.guidance["weights"]}
                      for r in results])
+
+
+def study_advisor(advisor: dict, env):
+    """The advisor of a study's ``advisor`` settings (llm, model, base_url) for ``env``."""
+    from avmc.llm.advisors import make_advisor
+    from avmc.llm.shaping import gain_limits
+
+    return make_advisor(advisor["llm"], gain_limits(env.gain_box()), model=advisor.get("model"),
+                        base_url=advisor.get("base_url"))
+
+
+class OptimumResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    guidance: dict
+    search: dict
+    controllers: dict[str, dict]
+
+
+@dataclass(frozen=True)
+class OptimumJob(Job):
+    """How far a text moves the best constant gains (experiments/optimum.py): Stage 1's
+    Guidance for the text, eq. 9's best-fixed and the shaped optimum, held-out."""
+
+    kind = "optimum"
+    Result = OptimumResult
+
+    text: str  # a TEXTS name
+    configuration: str
+    trials: int
+    episodes_per_trial: int
+    episodes: int  # held-out
+    env: dict = field(default_factory=dict)
+    advisor: dict | None = None
+
+    @property
+    def id(self) -> str:
+        return f"optimum/{self.text}/{self.configuration}"
+
+    def run(self, folder: Path, root: Path) -> OptimumResult:
+        from avmc.envs.reach import EnvConfig
+        from avmc.experiments.optimum import diagnose_guidance
+
+        env = EnvConfig(**{**self.env, "configuration": self.configuration})
+        call = study_advisor(self.advisor or {}, env).advise(TEXTS[self.text], None, 1)
+        call.save(folder / "advisor.json")
+        record = diagnose_guidance(call.parsed(), env, self.trials, self.episodes_per_trial,
+                                   self.episodes, search_seed=EVAL_SEED + 1, eval_seed=EVAL_SEED)
+        return OptimumResult(**record)
 
 
 @dataclass(frozen=True)
@@ -257,6 +322,7 @@ class EvalJob(Job):
     train: str | None = None  # the TrainJob id
     stage: int | None = None
     gains_digest: str | None = None  # the shipped best-fixed gains this evaluation used
+    shaped_by: str | None = None  # an OptimumJob: also score R^LLM under its Guidance
 
     @property
     def id(self) -> str:
@@ -267,15 +333,25 @@ class EvalJob(Job):
 
     @property
     def needs(self) -> tuple[str, ...]:
-        return (self.train,) if self.train else ()
+        return tuple(j for j in (self.train, self.shaped_by) if j)
 
     def run(self, folder: Path, root: Path) -> EvalResult:
         factory, env_config = source_policy(root, self.baseline, self.train, self.stage,
                                             self.configuration, self.env)
         result = evaluate(factory, env_config, self.episodes, EVAL_SEED, policy_needs_env=True)
         result.save(folder)
-        return EvalResult(summary=result.summary.to_dict(),
-                          episodes={k: result.values(k) for k in EPISODE_KEYS})
+        episodes = {k: result.values(k) for k in EPISODE_KEYS}
+        if self.shaped_by is not None:
+            from avmc.envs.reach import EnvConfig
+            from avmc.experiments.optimum import mean_stiffness_e, shaped_returns
+            from avmc.llm.guidance import Guidance
+
+            optimum = read_result(root, OptimumJob(self.shaped_by.split("/")[1],
+                                                   self.configuration, 0, 0, 0))
+            n = EnvConfig(**env_config).n_nodes
+            episodes["shaped_return"] = shaped_returns(result, Guidance(**optimum.guidance), n)
+            episodes["kp_e_mean_n_per_m"] = mean_stiffness_e(result, n)
+        return EvalResult(summary=result.summary.to_dict(), episodes=episodes)
 
 
 def source_policy(root: Path, baseline: str | None, train: str | None, stage: int | None,
@@ -490,9 +566,38 @@ class Study:
         advisor = ({"llm": s.llm, "task": s.task, "model": s.llm_model,
                     "base_url": s.llm_base_url, "prompt": PROMPT_VERSION}
                    if METHODS[method][1] else None)
+        stage_start = (("shaped-optimum", scale.start_trials, scale.start_episodes)
+                       if METHODS[method][1] else ("config", 0, 0))
         return TrainJob(method, configuration, seed, scale.steps, scale.rollout_steps,
                         scale.n_envs, scale.eval_episodes, s.env_config, advisor,
-                        coordination_override)
+                        coordination_override, stage_start=stage_start)
+
+    def text_train(self, text: str, seed: int) -> TrainJob:
+        """``ours`` refined on TEXT_CONFIGURATION under one of TEXTS instead of the study's."""
+        job = self.train("ours", TEXT_CONFIGURATION, seed)
+        return replace(job, advisor={**job.advisor, "task": TEXTS[text]}, text=text)
+
+    def optimum(self, text: str) -> OptimumJob:
+        """eq. 9's and the text's shaped best constant gains (the diagnosis of a text)."""
+        s, scale = self.settings, self.scale
+        advisor = self.text_train(text, scale.seeds[0]).advisor
+        return OptimumJob(text, TEXT_CONFIGURATION, scale.start_trials, scale.start_episodes,
+                          scale.eval_episodes * len(scale.seeds), s.env_config, advisor)
+
+    def text_evaluation(self, text: str, seed: int) -> EvalJob:
+        """Held-out evaluation of a text's final policy, scored under eq. 9 and its R^LLM."""
+        return EvalJob(TEXT_CONFIGURATION, self.scale.eval_episodes, self.settings.env_config,
+                       train=self.text_train(text, seed).id, stage=STAGES[-1],
+                       shaped_by=self.optimum(text).id)
+
+    def text_jobs(self) -> list[Job]:
+        """"From text to behaviour": per text, its optimum job, trainings and evaluations."""
+        jobs: list[Job] = []
+        for text in TEXTS:
+            jobs.append(self.optimum(text))
+            for seed in self.scale.seeds:
+                jobs += [self.text_train(text, seed), self.text_evaluation(text, seed)]
+        return jobs
 
     def evaluation(self, method: str, configuration: str, seed: int | None = None,
                    stage: int | None = None) -> EvalJob:
@@ -562,6 +667,7 @@ class Study:
                         jobs.append(self.family_train(family, method, seed))
                         jobs.append(self.family_evaluation(family, method, seed))
         jobs += self.certifications()
+        jobs += self.text_jobs()
         return jobs
 
     def schedules(self) -> list[ScheduleJob]:

@@ -1,12 +1,16 @@
-"""The best constant gains (best-fixed): CMA-ES over the action box, on training scenarios.
+"""The best constant gains: CMA-ES over the action box, on training scenarios.
 
 The objective is the mean return of one constant action over ``episodes_per_trial`` training
-scenarios; the first trial is the hand-tuned gains. Needs the ``tune`` extra (optuna, cmaes).
+scenarios: the eq. 9 return (best-fixed), or with a Guidance the shaped return R^LLM of eq. 11
+(the *shaped optimum*: where the task text moves the best constant gains, searched inside the
+Guidance's gain priors). The first trial is the hand-tuned gains, or ``start`` if given (the
+search then starts there with a step of 0.3). Needs the ``tune`` extra (optuna, cmaes).
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
@@ -15,23 +19,37 @@ from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.episode import run_episode
 from avmc.evaluation.fixed_gains import constant_policy, hand_tuned_action
+from avmc.llm.guidance import Guidance
+from avmc.llm.shaping import episode_penalty, prior_action_bounds
 from avmc.robot.scenario import sample_scenarios
 
 __all__ = ["mean_return", "tune_fixed_gains"]
 
+START_STEP = 0.3  # CMA-ES's initial step (action units) when the search starts at ``start``
 
-def mean_return(env: ReachEnv, action: np.ndarray, scenarios) -> float:
-    """Mean eq. 9 return of a constant action over ``scenarios``."""
+
+def mean_return(env: ReachEnv, action: np.ndarray, scenarios,
+                guidance: Guidance | None = None) -> float:
+    """Mean return of a constant action over ``scenarios``: eq. 9, or eq. 11 under
+    ``guidance``."""
     policy = constant_policy(action)
-    return float(np.mean([run_episode(env, policy, s).reward.sum() for s in scenarios]))
+    returns = []
+    for scenario in scenarios:
+        trace = run_episode(env, policy, scenario)
+        penalty = 0.0 if guidance is None else episode_penalty(trace, guidance,
+                                                                env.config.n_nodes)
+        returns.append(trace.reward.sum() - penalty)
+    return float(np.mean(returns))
 
 
 def tune_fixed_gains(
     configuration: str, trials: int, seed: int = 0, episodes_per_trial: int = 8,
-    env_config: dict | None = None,
+    env_config: dict | None = None, guidance: Guidance | None = None,
+    start: np.ndarray | None = None,
 ) -> dict:
-    """Search the action box for the best constant action (CMA-ES via optuna) on training
-    scenarios; returns a record with the action, the gains and the search's history."""
+    """Search the action box (within ``guidance``'s gain priors) for the best constant action
+    (CMA-ES via optuna) on training scenarios; returns a record with the action, the gains and
+    the search's history."""
     try:
         import optuna
     except ImportError:  # pragma: no cover - an install without the extra
@@ -43,14 +61,22 @@ def tune_fixed_gains(
     box = env.gain_box
     scenarios = sample_scenarios(episodes_per_trial, seed, "train", env.distribution)
     names = box.action_names()
-    sampler = optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    low, high = prior_action_bounds(guidance, box)
+    first = hand_tuned_action(box) if start is None else np.asarray(start, dtype=float)
+    x0 = {n: float(v) for n, v in zip(names, np.clip(first, low, high), strict=True)}
+    with warnings.catch_warnings():  # x0/sigma0: deprecated in optuna 4.9, kept until 6
+        warnings.simplefilter("ignore", FutureWarning)
+        sampler = optuna.samplers.CmaEsSampler(
+            x0=x0 if start is not None else None, sigma0=START_STEP if start is not None else None,
+            seed=seed, warn_independent_sampling=False)
     study = optuna.create_study(direction="maximize", sampler=sampler)
-    study.enqueue_trial({n: float(v) for n, v in zip(names, hand_tuned_action(box), strict=True)})
-    start = time.perf_counter()
+    study.enqueue_trial(x0)
+    started = time.perf_counter()
 
     def objective(trial) -> float:
-        action = np.array([trial.suggest_float(n, -1.0, 1.0) for n in names])
-        return mean_return(env, action, scenarios)
+        action = np.array([trial.suggest_float(n, float(lo), float(hi))
+                           for n, lo, hi in zip(names, low, high, strict=True)])
+        return mean_return(env, action, scenarios, guidance)
 
     study.optimize(objective, n_trials=trials)
     best = np.array([study.best_params[n] for n in names])
@@ -66,7 +92,9 @@ def tune_fixed_gains(
         "trials": trials,
         "episodes_per_trial": episodes_per_trial,
         "seed": seed,
-        "sampler": "optuna CmaEsSampler (first trial: hand-tuned gains)",
-        "wall_time_s": time.perf_counter() - start,
+        "objective": "eq. 9" if guidance is None else "eq. 11 (shaped by the Guidance)",
+        "sampler": "optuna CmaEsSampler (first trial: "
+                   + ("hand-tuned gains)" if start is None else "the given start)"),
+        "wall_time_s": time.perf_counter() - started,
         "history": [t.value for t in study.trials],
     }

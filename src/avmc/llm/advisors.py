@@ -38,14 +38,20 @@ from avmc.llm.guidance import (
 )
 
 __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LABEL",
-           "default_cache_dir", "DEFAULT_MODEL", "load_prompt", "make_advisor", "OfflineAdvisor",
-           "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
+           "default_cache_dir", "DEFAULT_MODEL", "HOLD_FRACTION", "load_prompt", "make_advisor",
+           "OfflineAdvisor", "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
 
 PROMPT_VERSION = "advisor-v1"
 OFFLINE_MODEL = "rules+reader(all-MiniLM-L6-v2)"
 PRIORITY_FLOOR = 0.02  # a priority of 0 (--priority safety) would put a threshold at infinity
 DEFAULT_MODEL = "gpt-4o"
-BASE_WEIGHT = 0.05  # lambda of a label at equal cue priorities: ~ the error term at 0.22 m
+# lambda of a label at equal cue priorities (0.45 for a label the task puts first). Measured
+# (docs/advisor.md, "From text to behaviour"): at 0.05 the safety text's shaped optimum moved
+# from eq. 9's by less than the seed-to-seed spread of what PPO learns; at 0.15 it moves clearly
+BASE_WEIGHT = 0.15
+# hysteresis: a label that was on stays on until its metric falls below this share of its
+# threshold (a stage is not trained unshaped because peak F_rep dipped just under F*)
+HOLD_FRACTION = 0.25
 CUE_OF_LABEL = {"unsafe": "safety", "rigid": "compliance", "inefficient": "efficiency"}
 
 
@@ -216,6 +222,17 @@ class OfflineAdvisor:
         readings = load_reader().read_many(tasks)
         return [(r.priorities, "neutral" if r.unsure else "task", asdict(r)) for r in readings]
 
+    @staticmethod
+    def _fires(label: str, e: dict, thresholds: Thresholds, share: float) -> bool:
+        """Whether held-out metrics ``e`` show ``label``, its thresholds scaled by ``share``."""
+        if label == "unsafe":
+            return e["peak_force_n"] >= share * thresholds.force_n
+        if label == "rigid":
+            return (e["kp_e_mean_n_per_m"] >= share * thresholds.stiffness_n_per_m
+                    or e["oscillation_count"] > 4 * share or e["overshoot_m"] > 0.02 * share)
+        return (not math.isfinite(e["reach_time_s"])
+                or e["reach_time_s"] > share * thresholds.time_s or e["success_rate"] < 0.9)
+
     def guidance(self, task: str, feedback: Feedback | None, cues: dict[str, float] | None = None,
                  source: str = "task", reading: dict | None = None) -> tuple[Guidance, dict]:
         if cues is None:
@@ -237,14 +254,10 @@ class OfflineAdvisor:
         else:
             e = feedback.evaluation
             previous = feedback.previous
-            labels = {
-                "unsafe": e["peak_force_n"] >= thresholds.force_n,
-                "rigid": (e["kp_e_mean_n_per_m"] >= thresholds.stiffness_n_per_m
-                          or e["oscillation_count"] > 4 or e["overshoot_m"] > 0.02),
-                "inefficient": (not math.isfinite(e["reach_time_s"])
-                                or e["reach_time_s"] > thresholds.time_s
-                                or e["success_rate"] < 0.9),
-            }
+            labels = {label: self._fires(label, e, thresholds, 1.0) or (
+                          previous is not None and previous.labels[label]
+                          and self._fires(label, e, thresholds, HOLD_FRACTION))
+                      for label in LABELS}
             rules = {
                 "unsafe": f"held-out peak F_rep {e['peak_force_n']:.1f} N vs F* "
                           f"{thresholds.force_n:.1f} N",
@@ -256,6 +269,10 @@ class OfflineAdvisor:
                                f"{thresholds.time_s:.2f} s, success {e['success_rate']:.2f} "
                                f"(< 0.9)",
             }
+            for label in LABELS:
+                if labels[label] and not self._fires(label, e, thresholds, 1.0):
+                    rules[label] += f"; held (on before, metric above {HOLD_FRACTION:g} x its " \
+                                    "threshold)"
             for label in LABELS:  # a label that persists and still fires often: weigh it more
                 if labels[label] and previous is not None and previous.labels[label]:
                     rate = e.get(f"rate_{label}", 0.0)

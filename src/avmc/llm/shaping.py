@@ -16,11 +16,13 @@ import gymnasium as gym
 import numpy as np
 
 from avmc.control.gains import GainBox
+from avmc.envs.observation import ObservationLayout
+from avmc.evaluation.episode import EpisodeTrace
 from avmc.evaluation.metrics import SUCCESS_RADIUS_M
 from avmc.llm.guidance import LABELS, Guidance, Thresholds
 
-__all__ = ["clip_to_priors", "gain_limits", "predicates", "prior_action_bounds", "ShapedReward",
-           "shaping_penalty"]
+__all__ = ["clip_to_priors", "episode_penalty", "gain_limits", "predicates", "prior_action_bounds",
+           "ShapedReward", "shaping_penalty"]
 
 
 def predicates(
@@ -44,6 +46,30 @@ def shaping_penalty(indicators: dict[str, bool], guidance: Guidance) -> dict[str
     """lambda_label * 1{predicate} for each present label (eq. 11); 0 for absent ones."""
     return {label: (guidance.weights[label] if guidance.labels[label] and indicators[label]
                     else 0.0) for label in LABELS}
+
+
+def episode_penalty(trace: EpisodeTrace, guidance: Guidance, n_nodes: int) -> float:
+    """Sum over an episode of eq. 11's penalties, from its trace: what :class:`ShapedReward`
+    subtracts from the eq. 9 return (a test holds the two equal). With ``control_every`` > 1 the
+    wrapper judges once per env step, as here."""
+    steps = len(trace.reward)
+    if trace.unstable:  # the aborted last step is not judged (the wrapper skips it)
+        steps -= 1
+    if steps <= 0:
+        return 0.0
+    t = guidance.thresholds
+    layout = ObservationLayout(n_nodes)
+    velocity = trace.observations[1 : steps + 1, layout.velocity(layout.end_effector)]
+    speed = np.linalg.norm(velocity, axis=1)
+    error, force = trace.error_m[:steps], trace.force_rep_n[:steps]
+    fires = {
+        "rigid": (trace.gains[:steps, n_nodes - 1] >= t.stiffness_n_per_m)
+                 | ((error < SUCCESS_RADIUS_M) & (speed >= t.speed_m_s)),
+        "unsafe": force >= t.force_n,
+        "inefficient": (trace.time_s[:steps] >= t.time_s) & (error >= SUCCESS_RADIUS_M),
+    }
+    return float(sum(guidance.weights[label] * np.count_nonzero(fires[label])
+                     for label in LABELS if guidance.labels[label]))
 
 
 def gain_limits(box: GainBox) -> dict[str, tuple[float, float]]:

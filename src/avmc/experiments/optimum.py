@@ -1,0 +1,65 @@
+"""How far a task text moves the best constant gains: eq. 9's optimum beside the shaped one.
+
+For a Guidance (Stage 1's, read from the text), the *shaped optimum* is the constant action
+that maximises the shaped return R^LLM (eq. 11) on training scenarios, searched by CMA-ES from
+eq. 9's best-fixed gains within the Guidance's gain priors (:func:`avmc.experiments.tuning.
+tune_fixed_gains`). Both are then played on held-out scenarios and scored under both rewards.
+If the two optima coincide, no learner can show the text in its behaviour; if they differ, the
+trained policy should sit near the shaped one (docs/advisor.md, "From text to behaviour").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from avmc.envs.reach import EnvConfig
+from avmc.envs.readings import reading_of
+from avmc.evaluation.evaluate import Evaluation, evaluate
+from avmc.evaluation.fixed_gains import constant_policy, fixed_gain_action, load_fixed_gains
+from avmc.llm.guidance import Guidance
+from avmc.llm.shaping import episode_penalty
+
+__all__ = ["OPTIMUM_KEYS", "diagnose_guidance", "mean_stiffness_e", "shaped_returns"]
+
+# the per-episode values a diagnosis keeps for each controller
+OPTIMUM_KEYS = ("peak_force_n", "reach_time_s", "final_error_m", "success", "episode_return")
+
+
+def shaped_returns(evaluation: Evaluation, guidance: Guidance, n_nodes: int) -> list[float]:
+    """R^LLM (eq. 11) of each evaluated episode: its eq. 9 return less the shaping penalties."""
+    return [float(trace.reward.sum() - episode_penalty(trace, guidance, n_nodes))
+            for trace in evaluation.traces]
+
+
+def mean_stiffness_e(evaluation: Evaluation, n_nodes: int) -> list[float]:
+    """The mean Kp_E of each evaluated episode [N/m]."""
+    return [float(np.nanmean(trace.gains[:, n_nodes - 1])) for trace in evaluation.traces]
+
+
+def diagnose_guidance(guidance: Guidance, env: EnvConfig, trials: int, episodes_per_trial: int,
+                      episodes: int, search_seed: int = 1, eval_seed: int = 0) -> dict:
+    """eq. 9's best-fixed gains and the shaped optimum of ``guidance``, each evaluated on
+    ``episodes`` held-out scenarios: gains, per-episode metrics and returns under both rewards."""
+    from avmc.experiments.tuning import tune_fixed_gains
+
+    box = env.gain_box()
+    best = fixed_gain_action(load_fixed_gains(None, env.configuration,
+                                              reading_of(env.model_dump())), box, "best-fixed")
+    search = tune_fixed_gains(env.configuration, trials, search_seed, episodes_per_trial,
+                              env.model_dump(), guidance=guidance, start=best)
+    record: dict = {"guidance": guidance.model_dump(mode="json"), "search": {
+        k: search[k] for k in ("train_mean_return", "trials", "episodes_per_trial", "seed",
+                               "wall_time_s")}, "controllers": {}}
+    for name, action in (("best-fixed", best), ("shaped-optimum", np.array(search["action"]))):
+        result = evaluate(constant_policy(action), env.model_dump(), episodes, eval_seed)
+        gains = box.to_gains(action)
+        values = np.concatenate([gains.stiffness_n_per_m, gains.damping_n_s_per_m,
+                                 gains.coordination])
+        record["controllers"][name] = {
+            "action": [float(a) for a in action],
+            "gains": dict(zip(box.action_names(), values.tolist(), strict=True)),
+            "summary": result.summary.to_dict(),
+            "episodes": {k: result.values(k) for k in OPTIMUM_KEYS},
+            "shaped_return": shaped_returns(result, guidance, env.n_nodes),
+        }
+    return record
