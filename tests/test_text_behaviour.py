@@ -92,6 +92,21 @@ def test_refinement_records_and_reuses_its_start(tmp_path):
         StageStart("anywhere")
 
 
+def test_shaped_optimum_command_writes_both_optima(tmp_path, capsys):
+    assert main(["shaped-optimum", "--task", "never press on the obstacle", "--nodes", "E",
+                 "--trials", "2", "--episodes-per-trial", "1", "--episodes", "2", "--out",
+                 str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "optimum.json").read_text())
+    assert set(record["controllers"]) == {"best-fixed", "shaped-optimum"}
+    for controller in record["controllers"].values():
+        assert len(controller["shaped_return"]) == 2
+        # R^LLM never exceeds eq. 9's return: the shaping only subtracts
+        assert all(s <= r + 1e-6 for s, r in zip(controller["shaped_return"],
+                                                  controller["episodes"]["episode_return"],
+                                                  strict=True))
+    assert "shaped-optimum" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_opposite_texts_refine_into_opposite_behaviour(tmp_path):
     """`avmc refine` under a safety-first and a speed-first text of one scene: the safety

@@ -242,6 +242,40 @@ def cmd_tune_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_shaped_optimum(args: argparse.Namespace) -> int:
+    from avmc.envs.reach import EnvConfig
+    from avmc.evaluation.records import write_json
+    from avmc.evaluation.stats import Summary
+    from avmc.experiments.optimum import diagnose_guidance
+
+    env = EnvConfig(**env_overrides(args), configuration=args.nodes)
+    if not args.task.strip():
+        raise UsageError("--task must describe the task")
+    call = _make_advisor(args, env).advise(args.task, None, 1)
+    out = _out_dir(args.out)
+    record = diagnose_guidance(call.parsed(), env, args.trials, args.episodes_per_trial,
+                               args.episodes, search_seed=args.seed + 1, eval_seed=args.seed)
+    record["task"] = args.task
+    path = write_json(out / "optimum.json", record)
+    print(f"{env.configuration}, {args.episodes} held-out episodes; R^LLM under Stage 1's "
+          f"Guidance of the task")
+    print("controller       Kp_E (N/m)  Kd_E (N s/m)  peak F_rep (N)  reach (s)  final error (m)"
+          "  success  eq. 9 return  shaped return")
+    for name, c in record["controllers"].items():
+        e = c["episodes"]
+
+        def mean(key: str, values=e) -> float:
+            return Summary.of([float("nan") if v is None else v for v in values[key]]).mean
+
+        shaped = Summary.of(c["shaped_return"])
+        print(f"{name:<16} {c['gains']['Kp_E']:>10.0f}  {c['gains']['Kd_E']:>12.1f}  "
+              f"{mean('peak_force_n'):>14.1f}  {mean('reach_time_s'):>9.3f}  "
+              f"{mean('final_error_m'):>15.4f}  {mean('success'):>7.2f}  "
+              f"{mean('episode_return'):>12.2f}  {shaped.text(digits=2)}")
+    print(f"-> {path}")
+    return 0
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from avmc.envs.reach import ReachEnv
     from avmc.evaluation.records import prepare_output_file
@@ -616,6 +650,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-trial", type=_positive_int, default=8)
     run_options(p, "output folder (best_fixed.json)")
     p.set_defaults(func=cmd_tune_baseline)
+
+    p = sub.add_parser("shaped-optimum",
+                       help="the best constant gains under a task's shaped reward (eq. 11) "
+                            "beside eq. 9's best-fixed, held-out")
+    llm_options(p)
+    env_options(p, nodes_default="E")
+    p.add_argument("--trials", type=_positive_int, default=60, help="CMA-ES trials")
+    p.add_argument("--episodes-per-trial", type=_positive_int, default=32,
+                   help="training scenarios per trial")
+    p.add_argument("--episodes", type=_positive_int, default=30, help="held-out episodes")
+    run_options(p, "output folder (optimum.json)")
+    p.set_defaults(func=cmd_shaped_optimum)
 
     p = sub.add_parser("train", help="train PPO or Lyapunov PPO (one run per seed)")
     env_options(p)

@@ -277,13 +277,14 @@ class OptimumResult(BaseModel):
 
 @dataclass(frozen=True)
 class OptimumJob(Job):
-    """How far a text moves the best constant gains (experiments/optimum.py): Stage 1's
+    """How far a task text moves the best constant gains (experiments/optimum.py): Stage 1's
     Guidance for the text, eq. 9's best-fixed and the shaped optimum, held-out."""
 
     kind = "optimum"
     Result = OptimumResult
 
-    text: str  # a TEXTS name
+    name: str  # a TEXTS name, or "task": the study's own task
+    task: str
     configuration: str
     trials: int
     episodes_per_trial: int
@@ -293,14 +294,20 @@ class OptimumJob(Job):
 
     @property
     def id(self) -> str:
-        return f"optimum/{self.text}/{self.configuration}"
+        return f"optimum/{self.name}/{self.configuration}"
+
+    @classmethod
+    def of_id(cls, job_id: str) -> OptimumJob:
+        """A stand-in with the id only, to read a finished job's result by its id."""
+        _, name, configuration = job_id.split("/")
+        return cls(name, "", configuration, 0, 0, 0)
 
     def run(self, folder: Path, root: Path) -> OptimumResult:
         from avmc.envs.reach import EnvConfig
         from avmc.experiments.optimum import diagnose_guidance
 
         env = EnvConfig(**{**self.env, "configuration": self.configuration})
-        call = study_advisor(self.advisor or {}, env).advise(TEXTS[self.text], None, 1)
+        call = study_advisor(self.advisor or {}, env).advise(self.task, None, 1)
         call.save(folder / "advisor.json")
         record = diagnose_guidance(call.parsed(), env, self.trials, self.episodes_per_trial,
                                    self.episodes, search_seed=EVAL_SEED + 1, eval_seed=EVAL_SEED)
@@ -346,8 +353,7 @@ class EvalJob(Job):
             from avmc.experiments.optimum import mean_stiffness_e, shaped_returns
             from avmc.llm.guidance import Guidance
 
-            optimum = read_result(root, OptimumJob(self.shaped_by.split("/")[1],
-                                                   self.configuration, 0, 0, 0))
+            optimum = read_result(root, OptimumJob.of_id(self.shaped_by))
             n = EnvConfig(**env_config).n_nodes
             episodes["shaped_return"] = shaped_returns(result, Guidance(**optimum.guidance), n)
             episodes["kp_e_mean_n_per_m"] = mean_stiffness_e(result, n)
@@ -578,11 +584,15 @@ class Study:
         return replace(job, advisor={**job.advisor, "task": TEXTS[text]}, text=text)
 
     def optimum(self, text: str) -> OptimumJob:
-        """eq. 9's and the text's shaped best constant gains (the diagnosis of a text)."""
+        """eq. 9's and the text's shaped best constant gains (the diagnosis of a text); "task":
+        the study's own task, on the configuration of its heatmaps."""
         s, scale = self.settings, self.scale
-        advisor = self.text_train(text, scale.seeds[0]).advisor
-        return OptimumJob(text, TEXT_CONFIGURATION, scale.start_trials, scale.start_episodes,
-                          scale.eval_episodes * len(scale.seeds), s.env_config, advisor)
+        advisor = self.text_train("safety", scale.seeds[0]).advisor
+        task, configuration = ((s.task, HEATMAP_CONFIGURATION) if text == "task"
+                               else (TEXTS[text], TEXT_CONFIGURATION))
+        return OptimumJob(text, task, configuration, scale.start_trials, scale.start_episodes,
+                          scale.eval_episodes * len(scale.seeds), s.env_config,
+                          {**advisor, "task": task})
 
     def text_evaluation(self, text: str, seed: int) -> EvalJob:
         """Held-out evaluation of a text's final policy, scored under eq. 9 and its R^LLM."""
@@ -592,7 +602,7 @@ class Study:
 
     def text_jobs(self) -> list[Job]:
         """"From text to behaviour": per text, its optimum job, trainings and evaluations."""
-        jobs: list[Job] = []
+        jobs: list[Job] = [self.optimum("task")]
         for text in TEXTS:
             jobs.append(self.optimum(text))
             for seed in self.scale.seeds:

@@ -69,10 +69,53 @@ def _ratio_verdict(a: list[np.ndarray], b: list[np.ndarray], ratio: float) -> tu
     return verdict, f"{ours}; {test} against {ratio:g} ×; seeds {ok}/{n}"
 
 
+def _optimum_rows(label: str, optimum) -> list[str]:
+    """Table rows of an OptimumJob's best-fixed and shaped optimum."""
+    rows = []
+    for name in ("best-fixed", "shaped-optimum"):
+        c = optimum.controllers[name]
+        e = {k: np.array([np.nan if v is None else v for v in vals], dtype=float)
+             for k, vals in c["episodes"].items()}
+        rows.append(f"| {label} | {name} | {c['gains']['Kp_E']:.0f} | "
+                    f"{_cell(e['peak_force_n'], 1)} | {_cell(e['reach_time_s'], 3)} | "
+                    f"{_cell(e['final_error_m'], 4)} | {_cell(e['success'], 2)} | "
+                    f"{_cell(np.array(c['shaped_return']), 2)} |")
+    return rows
+
+
+def task_rows(root: Path, study: Study) -> list[str]:
+    """The study's own task: its shaped optimum on the heatmap configuration beside the
+    trained methods' final policies (no shaped return for those: the study does not score it)."""
+    from avmc.experiments.study import HEATMAP_CONFIGURATION
+
+    optimum = study.result(root, study.optimum("task"))
+    if optimum is None:
+        return ["The study's own task: its shaped-optimum job is missing."]
+    g = optimum.guidance
+    lines = [f"The study's own task on {HEATMAP_CONFIGURATION} (λ unsafe "
+             f"{g['weights']['unsafe']:.3f}, F* {g['thresholds']['force_n']:.1f} N): how far "
+             "its text moves the best constant gains, and where the trained policies ended.", "",
+             "| task | controller | Kp_E (N/m) | peak F_rep (N) | reach time (s) | final error "
+             "(m) | success | shaped return |", "|---|---|---|---|---|---|---|---|"]
+    lines += _optimum_rows("study task", optimum)
+    for method in ("ours", "ppo"):
+        parts = {k: [] for k in ("peak_force_n", "reach_time_s", "final_error_m", "success")}
+        for job in study.evaluations(method, HEATMAP_CONFIGURATION):
+            result = study.result(root, job)
+            if result is not None:
+                for k in parts:
+                    parts[k].append(result.values(k))
+        v = {k: _pooled(p) for k, p in parts.items()}
+        lines.append(f"| study task | {method} (final, {len(parts['success'])} seeds) | – | "
+                     f"{_cell(v['peak_force_n'], 1)} | {_cell(v['reach_time_s'], 3)} | "
+                     f"{_cell(v['final_error_m'], 4)} | {_cell(v['success'], 2)} | – |")
+    return lines
+
+
 def text_section(root: Path, study: Study, figure: str) -> list[str]:
     """The markdown lines of the section (``figure``: the figure's path under the study)."""
     root = Path(root)
-    lines = ["## From text to behaviour", "",
+    lines = ["## From text to behaviour", ""] + task_rows(root, study) + ["",
              f"One scene (the paper's), one text per priority; `ours` refined under each on "
              f"{TEXT_CONFIGURATION} with the study's seeds and budget, Stage 1 starting at the "
              "text's shaped optimum (the best constant gains under its R^LLM, eq. 11). Held-out "
@@ -97,19 +140,13 @@ def text_section(root: Path, study: Study, figure: str) -> list[str]:
     for text, optimum in optima.items():
         if optimum is None:
             continue
-        for name in ("best-fixed", "shaped-optimum"):
-            c = optimum.controllers[name]
-            e = {k: np.array([np.nan if v is None else v for v in vals], dtype=float)
-                 for k, vals in c["episodes"].items()}
-            lines.append(f"| {text} | {name} | {c['gains']['Kp_E']:.0f} | "
-                         f"{_cell(e['peak_force_n'], 1)} | {_cell(e['reach_time_s'], 3)} | "
-                         f"{_cell(e['final_error_m'], 4)} | {_cell(e['success'], 2)} | "
-                         f"{_cell(np.array(c['shaped_return']), 2)} |")
+        lines += _optimum_rows(text, optimum)
         v = {k: _pooled(_policy_values(root, study, text, k)) for k in
              ("kp_e_mean_n_per_m", "peak_force_n", "reach_time_s", "final_error_m", "success",
               "shaped_return")}
         n = len(_policy_values(root, study, text, "peak_force_n"))
-        lines.append(f"| {text} | ours, {n} seeds | {_cell(v['kp_e_mean_n_per_m'], 0)} | "
+        seeds = f"{n} seed{'s' if n != 1 else ''}"
+        lines.append(f"| {text} | ours ({seeds}) | {_cell(v['kp_e_mean_n_per_m'], 0)} | "
                      f"{_cell(v['peak_force_n'], 1)} | {_cell(v['reach_time_s'], 3)} | "
                      f"{_cell(v['final_error_m'], 4)} | {_cell(v['success'], 2)} | "
                      f"{_cell(v['shaped_return'], 2)} |")

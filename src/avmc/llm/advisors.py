@@ -41,7 +41,7 @@ __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LA
            "default_cache_dir", "DEFAULT_MODEL", "HOLD_FRACTION", "load_prompt", "make_advisor",
            "OfflineAdvisor", "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
 
-PROMPT_VERSION = "advisor-v1"
+PROMPT_VERSION = "advisor-v2"  # v2: the Guidance decides Stage 1's start
 OFFLINE_MODEL = "rules+reader(all-MiniLM-L6-v2)"
 PRIORITY_FLOOR = 0.02  # a priority of 0 (--priority safety) would put a threshold at infinity
 DEFAULT_MODEL = "gpt-4o"
@@ -49,6 +49,13 @@ DEFAULT_MODEL = "gpt-4o"
 # (docs/advisor.md, "From text to behaviour"): at 0.05 the safety text's shaped optimum moved
 # from eq. 9's by less than the seed-to-seed spread of what PPO learns; at 0.15 it moves clearly
 BASE_WEIGHT = 0.15
+# a threshold at priority p is its value at equal priorities / (3p)^THRESHOLD_EXPONENT. With
+# 0.5 a task that puts safety first (p ~ 0.95) got F* ~ 12 N, above what eq. 9's best-fixed
+# presses on most scenarios, so "never press" left pressing at 10 N free (docs/advisor.md)
+THRESHOLD_EXPONENT = 1.0
+# K* at equal priorities: twice eq. 9's best-fixed Kp_E (214 N/m on E); at 800 N/m a
+# compliance-first text's K* (462 N/m) lay above any stiffness the arm uses and never fired
+STIFFNESS_AT_EQUAL_N_PER_M = 400.0
 # hysteresis: a label that was on stays on until its metric falls below this share of its
 # threshold (a stage is not trained unshaped because peak F_rep dipped just under F*)
 HOLD_FRACTION = 0.25
@@ -240,10 +247,10 @@ class OfflineAdvisor:
         n = len(cues)
 
         def scale(cue: str) -> float:  # a cue at priority 1/3 keeps the default threshold
-            return (n * max(cues[cue], PRIORITY_FLOOR)) ** 0.5
+            return (n * max(cues[cue], PRIORITY_FLOOR)) ** THRESHOLD_EXPONENT
 
         # K*, F* and t* shrink as their cue grows (the clamps bound them)
-        thresholds = Thresholds(stiffness_n_per_m=800.0 / scale("compliance"),
+        thresholds = Thresholds(stiffness_n_per_m=STIFFNESS_AT_EQUAL_N_PER_M / scale("compliance"),
                                 force_n=20.0 / scale("safety"), time_s=0.5 / scale("efficiency"))
         weights = {label: BASE_WEIGHT * n * cues[CUE_OF_LABEL[label]] for label in LABELS}
         rules: dict[str, str] = {}
