@@ -58,7 +58,7 @@ class StageStart:
     def __post_init__(self) -> None:
         if self.mode not in START_MODES:
             raise InputError(f"unknown start {self.mode!r}; allowed: {', '.join(START_MODES)}")
-        if self.trials < 1 or self.episodes < 1:
+        if self.mode == "shaped-optimum" and (self.trials < 1 or self.episodes < 1):
             raise InputError("the shaped-optimum search needs >= 1 trial and >= 1 episode")
 
 
