@@ -94,12 +94,12 @@ def _report_section(report: str, heading: str) -> list[str]:
 
 
 STUDY_SECTIONS = {"readings": "Readings of the paper", "headroom": "Adaptation headroom",
-                  "certificate": "Stability certificate"}
+                  "certificate": "Stability certificate", "text": "From text to behaviour"}
 
 
 def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
     """Replace the marked sections ``<scale> claims`` and, where the page has them,
-    ``<scale> readings|headroom|certificate`` of ``path`` with those of each finished study
+    ``<scale> readings|headroom|certificate|text`` of ``path`` with those of each finished study
     (scale name -> study folder)."""
     path = Path(path)
     text = path.read_text()
