@@ -75,6 +75,17 @@ def test_a_label_is_held_until_its_metric_is_well_inside_its_threshold():
     assert not unsafe_at(0.9 * f_star, unlabelled)  # not on before: not turned on under F*
 
 
+def test_every_task_still_asks_the_arm_to_arrive():
+    """A safety-first reading keeps an inefficient label that fires before the episode ends."""
+    from avmc.llm.advisors import ARRIVAL_WEIGHT, LATEST_ARRIVAL_S
+
+    advisor = OfflineAdvisor(gain_limits(EnvConfig(configuration="E").gain_box()),
+                             priority={"safety": 1.0, "compliance": 0.0, "efficiency": 0.0})
+    g = advisor.advise("any", None, 1).parsed()
+    assert g.thresholds.time_s <= LATEST_ARRIVAL_S < EnvConfig().episode_steps / 240.0
+    assert g.weights["inefficient"] >= ARRIVAL_WEIGHT and g.labels["inefficient"]
+
+
 def test_refinement_records_and_reuses_its_start(tmp_path):
     from avmc.experiments.refine import _stage_one_config
 

@@ -56,6 +56,11 @@ THRESHOLD_EXPONENT = 1.0
 # K* at equal priorities: twice eq. 9's best-fixed Kp_E (214 N/m on E); at 800 N/m a
 # compliance-first text's K* (462 N/m) lay above any stiffness the arm uses and never fired
 STIFFNESS_AT_EQUAL_N_PER_M = 400.0
+# every task is a reach: whatever the priorities, an arm still 0.12 m off at 1.5 s (of the 2.5 s
+# episode) is inefficient, with at least this weight. Without it a safety-first text's t* sat
+# at the episode's end and its shaped optimum stopped short of the target on 4-6-E
+LATEST_ARRIVAL_S = 1.5
+ARRIVAL_WEIGHT = 0.05
 # hysteresis: a label that was on stays on until its metric falls below this share of its
 # threshold (a stage is not trained unshaped because peak F_rep dipped just under F*)
 HOLD_FRACTION = 0.25
@@ -251,8 +256,10 @@ class OfflineAdvisor:
 
         # K*, F* and t* shrink as their cue grows (the clamps bound them)
         thresholds = Thresholds(stiffness_n_per_m=STIFFNESS_AT_EQUAL_N_PER_M / scale("compliance"),
-                                force_n=20.0 / scale("safety"), time_s=0.5 / scale("efficiency"))
+                                force_n=20.0 / scale("safety"),
+                                time_s=min(0.5 / scale("efficiency"), LATEST_ARRIVAL_S))
         weights = {label: BASE_WEIGHT * n * cues[CUE_OF_LABEL[label]] for label in LABELS}
+        weights["inefficient"] = max(weights["inefficient"], ARRIVAL_WEIGHT)
         rules: dict[str, str] = {}
         if feedback is None:
             labels = {label: True for label in LABELS}
