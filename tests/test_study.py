@@ -107,7 +107,9 @@ def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     rest = process.communicate(timeout=60)[0]
     assert process.returncode == 130 and time.time() - start < 20
     assert "interrupted" in rest and "rerun the same command to resume" in rest
-    assert "started " not in rest  # nothing new was started after the interrupt
+    # the scheduler may hand the worker that just finished its next job before the signal
+    # lands (one line at most); nothing else starts, and nothing finishes afterwards (below)
+    assert rest.count("started ") <= 1
     finished = sorted(p.parent for p in (out / "jobs").rglob("result.json"))
     time.sleep(3)
     assert sorted(p.parent for p in (out / "jobs").rglob("result.json")) == finished
