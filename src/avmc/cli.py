@@ -262,16 +262,13 @@ def cmd_shaped_optimum(args: argparse.Namespace) -> int:
     print("controller       Kp_E (N/m)  Kd_E (N s/m)  peak F_rep (N)  reach (s)  final error (m)"
           "  success  eq. 9 return  shaped return")
     for name, c in record["controllers"].items():
-        e = c["episodes"]
-
-        def mean(key: str, values=e) -> float:
-            return Summary.of([float("nan") if v is None else v for v in values[key]]).mean
-
-        shaped = Summary.of(c["shaped_return"])
+        mean = {k: Summary.of([float("nan") if v is None else v for v in values]).mean
+                for k, values in c["episodes"].items()}
         print(f"{name:<16} {c['gains']['Kp_E']:>10.0f}  {c['gains']['Kd_E']:>12.1f}  "
-              f"{mean('peak_force_n'):>14.1f}  {mean('reach_time_s'):>9.3f}  "
-              f"{mean('final_error_m'):>15.4f}  {mean('success'):>7.2f}  "
-              f"{mean('episode_return'):>12.2f}  {shaped.text(digits=2)}")
+              f"{mean['peak_force_n']:>14.1f}  {mean['reach_time_s']:>9.3f}  "
+              f"{mean['final_error_m']:>15.4f}  {mean['success']:>7.2f}  "
+              f"{mean['episode_return']:>12.2f}  "
+              f"{Summary.of(c['shaped_return']).text(digits=2)}")
     print(f"-> {path}")
     return 0
 
@@ -626,6 +623,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- the parser
 def build_parser() -> argparse.ArgumentParser:
+    from avmc.experiments.start import START_MODES, StageStart
+
     parser = _Parser(prog="avmc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -656,8 +655,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "beside eq. 9's best-fixed, held-out")
     llm_options(p)
     env_options(p, nodes_default="E")
-    p.add_argument("--trials", type=_positive_int, default=60, help="CMA-ES trials")
-    p.add_argument("--episodes-per-trial", type=_positive_int, default=32,
+    p.add_argument("--trials", type=_positive_int, default=StageStart.trials,
+                   help="CMA-ES trials")
+    p.add_argument("--episodes-per-trial", type=_positive_int, default=StageStart.episodes,
                    help="training scenarios per trial")
     p.add_argument("--episodes", type=_positive_int, default=30, help="held-out episodes")
     run_options(p, "output folder (optimum.json)")
@@ -706,12 +706,12 @@ def build_parser() -> argparse.ArgumentParser:
     training_options(p, algo_default="lyapunov-ppo")
     p.add_argument("--stages", type=_positive_int, default=3)
     p.add_argument("--eval-episodes", type=_positive_int, default=30)
-    p.add_argument("--start", choices=("shaped-optimum", "config"), default="shaped-optimum",
+    p.add_argument("--start", choices=START_MODES, default=StageStart.mode,
                    help="where Stage 1's policy starts: the best constant gains under its "
                         "shaped reward (default), or the training config's initial_action")
-    p.add_argument("--start-trials", type=_positive_int, default=60,
+    p.add_argument("--start-trials", type=_positive_int, default=StageStart.trials,
                    help="CMA-ES trials of the shaped-optimum search")
-    p.add_argument("--start-episodes", type=_positive_int, default=32,
+    p.add_argument("--start-episodes", type=_positive_int, default=StageStart.episodes,
                    help="training scenarios per trial of the shaped-optimum search")
     run_options(p, "refinement folder")
     p.set_defaults(func=cmd_refine)

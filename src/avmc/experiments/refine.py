@@ -34,6 +34,7 @@ from avmc.envs.reach import EnvConfig
 from avmc.errors import InputError
 from avmc.evaluation.evaluate import Evaluation, evaluate
 from avmc.evaluation.records import differences, folder_lock, read_json, write_json
+from avmc.experiments.start import DEFAULT_START, START_MODES, StageStart
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
 from avmc.llm.guidance import Guidance
@@ -43,24 +44,6 @@ from avmc.rl.train import train_run
 
 __all__ = ["feedback_of_run", "refine", "stage_budgets", "StageResult", "StageStart",
            "START_MODES"]
-
-START_MODES = ("shaped-optimum", "config")
-
-
-@dataclass(frozen=True)
-class StageStart:
-    """Where Stage 1's policy starts, and the budget of the shaped-optimum search."""
-
-    mode: str = "shaped-optimum"
-    trials: int = 60  # CMA-ES trials
-    episodes: int = 32  # training scenarios per trial (contact is rare: 8 is too noisy)
-
-    def __post_init__(self) -> None:
-        if self.mode not in START_MODES:
-            raise InputError(f"unknown start {self.mode!r}; allowed: {', '.join(START_MODES)}")
-        if self.mode == "shaped-optimum" and (self.trials < 1 or self.episodes < 1):
-            raise InputError("the shaped-optimum search needs >= 1 trial and >= 1 episode")
-
 
 @dataclass(frozen=True)
 class StageResult:
@@ -107,7 +90,7 @@ def _check_identity(out: Path, spec: dict) -> None:
 
 def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advisor,
            eval_episodes: int = 30, eval_seed: int = 0, log=print,
-           start: StageStart = StageStart()) -> list[StageResult]:
+           start: StageStart = DEFAULT_START) -> list[StageResult]:
     """Run (or continue) a refinement in ``out``; returns each stage's result."""
     out = Path(out)
     budgets = stage_budgets(config.total_steps, stages, config.rollout_steps)

@@ -32,6 +32,7 @@ from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import shipped_best_fixed_digest
 from avmc.experiments.jobs import Job, job_dir, read_result
+from avmc.experiments.start import DEFAULT_START
 from avmc.experiments.sweeps import SweepJob
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_TASK", "EVAL_SEED", "METHODS", "SCALES", "EvalJob",
@@ -81,8 +82,8 @@ class Scale:
     certify_episodes: int = 3
     certify_states: int = 200
     # the shaped-optimum search a refinement's Stage 1 starts from (experiments/refine.py)
-    start_trials: int = 60
-    start_episodes: int = 32
+    start_trials: int = DEFAULT_START.trials
+    start_episodes: int = DEFAULT_START.episodes
 
 
 SCALES = {

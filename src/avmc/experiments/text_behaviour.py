@@ -29,14 +29,19 @@ FORCE_RATIO = 0.6  # safety text's peak F_rep <= this x the efficiency text's
 REACH_RATIO = 0.8  # efficiency text's reach time <= this x the safety text's
 
 
-def _policy_values(root: Path, study: Study, text: str, key: str) -> list[np.ndarray]:
-    """Per-seed held-out values of one text's final policies (missing seeds left out)."""
-    values = []
-    for seed in study.scale.seeds:
-        result = study.result(root, study.text_evaluation(text, seed))
-        if result is not None and key in result.episodes:
-            values.append(result.values(key))
-    return values
+def _text_results(root: Path, study: Study) -> dict[str, list]:
+    """Each text's held-out evaluations of its final policies, one per seed (missing left out)."""
+    results = {}
+    for text in TEXTS:
+        found = (study.result(root, study.text_evaluation(text, seed))
+                 for seed in study.scale.seeds)
+        results[text] = [r for r in found if r is not None]
+    return results
+
+
+def _values(results: list, key: str) -> list[np.ndarray]:
+    """Per-seed values of ``key`` from evaluations (those that hold it)."""
+    return [r.values(key) for r in results if key in r.episodes]
 
 
 def _pooled(parts: list[np.ndarray]) -> np.ndarray:
@@ -115,6 +120,7 @@ def task_rows(root: Path, study: Study) -> list[str]:
 def text_section(root: Path, study: Study, figure: str) -> list[str]:
     """The markdown lines of the section (``figure``: the figure's path under the study)."""
     root = Path(root)
+    evaluations = _text_results(root, study)
     lines = ["## From text to behaviour", ""] + task_rows(root, study) + ["",
              f"One scene (the paper's), one text per priority; `ours` refined under each on "
              f"{TEXT_CONFIGURATION} with the study's seeds and budget, Stage 1 starting at the "
@@ -141,26 +147,26 @@ def text_section(root: Path, study: Study, figure: str) -> list[str]:
         if optimum is None:
             continue
         lines += _optimum_rows(text, optimum)
-        v = {k: _pooled(_policy_values(root, study, text, k)) for k in
+        v = {k: _pooled(_values(evaluations[text], k)) for k in
              ("kp_e_mean_n_per_m", "peak_force_n", "reach_time_s", "final_error_m", "success",
               "shaped_return")}
-        n = len(_policy_values(root, study, text, "peak_force_n"))
+        n = len(evaluations[text])
         seeds = f"{n} seed{'s' if n != 1 else ''}"
         lines.append(f"| {text} | ours ({seeds}) | {_cell(v['kp_e_mean_n_per_m'], 0)} | "
                      f"{_cell(v['peak_force_n'], 1)} | {_cell(v['reach_time_s'], 3)} | "
                      f"{_cell(v['final_error_m'], 4)} | {_cell(v['success'], 2)} | "
                      f"{_cell(v['shaped_return'], 2)} |")
     lines += ["", "| claim | ours | verdict |", "|---|---|---|"]
-    force = [_policy_values(root, study, t, "peak_force_n") for t in ("safety", "efficiency")]
+    force = [_values(evaluations[t], "peak_force_n") for t in ("safety", "efficiency")]
     verdict, text = _ratio_verdict(*force, FORCE_RATIO)
     lines.append(f"| The safety text presses at most {FORCE_RATIO:g} × as hard as the "
                  f"efficiency text (peak F_rep) | {text} | **{verdict}** |")
-    reach = [_policy_values(root, study, t, "reach_time_s") for t in ("efficiency", "safety")]
+    reach = [_values(evaluations[t], "reach_time_s") for t in ("efficiency", "safety")]
     verdict, text = _ratio_verdict(*reach, REACH_RATIO)
     lines.append(f"| The efficiency text reaches in at most {REACH_RATIO:g} × the safety "
                  f"text's time | {text} | **{verdict}** |")
     for text_name, optimum in optima.items():
-        parts = _policy_values(root, study, text_name, "shaped_return")
+        parts = _values(evaluations[text_name], "shaped_return")
         if optimum is None or not parts:
             continue
         s = Summary.of(np.array(optimum.controllers["shaped-optimum"]["shaped_return"]))
@@ -180,6 +186,8 @@ def fig_text_behaviour(root: Path, study: Study, out: Path) -> None:
     """Peak F_rep and reach time per text: best-fixed, the shaped optimum, the trained policy."""
     fig, axes = new_figure(1, 2, figsize=(9, 3.8))
     texts = list(TEXTS)
+    evaluations = _text_results(root, study)
+    optima = {t: study.result(root, study.optimum(t)) for t in texts}
     width = 0.27
     for ax, (key, ylabel) in zip(axes[0], (("peak_force_n", "peak F_rep (N)"),
                                            ("reach_time_s", "reach time (s)")), strict=True):
@@ -187,9 +195,9 @@ def fig_text_behaviour(root: Path, study: Study, out: Path) -> None:
             means, errs = [], []
             for text in texts:
                 if name == "ours":
-                    x = _pooled(_policy_values(root, study, text, key))
+                    x = _pooled(_values(evaluations[text], key))
                 else:
-                    optimum = study.result(root, study.optimum(text))
+                    optimum = optima[text]
                     vals = [] if optimum is None else optimum.controllers[name]["episodes"][key]
                     x = np.array([np.nan if v is None else v for v in vals], dtype=float)
                 s = Summary.of(x)
