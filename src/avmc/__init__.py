@@ -34,7 +34,7 @@ from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenarios
 
 __version__ = "0.1.0"
 
-ENV_ID = "avmc/PandaReach-v0"
+ENV_ID = "avmc/PandaReach-v1"
 
 # name -> module, for what is imported on first use (torch, sentence-transformers)
 _LAZY = {

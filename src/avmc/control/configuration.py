@@ -20,11 +20,12 @@ from numba import njit
 
 from avmc.errors import InputError
 
-__all__ = ["CONFIGURATIONS", "COORDINATION_NAMES", "NODE_SITES", "NodeConfiguration",
-           "stick_breaking"]
+__all__ = ["CONFIGURATIONS", "COORDINATION_NAMES", "DEFAULT_CONFIGURATION", "NODE_SITES",
+           "NodeConfiguration", "stick_breaking"]
 
 NODE_SITES: dict[str, str] = {"4": "link4_origin", "6": "link6_origin", "E": "ee"}
 CONFIGURATIONS = ("E", "6-E", "4-6-E")
+DEFAULT_CONFIGURATION = "4-6-E"  # the paper's: links 4, 6 and the end-effector
 COORDINATION_NAMES = ("alpha", "beta", "gamma", "delta")
 
 

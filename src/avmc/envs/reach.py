@@ -1,4 +1,4 @@
-"""ReachEnv (``avmc/PandaReach-v0``): the Panda reaches a target beside compliant obstacles while
+"""ReachEnv (``avmc/PandaReach-v1``): the Panda reaches a target beside compliant obstacles while
 a policy retunes its Virtual Model Control every step.
 
 Observation (eq. 5; layout in :mod:`avmc.envs.observation`), float32, 9k + 3 numbers for k nodes:
@@ -49,41 +49,34 @@ never pays.
 
 Version history:
 
-* v0: the paper's task in MuJoCo (this package's first release); since then, without a new id
-  (every setting is recorded in a run's config): the readings of eqs. 1 and 9 as settings, the
-  default ``posture-task`` (docs/design-choices.md); F_rep counted once per obstacle; the
-  optional observations of a real robot (contact force, joint torques, time).
+* v1: the readings of eqs. 1 and 9 as settings (``EnvConfig.node_reference``, ``torque_term``),
+  the default ``posture-task`` (docs/design-choices.md): link 4 and 6's springs pull to their
+  start positions and eq. 9 charges tau_task, so observation block 4 and 6's stretch and the
+  reward differ from v0's; F_rep counted once per obstacle; the optional observations of a real
+  robot (contact force, joint torques, time) and the fragile family's obstacle costs.
+* v0: the paper's task in MuJoCo (this package's first release): every node pulled to p_tar,
+  eq. 9 charging the total torque. ``gymnasium.make(ENV_ID, node_reference="shared",
+  torque_term="total")`` is v0's task.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 from numba import njit
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    ValidationError,
-    field_validator,
-    model_validator,
-)
+from pydantic import ValidationError
 
 from avmc.control.configuration import NodeConfiguration
-from avmc.control.gains import (
-    DEFAULT_DAMPING_RANGE_N_S_PER_M,
-    DEFAULT_STIFFNESS_RANGE_N_PER_M,
-    GainBox,
-    VMCGains,
-)
-from avmc.control.passivity import EnergyTank, TankSettings
-from avmc.control.references import NodeReference, NodeReferences
+from avmc.control.gains import VMCGains
+from avmc.control.passivity import EnergyTank
+from avmc.control.references import NodeReferences
 from avmc.control.vmc import NodeKinematics, VirtualModelController, spring_energy
+from avmc.envs.config import Disturbances, EnvConfig
 from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
-from avmc.envs.readings import DEFAULT_READING, READINGS
+from avmc.envs.reward import HELD_SUMS, ZERO_TERMS, reach_reward
 from avmc.errors import InputError, validation_message
 from avmc.robot.contact import apply_obstacle_forces
 from avmc.robot.kinematics import DataViews, node_kinematics
@@ -93,9 +86,6 @@ from avmc.robot.scene import Scene, default_camera
 __all__ = ["CROSS_TIME_S", "Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv",
            "write_observation"]
 
-# the reward terms a held action sums over its physics steps
-HELD_SUMS = ("reward_error", "reward_torque", "reward_torque_total", "reward_torque_task",
-             "reward_force")
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
 
@@ -129,122 +119,25 @@ def observe(
     return write_observation(position_out, velocity_out, reference, target, obs_out)
 
 
-class Disturbances(BaseModel):
-    """What the controller does not know (robustness evaluation; all off by default).
-
-    * a push: one impulse on the hand per episode, at a uniformly random time in [0.2, 2.0] s and
-      a random horizontal direction, applied as a force over one step;
-    * a payload on the hand: its mass is added to the hand body and its weight is not
-      compensated (the hand's gravity compensation covers only the hand's own mass); either
-      the same in every episode (``payload_kg``) or drawn with each scenario, uniform in
-      ``payload_range_kg`` (the adaptive task: the best gains differ from episode to episode,
-      and the sag the payload causes is what a policy can sense);
-    * dry friction on every joint (MuJoCo ``frictionloss``);
-    * Gaussian noise on the node positions and velocities the controller and the policy measure
-      (the Jacobians stay exact; metrics use the true state).
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-    push_impulse_n_s: float = Field(0.0, ge=0)
-    payload_kg: float = Field(0.0, ge=0, le=10)
-    payload_range_kg: tuple[float, float] | None = None
-    joint_friction_nm: float = Field(0.0, ge=0)
-    position_noise_m: float = Field(0.0, ge=0)
-    velocity_noise_m_s: float = Field(0.0, ge=0)
-
-
-    @model_validator(mode="after")
-    def _payload_range(self) -> Disturbances:
-        r = self.payload_range_kg
-        if r is not None and not 0.0 <= r[0] <= r[1] <= 10.0:
-            raise ValueError(f"payload_range_kg must satisfy 0 <= low <= high <= 10, got {r}")
-        return self
-
 # eps [s] of the strict energy V + eps dU/dt (stored_energy_j), the default of the certificate
 # checks: well below the largest that decreases on every checked state (docs/stability.md)
 CROSS_TIME_S = 0.02
 
 
-class EnvConfig(BaseModel):
-    """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-    configuration: str = "4-6-E"
-    # the readings of the paper's text (envs/readings.py, docs/design-choices.md): where links
-    # 4 and 6 are pulled (control/references.py) and which torque eq. 9 charges
-    node_reference: NodeReference = READINGS[DEFAULT_READING]["node_reference"]
-    torque_term: Literal["total", "task"] = READINGS[DEFAULT_READING]["torque_term"]
-    torque_limit: Literal["paper", "franka"] = "paper"
-    episode_steps: int = Field(600, gt=0)
-    lambda_torque: float = Field(1e-4, ge=0)
-    lambda_force: float = Field(1e-4, ge=0)
-    stiffness_range_n_per_m: tuple[float, float] = DEFAULT_STIFFNESS_RANGE_N_PER_M
-    damping_range_n_s_per_m: tuple[float, float] = DEFAULT_DAMPING_RANGE_N_S_PER_M
-    gain_scale: Literal["log", "linear"] = "log"
-    n_obstacles: int = Field(1, ge=0, le=8)
-    obstacle_observation: bool = False
-    # what a real robot also measures (off by default: eq. 5 is the paper's observation):
-    # the contact force at the hand (a wrist sensor), the joint torques tau, time in episode
-    observe_contact_force: bool = False
-    observe_joint_torques: bool = False
-    observe_time: bool = False
-    # the policy's period in physics steps: its gains are held for this many 1/240 s steps
-    # (1: every step, the paper's; the controller runs every step whatever it is)
-    control_every: int = Field(1, ge=1, le=60)
-    # the "fragile" task family (docs/training.md): each obstacle's cost of being pressed,
-    # drawn per episode log-uniform in this range, and shown to the policy (log10(cost) / 2)
-    obstacle_cost_range: tuple[float, float] | None = None
-    observe_obstacle_cost: bool = False
-    safety_filter: Literal["none", "tank"] = "none"  # the passivity filter (control/passivity.py)
-    tank: TankSettings = TankSettings()
-    disturbances: Disturbances = Disturbances()
-    # alpha, beta, ... held at these values whatever the policy asks (the Fig. 7 heatmaps)
-    coordination_override: tuple[float, ...] | None = None
-    # info["stored_energy_j"] after each step: the strict energy V + eps dU/dt at the step's
-    # gains (+ the tank's energy with the filter on); what Lyapunov PPO's energy candidate reads
-    report_stored_energy: bool = False
-
-    @field_validator("configuration")
-    @classmethod
-    def _known_configuration(cls, name: str) -> str:
-        return NodeConfiguration.parse(name).name
-
-    @model_validator(mode="after")
-    def _override_fits(self) -> EnvConfig:
-        override = self.coordination_override
-        if override is not None:
-            n = NodeConfiguration.parse(self.configuration).n_coordination
-            if len(override) != n or not all(0.0 <= c <= 1.0 for c in override):
-                raise ValueError(f"coordination_override must be {n} numbers in [0, 1] for "
-                                 f"{self.configuration}, got {override}")
-        costs = self.obstacle_cost_range
-        if costs is not None and not 0.0 < costs[0] <= costs[1]:
-            raise ValueError(f"obstacle_cost_range must satisfy 0 < low <= high, got {costs}")
-        if self.observe_obstacle_cost and self.n_obstacles == 0:
-            raise ValueError("observe_obstacle_cost needs n_obstacles >= 1")
-        return self
-
-    @property
-    def n_nodes(self) -> int:
-        return NodeConfiguration.parse(self.configuration).n_nodes
-
-    def gain_box(self) -> GainBox:
-        """The action box these settings define."""
-        return GainBox(NodeConfiguration.parse(self.configuration), self.stiffness_range_n_per_m,
-                       self.damping_range_n_s_per_m, gain_scale=self.gain_scale)
-
 
 class ReachEnv(gym.Env):
-    """Gymnasium environment ``avmc/PandaReach-v0`` (see module docstring)."""
+    """Gymnasium environment ``avmc/PandaReach-v1`` (see module docstring)."""
 
     # one frame per step: what Gymnasium's RecordVideo plays back in real time
     metadata = {"render_modes": ["rgb_array"], "render_fps": 240}
 
-    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+    def __init__(self, render_mode: str | None = None, config: EnvConfig | None = None,
+                 **settings: Any) -> None:
+        """An env with ``config``, or with the settings given by name (``gymnasium.make``)."""
+        if config is not None and settings:
+            raise TypeError("pass an EnvConfig or settings by name, not both")
         try:
-            self.config = EnvConfig(**config)
+            self.config = config if config is not None else EnvConfig(**settings)
         except ValidationError as err:
             raise InputError(validation_message(err, "env settings")) from None
         if render_mode not in (None, "rgb_array"):
@@ -403,26 +296,15 @@ class ReachEnv(gym.Env):
         self._steps += 1
         obs = self._observe()
         error = self.error_m
-        reward_error = -error * error
-        lambda_torque = self.config.lambda_torque
-        torque_total = -lambda_torque * float(out.squared_norms[0])
-        torque_task = -lambda_torque * float(out.squared_norms[1])
-        reward_torque = torque_total if self._charge_total_torque else torque_task
-        if self._weighted_force:  # each obstacle's force counted at its own cost
-            weighted = float(np.sqrt(self.scene.obstacles.cost_scale)
-                             @ np.asarray(result.obstacle_force_n))
-            reward_force = -self.config.lambda_force * weighted**2
-        else:
-            reward_force = -self.config.lambda_force * result.force_rep_n**2
+        reward, terms = reach_reward(
+            error, out.squared_norms, result.force_rep_n, result.obstacle_force_n,
+            self.scene.obstacles.cost_scale if self._weighted_force else None,
+            self.config.lambda_torque, self.config.lambda_force, self._charge_total_torque)
         info = {
             "error_m": error,
             "force_rep_n": result.force_rep_n,
             "obstacle_force_n": result.obstacle_force_n,  # |F_k| of each obstacle
-            "reward_error": reward_error,
-            "reward_torque": reward_torque,  # the charged one: ``torque_term``
-            "reward_torque_total": torque_total,  # what each reading would charge
-            "reward_torque_task": torque_task,
-            "reward_force": reward_force,
+            **terms,  # eq. 9's (envs/reward.py)
             "unstable": False,
             "invalid_action": False,
         }
@@ -431,7 +313,6 @@ class ReachEnv(gym.Env):
             info["filter_active"] = filter_active
             info["filter_refused_j"] = refused
         truncated = self._steps >= self.config.episode_steps
-        reward = reward_error + reward_torque + reward_force  # eq. 9
         return obs, reward, False, truncated, info
 
     def set_state(self, qpos_rad: np.ndarray, qvel_rad_s: np.ndarray) -> np.ndarray:
@@ -616,11 +497,7 @@ class ReachEnv(gym.Env):
             "error_m": self.error_m,
             "force_rep_n": 0.0,
             "obstacle_force_n": [0.0] * self.config.n_obstacles,
-            "reward_error": 0.0,
-            "reward_torque": 0.0,
-            "reward_torque_total": 0.0,
-            "reward_torque_task": 0.0,
-            "reward_force": 0.0,
+            **ZERO_TERMS,
             "penalty": penalty,
             "unstable": flag == "unstable",
             "invalid_action": flag == "invalid_action",

@@ -45,8 +45,7 @@ def reading_settings(name: str) -> dict[str, str]:
         raise InputError(f"unknown reading {name!r}; allowed: {', '.join(READINGS)}") from None
 
 
-def reading_of(env: dict) -> str:
-    """The name of the reading an env config (as a dict) is in."""
-    pair = {k: env.get(k, READINGS[DEFAULT_READING][k]) for k in ("node_reference",
-                                                                  "torque_term")}
+def reading_of(node_reference: str, torque_term: str) -> str:
+    """The name of the reading a (node_reference, torque_term) pair is."""
+    pair = {"node_reference": node_reference, "torque_term": torque_term}
     return next(name for name, settings in READINGS.items() if settings == pair)

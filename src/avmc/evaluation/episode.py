@@ -12,13 +12,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avmc.envs.reach import ReachEnv
+from avmc.envs.reward import RECORDED_TERMS
 from avmc.robot.scenario import Scenario
 
 __all__ = ["REWARD_TERMS", "EpisodeTrace", "Policy", "run_episode"]
 
 Policy = Callable[[np.ndarray], np.ndarray]  # observation -> action in [-1, 1]^n
-# the terms of eq. 9 an episode records, under both torque readings (envs/reach.py)
-REWARD_TERMS = ("reward_error", "reward_torque_total", "reward_torque_task", "reward_force")
+# the terms of eq. 9 an episode records, under both torque readings (envs/reward.py)
+REWARD_TERMS = RECORDED_TERMS
 
 
 @dataclass

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from avmc.envs.config import EnvConfig
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.episode import EpisodeTrace, Policy, run_episode
@@ -31,7 +32,7 @@ def trace_metrics(trace: EpisodeTrace, timestep_s: float) -> EpisodeMetrics:
 class Evaluation:
     """Metrics of every episode, their summaries and the traces."""
 
-    env_config: dict
+    env: EnvConfig
     episodes: list[EpisodeMetrics]
     traces: list[EpisodeTrace]
     action_names: list[str]
@@ -49,7 +50,7 @@ class Evaluation:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         record = {**self.summary.to_dict(), "episodes": [asdict(e) for e in self.episodes],
-                  "env_config": self.env_config, **(extra or {})}
+                  "env_config": self.env.model_dump(mode="json"), **(extra or {})}
         write_json(out_dir / "metrics.json", record)
         np.savez_compressed(out_dir / "traces.npz", **stack_traces(self.traces),
                             action_names=np.array(self.action_names))
@@ -78,7 +79,7 @@ def stack_traces(traces: list[EpisodeTrace]) -> dict[str, np.ndarray]:
 
 def evaluate(
     policy: Policy | PolicyFactory,
-    env_config: dict,
+    env: EnvConfig | Mapping[str, Any],
     n_episodes: int,
     seed: int,
     *,
@@ -86,25 +87,25 @@ def evaluate(
 ) -> Evaluation:
     """Run ``n_episodes`` held-out scenarios (eval stream of ``seed``) with a fixed policy.
 
-    ``policy_needs_env``: ``policy`` is a factory that takes the env and returns the policy.
+    ``env``: the env's settings (a mapping: as read from a file). ``policy_needs_env``:
+    ``policy`` is a factory that takes the env and returns the policy.
     """
     if n_episodes < 1:
         raise InputError(f"episodes must be >= 1, got {n_episodes}")
-    env = ReachEnv(**env_config)
-    act = policy(env) if policy_needs_env else policy
-    scenarios = sample_scenarios(n_episodes, seed, "eval", env.distribution)
-    traces = [run_episode(env, act, s) for s in scenarios]
-    env.close()
-    episodes = [trace_metrics(t, env.step_s) for t in traces]
-    return Evaluation(env.config.model_dump(mode="json"), episodes, traces,
-                      env.gain_box.action_names())
+    reach = ReachEnv(config=env) if isinstance(env, EnvConfig) else ReachEnv(**env)
+    act = policy(reach) if policy_needs_env else policy
+    scenarios = sample_scenarios(n_episodes, seed, "eval", reach.distribution)
+    traces = [run_episode(reach, act, s) for s in scenarios]
+    reach.close()
+    episodes = [trace_metrics(t, reach.step_s) for t in traces]
+    return Evaluation(reach.config, episodes, traces, reach.gain_box.action_names())
 
 
 def merge_evaluations(evaluations: list[Evaluation]) -> Evaluation:
     """Pool the episodes of several evaluations (e.g. one policy per training seed)."""
     first = evaluations[0]
     return Evaluation(
-        first.env_config,
+        first.env,
         [e for ev in evaluations for e in ev.episodes],
         [t for ev in evaluations for t in ev.traces],
         first.action_names,

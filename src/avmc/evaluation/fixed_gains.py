@@ -136,17 +136,17 @@ def fixed_gain_action(record: dict, box: GainBox, name: str = "gain file") -> np
     return action
 
 
-def fixed_gain_factory(name: str, configuration: str, reading: str = DEFAULT_READING):
+def fixed_gain_factory(name: str, env: EnvConfig):
     """(policy factory taking the env, description) of ``hand-tuned``, ``best-fixed`` or a
-    gain file; the file is read and checked now, before any episode runs."""
+    gain file for the env ``env``; the file is read and checked now, before any episode runs."""
     if name == "hand-tuned":
         return (lambda env: constant_policy(hand_tuned_action(env.gain_box))), {"controller": name}
     path = None if name == "best-fixed" else Path(name)
     if path is not None and not path.is_file():
         raise InputError(f"controller {name!r} is neither one of {', '.join(FIXED_CONTROLLERS)} "
                          f"nor an existing file or run folder")
-    record = load_fixed_gains(path, configuration, reading)
-    fixed_gain_action(record, EnvConfig(configuration=configuration).gain_box(), repr(name))
+    record = load_fixed_gains(path, env.configuration, env.reading)
+    fixed_gain_action(record, env.gain_box(), repr(name))
 
     def factory(env: ReachEnv) -> Policy:
         return constant_policy(fixed_gain_action(record, env.gain_box, repr(name)))

@@ -9,12 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
+from avmc.envs.config import EnvConfig
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.episode import Policy, run_episode
-from avmc.robot.scenario import Scenario
+from avmc.robot.scenario import Scenario, sample_scenarios
 
-__all__ = ["FRAME_EVERY_STEPS", "VIDEO_SUFFIXES", "render_episode", "write_video"]
+__all__ = ["FRAME_EVERY_STEPS", "VIDEO_SUFFIXES", "render_episode", "render_held_out",
+           "write_video"]
 
 FRAME_EVERY_STEPS = 8  # 240 Hz physics -> 30 frames per second
 VIDEO_FPS = 30
@@ -27,6 +29,18 @@ def render_episode(env: ReachEnv, policy: Policy, scenario: Scenario
     final error [m]; ``env`` must have render_mode="rgb_array"."""
     trace = run_episode(env, policy, scenario, frame_every=FRAME_EVERY_STEPS)
     return trace.frames, float(trace.error_m[-1])
+
+
+def render_held_out(factory, env: EnvConfig, seed: int, out: Path) -> tuple[Path, int, float]:
+    """Render the first held-out episode (eval stream of ``seed``) of the policy ``factory``
+    makes for the env into ``out``; (the file, frames, final error [m])."""
+    reach = ReachEnv(render_mode="rgb_array", config=env)
+    try:
+        scenario = sample_scenarios(1, seed, "eval", reach.distribution)[0]
+        frames, error = render_episode(reach, factory(reach), scenario)
+    finally:
+        reach.close()
+    return write_video(frames, out), len(frames), error
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = VIDEO_FPS) -> Path:

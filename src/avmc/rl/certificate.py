@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from avmc.control.gains import VMCGains
+from avmc.envs.config import EnvChoice, EnvConfig
 from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import CROSS_TIME_S, ReachEnv
 from avmc.evaluation.episode import Policy
@@ -179,9 +180,9 @@ class CertificateReport:
 class _Checker:
     """Transitions from chosen states in one env, with every candidate's change."""
 
-    def __init__(self, env_config: dict, policy: Policy, critic: Critic | None, cost: Cost,
+    def __init__(self, env: EnvConfig, policy: Policy, critic: Critic | None, cost: Cost,
                  descent_rate: float, region: Region, cross_time_s: float) -> None:
-        self.env = ReachEnv(**env_config)
+        self.env = ReachEnv(config=env)
         self.policy, self.critic, self.cost, self.c = policy, critic, cost, descent_rate
         self.region, self.eps = region, cross_time_s
         self.previous_gains: VMCGains | None = None  # of the step before, along a rollout
@@ -266,7 +267,7 @@ def check_certificate(
     policy: Policy,
     critic: Critic | None,
     cost: Cost,
-    env_config: dict,
+    env: EnvConfig,
     descent_rate: float,
     *,
     rollout_episodes: int = 10,
@@ -283,7 +284,7 @@ def check_certificate(
     counterexamples found (module docstring)."""
     region = region or Region()
     rng = np.random.default_rng(seed)
-    checker = _Checker(env_config, policy, critic, cost, descent_rate, region, cross_time_s)
+    checker = _Checker(env, policy, critic, cost, descent_rate, region, cross_time_s)
     candidates = [c for c in CANDIDATES if c != "learned" or critic is not None]
     scenarios = sample_scenarios(max(rollout_episodes, workspace_states // 10, 1), seed, "eval",
                                  checker.env.distribution)
@@ -372,17 +373,17 @@ def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
 
 
 def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int,
-                env_overrides: dict | None = None, cross_time_s: float = CROSS_TIME_S
+                env_choice: EnvChoice | None = None, cross_time_s: float = CROSS_TIME_S
                 ) -> tuple[CertificateReport, Path, Path]:
     """Check every candidate of a trained run (the learned one if it is Lyapunov PPO; the
     first seed of a run folder) and save certificate.json; returns (report,
     its file, the run checked); ``experiments.plots.plot_certificate`` draws it."""
-    from avmc.rl.lyapunov import LyapunovPPO, task_cost
-    from avmc.rl.policy import load_model, load_policy, trained_run_folders
+    from avmc.rl.lyapunov import LyapunovPPO, LyapunovSettings, task_cost
+    from avmc.rl.run import TrainedRun
 
-    path = trained_run_folders(Path(path))[0]
-    model, vec_normalize, config = load_model(path)
-    policy, _ = load_policy(path)
+    run = TrainedRun.open_all(Path(path))[0]
+    model, vec_normalize = run.load_model()
+    policy = run.policy(model, vec_normalize)
     critic = None
     if isinstance(model, LyapunovPPO):
         settings, n_nodes = model.lyapunov, model.n_nodes
@@ -391,14 +392,10 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
                 obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
                 return model.lyapunov_values(obs)
     else:
-        from avmc.envs.reach import EnvConfig
-        from avmc.rl.lyapunov import LyapunovSettings
-
-        settings = LyapunovSettings()
-        n_nodes = EnvConfig(**config.get("env", {})).n_nodes
-    env_config = {**config.get("env", {}), **(env_overrides or {})}
+        settings, n_nodes = LyapunovSettings(), run.env.n_nodes
+    env = (env_choice or EnvChoice()).apply(run.env)
     report = check_certificate(
-        policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env_config,
+        policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env,
         settings.descent_rate, rollout_episodes=episodes, workspace_states=states,
         cross_time_s=cross_time_s, seed=seed)
-    return report, report.save(Path(out_dir)), path
+    return report, report.save(Path(out_dir)), run.path

@@ -112,11 +112,10 @@ def initial_action(config: TrainConfig) -> np.ndarray | None:
     if config.initial_action == "zero":
         return None
     if config.initial_action == "best-fixed":
-        from avmc.envs.readings import reading_of
         from avmc.evaluation.fixed_gains import fixed_gain_action, load_fixed_gains
 
         env = config.env
-        record = load_fixed_gains(None, env.configuration, reading_of(env.model_dump()))
+        record = load_fixed_gains(None, env.configuration, env.reading)
         return fixed_gain_action(record, env.gain_box(), "best-fixed")
     return np.asarray(config.initial_action, dtype=float)
 

@@ -216,7 +216,8 @@ class LyapunovPPO(PPO):
         self.lyapunov = lyapunov or LyapunovSettings()
         self.multiplier = self.lyapunov.multiplier_init
         self.last_lyapunov_stats: dict[str, float] = {}
-        self.env_config = env_config  # the falsifier's env (training settings)
+        # the falsifier's env: the training EnvConfig as JSON (saved in the model's zip)
+        self.env_config = env_config
         self.counterexamples = np.zeros((0, 2, 0))  # raw (o, o') pairs that violated eq. 7
         self.lyapunov_updates = 0
         self._step_energies: list[list[float]] = []  # energy candidate: V_eps after each step

@@ -92,13 +92,14 @@ class FreshInfoVecEnv(DummyVecEnv):
 
 def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
     """``n_envs`` Monitor-wrapped ReachEnvs in one process (cheaper than subprocesses here)."""
-    env_kwargs = config.env.model_dump()
+    settings = config.env
     if config.algo == "lyapunov-ppo" and config.lyapunov.candidate == "energy":
-        env_kwargs["report_stored_energy"] = True  # what the energy constraint reads
+        # what the energy constraint reads
+        settings = settings.model_copy(update={"report_stored_energy": True})
 
     def factory(rank: int):
         def init():
-            env: gym.Env = Monitor(ReachEnv(**env_kwargs))  # Monitor: the raw eq. 9 return
+            env: gym.Env = Monitor(ReachEnv(config=settings))  # Monitor: the raw eq. 9 return
             if config.guidance is not None:
                 env = ShapedReward(env, config.guidance)
             env.reset(seed=seed + rank)
@@ -390,6 +391,27 @@ def load_run_config(run_dir: Path) -> TrainConfig:
     if not path.exists():
         raise InputError(f"{run_dir} is not a training run (no config.json)")
     return TrainConfig(**read_json(path, "run config"))
+
+
+def resume_configs(root: Path, overrides: dict, source: str | None
+                   ) -> tuple[list[Path], list[TrainConfig]]:
+    """(run folders, configs) to resume under ``root`` (one run or its seed-N runs): each
+    run's stored config changed by ``overrides`` (a partial TrainConfig; its ``env`` merged
+    into the stored env); :func:`plan_run` says whether the change is allowed."""
+    from avmc.rl.config import build_config
+    from avmc.rl.run import CONFIG_FILE, seed_folders
+
+    root = Path(root)
+    folders = [root] if (root / CONFIG_FILE).exists() else seed_folders(root, CONFIG_FILE)
+    if not folders:
+        raise InputError(f"{root} holds no training run to resume")
+    configs = []
+    for folder in folders:
+        stored = load_run_config(folder).model_dump(mode="json")
+        merged = {**stored, **{k: v for k, v in overrides.items() if k != "env"}}
+        merged["env"] = {**stored["env"], **overrides.get("env", {})}
+        configs.append(build_config(merged, source))
+    return folders, configs
 
 
 def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> str:

@@ -1,0 +1,198 @@
+"""A trained run, opened in one place: its layout, typed config, model, normalisation, stage.
+
+The layout (``rl/train.py`` writes it, docs/training.md describes it)::
+
+    RUN/                      a training run folder
+      config.json             the TrainConfig it was trained with
+      model.zip               the final policy (any SB3 algorithm)
+      vecnormalize.pkl        its observation normalisation (when it had one)
+      checkpoints/model_N.zip, vecnormalize_N.pkl
+    ROOT/seed-<n>/            one run per seed (``avmc train --seeds``)
+    REFINEMENT/stage-<s>/     one run per refinement stage (``avmc refine``)
+
+Everything that opens a trained policy goes through :class:`TrainedRun`; nothing else spells
+``seed-*``, ``stage-*`` or ``model.zip``. Loading the model imports Stable-Baselines3 (and torch)
+on first use only, so the layout is cheap to import.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import zipfile
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from avmc.envs.config import EnvConfig
+from avmc.errors import InputError
+from avmc.evaluation.episode import Policy
+from avmc.evaluation.records import read_json
+
+__all__ = ["MODEL_FILE", "TrainedRun", "seed_folder", "seed_folders", "stage_folder",
+           "stage_of"]
+
+MODEL_FILE = "model.zip"
+CONFIG_FILE = "config.json"
+NORMALISATION_FILE = "vecnormalize.pkl"
+
+
+def seed_folder(root: Path, seed: int) -> Path:
+    """The run folder of one seed under a multi-seed run folder."""
+    return Path(root) / f"seed-{seed}"
+
+
+def seed_folders(root: Path, holding: str = MODEL_FILE) -> list[Path]:
+    """The seed-N folders under ``root`` that hold ``holding`` (a finished policy by default)."""
+    return sorted(p for p in Path(root).glob("seed-*") if (p / holding).exists())
+
+
+def stage_folder(refinement: Path, stage: int) -> Path:
+    """The run folder of one refinement stage."""
+    return Path(refinement) / f"stage-{stage}"
+
+
+def stage_of(folder: Path) -> int:
+    """The refinement stage a run folder is (stage-N), 1 for a plain run."""
+    name = Path(folder).name
+    return int(name.split("-")[-1]) if name.startswith("stage-") else 1
+
+
+def run_folders(path: Path) -> list[Path]:
+    """Run folders (or model files) of a trained controller: ``path`` itself, or its seed-N
+    folders that hold a finished policy."""
+    path = Path(path)
+    if path.is_dir() and not (path / MODEL_FILE).exists():
+        seeds = seed_folders(path)
+        if not seeds:
+            raise InputError(f"{path} holds no trained policy ({MODEL_FILE}) yet")
+        return seeds
+    return [path]
+
+
+def _model_file(path: Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        path = path / MODEL_FILE
+    if path.suffix != ".zip" or not path.is_file():
+        raise InputError(f"no trained policy at {path} (expected a run folder with {MODEL_FILE} "
+                         f"or a .zip model file)")
+    return path
+
+
+def _saved_algorithm(model_path: Path) -> str | None:
+    """The SB3 algorithm a model zip was saved by (its policy class's package), or None."""
+    try:
+        with zipfile.ZipFile(model_path) as archive:
+            data = json.loads(archive.read("data"))
+        module = data["policy_class"]["__module__"]  # e.g. stable_baselines3.sac.policies
+    except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile):
+        return None
+    parts = module.split(".")
+    return parts[1] if len(parts) > 2 and parts[0] in ("stable_baselines3", "sb3_contrib") \
+        else None
+
+
+def algorithm_class(algo: str) -> type:
+    """The SB3 class that trains and loads ``algo``: ours (ppo, lyapunov-ppo) or any algorithm
+    of stable_baselines3 / sb3_contrib by its module name (sac, td3, a2c, tqc, ...)."""
+    if algo == "lyapunov-ppo":
+        from avmc.rl.lyapunov import LyapunovPPO
+
+        return LyapunovPPO
+    import importlib
+
+    for package in ("stable_baselines3", "sb3_contrib"):
+        try:
+            module = importlib.import_module(package)
+        except ImportError:
+            continue
+        found = getattr(module, algo.upper(), None)
+        if isinstance(found, type):
+            return found
+    raise InputError(f"unknown SB3 algorithm {algo!r} (install sb3-contrib for its algorithms)")
+
+
+@dataclass(frozen=True)
+class TrainedRun:
+    """One trained policy: a run folder, or a model .zip beside its run's files."""
+
+    path: Path  # as given: the run folder or the model file
+    model_path: Path
+
+    @classmethod
+    def open(cls, path: Path) -> TrainedRun:
+        """The run at ``path`` (a run folder or a model file); InputError if there is none."""
+        return cls(Path(path), _model_file(Path(path)))
+
+    @classmethod
+    def open_all(cls, path: Path) -> list[TrainedRun]:
+        """``path`` as one run, or its seed-N runs."""
+        return [cls.open(p) for p in run_folders(Path(path))]
+
+    @property
+    def folder(self) -> Path:
+        return self.model_path.parent
+
+    @property
+    def config_path(self) -> Path | None:
+        """The run's config.json (a checkpoint's is one folder up), or None for a bare zip."""
+        for folder in (self.folder, self.folder.parent):
+            if (folder / CONFIG_FILE).exists():
+                return folder / CONFIG_FILE
+        return None
+
+    @cached_property
+    def record(self) -> dict[str, Any]:
+        """The training config as stored (JSON); empty for a bare zip."""
+        path = self.config_path
+        return read_json(path, "run config") if path is not None else {}
+
+    @property
+    def algo(self) -> str:
+        return self.record.get("algo") or _saved_algorithm(self.model_path) or "ppo"
+
+    @property
+    def env(self) -> EnvConfig:
+        """The env settings the policy was trained in."""
+        return EnvConfig(**self.record.get("env", {}))
+
+    @property
+    def guidance(self):
+        """A refined stage's Guidance (its gain priors bound the policy), or None."""
+        from avmc.llm.guidance import Guidance
+
+        record = self.record.get("guidance")
+        return Guidance(**record) if record is not None else None
+
+    @property
+    def stage(self) -> int:
+        return stage_of(self.folder)
+
+    def load_model(self) -> tuple[Any, Any]:
+        """(SB3 model, its VecNormalize or None), on the CPU, normalisation frozen."""
+        model = algorithm_class(self.algo).load(self.model_path, device="cpu")
+        steps = self.model_path.stem.split("_")[-1]
+        for candidate in (self.folder / NORMALISATION_FILE,
+                          self.folder / f"vecnormalize_{steps}.pkl"):
+            if candidate.exists():
+                with candidate.open("rb") as f:
+                    vec_normalize = pickle.load(f)
+                vec_normalize.training = False
+                return model, vec_normalize
+        return model, None
+
+    def policy(self, model: Any = None, vec_normalize: Any = None) -> Policy:
+        """The deterministic policy (raw observation -> action), inside a refined stage's gain
+        priors; ``model`` and ``vec_normalize`` when already loaded."""
+        from avmc.llm.shaping import clip_to_priors, prior_action_bounds
+        from avmc.rl.policy import policy_from_model
+
+        if model is None:
+            model, vec_normalize = self.load_model()
+        policy = policy_from_model(model, vec_normalize)
+        guidance = self.guidance
+        if guidance is not None:
+            policy = clip_to_priors(policy, *prior_action_bounds(guidance, self.env.gain_box()))
+        return policy
