@@ -51,7 +51,7 @@ def test_imports_point_down_the_layers(path):
 
 
 def test_the_cli_is_imported_by_nothing():
-    users = [p for p in SOURCES if p.name != "cli.py"
+    users = [p for p in SOURCES if "cli" not in p.relative_to(PACKAGE).parts
              and any(t.startswith("avmc.cli") for _, t in _imports(p))]
     assert not users
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from avmc.cli import main
+from avmc.envs.config import EnvConfig
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.episode import run_episode
@@ -37,10 +38,10 @@ def test_the_fragile_family_has_headroom_the_paper_task_lacks():
 
 
 def test_a_gain_law_reads_its_features_from_the_observation():
-    settings = law_env("distance-fragility", {"configuration": "E",
-                                              "obstacle_cost_range": (0.01, 100.0)})
-    assert settings["observe_obstacle_cost"] is True
-    env = ReachEnv(**settings)
+    settings = law_env("distance-fragility", EnvConfig(configuration="E",
+                                                       obstacle_cost_range=(0.01, 100.0)))
+    assert settings.observe_obstacle_cost is True
+    env = ReachEnv(config=settings)
     law = GainLaw("distance-fragility", env.layout,
                   np.array([[0.1, 0.0, -0.8], [0.2, 0.5, 0.0]]))
     obs, _ = env.reset(seed=3)

@@ -1,19 +1,20 @@
 """Controllers by name: a fixed-gain baseline, a gain file, or trained runs (one per seed).
 
 :func:`resolve_controller` turns what a user types after ``--controller`` into policy factories
-and the environment settings they are evaluated in. A trained policy is evaluated in the
-environment it was trained in (its run's ``env`` settings: gain ranges and scale, reading,
-obstacles, ...); ``overrides`` (e.g. the torque limit or the safety filter) may change those.
+and the environment they are evaluated in. A trained policy is evaluated in the environment it
+was trained in (its run's ``env`` settings: gain ranges and scale, reading, obstacles, ...); the
+user's :class:`~avmc.envs.config.EnvChoice` (e.g. the torque limit or the safety filter) changes
+those, in the order envs/config.py writes down.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from avmc.envs.reach import EnvConfig, ReachEnv
-from avmc.envs.readings import reading_of
+from avmc.envs.config import EnvChoice, EnvConfig
+from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.fixed_gains import FIXED_CONTROLLERS, fixed_gain_factory
@@ -30,7 +31,7 @@ class ResolvedController:
     name: str
     factories: list[PolicyFactory]
     described: list[dict]
-    env_config: dict = field(default_factory=dict)
+    env: EnvConfig
 
     @property
     def algo(self) -> str | None:
@@ -50,31 +51,28 @@ def is_trained(name: str) -> bool:
     return name not in FIXED_CONTROLLERS and (path.is_dir() or path.suffix == ".zip")
 
 
-def resolve_controller(name: str, configuration: str | None = None,
-                       overrides: dict | None = None) -> ResolvedController:
-    """The controller called ``name``; ``configuration`` is required to match a trained run's
-    and chooses the baseline's (default 4-6-E); ``overrides`` change env settings."""
-    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedController:
+    """The controller called ``name`` in the env ``choice`` makes of the defaults (a baseline)
+    or of a trained run's own settings; a trained run's configuration must match the chosen
+    one, if any."""
+    choice = choice or EnvChoice()
     if not is_trained(name):
-        env = EnvConfig(**{**overrides, "configuration": configuration or "4-6-E"})
-        factory, described = fixed_gain_factory(name, env.configuration,
-                                                reading_of(env.model_dump()))
-        return ResolvedController(name, [factory], [described], env.model_dump(mode="json"))
-    from avmc.rl.policy import load_policy, trained_run_folders
+        env = choice.apply()
+        factory, described = fixed_gain_factory(name, env)
+        return ResolvedController(name, [factory], [described], env)
+    from avmc.rl.run import TrainedRun
 
-    factories, described, env_config = [], [], None
-    for item in trained_run_folders(Path(name)):
-        policy, config = load_policy(item)
-        trained_env = config.get("env", {})
-        trained_on = trained_env.get("configuration", "4-6-E")
-        if configuration is not None and trained_on != configuration:
-            raise InputError(f"{item} was trained on {trained_on}, not on {configuration}")
-        if env_config is not None and trained_env != env_config:
+    factories, described, trained_env = [], [], None
+    for run in TrainedRun.open_all(Path(name)):
+        env = run.env
+        if choice.configuration is not None and env.configuration != choice.configuration:
+            raise InputError(f"{run.path} was trained on {env.configuration}, not on "
+                             f"{choice.configuration}")
+        if trained_env is not None and env != trained_env:
             raise InputError(f"the policies under {name} were trained in different "
                              f"environments; evaluate them one by one")
-        env_config = trained_env
-        factories.append(lambda env, p=policy: p)
-        described.append({"controller": str(item), "algo": config.get("algo")})
-    env = EnvConfig(**{**env_config, **overrides})
-    return ResolvedController(name, factories, described, env.model_dump(mode="json"))
-
+        trained_env = env
+        policy = run.policy()
+        factories.append(lambda _, p=policy: p)
+        described.append({"controller": str(run.path), "algo": run.algo})
+    return ResolvedController(name, factories, described, choice.apply(trained_env))

@@ -13,28 +13,29 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from avmc.envs.config import EnvChoice
 from avmc.envs.readings import DEFAULT_READING
 from avmc.errors import InputError
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.records import read_json, write_text
 from avmc.evaluation.stats import Summary
 from avmc.experiments.controllers import resolve_controller
-from avmc.experiments.study import BASELINES, CONFIGURATIONS
+from avmc.experiments.spec import BASELINES, CONFIGURATIONS
 
 __all__ = ["baselines_table", "replace_section", "update_study_doc", "write_baselines_doc"]
 
 
 def baselines_table(reading: str, episodes: int, seed: int = 0) -> list[str]:
     """Markdown rows: both baselines on every configuration under ``reading``."""
-    from avmc.envs.readings import reading_settings
 
     lines = ["| config | controller | gains | final error (m) | reach time (s) | success | "
              "peak F_rep (N) | return | torque term (task / total) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for configuration in CONFIGURATIONS:
         for name in BASELINES:
-            controller = resolve_controller(name, configuration, reading_settings(reading))
-            result = evaluate(controller.factories[0], controller.env_config, episodes, seed,
+            controller = resolve_controller(name, EnvChoice(reading=reading,
+                                                            configuration=configuration))
+            result = evaluate(controller.factories[0], controller.env, episodes, seed,
                               policy_needs_env=True)
             s = result.summary
             gains = result.traces[0].gains[0]

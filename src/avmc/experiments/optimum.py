@@ -13,13 +13,13 @@ from __future__ import annotations
 import numpy as np
 
 from avmc.envs.reach import EnvConfig
-from avmc.envs.readings import reading_of
 from avmc.evaluation.evaluate import Evaluation, evaluate
 from avmc.evaluation.fixed_gains import constant_policy, fixed_gain_action, load_fixed_gains
 from avmc.llm.guidance import Guidance
 from avmc.llm.shaping import episode_penalty
 
-__all__ = ["OPTIMUM_KEYS", "diagnose_guidance", "mean_stiffness_e", "shaped_returns"]
+__all__ = ["OPTIMUM_KEYS", "diagnose_guidance", "mean_stiffness_e", "shaped_returns",
+           "summary_rows"]
 
 # the per-episode values a diagnosis keeps for each controller
 OPTIMUM_KEYS = ("peak_force_n", "reach_time_s", "final_error_m", "success", "episode_return")
@@ -44,14 +44,14 @@ def diagnose_guidance(guidance: Guidance, env: EnvConfig, trials: int, episodes_
 
     box = env.gain_box()
     best = fixed_gain_action(load_fixed_gains(None, env.configuration,
-                                              reading_of(env.model_dump())), box, "best-fixed")
-    search = tune_fixed_gains(env.configuration, trials, search_seed, episodes_per_trial,
-                              env.model_dump(), guidance=guidance, start=best)
+                                              env.reading), box, "best-fixed")
+    search = tune_fixed_gains(env, trials, search_seed, episodes_per_trial, guidance=guidance,
+                              start=best)
     record: dict = {"guidance": guidance.model_dump(mode="json"), "search": {
         k: search[k] for k in ("train_mean_return", "trials", "episodes_per_trial", "seed",
                                "wall_time_s")}, "controllers": {}}
     for name, action in (("best-fixed", best), ("shaped-optimum", np.array(search["action"]))):
-        result = evaluate(constant_policy(action), env.model_dump(), episodes, eval_seed)
+        result = evaluate(constant_policy(action), env, episodes, eval_seed)
         gains = box.to_gains(action)
         values = np.concatenate([gains.stiffness_n_per_m, gains.damping_n_s_per_m,
                                  gains.coordination])
@@ -63,3 +63,21 @@ def diagnose_guidance(guidance: Guidance, env: EnvConfig, trials: int, episodes_
             "shaped_return": shaped_returns(result, guidance, env.n_nodes),
         }
     return record
+
+
+def summary_rows(record: dict) -> list[str]:
+    """A text table of a :func:`diagnose_guidance` record: each controller's gains and mean
+    held-out metrics, eq. 9's return and the shaped one."""
+    from avmc.evaluation.stats import Summary
+
+    rows = ["controller       Kp_E (N/m)  Kd_E (N s/m)  peak F_rep (N)  reach (s)  "
+            "final error (m)  success  eq. 9 return  shaped return"]
+    for name, c in record["controllers"].items():
+        mean = {k: Summary.of([float("nan") if v is None else v for v in values]).mean
+                for k, values in c["episodes"].items()}
+        rows.append(f"{name:<16} {c['gains']['Kp_E']:>10.0f}  {c['gains']['Kd_E']:>12.1f}  "
+                    f"{mean['peak_force_n']:>14.1f}  {mean['reach_time_s']:>9.3f}  "
+                    f"{mean['final_error_m']:>15.4f}  {mean['success']:>7.2f}  "
+                    f"{mean['episode_return']:>12.2f}  "
+                    f"{Summary.of(c['shaped_return']).text(digits=2)}")
+    return rows

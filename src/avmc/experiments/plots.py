@@ -1,5 +1,6 @@
-"""Figures from run folders: learning curves with 95 % bands over seeds, the actions a policy
-takes over training, and the shared figure helpers.
+"""Every figure avmc draws: from run folders (learning curves with 95 % bands over seeds, the
+actions a policy takes over training), of a certificate, of a robustness sweep, and the study's
+figures (Figs. 3-10 of REPORT.md); and the shared figure helpers.
 
 Figures are drawn with matplotlib's object API (``matplotlib.figure.Figure``), which needs no
 backend and changes no global state. Needs the ``plot`` extra: ``pip install 'avmc[plot]'``.
@@ -7,17 +8,29 @@ backend and changes no global state. Needs the ``plot`` extra: ``pip install 'av
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from avmc.envs.readings import reading_settings
 from avmc.errors import InputError
 from avmc.evaluation.records import read_json, read_learning_curve
-from avmc.evaluation.stats import column_mean_ci
+from avmc.evaluation.stats import Summary, column_mean_ci
+from avmc.experiments.spec import CONFIGURATIONS, HEATMAP_CONFIGURATION, STAGES
+from avmc.rl.run import seed_folders as run_seed_folders
 
-__all__ = ["binned", "colours", "new_figure", "plot_actions", "plot_certificate",
-           "plot_learning_curves", "save_figure"]
+if TYPE_CHECKING:
+    from avmc.experiments.results import Results
 
+__all__ = ["ABLATION", "FIGURES", "binned", "colours", "draw_study_figures", "new_figure",
+           "plot_actions", "plot_certificate", "plot_learning_curves", "plot_robustness",
+           "save_figure"]
+
+FIGURES = ("fig3_error_vs_time.png", "fig4_baseline_vs_ours.png", "fig5_learning_curves.png",
+           "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png",
+           "fig9_readings.png", "fig10_text_behaviour.png")
 CURVE_PANELS = (
     ("return", "episode return"),
     ("final_error_m", "final error (m)"),
@@ -67,7 +80,7 @@ def seed_folders(run: Path) -> list[Path]:
     run = Path(run)
     if (run / "curve.csv").exists():
         return [run]
-    folders = sorted(p for p in run.glob("seed-*") if (p / "curve.csv").exists())
+    folders = run_seed_folders(run, "curve.csv")
     if not folders:
         raise InputError(f"{run} holds no learning curve (curve.csv)")
     return folders
@@ -134,8 +147,8 @@ def plot_actions(runs: list[Path], out: Path) -> Path:
     variance; one line per algorithm/configuration."""
     groups: dict[str, list[dict[str, np.ndarray]]] = {}
     for run in runs:
-        folders = [Path(run)] if (Path(run) / "updates.csv").exists() else sorted(
-            p for p in Path(run).glob("seed-*") if (p / "updates.csv").exists())
+        folders = [Path(run)] if (Path(run) / "updates.csv").exists() else run_seed_folders(
+            Path(run), "updates.csv")
         if not folders:
             raise InputError(f"{run} holds no updates.csv")
         for folder in folders:
@@ -198,3 +211,234 @@ def plot_certificate(report, out: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     return save_figure(fig, out)
+
+
+def plot_robustness(rows: list[dict], out: Path) -> Path:
+    """Final error against disturbance size, one panel per disturbance; dashed: filter on."""
+    from avmc.experiments.robustness import LEVELS, UNITS
+
+    names = [n for n in LEVELS if any(r["disturbance"] == n for r in rows)]
+    fig, axes = new_figure(1, len(names), figsize=(4 * len(names), 3.4))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    cycle = colours()
+    for ax, name in zip(axes[0], names, strict=True):
+        for i, controller in enumerate(controllers):
+            for safety_filter, style in (("none", "-"), ("tank", "--")):
+                chosen = sorted((r for r in rows if r["disturbance"] == name
+                                 and r["controller"] == controller
+                                 and r["safety_filter"] == safety_filter),
+                                key=lambda r: r["level"])
+                if not chosen:
+                    continue
+                x = [r["level"] for r in chosen]
+                y = np.array([r["final_error_m"] for r in chosen])
+                ci = np.array([r["final_error_ci95"] for r in chosen])
+                label = f"{controller}" + (" + tank" if safety_filter == "tank" else "")
+                ax.errorbar(x, y, yerr=ci, fmt=style, marker="o", ms=3, capsize=2,
+                            color=cycle[i % len(cycle)], label=label)
+        ax.set_xlabel(UNITS[name])
+        ax.set_ylabel("final error (m)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    return save_figure(fig, out, dpi=120)
+
+
+# ----------------------------------------------------------------------------- the study's figures
+def fig3(r: Results, out: Path) -> None:
+    fig, axes = new_figure(figsize=(6.5, 4))
+    ax = axes[0, 0]
+    c4 = HEATMAP_CONFIGURATION
+    curves = [("baseline (hand-tuned)", r.study.evaluations("hand-tuned", c4))]
+    curves += [(f"ours, Stage {k}", r.study.evaluations("ours", c4, k)) for k in STAGES]
+    for label, jobs in curves:
+        found = r.error_traces(jobs)
+        if found is None:
+            continue
+        time, errors = found
+        band(ax, time, errors, f"{label} (n={errors.shape[0]})")
+    ax.axhline(0.12, color="grey", ls=":", lw=1, label="success radius 0.12 m")
+    ax.set(xlabel="time (s)", ylabel="end-effector error (m)",
+           title="Fig. 3: error vs time, 4-6-E (mean, 95 % CI)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, out)
+
+
+def _bars(ax, labels, samples, ylabel, title):
+    summaries = [Summary.of(s) for s in samples]
+    errs = [x.ci95 if math.isfinite(x.ci95) else 0.0 for x in summaries]
+    ax.bar(range(len(labels)), [x.mean for x in summaries], yerr=errs, capsize=4,
+           color=colours()[: len(labels)])
+    ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
+    ax.set(ylabel=ylabel, title=title)
+    ax.grid(alpha=0.3, axis="y")
+
+
+def fig4(r: Results, out: Path) -> None:
+    methods = [("hand-tuned", "hand-tuned"), ("best-fixed", "best-fixed"),
+               ("ppo", "conventional RL"), ("ours", "ours (Stage 3)")]
+    fig, axes = new_figure(1, 2, figsize=(9, 3.8))
+    for ax, (key, ylabel) in zip(axes[0], (("final_error_m", "final error (m)"),
+                                           ("reach_time_s", "reach time (s)")), strict=True):
+        _bars(ax, [n for _, n in methods],
+              [r.final(m, HEATMAP_CONFIGURATION, key) for m, _ in methods], ylabel,
+              f"Fig. 4: {ylabel.split(' (')[0]}, 4-6-E")
+    save_figure(fig, out)
+
+
+def fig5(r: Results, out: Path) -> None:
+    import matplotlib.ticker
+
+    fig, axes = new_figure(2, 3, figsize=(13, 6.5), sharex=True)
+    edges = np.linspace(0, r.scale.steps, 21)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    for col, configuration in enumerate(CONFIGURATIONS):
+        for method, label in (("ppo", "conventional RL"), ("ours", "ours")):
+            curves = [c for s in r.scale.seeds
+                      if (c := r.learning_curve(method, configuration, s)) is not None]
+            if not curves:
+                continue
+            for row, key in enumerate(("return", "final_error_m")):
+                samples = np.array([binned(c["timesteps"], c[key], edges) for c in curves])
+                band(axes[row, col], centres, samples, f"{label} (n={len(curves)} seeds)",
+                     marker="o", ms=2)
+        axes[0, col].set_title(f"Fig. 5: {configuration}")
+        axes[0, col].set_ylabel("training episode return")
+        axes[1, col].set_ylabel("final error (m)")
+        axes[1, col].set_xlabel("environment steps (thousands)")
+        axes[1, col].xaxis.set_major_formatter(
+            matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}"))
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+        axes[0, col].legend(fontsize=7)
+    save_figure(fig, out)
+
+
+def fig6(r: Results, out: Path) -> None:
+    fig, axes = new_figure(1, 3, figsize=(13, 3.8))
+    for ax, (key, ylabel) in zip(axes[0], (("final_error_m", "final error (m)"),
+                                           ("reach_time_s", "reach time (s)"),
+                                           ("peak_force_n", "peak F_rep (N)")), strict=True):
+        _bars(ax, [f"ours {c}" for c in CONFIGURATIONS] + [f"ppo {c}" for c in CONFIGURATIONS],
+              [r.final("ours", c, key) for c in CONFIGURATIONS]
+              + [r.final("ppo", c, key) for c in CONFIGURATIONS],
+              ylabel, f"Fig. 6: {ylabel.split(' (')[0]}")
+    save_figure(fig, out)
+
+
+def fig7(heat, retrained, out: Path) -> None:
+    maps = [(h, name) for h, name in ((heat, "α, β held"), (retrained, "retrained per cell"))
+            if h is not None]
+    fig, axes = new_figure(max(len(maps), 1), 3, figsize=(12, 3.6 * max(len(maps), 1)))
+    for row, (h, name) in enumerate(maps):
+        grid = h.grid
+        for col, (key, label) in enumerate((("return", "episode return"),
+                                            ("final_error_m", "final error (m)"),
+                                            ("peak_force_n", "peak F_rep (N)"))):
+            ax = axes[row, col]
+            values = h.cells(key)
+            image = ax.imshow(values, origin="lower", cmap="viridis", aspect="auto")
+            ax.set_xticks(range(len(grid)), [f"{g:g}" for g in grid])
+            ax.set_yticks(range(len(grid)), [f"{g:g}" for g in grid])
+            ax.set(xlabel="β", ylabel="α", title=f"Fig. 7: {label} ({name})")
+            for i in range(len(grid)):
+                for j in range(len(grid)):
+                    ax.text(j, i, f"{values[i, j]:.3g}", ha="center", va="center", fontsize=7,
+                            color="w")
+            fig.colorbar(image, ax=ax)
+    if not maps:
+        axes[0, 0].text(0.5, 0.5, "heatmap job missing", ha="center")
+    save_figure(fig, out)
+
+
+ABLATION = (("ppo", "PPO"), ("lyapunov", "+ Lyapunov"), ("advisor", "+ advisor"),
+            ("ours", "+ both"))
+
+
+def fig8(r: Results, out: Path) -> None:
+    fig, axes = new_figure(1, 3, figsize=(13, 3.8))
+    for ax, (key, ylabel) in zip(axes[0], (("final_error_m", "final error (m)"),
+                                           ("episode_return", "episode return"),
+                                           ("peak_force_n", "peak F_rep (N)")), strict=True):
+        _bars(ax, [n for _, n in ABLATION],
+              [r.final(m, HEATMAP_CONFIGURATION, key) for m, _ in ABLATION], ylabel,
+              f"Ablation (4-6-E): {ylabel.split(' (')[0]}")
+    save_figure(fig, out)
+
+
+def fig9(sweeps: dict, out: Path) -> None:
+    """Final error, peak F_rep and return against alpha (4-6-E, beta 0.5) under the readings:
+    the node reference decides the physics (one line each), the torque term only the return
+    (solid: task, dashed: total); ``sweeps``: reading -> SweepResult."""
+    from avmc.experiments.sweeps import GAIN_SETS
+
+    fig, axes = new_figure(3, 2, figsize=(11, 9.5), sharex=True)
+    cycle = colours()
+    references = list(dict.fromkeys(reading_settings(n)["node_reference"] for n in sweeps))
+    for col, gain_set in enumerate(GAIN_SETS):
+        for reading, sweep in sweeps.items():
+            settings = reading_settings(reading)
+            colour = cycle[references.index(settings["node_reference"]) % len(cycle)]
+            middle = sweep.betas.index(0.5) if 0.5 in sweep.betas else 0
+            style = "-" if settings["torque_term"] == "task" else "--"
+            rows = [("episode_return", reading)]
+            if settings["torque_term"] == "task" or not any(
+                    reading_settings(o) == {**settings, "torque_term": "task"} for o in sweeps):
+                rows = [("final_error_m", settings["node_reference"]),
+                        ("peak_force_n", settings["node_reference"]), *rows]
+            for key, label in rows:
+                row = ("final_error_m", "peak_force_n", "episode_return").index(key)
+                axes[row, col].plot(sweep.alphas, sweep.cells(gain_set, key)[:, middle],
+                                    style if key == "episode_return" else "-", marker="o",
+                                    ms=3, color=colour, label=label)
+        kp, kd = GAIN_SETS[gain_set]
+        axes[0, col].set_title(f"Fig. 9: readings, {gain_set} gains (Kp {kp:g}, Kd {kd:g})")
+        axes[0, col].set_ylabel("final error (m)")
+        axes[1, col].set_ylabel("peak F_rep (N)")
+        axes[2, col].set_ylabel("episode return")
+        axes[2, col].set_xlabel("α (4-6-E, β = 0.5)")
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, title="node reference")
+    axes[2, 0].legend(fontsize=7, title="reading")
+    save_figure(fig, out)
+
+
+def fig10(samples: dict, configuration: str, out: Path) -> None:
+    """Peak F_rep and reach time per text: best-fixed, the shaped optimum, the trained policy
+    (``samples`` from experiments/text_behaviour.figure_samples)."""
+    fig, axes = new_figure(1, 2, figsize=(9, 3.8))
+    width = 0.27
+    for ax, (key, ylabel) in zip(axes[0], (("peak_force_n", "peak F_rep (N)"),
+                                           ("reach_time_s", "reach time (s)")), strict=True):
+        texts = list(samples["ours"][key])
+        for i, name in enumerate(("best-fixed", "shaped-optimum", "ours")):
+            means, errs = [], []
+            for text in texts:
+                s = Summary.of(samples[name][key][text])
+                means.append(s.mean if s.n else np.nan)
+                errs.append(s.ci95 if s.n > 1 and np.isfinite(s.ci95) else 0.0)
+            ax.bar(np.arange(len(texts)) + (i - 1) * width, means, width, yerr=errs, capsize=3,
+                   color=colours()[i], label=name if name != "ours" else "ours (trained)")
+        ax.set_xticks(range(len(texts)), texts)
+        ax.set(ylabel=ylabel, title=f"{ylabel.split(' (')[0]} by task text, {configuration}")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].legend(fontsize=8)
+    save_figure(fig, out)
+
+
+def draw_study_figures(r: Results, text_samples: dict, text_configuration: str,
+                       out_dir: Path) -> list[Path]:
+    """Figs. 3-10 of a study's REPORT.md into ``out_dir`` (:data:`FIGURES`, in order)."""
+    out_dir = Path(out_dir)
+    paths = [out_dir / name for name in FIGURES]
+    heat, retrained = r.heatmaps()
+    fig3(r, paths[0])
+    fig4(r, paths[1])
+    fig5(r, paths[2])
+    fig6(r, paths[3])
+    fig7(heat, retrained, paths[4])
+    fig8(r, paths[5])
+    fig9(r.sweeps(), paths[6])
+    fig10(text_samples, text_configuration, paths[7])
+    return paths

@@ -39,7 +39,7 @@ from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
 from avmc.llm.guidance import Guidance
 from avmc.rl.config import TrainConfig, initial_action
-from avmc.rl.policy import load_policy
+from avmc.rl.run import TrainedRun, stage_folder
 from avmc.rl.train import train_run
 
 __all__ = ["feedback_of_run", "refine", "stage_budgets", "StageResult", "StageStart",
@@ -114,8 +114,8 @@ def shaped_optimum(config: TrainConfig, guidance: Guidance, start: StageStart) -
     first = initial_action(config)
     if first is None:
         first = np.zeros(config.env.gain_box().action_dim)
-    return tune_fixed_gains(config.env.configuration, start.trials, config.seed, start.episodes,
-                            config.env.model_dump(), guidance=guidance, start=first)
+    return tune_fixed_gains(config.env, start.trials, config.seed, start.episodes,
+                            guidance=guidance, start=first)
 
 
 def _stage_one_config(out: Path, config: TrainConfig, guidance: Guidance, start: StageStart,
@@ -150,7 +150,7 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
         how = "fallback to offline" if call.fallback else call.backend
         log(f"stage {stage}/{stages}: {steps} steps, labels {guidance.present() or 'none'} "
             f"({how}{', cached' if call.cache_hit else ''})")
-        stage_dir = out / f"stage-{stage}"
+        stage_dir = stage_folder(out, stage)
         base = config
         if stage == 1:
             base, start_record = _stage_one_config(out, config, guidance, start, log)
@@ -159,8 +159,8 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
         unfinished = (stage_dir / "status.json").exists()
         train_run(stage_dir, stage_config, resume=unfinished,
                   warm_start=previous_dir if not unfinished else None)
-        policy, _ = load_policy(stage_dir)
-        evaluation = evaluate(policy, config.env.model_dump(), eval_episodes, eval_seed)
+        evaluation = evaluate(TrainedRun.open(stage_dir).policy(), config.env, eval_episodes,
+                              eval_seed)
         evaluation.save(stage_dir / "evaluation", {"stage": stage, "guidance":
                                                    guidance.model_dump(mode="json")})
         results.append(StageResult(stage, steps, call, evaluation))
@@ -199,12 +199,11 @@ def _write_summary(out: Path, task: str, results: list[StageResult],
 def feedback_of_run(run: Path, episodes: int, seed: int) -> tuple[Feedback, EnvConfig]:
     """(Feedback, EnvConfig) of a finished training run, from a fresh held-out evaluation
     (what ``avmc advise --feedback`` judges)."""
-    policy, config = load_policy(run)
-    env_config = EnvConfig(**config.get("env", {}))
-    guidance = Guidance(**config["guidance"]) if config.get("guidance") else Guidance()
-    evaluation = evaluate(policy, env_config.model_dump(), episodes, seed)
-    stage = int(run.name.split("-")[-1]) if run.name.startswith("stage-") else 1
-    feedback = Feedback(stage, curve_checkpoints(run),
-                        evaluation_feedback(evaluation, guidance, env_config.n_nodes),
+    trained = TrainedRun.open(run)
+    env = trained.env
+    guidance = trained.guidance or Guidance()
+    evaluation = evaluate(trained.policy(), env, episodes, seed)
+    feedback = Feedback(trained.stage, curve_checkpoints(run),
+                        evaluation_feedback(evaluation, guidance, env.n_nodes),
                         previous=guidance)
-    return feedback, env_config
+    return feedback, env

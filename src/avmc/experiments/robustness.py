@@ -12,14 +12,12 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
-
+from avmc.envs.config import EnvConfig
 from avmc.evaluation.evaluate import evaluate, merge_evaluations
 from avmc.evaluation.records import write_csv_rows
 from avmc.experiments.controllers import ResolvedController
-from avmc.experiments.plots import colours, new_figure, save_figure
 
-__all__ = ["LEVELS", "markdown_table", "plot_robustness", "robustness", "write_rows"]
+__all__ = ["LEVELS", "markdown_table", "robustness", "write_rows"]
 
 LEVELS = {
     "push_impulse_n_s": (0.0, 1.0, 2.0, 4.0),
@@ -47,7 +45,7 @@ def robustness(controllers: list[ResolvedController], episodes: int, seed: int,
     rows = []
     for controller in controllers:
         done: dict[str, dict] = {}
-        base = {k: v for k, v in controller.env_config.items()
+        base = {k: v for k, v in controller.env.model_dump(mode="json").items()
                 if k not in ("safety_filter", "disturbances")}
         for safety_filter in filters:
             for name, values in levels.items():
@@ -58,7 +56,8 @@ def robustness(controllers: list[ResolvedController], episodes: int, seed: int,
                     key = json.dumps(env_config, sort_keys=True)
                     if key not in done:
                         done[key] = merge_evaluations([
-                            evaluate(f, env_config, episodes, seed, policy_needs_env=True)
+                            evaluate(f, EnvConfig(**env_config), episodes, seed,
+                                     policy_needs_env=True)
                             for f in controller.factories])
                     result = done[key]
                     s = result.summary
@@ -107,31 +106,3 @@ def markdown_table(rows: list[dict]) -> str:
             lines.append(f"| {controller} | {safety_filter} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
-
-
-def plot_robustness(rows: list[dict], out: Path) -> Path:
-    """Final error against disturbance size, one panel per disturbance; dashed: filter on."""
-    names = [n for n in LEVELS if any(r["disturbance"] == n for r in rows)]
-    fig, axes = new_figure(1, len(names), figsize=(4 * len(names), 3.4))
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    cycle = colours()
-    for ax, name in zip(axes[0], names, strict=True):
-        for i, controller in enumerate(controllers):
-            for safety_filter, style in (("none", "-"), ("tank", "--")):
-                chosen = sorted((r for r in rows if r["disturbance"] == name
-                                 and r["controller"] == controller
-                                 and r["safety_filter"] == safety_filter),
-                                key=lambda r: r["level"])
-                if not chosen:
-                    continue
-                x = [r["level"] for r in chosen]
-                y = np.array([r["final_error_m"] for r in chosen])
-                ci = np.array([r["final_error_ci95"] for r in chosen])
-                label = f"{controller}" + (" + tank" if safety_filter == "tank" else "")
-                ax.errorbar(x, y, yerr=ci, fmt=style, marker="o", ms=3, capsize=2,
-                            color=cycle[i % len(cycle)], label=label)
-        ax.set_xlabel(UNITS[name])
-        ax.set_ylabel("final error (m)")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    return save_figure(fig, out, dpi=120)

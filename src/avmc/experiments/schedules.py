@@ -34,11 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from avmc.envs.config import EnvConfig
 from avmc.envs.observation import ObservationLayout
-from avmc.envs.reach import EnvConfig, ReachEnv
+from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
-from avmc.evaluation.episode import Policy, run_episode
 from avmc.evaluation.fixed_gains import hand_tuned_action
+from avmc.experiments.tuning import mean_return
 from avmc.robot.scenario import sample_scenarios
 
 __all__ = ["FEATURES", "LAWS", "GainLaw", "headroom", "law_env", "tune_gain_law"]
@@ -66,14 +67,14 @@ SPEED_SCALE_M_S = 1.0
 FORCE_SCALE_N = 40.0
 
 
-def law_env(law: str, env_config: dict | None = None) -> dict:
-    """The env settings a law needs (the observations its features read)."""
+def law_env(law: str, env: EnvConfig | None = None) -> EnvConfig:
+    """``env`` with the observations the law's features read."""
     if law not in LAWS:
         raise InputError(f"unknown gain law {law!r}; allowed: {', '.join(LAWS)}")
-    settings = dict(env_config or {})
+    settings = (env or EnvConfig()).model_dump()
     for feature in LAWS[law]:
         settings.update(FEATURES[feature])
-    return settings
+    return EnvConfig(**settings)
 
 
 @dataclass(frozen=True)
@@ -110,11 +111,7 @@ class GainLaw:
         return {"law": self.law, "coefficients": self.coefficients.tolist()}
 
 
-def _mean_return(env: ReachEnv, policy: Policy, scenarios) -> float:
-    return float(np.mean([run_episode(env, policy, s).reward.sum() for s in scenarios]))
-
-
-def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
+def tune_gain_law(law: str, env: EnvConfig, trials: int, seed: int = 0,
                   episodes_per_trial: int = 8, start: np.ndarray | None = None
                   ) -> tuple[GainLaw, dict]:
     """CMA-ES over the law's coefficients on training scenarios (as best-fixed is tuned);
@@ -127,8 +124,8 @@ def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
         raise InputError("tuning needs the 'tune' extra: pip install 'avmc[tune]'") from None
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    settings = law_env(law, env_config)
-    env = ReachEnv(**settings)
+    settings = law_env(law, env)
+    env = ReachEnv(config=settings)
     box, layout = env.gain_box, env.layout
     n_features = len(LAWS[law])
     scenarios = sample_scenarios(episodes_per_trial, seed, "train", env.distribution)
@@ -152,34 +149,32 @@ def tune_gain_law(law: str, env_config: dict, trials: int, seed: int = 0,
     def objective(trial) -> float:
         params = {k: trial.suggest_float(k, -1.0 if k.endswith(".0") else -2.0,
                                          1.0 if k.endswith(".0") else 2.0) for k in keys}
-        return _mean_return(env, law_of(params), scenarios)
+        return mean_return(env, law_of(params), scenarios)
 
     started = time.perf_counter()
     study.optimize(objective, n_trials=trials)
     best = law_of(study.best_params)
-    return best, {"law": law, "env": EnvConfig(**settings).model_dump(mode="json"),
+    return best, {"law": law, "env": settings.model_dump(mode="json"),
                   "train_mean_return": study.best_value, "trials": trials,
                   "episodes_per_trial": episodes_per_trial, "seed": seed,
                   "wall_time_s": time.perf_counter() - started, **best.record()}
 
 
-def headroom(configuration: str, laws: list[str], trials: int, episodes: int, seed: int = 0,
-             env_config: dict | None = None, log=print, episodes_per_trial: int = 8
-             ) -> list[dict]:
+def headroom(env: EnvConfig, laws: list[str], trials: int, episodes: int, seed: int = 0,
+             log=print, episodes_per_trial: int = 8) -> list[dict]:
     """Each law tuned on training scenarios and evaluated on ``episodes`` held-out ones: the
     rows of the headroom table (per-episode returns included, for tests between rows)."""
     from avmc.evaluation.evaluate import evaluate
 
     rows, start = [], None
     for law in ["constant", *[law for law in laws if law != "constant"]]:
-        settings = {**(env_config or {}), "configuration": configuration}
-        tuned, record = tune_gain_law(law, settings, trials, seed, episodes_per_trial,
+        tuned, record = tune_gain_law(law, env, trials, seed, episodes_per_trial,
                                       start=start)
         if law == "constant":  # the richer laws start where the constant one ended
             start = tuned.coefficients[:, 0]
             if "constant" not in laws:
                 continue
-        result = evaluate(tuned, law_env(law, settings), episodes, seed)
+        result = evaluate(tuned, law_env(law, env), episodes, seed)
         s = result.summary
         rows.append({**record, "held_out": s.to_dict(),
                      "returns": result.values("episode_return")})

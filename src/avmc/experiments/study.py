@@ -24,170 +24,53 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
-from avmc.envs.families import family_settings
+from avmc.envs.config import EnvConfig
 from avmc.envs.reach import CROSS_TIME_S
-from avmc.envs.readings import DEFAULT_READING, READINGS, reading_settings
+from avmc.envs.readings import READINGS
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import shipped_best_fixed_digest
 from avmc.experiments.jobs import Job, job_dir, read_result
-from avmc.experiments.start import DEFAULT_START
+from avmc.experiments.spec import (
+    BASELINES,
+    CONFIGURATIONS,
+    DEFAULT_TASK,
+    EPISODE_KEYS,
+    EVAL_SEED,
+    FAMILIES,
+    FAMILY_METHODS,
+    HEATMAP_CONFIGURATION,
+    METHODS,
+    REFINED,
+    SCALES,
+    STAGES,
+    TEXT_CONFIGURATION,
+    TEXTS,
+    CertifyResult,
+    EvalResult,
+    HeatmapResult,
+    OptimumResult,
+    Scale,
+    ScheduleResult,
+    StudySettings,
+    TrainResult,
+    VideoResult,
+)
 from avmc.experiments.sweeps import SweepJob
+from avmc.rl.run import stage_folder
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_TASK", "EVAL_SEED", "METHODS", "SCALES", "EvalJob",
            "EvalResult", "HeatmapJob", "HeatmapResult", "OptimumJob", "OptimumResult", "Scale",
            "Study", "StudySettings", "TEXT_CONFIGURATION", "TEXTS", "TrainJob", "TrainResult",
            "VideoJob", "policy_folder", "study_advisor"]
 
-CONFIGURATIONS = ("E", "6-E", "4-6-E")
-METHODS = {"ppo": ("ppo", False), "lyapunov": ("lyapunov-ppo", False),
-           "advisor": ("ppo", True), "ours": ("lyapunov-ppo", True)}
-REFINED = tuple(m for m, (_, refined) in METHODS.items() if refined)
-BASELINES = ("hand-tuned", "best-fixed")
-STAGES = (1, 2, 3)
-EVAL_SEED = 0
-HEATMAP_CONFIGURATION = "4-6-E"
-# the paper's task (Sec. 3.1): "approach randomized targets while prioritizing safety by
-# avoiding extremely nearby obstacles of varying stiffness"
-DEFAULT_TASK = ("Approach the randomised target while prioritising safety: avoid pressing hard "
-                "on the obstacle of varying stiffness right next to it.")
-# "From text to behaviour": one scene (the paper's: a compliant obstacle beside the target),
-# one text per priority, each refined on TEXT_CONFIGURATION with the study's seeds
-TEXTS = {
-    "safety": "A person's hand rests right beside the target: never press on it, even if the "
-              "reach takes longer.",
-    "compliance": "Keep the arm soft and compliant: low stiffness, no rigid or jerky motion "
-                  "near the target.",
-    "efficiency": "Reach the target as fast as possible; bumping the foam block next to it is "
-                  "harmless.",
-}
-TEXT_CONFIGURATION = "E"
-
-
-@dataclass(frozen=True)
-class Scale:
-    name: str
-    seeds: tuple[int, ...]
-    steps: int  # per training run (all stages together)
-    eval_episodes: int
-    heatmap_grid: tuple[float, ...]
-    heatmap_episodes: int
-    retrain_heatmap: bool
-    rollout_steps: int = 2048
-    n_envs: int = 8
-    # the headroom of adaptation (experiments/schedules.py) and the certificate checks
-    schedule_trials: int = 100
-    schedule_episodes_per_trial: int = 8
-    certify_episodes: int = 3
-    certify_states: int = 200
-    # the shaped-optimum search a refinement's Stage 1 starts from (experiments/refine.py)
-    start_trials: int = DEFAULT_START.trials
-    start_episodes: int = DEFAULT_START.episodes
-
-
-SCALES = {
-    "smoke": Scale("smoke", (0,), 3 * 1024, 3, (0.0, 0.5, 1.0), 2, False, rollout_steps=1024,
-                   n_envs=4, schedule_trials=3, schedule_episodes_per_trial=2,
-                   certify_episodes=1, certify_states=20, start_trials=3, start_episodes=2),
-    "quick": Scale("quick", (0, 1), 184_320, 20, (0.0, 0.25, 0.5, 0.75, 1.0), 10, False),
-    "full": Scale("full", (0, 1, 2, 3, 4), 300_000, 50, (0.0, 0.25, 0.5, 0.75, 1.0), 20, True,
-                  schedule_trials=400, schedule_episodes_per_trial=16, certify_episodes=10,
-                  certify_states=1000),
-}
-
-
-@dataclass(frozen=True)
-class Family:
-    """A task family for the headroom of adaptation: env settings (on top of the study's), the
-    configuration, the gain laws tried, and whether policies are trained in it (the paper's
-    family reuses the study's own 4-6-E policies)."""
-
-    env: dict
-    configuration: str
-    laws: tuple[str, ...]
-    train: bool
-
-
-FAMILIES = {  # envs/families.py
-    "paper": Family(family_settings("paper"), "4-6-E",
-                    ("constant", "distance", "distance-speed", "time", "contact"), False),
-    "fragile": Family(family_settings("fragile"), "E",
-                      ("constant", "fragility", "distance-fragility"), True),
-}
-FAMILY_METHODS = ("ppo", "ours")
-
-
-@dataclass(frozen=True)
-class StudySettings:
-    """What the study is run with besides its scale."""
-
-    llm: str = "offline"
-    task: str = DEFAULT_TASK
-    llm_model: str | None = None
-    llm_base_url: str | None = None
-    reading: str = DEFAULT_READING  # envs/readings.py
-    env: dict = field(default_factory=dict)  # other env settings every job uses
-
-    def __post_init__(self) -> None:
-        reading_settings(self.reading)  # an unknown name fails here, before any job
-
-    @property
-    def env_config(self) -> dict:
-        """The env settings of every job: the reading's, then the explicit ones."""
-        return {**reading_settings(self.reading), **self.env}
-
-
-# ----------------------------------------------------------------------------- results
-class TrainResult(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    policy: str
-    steps: int
-    advisor: list[dict] | None = None
-
-
-class EvalResult(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    summary: dict[str, dict]
-    episodes: dict[str, list[float | None]]
-
-    def values(self, key: str) -> np.ndarray:
-        return np.array([np.nan if v is None else v for v in self.episodes[key]], dtype=float)
-
-
-class HeatmapResult(BaseModel):
-    model_config = ConfigDict(extra="allow", populate_by_name=True)
-
-    grid: list[float]
-    episode_return: list[list[float | None]] = Field(alias="return")
-    final_error_m: list[list[float | None]]
-    peak_force_n: list[list[float | None]]
-
-    def cells(self, key: str) -> np.ndarray:
-        """A (alpha, beta) grid of one metric; key as in metrics.json ("return", ...)."""
-        values = self.episode_return if key == "return" else getattr(self, key)
-        return np.array([[np.nan if v is None else v for v in row] for row in values],
-                        dtype=float)
-
-
-class VideoResult(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    video: str
-    final_error_m: float | None
-
-
-# ----------------------------------------------------------------------------- jobs
-EPISODE_KEYS = ("final_error_m", "reach_time_s", "peak_force_n", "episode_return", "success",
-                "oscillation_count")
-
 
 def policy_folder(root: Path, train: str, stage: int | None) -> Path:
     """The run folder of a training job's policy (a refined job's stage, by default 3)."""
     base = job_dir(root, train)
-    return base / "refine" / f"stage-{stage or 3}" if (base / "refine").exists() else base / "run"
+    if (base / "refine").exists():
+        return stage_folder(base / "refine", stage or STAGES[-1])
+    return base / "run"
 
 
 @dataclass(frozen=True)
@@ -252,7 +135,7 @@ class TrainJob(Job):
                          eval_seed=1000 + self.seed, log=lambda *_: None,
                          start=StageStart(*self.stage_start))
         return TrainResult(
-            policy=str(folder / "refine" / f"stage-{STAGES[-1]}"),
+            policy=str(stage_folder(folder / "refine", STAGES[-1])),
             steps=int(sum(r.steps for r in results)),
             advisor=[{"stage": r.stage, "backend": r.call.backend, "fallback": r.call.fallback,
                       "labels": r.call.parsed().present(), "weights": r.call.guidance["weights"]}
@@ -266,14 +149,6 @@ def study_advisor(advisor: dict, env):
 
     return make_advisor(advisor["llm"], gain_limits(env.gain_box()), model=advisor.get("model"),
                         base_url=advisor.get("base_url"))
-
-
-class OptimumResult(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    guidance: dict
-    search: dict
-    controllers: dict[str, dict]
 
 
 @dataclass(frozen=True)
@@ -304,7 +179,6 @@ class OptimumJob(Job):
         return cls(name, "", configuration, 0, 0, 0)
 
     def run(self, folder: Path, root: Path) -> OptimumResult:
-        from avmc.envs.reach import EnvConfig
         from avmc.experiments.optimum import diagnose_guidance
 
         env = EnvConfig(**{**self.env, "configuration": self.configuration})
@@ -344,41 +218,38 @@ class EvalJob(Job):
         return tuple(j for j in (self.train, self.shaped_by) if j)
 
     def run(self, folder: Path, root: Path) -> EvalResult:
-        factory, env_config = source_policy(root, self.baseline, self.train, self.stage,
-                                            self.configuration, self.env)
-        result = evaluate(factory, env_config, self.episodes, EVAL_SEED, policy_needs_env=True)
+        factory, env = source_policy(root, self.baseline, self.train, self.stage,
+                                     self.configuration, self.env)
+        result = evaluate(factory, env, self.episodes, EVAL_SEED, policy_needs_env=True)
         result.save(folder)
         episodes = {k: result.values(k) for k in EPISODE_KEYS}
         if self.shaped_by is not None:
-            from avmc.envs.reach import EnvConfig
             from avmc.experiments.optimum import mean_stiffness_e, shaped_returns
             from avmc.llm.guidance import Guidance
 
             optimum = read_result(root, OptimumJob.of_id(self.shaped_by))
-            n = EnvConfig(**env_config).n_nodes
+            n = env.n_nodes
             episodes["shaped_return"] = shaped_returns(result, Guidance(**optimum.guidance), n)
             episodes["kp_e_mean_n_per_m"] = mean_stiffness_e(result, n)
         return EvalResult(summary=result.summary.to_dict(), episodes=episodes)
 
 
 def source_policy(root: Path, baseline: str | None, train: str | None, stage: int | None,
-                  configuration: str, env: dict):
-    """(policy factory taking the env, env config) of a baseline or a training job's policy."""
+                  configuration: str, env: dict) -> tuple:
+    """(policy factory taking the env, EnvConfig) of a baseline in the job's env settings or
+    of a training job's policy in its own."""
     if baseline is not None:
+        from avmc.envs.config import EnvChoice
         from avmc.experiments.controllers import resolve_controller
 
-        controller = resolve_controller(baseline, configuration, env)
-        return controller.factories[0], controller.env_config
-    from avmc.rl.policy import load_policy
+        controller = resolve_controller(baseline, EnvChoice(settings=env,
+                                                            configuration=configuration))
+        return controller.factories[0], controller.env
+    from avmc.rl.run import TrainedRun
 
-    policy, config = load_policy(policy_folder(root, train, stage))
-    return (lambda env: policy), config["env"]
-
-
-class ScheduleResult(EvalResult):
-    law: str
-    coefficients: list[list[float]]
-    train_mean_return: float
+    run = TrainedRun.open(policy_folder(root, train, stage))
+    policy = run.policy()
+    return (lambda _: policy), run.env
 
 
 @dataclass(frozen=True)
@@ -414,7 +285,7 @@ class ScheduleJob(Job):
     def run(self, folder: Path, root: Path) -> ScheduleResult:
         from avmc.experiments.schedules import law_env, tune_gain_law
 
-        settings = {**self.env, "configuration": self.configuration}
+        settings = EnvConfig(**{**self.env, "configuration": self.configuration})
         start = None
         if self.law != "constant":
             constant = read_result(root, ScheduleJob.of_id(self.needs[0]))
@@ -427,16 +298,6 @@ class ScheduleJob(Job):
                               episodes={k: result.values(k) for k in EPISODE_KEYS},
                               law=self.law, coefficients=record["coefficients"],
                               train_mean_return=record["train_mean_return"])
-
-
-class CertifyResult(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    candidates: dict[str, dict]
-    rollout_region_share: float
-    workspace_region_share: float
-    n_rollout_transitions: int
-    n_workspace_states: int
 
 
 @dataclass(frozen=True)
@@ -497,7 +358,7 @@ class HeatmapJob(Job):
         return self.cells or (self.train,)
 
     def run(self, folder: Path, root: Path) -> HeatmapResult:
-        from avmc.rl.policy import load_policy
+        from avmc.rl.run import TrainedRun
 
         n = len(self.grid)
         out = {k: np.full((n, n), np.nan) for k in ("return", "final_error_m", "peak_force_n")}
@@ -505,9 +366,9 @@ class HeatmapJob(Job):
             for j, beta in enumerate(self.grid):
                 source = (policy_folder(root, self.cells[i * n + j], None) if self.cells
                           else policy_folder(root, self.train, STAGES[-1]))
-                policy, config = load_policy(source)
-                env = {**config["env"], "coordination_override": (alpha, beta)}
-                s = evaluate(policy, env, self.episodes, EVAL_SEED).summary
+                run = TrainedRun.open(source)
+                env = EnvConfig(**{**run.env.model_dump(), "coordination_override": (alpha, beta)})
+                s = evaluate(run.policy(), env, self.episodes, EVAL_SEED).summary
                 out["return"][i, j] = s.episode_return.mean
                 out["final_error_m"][i, j] = s.final_error_m.mean
                 out["peak_force_n"][i, j] = s.peak_force_n.mean
@@ -537,17 +398,11 @@ class VideoJob(Job):
         return (self.train,) if self.train else ()
 
     def run(self, folder: Path, root: Path) -> VideoResult:
-        from avmc.envs.reach import ReachEnv
-        from avmc.evaluation.video import render_episode, write_video
-        from avmc.robot.scenario import sample_scenarios
+        from avmc.evaluation.video import render_held_out
 
-        factory, env_config = source_policy(root, self.baseline, self.train, self.stage,
-                                            self.configuration, self.env)
-        env = ReachEnv(**env_config, render_mode="rgb_array")
-        scenario = sample_scenarios(1, EVAL_SEED, "eval", env.distribution)[0]
-        frames, error = render_episode(env, factory(env), scenario)
-        env.close()
-        path = write_video(frames, folder / "episode.mp4")
+        factory, env = source_policy(root, self.baseline, self.train, self.stage,
+                                     self.configuration, self.env)
+        path, _, error = render_held_out(factory, env, EVAL_SEED, folder / "episode.mp4")
         return VideoResult(video=str(path), final_error_m=error)
 
 
@@ -728,44 +583,3 @@ class Study:
     def result(self, root: Path, job: Job):
         """The validated result of ``job`` in the study folder ``root``, or None."""
         return read_result(root, job)
-
-
-def _earlier_wall_time_s(path: Path) -> float:
-    """The wall time of the invocations before this one (0 for a new or unreadable record): a
-    resumed or rerun study reports the time of all of them."""
-    import json
-
-    try:
-        record = json.loads(path.read_text())
-        return float(record.get("wall_time_total_s", record["manifest"]["wall_time_s"]))
-    except (OSError, ValueError, KeyError, TypeError):
-        return 0.0
-
-
-def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2,
-              ray_address: str | None = None, log=print) -> Path:
-    """Run (or continue) the whole study into ``out`` and write its REPORT.md."""
-    import time
-
-    from avmc.evaluation.manifest import manifest
-    from avmc.evaluation.records import prepare_output_dir, write_json
-    from avmc.experiments.jobs import run_jobs
-    from avmc.experiments.report import write_report
-
-    if study.settings.llm == "openai":
-        from avmc.llm.advisors import require_api_key
-
-        require_api_key()  # before any job starts
-    out = prepare_output_dir(Path(out), "study folder")
-    earlier_s = _earlier_wall_time_s(out / "study.json")
-    start = time.perf_counter()
-    summary = run_jobs(study.jobs(), out, executor, workers, ray_address, log=log)
-    wall = time.perf_counter() - start
-    write_json(out / "study.json", {
-        "scale": study.scale.__dict__, "settings": study.settings.__dict__,
-        "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall),
-        "wall_time_total_s": earlier_s + wall})
-    report = write_report(out, study, summary, wall, earlier_s + wall)
-    log(f"{len(summary.done)} jobs run, {len(summary.skipped)} skipped, "
-        f"{len(summary.failed)} failed in {wall / 60:.1f} min -> {report}")
-    return report

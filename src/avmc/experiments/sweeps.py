@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from avmc.envs.reach import EnvConfig
-from avmc.envs.readings import reading_settings
+from avmc.envs.config import EnvChoice, EnvConfig
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import constant_policy
+from avmc.experiments.claims import MECHANISM, PAPER_CLAIMS
 from avmc.experiments.jobs import Job
 
 __all__ = ["GAIN_SETS", "MECHANISM_CLAIMS", "SweepJob", "SweepResult", "fixed_gain_sweep",
@@ -37,17 +37,8 @@ BETAS = (0.0, 0.5, 1.0)
 COMPARED = {"E": (), "6-E": (0.5,), "4-6-E": (0.5, 0.5)}  # coordination of each configuration
 METRICS = ("final_error_m", "reach_time_s", "peak_force_n", "episode_return")
 SWEEP_SEED = 0  # the held-out stream the study evaluates on
-# (claim, what the report says the paper claims)
-MECHANISM_CLAIMS = (
-    ("E has the lowest final error", "Fig. 6: E lowest"),
-    ("E presses the obstacle hardest", "Figs. 5-6: E > 80 N"),
-    ("4-6-E presses less than E", "Fig. 6: 22.6 N vs > 80 N"),
-    ("4-6-E reaches faster than E", "Fig. 6: 0.108 vs 0.200 s"),
-    ("Small α favours accuracy (error grows with α)", "Fig. 7"),
-    ("Small α favours reward (return falls with α)", "Fig. 7"),
-    ("Large α favours safety (F_rep falls with α)", "Fig. 7"),
-    ("β matters less than α (final error)", "Fig. 7: β minor"),
-)
+# (claim, what the paper claims, with its source): the mechanism entries of the claims table
+MECHANISM_CLAIMS = tuple((PAPER_CLAIMS[k].short, PAPER_CLAIMS[k].cited) for k in MECHANISM)
 
 
 class SweepResult(BaseModel):
@@ -82,16 +73,15 @@ def _gains(configuration: str, stiffness: float, damping: float, coordination) -
     return box.to_action(box.split(values))
 
 
-def fixed_gain_sweep(reading: str, episodes: int, env: dict | None = None) -> SweepResult:
-    """Every configuration and (alpha, beta) cell of the module docstring, ``episodes``
-    held-out scenarios each."""
-    settings = {**(env or {}), **reading_settings(reading)}
+def fixed_gain_sweep(reading: str, episodes: int, env: EnvConfig | None = None) -> SweepResult:
+    """Every configuration and (alpha, beta) cell of the module docstring under ``reading``,
+    ``episodes`` held-out scenarios each; ``env``: the other settings (default: the defaults)."""
     configurations, grid = {}, {}
 
     def run(configuration: str, stiffness: float, damping: float, coordination) -> dict:
         action = _gains(configuration, stiffness, damping, coordination)
-        result = evaluate(constant_policy(action), {**settings, "configuration": configuration},
-                          episodes, SWEEP_SEED)
+        cell_env = EnvChoice(reading=reading, configuration=configuration).apply(env)
+        result = evaluate(constant_policy(action), cell_env, episodes, SWEEP_SEED)
         return {m: result.values(m) for m in METRICS}
 
     for name, (stiffness, damping) in GAIN_SETS.items():
@@ -119,8 +109,7 @@ class SweepJob(Job):
         return f"sweep/{self.reading}"
 
     def run(self, folder: Path, root: Path) -> SweepResult:
-        env = {k: v for k, v in self.env.items() if k not in ("node_reference", "torque_term")}
-        return fixed_gain_sweep(self.reading, self.episodes, env)
+        return fixed_gain_sweep(self.reading, self.episodes, EnvConfig(**self.env))
 
 
 def mechanism_claims(sweep: SweepResult, gain_set: str) -> list[tuple[str, str]]:

@@ -15,15 +15,18 @@ level as well as pooled:
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from avmc.evaluation.stats import Summary
-from avmc.experiments.plots import colours, new_figure, save_figure
-from avmc.experiments.study import TEXT_CONFIGURATION, TEXTS, Study
+from avmc.experiments.spec import HEATMAP_CONFIGURATION, TEXT_CONFIGURATION, TEXTS
 from avmc.experiments.verdicts import compare
 
-__all__ = ["FORCE_RATIO", "REACH_RATIO", "fig_text_behaviour", "text_section"]
+if TYPE_CHECKING:
+    from avmc.experiments.study import Study
+
+__all__ = ["FORCE_RATIO", "REACH_RATIO", "figure_samples", "text_section"]
 
 FORCE_RATIO = 0.6  # safety text's peak F_rep <= this x the efficiency text's
 REACH_RATIO = 0.8  # efficiency text's reach time <= this x the safety text's
@@ -91,8 +94,6 @@ def _optimum_rows(label: str, optimum) -> list[str]:
 def task_rows(root: Path, study: Study) -> list[str]:
     """The study's own task: its shaped optimum on the heatmap configuration beside the
     trained methods' final policies (no shaped return for those: the study does not score it)."""
-    from avmc.experiments.study import HEATMAP_CONFIGURATION
-
     optimum = study.result(root, study.optimum("task"))
     if optimum is None:
         return ["The study's own task: its shaped-optimum job is missing."]
@@ -182,31 +183,22 @@ def text_section(root: Path, study: Study, figure: str) -> list[str]:
     return lines
 
 
-def fig_text_behaviour(root: Path, study: Study, out: Path) -> None:
-    """Peak F_rep and reach time per text: best-fixed, the shaped optimum, the trained policy."""
-    fig, axes = new_figure(1, 2, figsize=(9, 3.8))
-    texts = list(TEXTS)
+def figure_samples(root: Path, study: Study) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """Per-episode values the text figure draws: ``[controller][metric][text]`` for
+    best-fixed, the shaped optimum and the trained policy (pooled over seeds)."""
     evaluations = _text_results(root, study)
-    optima = {t: study.result(root, study.optimum(t)) for t in texts}
-    width = 0.27
-    for ax, (key, ylabel) in zip(axes[0], (("peak_force_n", "peak F_rep (N)"),
-                                           ("reach_time_s", "reach time (s)")), strict=True):
-        for i, name in enumerate(("best-fixed", "shaped-optimum", "ours")):
-            means, errs = [], []
-            for text in texts:
+    optima = {t: study.result(root, study.optimum(t)) for t in TEXTS}
+    samples: dict = {}
+    for name in ("best-fixed", "shaped-optimum", "ours"):
+        samples[name] = {}
+        for key in ("peak_force_n", "reach_time_s"):
+            samples[name][key] = {}
+            for text in TEXTS:
                 if name == "ours":
                     x = _pooled(_values(evaluations[text], key))
                 else:
                     optimum = optima[text]
                     vals = [] if optimum is None else optimum.controllers[name]["episodes"][key]
                     x = np.array([np.nan if v is None else v for v in vals], dtype=float)
-                s = Summary.of(x)
-                means.append(s.mean if s.n else np.nan)
-                errs.append(s.ci95 if s.n > 1 and np.isfinite(s.ci95) else 0.0)
-            ax.bar(np.arange(len(texts)) + (i - 1) * width, means, width, yerr=errs, capsize=3,
-                   color=colours()[i], label=name if name != "ours" else "ours (trained)")
-        ax.set_xticks(range(len(texts)), texts)
-        ax.set(ylabel=ylabel, title=f"{ylabel.split(' (')[0]} by task text, {TEXT_CONFIGURATION}")
-        ax.grid(alpha=0.3, axis="y")
-    axes[0][0].legend(fontsize=8)
-    save_figure(fig, out)
+                samples[name][key][text] = x
+    return samples

@@ -14,10 +14,10 @@ import warnings
 
 import numpy as np
 
-from avmc.control.configuration import NodeConfiguration
+from avmc.envs.config import EnvConfig
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
-from avmc.evaluation.episode import run_episode
+from avmc.evaluation.episode import Policy, run_episode
 from avmc.evaluation.fixed_gains import constant_policy, hand_tuned_action
 from avmc.llm.guidance import Guidance
 from avmc.llm.shaping import episode_penalty, prior_action_bounds
@@ -28,11 +28,10 @@ __all__ = ["mean_return", "tune_fixed_gains"]
 START_STEP = 0.3  # CMA-ES's initial step (action units) when the search starts at ``start``
 
 
-def mean_return(env: ReachEnv, action: np.ndarray, scenarios,
+def mean_return(env: ReachEnv, policy: Policy, scenarios,
                 guidance: Guidance | None = None) -> float:
-    """Mean return of a constant action over ``scenarios``: eq. 9, or eq. 11 under
-    ``guidance``."""
-    policy = constant_policy(action)
+    """Mean return of ``policy`` over ``scenarios``: eq. 9, or eq. 11 under ``guidance`` (the
+    objective of every CMA-ES search here and in experiments/schedules.py)."""
     returns = []
     for scenario in scenarios:
         trace = run_episode(env, policy, scenario)
@@ -43,9 +42,8 @@ def mean_return(env: ReachEnv, action: np.ndarray, scenarios,
 
 
 def tune_fixed_gains(
-    configuration: str, trials: int, seed: int = 0, episodes_per_trial: int = 8,
-    env_config: dict | None = None, guidance: Guidance | None = None,
-    start: np.ndarray | None = None,
+    env: EnvConfig, trials: int, seed: int = 0, episodes_per_trial: int = 8,
+    guidance: Guidance | None = None, start: np.ndarray | None = None,
 ) -> dict:
     """Search the action box (within ``guidance``'s gain priors) for the best constant action
     (CMA-ES via optuna) on training scenarios; returns a record with the action, the gains and
@@ -56,8 +54,8 @@ def tune_fixed_gains(
         raise InputError("tuning needs the 'tune' extra: pip install 'avmc[tune]'") from None
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    config = NodeConfiguration.parse(configuration).name
-    env = ReachEnv(**{**(env_config or {}), "configuration": config})
+    config = env.configuration
+    env = ReachEnv(config=env)
     box = env.gain_box
     scenarios = sample_scenarios(episodes_per_trial, seed, "train", env.distribution)
     names = box.action_names()
@@ -76,7 +74,7 @@ def tune_fixed_gains(
     def objective(trial) -> float:
         action = np.array([trial.suggest_float(n, float(lo), float(hi))
                            for n, lo, hi in zip(names, low, high, strict=True)])
-        return mean_return(env, action, scenarios, guidance)
+        return mean_return(env, constant_policy(action), scenarios, guidance)
 
     study.optimize(objective, n_trials=trials)
     best = np.array([study.best_params[n] for n in names])

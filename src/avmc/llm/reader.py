@@ -282,3 +282,17 @@ def reader_scores(reader: TaskReader, items: list[dict], pairs: list[dict] | Non
                                                              for a, b in zip(safe, fast,
                                                                              strict=True)]))
     return scores
+
+
+def scored_reader(seed: int = 0, texts: int = 3000, handwritten_weight: int = 30
+                  ) -> tuple[dict[str, np.ndarray], dict]:
+    """(weights, record) of :func:`train_reader`, the record with the trained reader's scores
+    on every hand-written training set (a check of the fit) and on the test split (the score)."""
+    from avmc.llm.corpus import HANDWRITTEN, TEST, load
+
+    weights, record = train_reader(seed, texts, handwritten_weight=handwritten_weight)
+    reader = TaskReader(weights)
+    for texts_name, pairs in HANDWRITTEN:
+        record[f"train_{texts_name}"] = reader_scores(reader, load(texts_name), load(pairs))
+    record["test"] = reader_scores(reader, load(TEST[0]), load(TEST[1]))
+    return weights, record

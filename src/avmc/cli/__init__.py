@@ -1,0 +1,74 @@
+"""The ``avmc`` command line: train, evaluate, tune, render, refine and study adaptive VMC.
+
+A thin parser over library calls, one module per group of commands (``evaluation``,
+``training``, ``advice``, ``study``; what they share is in ``options``). Conventions, the same in
+every subcommand:
+
+* ``--nodes`` is the node configuration (E, 6-E, 4-6-E), a file of settings is ``--config-file``;
+* a list option takes one or more values, space- or comma-separated, and may be repeated
+  (``--seeds 0-4``, ``--seeds 0 2 5``, ``--controller hand-tuned runs/ppo``); integer lists
+  accept ranges;
+* the env options apply in one order (envs/config.py): a trained run's own settings (else the
+  defaults), then ``--family``, then ``--reading``, then the single settings;
+* outputs (``--out``) are checked before any work starts;
+* a problem with the input ends with one line on stderr that says what is wrong and what is
+  allowed, exit status 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import os
+import sys
+
+from pydantic import ValidationError
+
+from avmc.cli import advice, evaluation, study, training
+from avmc.cli.options import Parser, UsageError
+from avmc.errors import InputError, validation_message
+
+__all__ = ["UsageError", "build_parser", "main"]
+
+# what an OSError may say that is the machine's, not a bug: one line, exit 1
+MACHINE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EPERM)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="avmc", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    evaluation.add_commands(sub)
+    training.add_commands(sub, Parser)
+    advice.add_commands(sub)
+    study.add_commands(sub, Parser)
+    return parser
+
+
+def _fail(message: str, status: int) -> int:
+    from avmc.evaluation.records import redact
+
+    print(f"avmc: error: {redact(message)}", file=sys.stderr)
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: offscreen rendering without X
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except (UsageError, InputError) as err:
+        return _fail(str(err), 2)
+    except ValidationError as err:
+        return _fail(validation_message(err, "settings"), 2)
+    except KeyboardInterrupt as err:
+        return _fail(f"interrupted{': ' + str(err) if str(err) else ''}", 130)
+    except OSError as err:
+        if err.errno in MACHINE_ERRNOS:
+            where = f" ({err.filename})" if err.filename else ""
+            return _fail(f"{err.strerror}{where}", 1)
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""What every command shares: the parser class, value types, option groups and their reading."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from avmc.control.configuration import CONFIGURATIONS, DEFAULT_CONFIGURATION, NodeConfiguration
+from avmc.control.references import NODE_REFERENCES
+from avmc.envs.config import EnvChoice
+from avmc.envs.families import FAMILY_SETTINGS
+from avmc.envs.readings import DEFAULT_READING, READINGS
+
+__all__ = ["Parser", "UsageError", "env_choice", "env_options", "items", "llm_options",
+           "make_advisor", "out_dir", "positive_int", "run_options", "seed", "seeds",
+           "training_options"]
+
+
+class UsageError(Exception):
+    """A problem with the command line itself: printed as one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line instead of usage + message
+        raise UsageError(message)
+
+
+# ----------------------------------------------------------------------------- value types
+def configuration(name: str) -> str:
+    try:
+        return NodeConfiguration.parse(name).name
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a seed >= 0, got {text!r}")
+    return value
+
+
+def items(values: list[str] | None) -> list[str]:
+    """The items of a list option: every value split at commas, empty ones dropped."""
+    return [item for value in values or () for item in value.split(",") if item]
+
+
+def seeds(values: list[str]) -> list[int]:
+    """"0-4" -> [0, 1, 2, 3, 4]; "0,3,7" or "0 3 7" -> [0, 3, 7]; each seed once."""
+    found: list[int] = []
+    for item in items(values):
+        try:
+            if "-" in item:
+                low, high = (int(x) for x in item.split("-", 1))
+                found += list(range(low, high + 1))
+            else:
+                found.append(int(item))
+        except ValueError:
+            raise UsageError(f"--seeds: expected seeds like 0-4, 0,2,5 or 3, got {item!r}") \
+                from None
+    if not found or min(found) < 0:
+        raise UsageError(f"--seeds: expected seeds >= 0, got {' '.join(values)!r}")
+    repeated = sorted({s for s in found if found.count(s) > 1})
+    if repeated:
+        raise UsageError(f"--seeds: seed {repeated[0]} is given twice; each seed trains one "
+                         f"run folder")
+    return found
+
+
+# ----------------------------------------------------------------------------- option groups
+def nodes_option(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    shown = default or f"{DEFAULT_CONFIGURATION}, or the one a trained policy was trained on"
+    p.add_argument("--nodes", dest="nodes", type=configuration, default=default,
+                   help=f"node configuration: {', '.join(CONFIGURATIONS)} (default {shown})")
+    # the old spelling, still accepted but not shown: "--config" reads like --config-file
+    p.add_argument("--config", dest="nodes", type=configuration, default=argparse.SUPPRESS,
+                   help=argparse.SUPPRESS)
+
+
+def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) -> None:
+    """The environment: node configuration, readings, torque limit, passivity filter."""
+    nodes_option(p, nodes_default)
+    p.add_argument("--reading", choices=tuple(READINGS), default=None,
+                   help=f"the reading of the paper's text (docs/design-choices.md; default: a "
+                        f"trained run's own, else {DEFAULT_READING}): where links 4 and 6 are "
+                        f"pulled and which torque eq. 9 charges")
+    p.add_argument("--node-reference", choices=NODE_REFERENCES, default=None,
+                   help="where links 4 and 6 are pulled (overrides the reading's)")
+    p.add_argument("--torque-term", choices=("total", "task"), default=None,
+                   help="the torque eq. 9 charges: total (with gravity) or task (overrides "
+                        "the reading's)")
+    p.add_argument("--torque-limit", choices=("paper", "franka"), default=None,
+                   help="torque limits (default: a trained run's own, else paper)")
+    p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
+                   help="passivity filter (default: a trained run's own, else none)")
+    p.add_argument("--lambda-torque", type=non_negative_float, default=None,
+                   help="eq. 9's torque weight (default: a trained run's own, else 1e-4)")
+    p.add_argument("--lambda-force", type=non_negative_float, default=None,
+                   help="eq. 9's force weight (default: a trained run's own, else 1e-4)")
+    p.add_argument("--family", choices=tuple(FAMILY_SETTINGS), default=None,
+                   help="task family (docs/training.md; default: a trained run's own, else "
+                        "paper): fragile draws each obstacle's cost of being pressed")
+
+
+def env_choice(args: argparse.Namespace, reading: bool = True,
+               configuration: bool = True) -> EnvChoice:
+    """The env the command line chose (envs/config.py says in which order it applies)."""
+    settings = {k: getattr(args, k, None) for k in ("node_reference", "torque_term",
+                                                     "torque_limit", "safety_filter",
+                                                     "lambda_torque", "lambda_force")}
+    return EnvChoice(family=getattr(args, "family", None),
+                     reading=args.reading if reading else None, settings=settings,
+                     configuration=args.nodes if configuration else None)
+
+
+def llm_options(p: argparse.ArgumentParser) -> None:
+    from avmc.experiments.spec import DEFAULT_TASK
+
+    p.add_argument("--task", default=DEFAULT_TASK, help="the task in natural language")
+    p.add_argument("--llm", choices=("offline", "openai"), default="offline",
+                   help="advisor backend (default offline: rules + sentence encoder)")
+    p.add_argument("--llm-model", default=None, help="chat model (default gpt-4o)")
+    p.add_argument("--llm-base-url", default=None,
+                   help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1")
+    p.add_argument("--llm-protocol", choices=("guidance", "classify"), default="guidance",
+                   help="what the model writes: the whole Guidance, or only the task's "
+                        "priority and the labels (the offline rules do the rest; for small "
+                        "local models)")
+    p.add_argument("--priority", default=None,
+                   help="override the offline reading of the task: safety, compliance, "
+                        "efficiency, or weights like safety=0.6,efficiency=0.4")
+
+
+def training_options(p: argparse.ArgumentParser, algo_default: str | None) -> None:
+    p.add_argument("--algo", choices=("ppo", "lyapunov-ppo"), default=algo_default,
+                   help="the learner (default: the config file's, else "
+                        f"{algo_default or 'ppo'})")
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="environment steps per run (default 300000)")
+    p.add_argument("--config-file", default=None, help="TOML or YAML training overrides")
+
+
+def run_options(p: argparse.ArgumentParser, out_help: str, with_seed: bool = True) -> None:
+    if with_seed:
+        p.add_argument("--seed", type=seed, default=0, help="seed of the held-out scenarios "
+                                                            "and of any search (default 0)")
+    p.add_argument("--out", required=True, help=out_help)
+
+
+# ----------------------------------------------------------------------------- helpers
+def out_dir(path: str, what: str = "output folder") -> Path:
+    from avmc.evaluation.records import prepare_output_dir
+
+    return prepare_output_dir(Path(path), what)
+
+
+def inference_threads() -> None:
+    """One torch thread for batch-1 inference: with another process on the cores the thread
+    pool made evaluation 20x slower (15.6 s vs 0.84 s, 3 episodes)."""
+    from avmc.rl.policy import set_torch_threads
+
+    set_torch_threads(1)
+
+
+def controller(name: str, args: argparse.Namespace):
+    """The ``--controller`` a command evaluates, in the env its options chose."""
+    from avmc.experiments.controllers import is_trained, resolve_controller
+
+    if is_trained(name):
+        inference_threads()
+    return resolve_controller(name, env_choice(args))
+
+
+def make_advisor(args: argparse.Namespace, env):
+    """The advisor of the ``--llm`` options for the env ``env`` (an EnvConfig)."""
+    from avmc.llm.advisors import make_advisor as make
+    from avmc.llm.shaping import gain_limits
+
+    return make(args.llm, gain_limits(env.gain_box()), model=args.llm_model,
+                base_url=args.llm_base_url, priority=args.priority, protocol=args.llm_protocol)

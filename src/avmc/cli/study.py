@@ -1,0 +1,85 @@
+"""Commands of the study: reproduce (the paper's study with REPORT.md) and docs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from avmc.cli.options import (
+    UsageError,
+    env_choice,
+    env_options,
+    items,
+    llm_options,
+    positive_int,
+    run_options,
+    seed,
+)
+from avmc.envs.readings import DEFAULT_READING
+
+__all__ = ["add_commands"]
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from avmc.experiments.reproduce import reproduce
+    from avmc.experiments.study import SCALES, Study, StudySettings
+
+    choice = env_choice(args, reading=False, configuration=False)
+    settings = StudySettings(args.llm, args.task, args.llm_model, args.llm_base_url,
+                             args.reading or DEFAULT_READING, choice.overrides())
+    reproduce(Path(args.out), Study(SCALES[args.scale], settings), args.executor, args.jobs,
+              args.ray_address)
+    return 0
+
+
+def cmd_docs_baselines(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import prepare_output_file
+    from avmc.experiments.docs import write_baselines_doc
+
+    out = prepare_output_file(Path(args.out), (".md",), "--out")
+    print(f"baselines -> {write_baselines_doc(out, args.episodes, args.seed)}")
+    return 0
+
+
+def cmd_docs_study(args: argparse.Namespace) -> int:
+    from avmc.experiments.docs import update_study_doc
+
+    studies = {}
+    for item in items(args.study):
+        scale, _, folder = item.partition("=")
+        if not folder:
+            raise UsageError(f"--study: expected SCALE=FOLDER, got {item!r}")
+        studies[scale] = Path(folder)
+    for target in args.out:
+        print(f"study sections -> {update_study_doc(Path(target), studies)}")
+    return 0
+
+
+def add_commands(sub, parser_class) -> None:
+    """reproduce, docs baselines / study."""
+    from avmc.experiments.spec import SCALES
+
+    p = sub.add_parser("reproduce", help="the paper's study end to end, with REPORT.md")
+    llm_options(p)
+    env_options(p)
+    p.add_argument("--scale", choices=tuple(SCALES), default="quick",
+                   help="smoke (minutes, a check), quick (about 20 min on 2 cores) or full "
+                        "(the paper's 5 seeds x 300 000 steps)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local process pool, or Ray (--ray-address)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="jobs in parallel")
+    p.add_argument("--ray-address", default=None, help="an existing Ray cluster")
+    run_options(p, "study folder", with_seed=False)
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("docs", help="regenerate the numbers in the docs from runs")
+    docs = p.add_subparsers(dest="page", required=True, parser_class=parser_class)
+    q = docs.add_parser("baselines", help="docs/baselines.md, evaluated now")
+    q.add_argument("--episodes", type=positive_int, default=50, help="held-out episodes")
+    q.add_argument("--seed", type=seed, default=0, help="seed of those episodes (default 0)")
+    q.add_argument("--out", default="docs/baselines.md", help="the page to write")
+    q.set_defaults(func=cmd_docs_baselines)
+    q = docs.add_parser("study", help="the marked study sections of docs/study.md")
+    q.add_argument("--study", nargs="+", required=True, help="SCALE=FOLDER of finished studies")
+    q.add_argument("--out", nargs="+", default=["docs/study.md"], help="the pages to update")
+    q.set_defaults(func=cmd_docs_study)

@@ -1,0 +1,167 @@
+"""Commands that train: train (one run per seed), refine (LLM-guided stages), plot."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from avmc.cli.options import (
+    UsageError,
+    env_choice,
+    env_options,
+    inference_threads,
+    llm_options,
+    make_advisor,
+    out_dir,
+    positive_int,
+    run_options,
+    seeds,
+    training_options,
+)
+from avmc.control.configuration import DEFAULT_CONFIGURATION
+
+__all__ = ["add_commands"]
+
+
+def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
+    """(settings, the file they came from): --config-file, then the flags on top."""
+    from avmc.rl.config import read_overrides
+
+    overrides: dict = {}
+    if args.config_file is not None:
+        overrides = read_overrides(Path(args.config_file))
+    if args.algo is not None:
+        overrides["algo"] = args.algo
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    env = {**overrides.get("env", {}), **env_choice(args).overrides()}
+    if args.nodes is not None:
+        env["configuration"] = args.nodes
+    if env:
+        overrides["env"] = env
+    return overrides, args.config_file
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from avmc.experiments.jobs import read_result, run_jobs
+    from avmc.experiments.runs import TrainRunJob
+    from avmc.rl.config import build_config
+    from avmc.rl.run import seed_folder
+    from avmc.rl.train import plan_run, resume_configs
+
+    overrides, source = training_overrides(args)
+    if args.resume is not None:
+        root = Path(args.resume)
+        folders, configs = resume_configs(root, overrides, source)
+    else:
+        if args.out is None:
+            raise UsageError("--out is required (or --resume RUNDIR)")
+        chosen = seeds(args.seeds or ["0"])
+        configs = [build_config({**overrides, "seed": s}, source) for s in chosen]
+        root = out_dir(args.out, "run folder")
+        folders = [seed_folder(root, s) for s in chosen]
+    resume = args.resume is not None
+    for folder, config in zip(folders, configs, strict=True):
+        print(f"{folder}: {plan_run(folder, config, resume)}")  # refuses before any run starts
+    if args.jobs > 1:
+        inference_threads()
+    jobs = [TrainRunJob(str(folder), config.model_dump(mode="json"), resume)
+            for folder, config in zip(folders, configs, strict=True)]
+    summary = run_jobs(jobs, root, "local" if args.jobs > 1 else "inline", args.jobs,
+                       log=lambda *_: None, skip_finished=False)
+    for job in jobs:
+        result = read_result(root, job) if job.id in summary.done else None
+        if result is not None:
+            print(f"{job.run_dir}: {result.state} at {result.num_timesteps} steps")
+        else:
+            print(f"{job.run_dir}: failed: {_job_error(job)}", file=sys.stderr)
+    return 0 if len(summary.done) == len(jobs) else 1
+
+
+def _job_error(job) -> str:
+    from avmc.evaluation.records import read_json
+
+    path = job.folder(Path(".")) / "error.json"
+    return read_json(path, "job error")["error"] if path.exists() else "did not finish"
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    from avmc.experiments.refine import StageStart, refine
+    from avmc.rl.config import build_config
+
+    overrides, source = training_overrides(args)
+    config = build_config({**overrides, "seed": args.seed}, source)
+    if not args.task.strip():
+        raise UsageError("--task must describe the task")
+    advisor = make_advisor(args, config.env)  # fails here, before any work, without a key
+    out = out_dir(args.out, "refinement folder")
+    start = StageStart(args.start, args.start_trials, args.start_episodes)
+    results = refine(out, config, args.stages, args.task, advisor,
+                     eval_episodes=args.eval_episodes, eval_seed=args.seed, start=start)
+    print(f"{len(results)} stages -> {out / 'refine.json'}")
+    return 0
+
+
+def cmd_plot_curves(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import prepare_output_file
+    from avmc.experiments.plots import plot_learning_curves
+
+    out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
+    path = plot_learning_curves([Path(p) for p in args.runs], out)
+    print(f"learning curves -> {path}")
+    return 0
+
+
+def cmd_plot_actions(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import prepare_output_file
+    from avmc.experiments.plots import plot_actions
+
+    out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
+    print(f"actions over training -> {plot_actions([Path(p) for p in args.runs], out)}")
+    return 0
+
+
+def add_commands(sub, parser_class) -> None:
+    """train, refine, plot curves / actions."""
+    from avmc.experiments.start import START_MODES, StageStart
+
+    p = sub.add_parser("train", help="train PPO or Lyapunov PPO (one run per seed)")
+    env_options(p)
+    training_options(p, algo_default=None)
+    p.add_argument("--seeds", nargs="+", action="extend", default=None,
+                   help="e.g. 0-4 or 0 2 5 (default 0)")
+    p.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel")
+    p.add_argument("--out", default=None, help="run folder (one seed-N folder per seed)")
+    p.add_argument("--resume", default=None,
+                   help="continue the runs in this folder (--steps may extend them)")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("refine", help="LLM-guided training in stages (Stage 1 -> 2 -> 3)")
+    llm_options(p)
+    env_options(p, nodes_default=DEFAULT_CONFIGURATION)
+    training_options(p, algo_default="lyapunov-ppo")
+    p.add_argument("--stages", type=positive_int, default=3, help="refinement stages")
+    p.add_argument("--eval-episodes", type=positive_int, default=30,
+                   help="held-out episodes evaluated after each stage")
+    p.add_argument("--start", choices=START_MODES, default=StageStart.mode,
+                   help="where Stage 1's policy starts: the best constant gains under its "
+                        "shaped reward (default), or the training config's initial_action")
+    p.add_argument("--start-trials", type=positive_int, default=StageStart.trials,
+                   help="CMA-ES trials of the shaped-optimum search")
+    p.add_argument("--start-episodes", type=positive_int, default=StageStart.episodes,
+                   help="training scenarios per trial of the shaped-optimum search")
+    run_options(p, "refinement folder")
+    p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("plot", help="figures from run folders")
+    plots = p.add_subparsers(dest="figure", required=True, parser_class=parser_class)
+    q = plots.add_parser("curves", help="learning curves, mean and 95 %% CI over seeds")
+    q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
+    q.add_argument("--out", default="curves.png", help="figure file (.png, .pdf, .svg)")
+    q.set_defaults(func=cmd_plot_curves)
+    q = plots.add_parser("actions", help="the gains, alpha, beta and std the policy chose over "
+                                         "training (updates.csv)")
+    q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
+    q.add_argument("--out", default="actions.png", help="figure file (.png, .pdf, .svg)")
+    q.set_defaults(func=cmd_plot_actions)

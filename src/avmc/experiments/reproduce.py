@@ -1,0 +1,47 @@
+"""``avmc reproduce``: run (or continue) a study's jobs into one folder and write its report."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from avmc.evaluation.manifest import manifest
+from avmc.evaluation.records import prepare_output_dir, write_json
+from avmc.experiments.jobs import run_jobs
+from avmc.experiments.report import write_report
+from avmc.experiments.study import Study
+
+__all__ = ["reproduce"]
+
+
+def _earlier_wall_time_s(path: Path) -> float:
+    """The wall time of the invocations before this one (0 for a new or unreadable record): a
+    resumed or rerun study reports the time of all of them."""
+    try:
+        record = json.loads(path.read_text())
+        return float(record.get("wall_time_total_s", record["manifest"]["wall_time_s"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0.0
+
+
+def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2,
+              ray_address: str | None = None, log=print) -> Path:
+    """Run (or continue) the whole study into ``out`` and write its REPORT.md."""
+    if study.settings.llm == "openai":
+        from avmc.llm.advisors import require_api_key
+
+        require_api_key()  # before any job starts
+    out = prepare_output_dir(Path(out), "study folder")
+    earlier_s = _earlier_wall_time_s(out / "study.json")
+    start = time.perf_counter()
+    summary = run_jobs(study.jobs(), out, executor, workers, ray_address, log=log)
+    wall = time.perf_counter() - start
+    write_json(out / "study.json", {
+        "scale": study.scale.__dict__, "settings": study.settings.__dict__,
+        "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall),
+        "wall_time_total_s": earlier_s + wall})
+    report = write_report(out, study, summary, wall, earlier_s + wall)
+    log(f"{len(summary.done)} jobs run, {len(summary.skipped)} skipped, "
+        f"{len(summary.failed)} failed in {wall / 60:.1f} min -> {report}")
+    return report
