@@ -75,3 +75,106 @@ def test_no_file_points_outside_the_repository():
             if word in text:
                 offenders.append(f"{name}: {word}")
     assert not offenders
+
+
+def _module_of(target: str) -> str | None:
+    """The avmc module an import names (``from avmc.x import y``: avmc.x.y if that is a module,
+    else avmc.x); None outside the package."""
+    if not target.startswith("avmc.") and target != "avmc":
+        return None
+    path = PACKAGE.parent.joinpath(*target.split("."))
+    return target if path.with_suffix(".py").exists() or path.is_dir() else None
+
+
+def _import_graph() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for path in SOURCES:
+        module = _module(path)
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("avmc"):
+                names = [f"{node.module}.{a.name}" for a in node.names]
+                found = [m for m in map(_module_of, names) if m is not None]
+                targets.update(found or [node.module])
+            elif isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names if a.name.startswith("avmc"))
+        graph[module] = {t for t in targets if t != module and t != "avmc"}
+    return graph
+
+
+def test_no_import_circle():
+    """Not even through an import inside a function: report <-> study was one."""
+    graph, state, cycles = _import_graph(), {}, []
+
+    def visit(module: str, stack: list[str]) -> None:
+        state[module] = "open"
+        for target in sorted(graph.get(module, ())):
+            if state.get(target) == "open":
+                cycles.append(" -> ".join(stack[stack.index(target):] + [target]))
+            elif target not in state:
+                visit(target, [*stack, target])
+        state[module] = "done"
+
+    for module in sorted(graph):
+        if module not in state and module != "avmc":
+            visit(module, [module])
+    assert not cycles
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_every_function_is_short(path):
+    long = [f"{node.name} ({node.end_lineno - node.lineno + 1} lines)"
+            for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+            and node.end_lineno - node.lineno + 1 > 80]
+    assert not long
+
+
+def test_the_cli_is_thin():
+    sizes = {p.name: len(p.read_text().splitlines()) for p in (PACKAGE / "cli").glob("*.py")}
+    assert max(sizes.values()) <= 400, sizes
+
+
+# parameters that take env settings as a mapping on purpose: the public evaluator (settings
+# read from a file) and the JSON a Lyapunov PPO model saves in its zip
+MAPPING_ENV_PARAMETERS = {("evaluation/evaluate.py", "evaluate", "env"),
+                          ("rl/lyapunov.py", "__init__", "env_config")}
+
+
+def test_env_settings_travel_as_an_env_config():
+    found = []
+    for path in SOURCES:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            for arg in node.args.args + node.args.kwonlyargs:
+                text = ast.unparse(arg.annotation) if arg.annotation is not None else ""
+                key = (str(path.relative_to(PACKAGE)), node.name, arg.arg)
+                if arg.arg in ("env", "env_config", "env_settings") \
+                        and ("dict" in text or "Mapping" in text) \
+                        and key not in MAPPING_ENV_PARAMETERS:
+                    found.append(key)
+    assert not found
+
+
+def test_the_papers_numbers_are_typed_once():
+    """Every number of the paper the report cites is written in experiments/claims.py only."""
+    import re
+
+    from avmc.experiments.claims import PAPER_CLAIMS
+
+    values = [re.sub(r"(Sec|Figs?)\.\s*[\d.-]+", "", c.paper) for c in PAPER_CLAIMS.values()]
+    numbers = {n for value in values for n in re.findall(r"\d+\.\d+", value)}
+    assert {"0.0762", "0.0858", "0.150", "0.429", "0.108", "0.200", "22.6"} <= numbers
+    home = PACKAGE / "experiments" / "claims.py"
+    spelled = [f"{p.relative_to(PACKAGE)}: {n}" for p in SOURCES if p != home
+               for n in numbers if re.search(rf"(?<![\d.]){re.escape(n)}(?![\d])", p.read_text())]
+    assert not spelled
+
+
+def test_the_default_configuration_is_stated_once():
+    import re
+
+    pattern = re.compile(r"""(default|DEFAULT)[^\n]*["']4-6-E["']|["']4-6-E["']\s*\)?\s*#""")
+    found = [str(p.relative_to(PACKAGE)) for p in SOURCES if pattern.search(p.read_text())]
+    assert found == ["control/configuration.py"]

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avmc.envs.observation import ObservationLayout
 from avmc.envs.config import EnvConfig
+from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
 from avmc.evaluation.fixed_gains import hand_tuned_action
 from avmc.rl.certificate import check_certificate, search_counterexamples
@@ -75,7 +75,8 @@ def test_the_physical_candidate_decreases_at_constant_gains_without_contact():
     gains held): the dampers only dissipate."""
     env_config = {"configuration": "4-6-E", "n_obstacles": 0}
     policy = _hand_tuned(ReachEnv(**env_config))
-    report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)), EnvConfig(**env_config), 0.1,
+    report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)),
+                               EnvConfig(**env_config), 0.1,
                                rollout_episodes=2, workspace_states=200, counterexamples=3,
                                refine_rounds=5, seed=0)
     physical, strict = report.candidates["physical"], report.candidates["strict"]
@@ -92,7 +93,8 @@ def test_the_strict_candidate_fails_when_its_cross_term_dominates():
     check catches it: the condition is not true by construction."""
     env_config = {"configuration": "4-6-E", "n_obstacles": 0}
     policy = _hand_tuned(ReachEnv(**env_config))
-    report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)), EnvConfig(**env_config), 0.1,
+    report = check_certificate(policy, None, lambda raw: np.zeros(len(raw)),
+                               EnvConfig(**env_config), 0.1,
                                rollout_episodes=2, workspace_states=20, counterexamples=3,
                                refine_rounds=5, cross_time_s=5.0, seed=0)
     assert report.candidates["strict"].rollout_rate < 0.7  # measured: 0.44 (0.02 s: 1.0)
@@ -113,7 +115,8 @@ def test_gain_changes_are_charged_along_the_rollout(safety_filter):
     def pumping(obs):
         return stiff if next(calls) % 2 else soft
 
-    report = check_certificate(pumping, None, lambda raw: np.zeros(len(raw)), EnvConfig(**env_config), 0.1,
+    report = check_certificate(pumping, None, lambda raw: np.zeros(len(raw)),
+                               EnvConfig(**env_config), 0.1,
                                rollout_episodes=1, workspace_states=10, counterexamples=1,
                                refine_rounds=1, seed=0)
     physical = report.candidates["physical"]

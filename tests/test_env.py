@@ -101,7 +101,7 @@ def test_exploding_gains_end_episode_flagged_without_exception(tmp_path, monkeyp
                    torque_limit="paper")
     # with clipping at 120 N m nothing explodes, so lift the limit to make the physics fail
     env.scene.model.jnt_actfrcrange[:] = [-1e12, 1e12]
-    env.controller.torque_limit_nm[:] = 1e12
+    env.vmc.torque_limit_nm[:] = 1e12
     env.reset(seed=0)
     for _ in range(600):
         obs, reward, terminated, truncated, info = env.step(np.ones(8, dtype=np.float32))

@@ -127,7 +127,7 @@ def test_disturbances_act_on_the_arm():
 def test_sensor_noise_reaches_the_observation_not_the_metrics():
     env = ReachEnv(disturbances={"position_noise_m": 0.01, "velocity_noise_m_s": 0.1})
     obs, info = env.reset(seed=0)
-    true = env.scene.target_m - env.scene.data.site_xpos[env.controller.site_ids[-1]]
+    true = env.scene.target_m - env.scene.data.site_xpos[env.vmc.site_ids[-1]]
     assert np.linalg.norm(obs[24:27] - true) > 1e-4  # the measured error is noisy
     assert info["error_m"] == pytest.approx(np.linalg.norm(true))  # the metric is not
 

@@ -20,7 +20,7 @@ def test_observation_error_blocks_are_reference_minus_position(reading, configur
     layout = ObservationLayout(env.configuration.n_nodes)
     rng = np.random.default_rng(0)
     for _ in range(40):
-        for i, site in enumerate(env.controller.site_ids):
+        for i, site in enumerate(env.vmc.site_ids):
             position = env.scene.data.site_xpos[site]
             np.testing.assert_allclose(obs[layout.error(i)], env.references_m[i] - position,
                                        atol=1e-6)
@@ -38,7 +38,7 @@ def test_shared_pulls_every_node_to_the_target_by_eq_2():
         env.step(action)
     gains, target = env.gain_box.to_gains(action), np.array(scenario.target_m)
     nodes = env.nodes
-    out = env.controller.torque(nodes, gains, env.references_m, env.scene.views.qfrc_gravcomp)
+    out = env.vmc.torque(nodes, gains, env.references_m, env.scene.views.qfrc_gravcomp)
     for i in range(3):
         expected = (gains.stiffness_n_per_m[i] * (target - nodes.position_m[i])
                     - gains.damping_n_s_per_m[i] * nodes.velocity_m_s[i])
@@ -48,7 +48,7 @@ def test_shared_pulls_every_node_to_the_target_by_eq_2():
 def test_posture_springs_links_to_their_start_positions():
     env = ReachEnv(configuration="4-6-E", node_reference="posture")
     env.reset(seed=1)
-    start = env.scene.data.site_xpos[env.controller.site_ids].copy()
+    start = env.scene.data.site_xpos[env.vmc.site_ids].copy()
     np.testing.assert_allclose(env.references_m[:2], start[:2])
     np.testing.assert_allclose(env.references_m[2], env.scene.target_m)
 
@@ -62,7 +62,7 @@ def test_ik_references_are_where_links_are_when_the_hand_reaches():
     from avmc.robot.kinematics import reach_configuration
 
     scratch = mujoco.MjData(env.scene.model)
-    q = reach_configuration(env.scene.model, scratch, int(env.controller.site_ids[-1]),
+    q = reach_configuration(env.scene.model, scratch, int(env.vmc.site_ids[-1]),
                             env.scene.target_m, np.array(env.scene.data.qpos))
     obs = env.set_state(q, np.zeros(7))
     layout = ObservationLayout(3)

@@ -37,12 +37,12 @@ NODE_REFERENCES: tuple[str, ...] = get_args(NodeReference)
 class NodeReferences:
     """The reference points r_i (k, 3) of one configuration's nodes under a reading."""
 
-    reading: str
+    node_reference: str  # one of NODE_REFERENCES
     site_ids: np.ndarray  # (k,) the nodes' sites, end-effector last
 
     def __post_init__(self) -> None:
-        if self.reading not in NODE_REFERENCES:
-            raise InputError(f"unknown node reference {self.reading!r}; allowed: "
+        if self.node_reference not in NODE_REFERENCES:
+            raise InputError(f"unknown node reference {self.node_reference!r}; allowed: "
                              f"{', '.join(NODE_REFERENCES)}")
         self._scratch: mujoco.MjData | None = None
 
@@ -52,9 +52,9 @@ class NodeReferences:
         k = self.site_ids.size
         references = np.empty((k, 3))
         references[:] = target_m
-        if self.reading == "posture":
+        if self.node_reference == "posture":
             references[:-1] = data.site_xpos[self.site_ids[:-1]]
-        elif self.reading == "ik" and k > 1:
+        elif self.node_reference == "ik" and k > 1:
             if self._scratch is None:
                 self._scratch = mujoco.MjData(model)
             scratch = self._scratch

@@ -35,7 +35,8 @@ from avmc.control.configuration import NodeConfiguration, stick_breaking
 from avmc.control.gains import VMCGains
 from avmc.robot.kinematics import chain_mask, node_kinematics
 
-__all__ = ["NodeKinematics", "VMCOutput", "VirtualModelController", "spring_energy",
+__all__ = ["NodeKinematics", "VMCOutput", "VirtualModelController", "closed_loop_energy",
+           "spring_energy",
            "spring_stretch2", "vmc_torque"]
 
 
@@ -77,6 +78,24 @@ def spring_energy(weights, stiffness, reference, position):  # pragma: no cover 
     for i in range(position.shape[0]):
         energy += 0.5 * weights[i] * stiffness[i] * spring_stretch2(reference, position, i)
     return energy
+
+
+def closed_loop_energy(kinetic_j: float, weights: np.ndarray, stiffness_n_per_m: np.ndarray,
+                       references_m: np.ndarray, positions_m: np.ndarray,
+                       obstacle_energy_j: float, cross_time_s: float = 0.0,
+                       velocities_m_s: np.ndarray | None = None) -> float:
+    """The closed loop's stored energy [J]: the arm's kinetic energy, the weighted virtual
+    springs (eq. 1) and the obstacles' penalty springs (gravity is compensated: it stores
+    nothing). With ``cross_time_s`` = eps > 0 (and the nodes' velocities) it adds the cross term
+    eps dU/dt = eps sum_i w_i Kp_i (p_i - r_i) . pdot_i of the springs' potential U: the strict
+    Lyapunov function of PD control with gravity compensation (Koditschek 1984)."""
+    springs = spring_energy(weights, stiffness_n_per_m, references_m, positions_m)
+    energy = kinetic_j + springs + obstacle_energy_j
+    if cross_time_s:
+        stretch = positions_m - references_m  # p_i - r_i
+        power = weights * stiffness_n_per_m * (stretch * velocities_m_s).sum(1)
+        energy += cross_time_s * power.sum()  # eps dU/dt
+    return float(energy)
 
 
 @njit(cache=True)

@@ -73,7 +73,7 @@ from avmc.control.configuration import NodeConfiguration
 from avmc.control.gains import VMCGains
 from avmc.control.passivity import EnergyTank
 from avmc.control.references import NodeReferences
-from avmc.control.vmc import NodeKinematics, VirtualModelController, spring_energy
+from avmc.control.vmc import NodeKinematics, VirtualModelController, closed_loop_energy
 from avmc.envs.config import Disturbances, EnvConfig
 from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
 from avmc.envs.reward import HELD_SUMS, ZERO_TERMS, reach_reward
@@ -149,11 +149,11 @@ class ReachEnv(gym.Env):
             payload_range_kg=self.config.disturbances.payload_range_kg,
             obstacle_cost_range=self.config.obstacle_cost_range)
         self.scene = Scene(self.config.n_obstacles, self.config.torque_limit)
-        self.controller = VirtualModelController.compile(
+        self.vmc = VirtualModelController.compile(
             self.scene.model, self.configuration, self.scene.torque_limit_nm
         )
         self.gain_box = self.config.gain_box()
-        self.node_references = NodeReferences(self.config.node_reference, self.controller.site_ids)
+        self.node_references = NodeReferences(self.config.node_reference, self.vmc.site_ids)
         self.references_m = np.zeros((self.configuration.n_nodes, 3))  # r_i, set at reset
         self.tank = (EnergyTank(self.config.tank, self.configuration.n_nodes)
                      if self.config.safety_filter == "tank" else None)
@@ -188,7 +188,7 @@ class ReachEnv(gym.Env):
         # Buffers reused every step: what they hold is valid until the next step.
         self._gain_values = np.empty(self.gain_box.action_dim)
         self._gains = self.gain_box.split(self._gain_values)
-        self._out = self.controller.new_output()
+        self._out = self.vmc.new_output()
         self.last_gains: VMCGains | None = None
         self.last_torque_nm = np.zeros(self.scene.model.nv)
         self._steps = 0
@@ -281,7 +281,7 @@ class ReachEnv(gym.Env):
             filter_active, refused = self.tank.filter(
                 gains, self.nodes.position_m, self.nodes.velocity_m_s, self.references_m,
                 self.scene.timestep_s)
-        self.controller.torque(
+        self.vmc.torque(
             self.nodes, gains, self.references_m, self.scene.views.qfrc_gravcomp, out
         )
         pushing = self._steps == self._push_step
@@ -386,18 +386,15 @@ class ReachEnv(gym.Env):
         m_qdot = np.empty(model.nv)
         mujoco.mj_mulM(model, data, m_qdot, data.qvel)
         weights = self.configuration.weights(gains.coordination)
-        positions = data.site_xpos[self.controller.site_ids]
-        springs = spring_energy(weights, gains.stiffness_n_per_m, self.references_m, positions)
+        positions = data.site_xpos[self.vmc.site_ids]
         obstacles = np.zeros(self.scene.obstacles.radius_m.size)
         apply_obstacle_forces(views, self.scene.contact_geoms, self.scene.obstacles,
                               np.zeros(model.nv), energy_out=obstacles)
-        energy = 0.5 * data.qvel @ m_qdot + springs + obstacles.sum()
-        if cross_time_s:
-            nodes = self.controller.node_kinematics(model, data)
-            stretch = positions - self.references_m  # p_i - r_i
-            power = weights * gains.stiffness_n_per_m * (stretch * nodes.velocity_m_s).sum(1)
-            energy += cross_time_s * power.sum()  # eps dU/dt
-        return float(energy)
+        velocities = (self.vmc.node_kinematics(model, data).velocity_m_s
+                      if cross_time_s else None)
+        return closed_loop_energy(0.5 * data.qvel @ m_qdot, weights, gains.stiffness_n_per_m,
+                                  self.references_m, positions, obstacles.sum(), cross_time_s,
+                                  velocities)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -414,6 +411,11 @@ class ReachEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     @property
+    def controller(self) -> VirtualModelController:
+        """The VMC law (older name of :attr:`vmc`)."""
+        return self.vmc
+
+    @property
     def elapsed_steps(self) -> int:
         """Physics steps since the reset."""
         return self._steps
@@ -428,7 +430,7 @@ class ReachEnv(gym.Env):
 
         ``self.nodes`` is updated in place: it is valid until the next step.
         """
-        views, c, nodes = self.scene.views, self.controller, self.nodes
+        views, c, nodes = self.scene.views, self.vmc, self.nodes
         obs = np.empty(self.observation_space.shape[0], dtype=np.float32)
         self.error_m = observe(
             views.site_xpos, c.site_ids, c.site_chain, views.xaxis, views.xanchor, views.qvel,

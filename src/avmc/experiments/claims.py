@@ -22,10 +22,13 @@ from avmc.experiments.results import Results
 from avmc.experiments.spec import HEATMAP_CONFIGURATION
 from avmc.experiments.verdicts import both, compare, minor, slope, threshold
 
-__all__ = ["E_PEAK_FORCE_N", "MECHANISM", "PAPER_CLAIMS", "Claim", "PaperClaim", "claims",
-           "fmt", "trained_mechanism"]
+__all__ = ["E_PEAK_FORCE_N", "MECHANISM", "PAPER_BASELINE", "PAPER_CLAIMS", "PAPER_OURS",
+           "Claim", "PaperClaim", "claims", "fmt", "trained_mechanism"]
 
 E_PEAK_FORCE_N = 80.0  # Figs. 5-6: E alone presses the obstacle with more than this
+# Fig. 4 (4-6-E): the hand-tuned VMC baseline of the paper's ref. [9] and the paper's Stage 3
+PAPER_BASELINE = {"final_error_m": 0.0858, "reach_time_s": 0.429}
+PAPER_OURS = {"final_error_m": 0.0762, "reach_time_s": 0.150}
 
 
 @dataclass(frozen=True)
@@ -48,9 +51,11 @@ class PaperClaim:
 PAPER_CLAIMS: dict[str, PaperClaim] = {
     "error_vs_baseline": PaperClaim(
         "Ours (Stage 3) has a lower final error than the VMC baseline (4-6-E)",
-        "0.0762 vs 0.0858 m", "Fig. 4", "compare"),
+        f"{PAPER_OURS['final_error_m']:.4f} vs {PAPER_BASELINE['final_error_m']:.4f} m",
+        "Fig. 4", "compare"),
     "faster_than_baseline": PaperClaim(
-        "Ours reaches the target faster than the baseline", "0.150 vs 0.429 s", "Fig. 4",
+        "Ours reaches the target faster than the baseline",
+        f"{PAPER_OURS['reach_time_s']:.3f} vs {PAPER_BASELINE['reach_time_s']:.3f} s", "Fig. 4",
         "compare"),
     "error_vs_rl": PaperClaim(
         "Ours has a lower final error than conventional RL (4-6-E)", "lower (Fig. 5)",

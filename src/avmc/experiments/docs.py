@@ -19,6 +19,7 @@ from avmc.errors import InputError
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.records import read_json, write_text
 from avmc.evaluation.stats import Summary
+from avmc.experiments.claims import PAPER_BASELINE
 from avmc.experiments.controllers import resolve_controller
 from avmc.experiments.spec import BASELINES, CONFIGURATIONS
 
@@ -68,7 +69,8 @@ def write_baselines_doc(path: Path, episodes: int = 50, seed: int = 0) -> Path:
              "(`avmc tune-baseline --reading R --nodes C`, shipped in `assets/best_fixed.json` "
              "with the command that made them). Any learned policy must be compared with "
              "best-fixed, not only with hand-tuned. The paper's hand-tuned baseline (4-6-E, "
-             "Webots): final error 0.0858 m, reach time 0.429 s.", ""]
+             f"Webots): final error {PAPER_BASELINE['final_error_m']:.4f} m, reach time "
+             f"{PAPER_BASELINE['reach_time_s']:.3f} s.", ""]
     for reading in readings:
         title = "the default reading" if reading == DEFAULT_READING else "the literal reading"
         lines += [f"## `{reading}` ({title})", ""] + baselines_table(reading, episodes, seed)

@@ -18,7 +18,12 @@ from avmc.envs.families import family_settings
 from avmc.envs.readings import DEFAULT_READING, reading_settings
 from avmc.experiments.start import DEFAULT_START
 
-__all__ = ["BASELINES", "CONFIGURATIONS", "DEFAULT_TASK", "EPISODE_KEYS", "EVAL_SEED",
+# env settings as a job's spec holds them: part of an EnvConfig, as JSON (a job's identity is
+# the hash of its spec, so it stays the sparse form the study wrote); jobs turn it into an
+# EnvConfig when they run
+EnvJSON = dict
+
+__all__ = ["EnvJSON", "BASELINES", "CONFIGURATIONS", "DEFAULT_TASK", "EPISODE_KEYS", "EVAL_SEED",
            "FAMILIES", "FAMILY_METHODS", "HEATMAP_CONFIGURATION", "METHODS", "REFINED",
            "SCALES", "STAGES", "TEXTS", "TEXT_CONFIGURATION", "CertifyResult", "EvalResult",
            "Family", "HeatmapResult", "OptimumResult", "Scale", "ScheduleResult",
@@ -86,7 +91,7 @@ class Family:
     configuration, the gain laws tried, and whether policies are trained in it (the paper's
     family reuses the study's own 4-6-E policies)."""
 
-    env: dict
+    env: EnvJSON
     configuration: str
     laws: tuple[str, ...]
     train: bool
@@ -110,7 +115,7 @@ class StudySettings:
     llm_model: str | None = None
     llm_base_url: str | None = None
     reading: str = DEFAULT_READING  # envs/readings.py
-    env: dict = field(default_factory=dict)  # other env settings every job uses
+    env: EnvJSON = field(default_factory=dict)  # other env settings every job uses
 
     def __post_init__(self) -> None:
         reading_settings(self.reading)  # an unknown name fails here, before any job

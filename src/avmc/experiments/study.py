@@ -47,6 +47,7 @@ from avmc.experiments.spec import (
     TEXT_CONFIGURATION,
     TEXTS,
     CertifyResult,
+    EnvJSON,
     EvalResult,
     HeatmapResult,
     OptimumResult,
@@ -87,7 +88,7 @@ class TrainJob(Job):
     rollout_steps: int
     n_envs: int
     eval_episodes: int  # held-out episodes the advisor's feedback is computed on
-    env: dict = field(default_factory=dict)
+    env: EnvJSON = field(default_factory=dict)
     advisor: dict | None = None  # llm, task, model, base_url, prompt (refined methods)
     coordination_override: tuple[float, ...] | None = None
     family: str = "paper"  # the task family (FAMILIES); its env settings are in ``env``
@@ -165,7 +166,7 @@ class OptimumJob(Job):
     trials: int
     episodes_per_trial: int
     episodes: int  # held-out
-    env: dict = field(default_factory=dict)
+    env: EnvJSON = field(default_factory=dict)
     advisor: dict | None = None
 
     @property
@@ -199,7 +200,7 @@ class EvalJob(Job):
 
     configuration: str
     episodes: int
-    env: dict = field(default_factory=dict)
+    env: EnvJSON = field(default_factory=dict)
     baseline: str | None = None
     train: str | None = None  # the TrainJob id
     stage: int | None = None
@@ -219,7 +220,8 @@ class EvalJob(Job):
 
     def run(self, folder: Path, root: Path) -> EvalResult:
         factory, env = source_policy(root, self.baseline, self.train, self.stage,
-                                     self.configuration, self.env)
+                                     EnvConfig(**{**self.env,
+                                                  "configuration": self.configuration}))
         result = evaluate(factory, env, self.episodes, EVAL_SEED, policy_needs_env=True)
         result.save(folder)
         episodes = {k: result.values(k) for k in EPISODE_KEYS}
@@ -235,16 +237,13 @@ class EvalJob(Job):
 
 
 def source_policy(root: Path, baseline: str | None, train: str | None, stage: int | None,
-                  configuration: str, env: dict) -> tuple:
-    """(policy factory taking the env, EnvConfig) of a baseline in the job's env settings or
-    of a training job's policy in its own."""
+                  env: EnvConfig) -> tuple:
+    """(policy factory taking the env, EnvConfig) of a baseline in ``env`` or of a training
+    job's policy in its own env."""
     if baseline is not None:
-        from avmc.envs.config import EnvChoice
-        from avmc.experiments.controllers import resolve_controller
+        from avmc.evaluation.fixed_gains import fixed_gain_factory
 
-        controller = resolve_controller(baseline, EnvChoice(settings=env,
-                                                            configuration=configuration))
-        return controller.factories[0], controller.env
+        return fixed_gain_factory(baseline, env)[0], env
     from avmc.rl.run import TrainedRun
 
     run = TrainedRun.open(policy_folder(root, train, stage))
@@ -266,7 +265,7 @@ class ScheduleJob(Job):
     trials: int
     episodes_per_trial: int
     episodes: int  # held-out
-    env: dict = field(default_factory=dict)
+    env: EnvJSON = field(default_factory=dict)
 
     @property
     def id(self) -> str:
@@ -384,7 +383,7 @@ class VideoJob(Job):
 
     name: str
     configuration: str
-    env: dict = field(default_factory=dict)
+    env: EnvJSON = field(default_factory=dict)
     baseline: str | None = None
     train: str | None = None
     stage: int | None = None
@@ -401,7 +400,8 @@ class VideoJob(Job):
         from avmc.evaluation.video import render_held_out
 
         factory, env = source_policy(root, self.baseline, self.train, self.stage,
-                                     self.configuration, self.env)
+                                     EnvConfig(**{**self.env,
+                                                  "configuration": self.configuration}))
         path, _, error = render_held_out(factory, env, EVAL_SEED, folder / "episode.mp4")
         return VideoResult(video=str(path), final_error_m=error)
 
@@ -506,9 +506,10 @@ class Study:
 
     def videos(self) -> list[VideoJob]:
         seed, env = self.scale.seeds[0], self.settings.env_config
-        return [VideoJob("hand-tuned-4-6-E", "4-6-E", env, baseline="hand-tuned"),
-                VideoJob("ours-4-6-E", "4-6-E", env,
-                         train=self.train("ours", "4-6-E", seed).id, stage=STAGES[-1]),
+        c4 = HEATMAP_CONFIGURATION
+        return [VideoJob(f"hand-tuned-{c4}", c4, env, baseline="hand-tuned"),
+                VideoJob(f"ours-{c4}", c4, env,
+                         train=self.train("ours", c4, seed).id, stage=STAGES[-1]),
                 VideoJob("ours-E", "E", env, train=self.train("ours", "E", seed).id,
                          stage=STAGES[-1])]
 

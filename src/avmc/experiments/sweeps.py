@@ -27,6 +27,7 @@ from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.fixed_gains import constant_policy
 from avmc.experiments.claims import MECHANISM, PAPER_CLAIMS
 from avmc.experiments.jobs import Job
+from avmc.experiments.spec import EnvJSON
 
 __all__ = ["GAIN_SETS", "MECHANISM_CLAIMS", "SweepJob", "SweepResult", "fixed_gain_sweep",
            "mechanism_claims", "sweep_table"]
@@ -102,7 +103,7 @@ class SweepJob(Job):
 
     reading: str
     episodes: int
-    env: dict = field(default_factory=dict)  # other env settings of the study
+    env: EnvJSON = field(default_factory=dict)  # the study's other env settings
 
     @property
     def id(self) -> str:

@@ -141,7 +141,7 @@ def classification_from_answer(text: str) -> tuple[dict[str, float], dict[str, b
     """(priorities, labels, the priority named) of a ``classify`` answer; GuidanceError if it
     is not one."""
     from avmc.llm.guidance import extract_json
-    from avmc.llm.reader import LABELS as CUES
+    from avmc.llm.corpus import PRIORITIES as CUES
 
     data = extract_json(text)
     priority = data.get("priority")
@@ -167,7 +167,7 @@ def parse_priority(text: str | None) -> dict[str, float] | None:
     normalised to sum 1; None for none. InputError names what is allowed."""
     if text is None or not text.strip():
         return None
-    from avmc.llm.reader import LABELS as CUES
+    from avmc.llm.corpus import PRIORITIES as CUES
 
     if "=" not in text:
         if text.strip() not in CUES:

@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 
 from avmc.errors import InputError
-from avmc.llm.corpus import CLASSES, LABELS
+from avmc.llm.corpus import CLASSES, PRIORITIES
 
 __all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
            "cross_validate_reader", "load_reader", "reader_scores", "save_weights",
            "train_reader"]
 
-CLAUSE_CLASSES = (*[f"{c}+" for c in LABELS], *[f"{c}-" for c in LABELS], "neutral")
+CLAUSE_CLASSES = (*[f"{c}+" for c in PRIORITIES], *[f"{c}-" for c in PRIORITIES], "neutral")
 CONFIDENT = 0.4  # below this the reader says it is unsure (chosen on the validation split)
 WEIGHTS_FILE = "reader.npz"
 _SPLIT = re.compile(
@@ -130,13 +130,13 @@ class TaskReader:
             label, confidence = CLASSES[top], float(text_p[top])
             unsure = label == "balanced" or confidence < CONFIDENT
             if unsure:
-                priorities = dict.fromkeys(LABELS, 1.0 / len(LABELS))
+                priorities = dict.fromkeys(PRIORITIES, 1.0 / len(PRIORITIES))
                 note = ("no priority stated: equal priorities" if label == "balanced" else
                         f"unsure (top class {label} at {confidence:.2f} < {CONFIDENT}): "
                         f"equal priorities")
             else:
-                p = text_p[: len(LABELS)] / text_p[: len(LABELS)].sum()
-                priorities = {c: float(v) for c, v in zip(LABELS, p, strict=True)}
+                p = text_p[: len(PRIORITIES)] / text_p[: len(PRIORITIES)].sum()
+                priorities = {c: float(v) for c, v in zip(PRIORITIES, p, strict=True)}
                 note = f"{label} first ({confidence:.2f})"
             readings.append(Reading(
                 priorities=priorities, label=label, confidence=confidence, unsure=unsure,
@@ -257,8 +257,8 @@ def reader_scores(reader: TaskReader, items: list[dict], pairs: list[dict] | Non
     label, columns: what was read, "unsure" last) and, on safety-first / speed-first pairs, how
     often the safety text's safety/efficiency ratio is the higher."""
     readings = reader.read_many([i["text"] for i in items])
-    columns = [*LABELS, "unsure"]
-    confusion = {label: dict.fromkeys(columns, 0) for label in LABELS}
+    columns = [*PRIORITIES, "unsure"]
+    confusion = {label: dict.fromkeys(columns, 0) for label in PRIORITIES}
     hits = 0
     for item, reading in zip(items, readings, strict=True):
         read = "unsure" if reading.unsure else max(reading.priorities,

@@ -1,4 +1,5 @@
-"""Lyapunov-constrained PPO (docs/design.md, "RL"; docs/training.md).
+"""Lyapunov-constrained PPO: eq. 7's descent condition as a constraint on eq. 8's objective
+(docs/training.md, "Lyapunov-constrained PPO").
 
 The paper publishes no algorithm; this is ours, in the style of PPO-Lagrangian and of Han et al.'s
 LAC/SPPO, built on Stable-Baselines3 by subclassing :class:`~stable_baselines3.PPO`:

@@ -7,10 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from avmc.evaluation.episode import Policy
-from avmc.rl.run import TrainedRun, algorithm_class, run_folders
+from avmc.rl.run import TrainedRun, algorithm_class, policy_from_model, run_folders
 
 __all__ = ["algorithm_class", "load_model", "load_policy", "policy_from_model",
            "set_torch_threads", "trained_run_folders"]
@@ -21,19 +19,6 @@ def set_torch_threads(n: int) -> None:
     import torch
 
     torch.set_num_threads(n)
-
-
-def policy_from_model(model, vec_normalize) -> Policy:
-    """Deterministic actions of an SB3 ``model`` on raw observations (normalised as in
-    training when ``vec_normalize`` is given)."""
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        if vec_normalize is not None:
-            obs = vec_normalize.normalize_obs(obs)
-        action, _ = model.predict(obs, deterministic=True)
-        return action
-
-    return act
 
 
 def load_model(path: Path) -> tuple:

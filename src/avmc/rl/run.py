@@ -30,8 +30,8 @@ from avmc.errors import InputError
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_json
 
-__all__ = ["MODEL_FILE", "TrainedRun", "seed_folder", "seed_folders", "stage_folder",
-           "stage_of"]
+__all__ = ["MODEL_FILE", "TrainedRun", "algorithm_class", "policy_from_model", "run_folders",
+           "seed_folder", "seed_folders", "stage_folder", "stage_of"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
@@ -114,6 +114,19 @@ def algorithm_class(algo: str) -> type:
     raise InputError(f"unknown SB3 algorithm {algo!r} (install sb3-contrib for its algorithms)")
 
 
+def policy_from_model(model, vec_normalize) -> Policy:
+    """Deterministic actions of an SB3 ``model`` on raw observations (normalised as in
+    training when ``vec_normalize`` is given)."""
+
+    def act(obs):
+        if vec_normalize is not None:
+            obs = vec_normalize.normalize_obs(obs)
+        action, _ = model.predict(obs, deterministic=True)
+        return action
+
+    return act
+
+
 @dataclass(frozen=True)
 class TrainedRun:
     """One trained policy: a run folder, or a model .zip beside its run's files."""
@@ -187,7 +200,6 @@ class TrainedRun:
         """The deterministic policy (raw observation -> action), inside a refined stage's gain
         priors; ``model`` and ``vec_normalize`` when already loaded."""
         from avmc.llm.shaping import clip_to_priors, prior_action_bounds
-        from avmc.rl.policy import policy_from_model
 
         if model is None:
             model, vec_normalize = self.load_model()

@@ -100,7 +100,7 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
     def factory(rank: int):
         def init():
             env: gym.Env = Monitor(ReachEnv(config=settings))  # Monitor: the raw eq. 9 return
-            if config.guidance is not None:
+            if config.guidance is not None:  # eq. 12: PPO then maximises the return of R^LLM
                 env = ShapedReward(env, config.guidance)
             env.reset(seed=seed + rank)
             env.action_space.seed(seed + rank)
@@ -125,7 +125,7 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
         n_steps=config.rollout_steps // config.n_envs,
         batch_size=config.batch_size,
         n_epochs=config.n_epochs,
-        gamma=config.gamma,
+        gamma=config.gamma,  # eq. 8: the gamma-discounted return
         gae_lambda=config.gae_lambda,
         clip_range=config.clip_range,
         ent_coef=config.ent_coef,

@@ -27,11 +27,12 @@ from importlib import resources
 
 import numpy as np
 
-__all__ = ["CLASSES", "HANDWRITTEN", "LABELS", "TEST", "clause_corpus", "handwritten_training",
+__all__ = ["CLASSES", "HANDWRITTEN", "PRIORITIES", "TEST", "clause_corpus", "handwritten_training",
            "load", "pair_texts", "training_corpus"]
 
-LABELS = ("safety", "compliance", "efficiency")
-CLASSES = (*LABELS, "balanced")  # what the reader tells apart
+# the task-level cues a text ranks (Sec. 2.3); the behaviour labels are llm/guidance.LABELS
+PRIORITIES = ("safety", "compliance", "efficiency")
+CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"))
 TEST = ("test3", "test3_pairs")
@@ -157,15 +158,15 @@ def training_corpus(n: int = 3000, seed: int = 0) -> list[dict]:
             texts.append({"text": str(rng.choice(BALANCED)), "label": "balanced"})
             continue
         if rng.random() < 0.06:  # only a dismissal: no priority is stated
-            dismissed = str(rng.choice(LABELS))
+            dismissed = str(rng.choice(PRIORITIES))
             phrase = (_fill(str(rng.choice(DISMISSAL[dismissed])), rng) if rng.random() < 0.5
                       else _sentence(str(rng.choice(DISMISSES)).format(
                           n=rng.choice(NOUN[dismissed]))) + ".")
             texts.append({"text": f"{phrase} {rng.choice(FILLER)}".strip(),
                           "label": "balanced"})
             continue
-        label = LABELS[int(rng.integers(3))]
-        others = [c for c in LABELS if c != label]
+        label = PRIORITIES[int(rng.integers(3))]
+        others = [c for c in PRIORITIES if c != label]
         parts = [_fill(str(rng.choice(EMPHASIS[label])), rng)]
         kind = rng.random()
         if kind < 0.35:  # dismiss another priority
@@ -210,7 +211,7 @@ def clause_corpus(seed: int = 0, copies: int = 4) -> list[dict]:
     ``<label>-`` (dismisses it) or ``neutral``; the reader's first stage learns these."""
     rng = np.random.default_rng(seed)
     items = []
-    for label in LABELS:
+    for label in PRIORITIES:
         for phrase in EMPHASIS[label]:
             items += [{"text": _fill(phrase, rng), "label": f"{label}+"} for _ in range(copies)]
         for phrase in DISMISSAL[label]:
