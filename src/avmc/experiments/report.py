@@ -20,20 +20,17 @@ import math
 import platform
 from pathlib import Path
 
-import numpy as np
-
 from avmc.envs.config import EnvConfig
 from avmc.envs.readings import DEFAULT_READING, reading_settings
 from avmc.evaluation.records import read_json, write_json, write_text
-from avmc.evaluation.stats import bootstrap_iqm, paired, welch
 from avmc.experiments.claims import Claim, claims, fmt, trained_mechanism
+from avmc.experiments.headroom import family_headroom
 from avmc.experiments.jobs import RunSummary, job_dir
 from avmc.experiments.plots import FIGURES, draw_study_figures
-from avmc.experiments.results import Results, pooled
+from avmc.experiments.results import Results
 from avmc.experiments.spec import (
     CONFIGURATIONS,
     FAMILIES,
-    FAMILY_METHODS,
     HEATMAP_CONFIGURATION,
     METHODS,
     TEXT_CONFIGURATION,
@@ -69,7 +66,7 @@ def readings_section(study: Study, sweeps: dict[str, SweepResult], trained: list
 # ----------------------------------------------------------------------------- headroom
 def headroom_section(r: Results) -> list[str]:
     """Best constant gains, each gain law, and the learned policies, per task family."""
-    study, root = r.study, r.root
+    study = r.study
     lines = ["## Adaptation headroom", "",
              "How much can adapting the gains gain at all? Each gain law (experiments/"
              "schedules.py) is tuned like best-fixed (CMA-ES, "
@@ -85,66 +82,15 @@ def headroom_section(r: Results) -> list[str]:
              "The share of the headroom a learned policy claims is given only where the best "
              "law's gain is significant.", ""]
     for name, family in FAMILIES.items():
-        constant_job = study.schedule(name, "constant")
-        constant = study.result(root, constant_job)
-        if constant is None:
+        table = family_headroom(r, name)
+        if table is None:
             continue
-        base = constant.values("episode_return")
         lines += [f"**{name}** ({family.configuration})", "",
                   "| controller | return | final error (m) | peak F_rep (N) | vs constant |",
                   "|---|---|---|---|---|"]
-        best_law, best_mean, best_p = "constant", float(np.nanmean(base)), math.nan
-        rows = [(f"law `{law}`", study.result(root, study.schedule(name, law)))
-                for law in family.laws]
-        seed_means = {}  # learned label -> each seed's mean held-out return
-        for method in FAMILY_METHODS:
-            parts = [study.result(root, job) for job in study.family_evaluations(name, method)]
-            parts = [x for x in parts if x is not None]
-            if parts:
-                rows.append((f"learned `{method}`", pooled(parts)))
-                seed_means[f"learned `{method}`"] = [
-                    float(np.nanmean(x.values("episode_return"))) for x in parts]
-        for label, result in rows:
-            if result is None:
-                continue
-            ret = result.values("episode_return")
-            is_law = label.startswith("law") and len(ret) == len(base)
-            test, p_value = ("paired", paired(ret, base)[1]) if is_law else (
-                "Welch", welch(ret, base)[1])
-            if label == "law `constant`":
-                versus = "–"
-            elif is_law and np.array_equal(ret, base):  # its tuning kept the constant gains
-                versus = "+0.00: the constant gains (tuning found nothing better)"
-            else:
-                versus = (f"{np.nanmean(ret) - np.nanmean(base):+.2f}, "
-                          f"{test} p = {p_value:.3g}")
-            lines.append(f"| {label} | {fmt(ret, '', 2)} | "
-                         f"{fmt(result.values('final_error_m'), '', 3)} | "
-                         f"{fmt(result.values('peak_force_n'), '', 1)} | {versus} |")
-            if label.startswith("law") and np.nanmean(ret) > best_mean:
-                best_law, best_mean, best_p = label, float(np.nanmean(ret)), p_value
-        gap = best_mean - float(np.nanmean(base))
-        learned = {lbl: res for lbl, res in rows if lbl.startswith("learned") and res}
-        if gap <= 0:
-            verdict = "no law beats the constant gains: nothing to adapt on these scenarios"
-        elif not best_p < 0.05:
-            verdict = (f"best: {best_law}, {gap:+.2f} over the constant gains, not significant "
-                       f"(p = {best_p:.3g}): no headroom measured at this scale")
-        else:
-            verdict = f"best: {best_law}, {gap:+.2f} over the constant gains (p = {best_p:.3g})"
-            for label, result in learned.items():
-                ret = result.values("episode_return")
-                closed = (float(np.nanmean(ret)) - best_mean + gap) / gap
-                verdict += (f"; {label.removeprefix('learned ')} claims {closed:.0%} of it "
-                            f"(its own gain: Welch p = {welch(ret, base)[1]:.3g}")
-                means = np.asarray(seed_means.get(label, []))
-                if means.size > 1:  # the seed as the unit: t over seed means vs the constant's
-                    above = int(np.sum(means > np.nanmean(base)))
-                    p_seed = paired(means, np.full(means.size, np.nanmean(base)))[1]
-                    verdict += (f"; seed level: {above} of {means.size} seeds above the "
-                                f"constant's mean, t-test over seed means p = {p_seed:.3g}")
-                verdict += ")"
-        lines += ["", verdict + ".", ""]
+        lines += [f"| {row.label} | {fmt(row.returns, '', 2)} | {fmt(row.final_error_m, '', 3)} "
+                  f"| {fmt(row.peak_force_n, '', 1)} | {row.versus} |" for row in table.rows]
+        lines += ["", table.verdict + ".", ""]
     return lines
 
 
@@ -189,11 +135,8 @@ def seed_level_rows(r: Results) -> list[str]:
         cells = []
         n = 0
         for key, digits in (("final_error_m", 3), ("episode_return", 1)):
-            scores = [float(np.nanmean(v)) for v in r.per_seed(method, configuration, None, key)
-                      if np.isfinite(v).any()]
-            n = len(scores)
-            point, low, high = bootstrap_iqm([np.array(scores)])
-            cells.append("missing" if not scores else
+            n, point, low, high = r.seed_iqm(method, configuration, key)
+            cells.append("missing" if not n else
                          f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]")
         lines.append(f"| {method} | {configuration} | {n} | {cells[0]} | {cells[1]} |")
     return lines

@@ -50,6 +50,16 @@ class Results:
         """A method's final policy (a refined method's last stage), pooled over seeds."""
         return self.episodes(method, configuration, None, key)
 
+    def seed_iqm(self, method: str, configuration: str, key: str
+                 ) -> tuple[int, float, float, float]:
+        """(seeds, IQM over seeds of each seed's mean, its 95 % stratified-bootstrap CI) of a
+        method's final policy."""
+        from avmc.evaluation.stats import bootstrap_iqm
+
+        scores = [float(np.nanmean(v)) for v in self.per_seed(method, configuration, None, key)
+                  if np.isfinite(v).any()]
+        return (len(scores), *bootstrap_iqm([np.array(scores)]))
+
     def heatmaps(self) -> tuple:
         """(held, retrained) heatmap results; None where missing or not in the scale."""
         held = self.result(self.study.heatmap())

@@ -140,8 +140,8 @@ CLASSIFICATION_SCHEMA = {
 def classification_from_answer(text: str) -> tuple[dict[str, float], dict[str, bool], str]:
     """(priorities, labels, the priority named) of a ``classify`` answer; GuidanceError if it
     is not one."""
-    from avmc.llm.guidance import extract_json
     from avmc.llm.corpus import PRIORITIES as CUES
+    from avmc.llm.guidance import extract_json
 
     data = extract_json(text)
     priority = data.get("priority")
