@@ -7,7 +7,7 @@ from pathlib import Path
 
 from avmc.control.configuration import CONFIGURATIONS, DEFAULT_CONFIGURATION, NodeConfiguration
 from avmc.control.references import NODE_REFERENCES
-from avmc.envs.config import EnvChoice
+from avmc.envs.config import EnvChoice, EnvConfig
 from avmc.envs.families import FAMILY_SETTINGS
 from avmc.envs.readings import DEFAULT_READING, READINGS
 
@@ -102,6 +102,7 @@ def nodes_option(p: argparse.ArgumentParser, default: str | None = None) -> None
 
 def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) -> None:
     """The environment: node configuration, readings, torque limit, passivity filter."""
+    default = {name: field.default for name, field in EnvConfig.model_fields.items()}
     nodes_option(p, nodes_default)
     p.add_argument("--reading", choices=tuple(READINGS), default=None,
                    help=f"the reading of the paper's text (docs/design-choices.md; default: a "
@@ -113,13 +114,17 @@ def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) ->
                    help="the torque eq. 9 charges: total (with gravity) or task (overrides "
                         "the reading's)")
     p.add_argument("--torque-limit", choices=("paper", "franka"), default=None,
-                   help="torque limits (default: a trained run's own, else paper)")
+                   help=f"torque limits (default: a trained run's own, else "
+                        f"{default['torque_limit']})")
     p.add_argument("--safety-filter", choices=("tank", "none"), default=None,
-                   help="passivity filter (default: a trained run's own, else none)")
+                   help=f"passivity filter (default: a trained run's own, else "
+                        f"{default['safety_filter']})")
     p.add_argument("--lambda-torque", type=non_negative_float, default=None,
-                   help="eq. 9's torque weight (default: a trained run's own, else 1e-4)")
+                   help=f"eq. 9's torque weight (default: a trained run's own, else "
+                        f"{default['lambda_torque']:g})")
     p.add_argument("--lambda-force", type=non_negative_float, default=None,
-                   help="eq. 9's force weight (default: a trained run's own, else 1e-4)")
+                   help=f"eq. 9's force weight (default: a trained run's own, else "
+                        f"{default['lambda_force']:g})")
     p.add_argument("--family", choices=tuple(FAMILY_SETTINGS), default=None,
                    help="task family (docs/training.md; default: a trained run's own, else "
                         "paper): fragile draws each obstacle's cost of being pressed")

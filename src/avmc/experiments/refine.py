@@ -39,7 +39,7 @@ from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
 from avmc.llm.guidance import Guidance
 from avmc.rl.config import TrainConfig, initial_action
-from avmc.rl.run import TrainedRun, stage_folder
+from avmc.rl.run import TrainedRun, stage_folder, stage_folders
 from avmc.rl.train import train_run
 
 __all__ = ["feedback_of_run", "refine", "stage_budgets", "StageResult", "StageStart",
@@ -82,7 +82,7 @@ def _check_identity(out: Path, spec: dict) -> None:
             raise InputError(f"{out} holds a refinement made with other settings "
                              f"({'; '.join(changed[:4])}); refine into another --out")
         return
-    if any(out.glob("stage-*")) or (out / "llm").exists():
+    if stage_folders(out) or (out / "llm").exists():
         raise InputError(f"{out} holds stages of an unrecorded refinement; refine into "
                          f"another --out")
     write_json(path, spec)

@@ -31,7 +31,7 @@ from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_json
 
 __all__ = ["MODEL_FILE", "TrainedRun", "algorithm_class", "policy_from_model", "run_folders",
-           "seed_folder", "seed_folders", "stage_folder", "stage_of"]
+           "seed_folder", "seed_folders", "stage_folder", "stage_folders", "stage_of"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
@@ -51,6 +51,12 @@ def seed_folders(root: Path, holding: str = MODEL_FILE) -> list[Path]:
 def stage_folder(refinement: Path, stage: int) -> Path:
     """The run folder of one refinement stage."""
     return Path(refinement) / f"stage-{stage}"
+
+
+def stage_folders(refinement: Path) -> list[Path]:
+    """The stage-N folders of a refinement, in stage order."""
+    found = [p for p in Path(refinement).glob("stage-*") if p.name[6:].isdigit()]
+    return sorted(found, key=stage_of)
 
 
 def stage_of(folder: Path) -> int:
