@@ -178,3 +178,13 @@ def test_the_default_configuration_is_stated_once():
     pattern = re.compile(r"""(default|DEFAULT)[^\n]*["']4-6-E["']|["']4-6-E["']\s*\)?\s*#""")
     found = [str(p.relative_to(PACKAGE)) for p in SOURCES if pattern.search(p.read_text())]
     assert found == ["control/configuration.py"]
+
+
+def test_a_trained_runs_layout_is_spelled_in_rl_run_only():
+    import re
+
+    pattern = re.compile(r"""["'](seed-\*|stage-\*|model\.zip)["']|f["'](seed|stage)-\{""")
+    found = [f"{p.relative_to(PACKAGE)}: {m.group(0)}" for p in SOURCES
+             if p != PACKAGE / "rl" / "run.py" for m in pattern.finditer(p.read_text())]
+    # the advisor's record of a stage (llm/stage-N.json) is not a run folder
+    assert found == ['experiments/refine.py: f"stage-{']

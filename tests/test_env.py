@@ -271,3 +271,44 @@ def test_a_drawn_payload_is_carried_by_the_scenario():
             *_, info = env.step(np.zeros(2, dtype=np.float32))
         errors.append(info["error_m"])
     assert errors[1] > errors[0] + 0.01
+
+
+def test_env_choices_apply_in_one_order_on_a_base():
+    """Defaults (or a trained run's own) < family < reading < single settings."""
+    from avmc.envs.config import EnvChoice, EnvConfig
+
+    base = EnvConfig(configuration="E", torque_limit="franka", lambda_force=5e-4)
+    choice = EnvChoice(family="fragile", reading="literal",
+                       settings={"torque_term": "task", "lambda_force": None})
+    env = choice.apply(base)
+    assert (env.configuration, env.torque_limit, env.lambda_force) == ("E", "franka", 5e-4)
+    assert env.obstacle_cost_range == (0.01, 100.0)  # the family's
+    assert env.node_reference == "shared" and env.torque_term == "task"  # flag over reading
+    assert env.reading == "literal-task"
+    assert EnvChoice(configuration="6-E").apply().configuration == "6-E"
+    assert EnvChoice().apply() == EnvConfig()
+
+
+def test_an_env_from_an_env_config_equals_one_from_its_settings():
+    from avmc.envs.config import EnvConfig
+
+    config = EnvConfig(configuration="6-E", n_obstacles=2)
+    a, b = ReachEnv(config=config), ReachEnv(**config.model_dump())
+    assert a.config == b.config
+    obs_a, _ = a.reset(seed=4)
+    obs_b, _ = b.reset(seed=4)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    with pytest.raises(TypeError):
+        ReachEnv(config=config, n_obstacles=1)
+
+
+def test_the_reward_is_eq_9_of_its_terms():
+    from avmc.envs.reward import REWARD_TERMS, reach_reward
+
+    reward, terms = reach_reward(0.1, (4.0, 1.0), 3.0, [3.0], None, 1e-2, 1e-3, False)
+    assert set(terms) == set(REWARD_TERMS)
+    assert terms["reward_torque"] == terms["reward_torque_task"] == pytest.approx(-1e-2)
+    assert reward == pytest.approx(-0.01 - 1e-2 - 1e-3 * 9.0)
+    weighted, _ = reach_reward(0.1, (4.0, 1.0), 3.0, [1.0, 2.0], np.array([4.0, 1.0]), 1e-2,
+                               1e-3, True)
+    assert weighted == pytest.approx(-0.01 - 4e-2 - 1e-3 * (2.0 * 1.0 + 1.0 * 2.0) ** 2)

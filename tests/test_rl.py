@@ -318,3 +318,29 @@ def test_short_training_moves_a_bad_stiffness_toward_better_gains(tmp_path):
     train_run(tmp_path / "run", config)
     policy, _ = load_policy(tmp_path / "run")
     assert mean_stiffness(policy) < 0.95 * before
+
+
+def test_a_trained_run_of_another_sb3_algorithm_loads_as_that_algorithm(tmp_path):
+    """A bare SAC zip (no config.json) is opened as SAC, from the policy class it was saved
+    with, and its VecNormalize beside it is used."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from avmc.envs.reach import ReachEnv
+    from avmc.rl.run import TrainedRun
+
+    venv = VecNormalize(DummyVecEnv([lambda: ReachEnv(configuration="E", episode_steps=20)]),
+                        norm_reward=False)
+    model = SAC("MlpPolicy", venv, learning_starts=10, buffer_size=200, batch_size=16,
+                policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    model.learn(40)
+    model.save(tmp_path / "sac.zip")
+    venv.save(tmp_path / "vecnormalize.pkl")
+    run = TrainedRun.open(tmp_path / "sac.zip")
+    assert run.algo == "sac" and run.record == {} and run.env.configuration == "4-6-E"
+    loaded, vec_normalize = run.load_model()
+    assert isinstance(loaded, SAC) and vec_normalize is not None and not vec_normalize.training
+    obs = ReachEnv(configuration="E").reset(seed=0)[0]
+    np.testing.assert_allclose(run.policy(loaded, vec_normalize)(obs),
+                               model.predict(venv.normalize_obs(obs), deterministic=True)[0],
+                               atol=1e-6)

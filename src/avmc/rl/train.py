@@ -61,6 +61,7 @@ from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
+from avmc.rl.run import MODEL_FILE
 
 __all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "train_run"]
 
@@ -597,7 +598,7 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         warm_start=warm, segments=segments))
     model.learn(total_timesteps=max(config.total_steps - start_steps, 1), callback=callbacks,
                 reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
-    model.save(run_dir / "model.zip")
+    model.save(run_dir / MODEL_FILE)
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
         vec_normalize.save(str(run_dir / "vecnormalize.pkl"))
@@ -613,12 +614,12 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
 
 def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
     """A model continuing from the finished run in ``source`` (its normalisation too)."""
-    if not (source / "model.zip").exists():
-        raise InputError(f"cannot warm-start from {source}: it holds no finished model.zip")
+    if not (source / MODEL_FILE).exists():
+        raise InputError(f"cannot warm-start from {source}: it holds no finished {MODEL_FILE}")
     normalize, dummy = _env_stack(run.venv)
     if (source / "vecnormalize.pkl").exists() and normalize is not None:
         run.venv = VecNormalize.load(str(source / "vecnormalize.pkl"), dummy)
-    model = algorithm_class(run.config.algo).load(source / "model.zip", env=run.venv,
+    model = algorithm_class(run.config.algo).load(source / MODEL_FILE, env=run.venv,
                                                   device="cpu")
     model.tensorboard_log = str(run_dir / "tb")
     model.set_random_seed(run.config.seed)
