@@ -19,6 +19,7 @@ from importlib import import_module
 
 from gymnasium.envs.registration import register, registry
 
+from avmc import _headless  # noqa: F401 - before MuJoCo is imported
 from avmc.control.configuration import NodeConfiguration
 from avmc.control.gains import GainBox, VMCGains
 from avmc.control.passivity import EnergyTank

@@ -9,7 +9,17 @@ from __future__ import annotations
 
 from pydantic import ValidationError
 
-__all__ = ["InputError", "validation_message"]
+__all__ = ["EXTRAS", "InputError", "missing_extra", "require_extras", "validation_message"]
+
+# the optional extras (pyproject.toml) and the top-level modules each brings
+EXTRAS: dict[str, tuple[str, ...]] = {
+    "rl": ("torch", "stable_baselines3", "tensorboard", "tqdm", "yaml"),
+    "llm": ("openai", "sentence_transformers"),
+    "tune": ("optuna", "cmaes"),
+    "plot": ("matplotlib",),
+    "video": ("imageio", "imageio_ffmpeg", "moviepy"),
+    "ray": ("ray",),
+}
 
 
 class InputError(ValueError):
@@ -25,3 +35,30 @@ def validation_message(err: ValidationError, what: str) -> str:
                    else e["msg"].removeprefix("Value error, "))
         problems.append(f"{key}: {message}")
     return f"invalid {what}: " + "; ".join(problems)
+
+
+def missing_extra(err: ImportError) -> str | None:
+    """One line naming the extra that brings the module an ImportError misses, or None if the
+    module is none of the extras'."""
+    name = (getattr(err, "name", None) or "").split(".")[0]
+    for extra, modules in EXTRAS.items():
+        if name in modules:
+            return (f"this needs the '{extra}' extra (no module named {name!r}): "
+                    f"pip install 'avmc[{extra}]'")
+    return None
+
+
+def require_extras(*extras: str) -> None:
+    """InputError naming every extra (and a module of it) that is not installed, before any
+    work starts."""
+    from importlib.util import find_spec
+
+    missing = []
+    for extra in extras:
+        absent = [m for m in EXTRAS[extra] if m != "moviepy" and find_spec(m) is None]
+        if absent:
+            missing.append(f"'{extra}' (no module named {absent[0]!r})")
+    if missing:
+        names = ",".join(e.split("'")[1] for e in missing)
+        what = "the extra" if len(missing) == 1 else "the extras"
+        raise InputError(f"this needs {what} {', '.join(missing)}: pip install 'avmc[{names}]'")

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import argparse
 import errno
-import os
 import sys
 
 from pydantic import ValidationError
 
 from avmc.cli import advice, evaluation, study, training
 from avmc.cli.options import Parser, UsageError
-from avmc.errors import InputError, validation_message
+from avmc.errors import InputError, missing_extra, validation_message
 
 __all__ = ["UsageError", "build_parser", "main"]
 
@@ -52,8 +51,6 @@ def _fail(message: str, status: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: offscreen rendering without X
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
@@ -61,6 +58,11 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(err), 2)
     except ValidationError as err:
         return _fail(validation_message(err, "settings"), 2)
+    except ImportError as err:  # an optional extra is not installed: name it
+        message = missing_extra(err)
+        if message is None:
+            raise
+        return _fail(message, 2)
     except KeyboardInterrupt as err:
         return _fail(f"interrupted{': ' + str(err) if str(err) else ''}", 130)
     except OSError as err:

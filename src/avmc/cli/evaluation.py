@@ -22,6 +22,7 @@ from avmc.cli.options import (
 )
 from avmc.control.configuration import DEFAULT_CONFIGURATION
 from avmc.envs.readings import READINGS
+from avmc.errors import require_extras
 
 __all__ = ["add_commands"]
 
@@ -56,6 +57,7 @@ def cmd_tune_baseline(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import write_json
     from avmc.experiments.tuning import tune_fixed_gains
 
+    require_extras("tune")
     env = env_choice(args).apply()
     out = out_dir(args.out)
     record = tune_fixed_gains(env, args.trials, args.seed, args.episodes_per_trial)
@@ -71,6 +73,7 @@ def cmd_shaped_optimum(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import write_json
     from avmc.experiments.optimum import diagnose_guidance, summary_rows
 
+    require_extras("llm", "tune")
     env = env_choice(args).apply()
     if not args.task.strip():
         raise UsageError("--task must describe the task")
@@ -91,6 +94,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import prepare_output_file
     from avmc.evaluation.video import VIDEO_SUFFIXES, render_held_out
 
+    require_extras("video")
     out = prepare_output_file(Path(args.out), VIDEO_SUFFIXES, "--out")
     chosen = controller(args.controller, args)
     path, frames, error = render_held_out(chosen.factories[0], chosen.env, args.seed, out)
@@ -103,6 +107,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from avmc.experiments.plots import plot_certificate
     from avmc.rl.certificate import certify_run
 
+    require_extras("rl", "plot")
     inference_threads()
     out = out_dir(args.out)
     report, saved, path = certify_run(Path(args.controller), out, args.episodes, args.states,
@@ -123,6 +128,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     from avmc.experiments.plots import plot_robustness
     from avmc.experiments.robustness import markdown_table, robustness, write_rows
 
+    require_extras("plot")
     filters = tuple(items(args.filters))
     if not filters or not set(filters) <= {"none", "tank"}:
         raise UsageError(f"--filters must list none and/or tank, got {' '.join(args.filters)!r}")
@@ -150,6 +156,7 @@ def cmd_schedule(args: argparse.Namespace) -> int:
     unknown = [law for law in laws if law not in LAWS]
     if unknown:
         raise UsageError(f"--law: unknown gain law {unknown[0]!r}; allowed: {', '.join(LAWS)}")
+    require_extras("tune")
     env = env_choice(args).apply()
     out = out_dir(args.out)
     rows = headroom(env, laws, args.trials, args.episodes, args.seed,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from avmc.control.configuration import CONFIGURATIONS, DEFAULT_CONFIGURATION, NodeConfiguration
@@ -196,7 +197,10 @@ def controller(name: str, args: argparse.Namespace):
 
     if is_trained(name):
         inference_threads()
-    return resolve_controller(name, env_choice(args))
+    resolved = resolve_controller(name, env_choice(args))
+    for note in resolved.notes:
+        print(f"avmc: note: {note}", file=sys.stderr)
+    return resolved
 
 
 def make_advisor(args: argparse.Namespace, env):

@@ -20,6 +20,7 @@ from avmc.cli.options import (
     training_options,
 )
 from avmc.control.configuration import DEFAULT_CONFIGURATION
+from avmc.errors import require_extras
 
 __all__ = ["add_commands"]
 
@@ -50,6 +51,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from avmc.rl.run import seed_folder
     from avmc.rl.train import plan_run, resume_configs
 
+    require_extras("rl")
     overrides, source = training_overrides(args)
     if args.resume is not None:
         root = Path(args.resume)
@@ -90,6 +92,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from avmc.experiments.refine import StageStart, refine
     from avmc.rl.config import build_config
 
+    require_extras("rl", "llm", *(("tune",) if args.start == "shaped-optimum" else ()))
     overrides, source = training_overrides(args)
     config = build_config({**overrides, "seed": args.seed}, source)
     if not args.task.strip():

@@ -358,6 +358,25 @@ class ReachEnv(gym.Env):
         self.error_m = snapshot["error_m"]
         self._last_obs = snapshot["last_obs"].copy()
 
+    # ------------------------------------------------------------------ copy and pickle
+    def __getstate__(self) -> dict:
+        """What a copy needs: the settings, and the episode in flight (:meth:`snapshot`); the
+        MuJoCo model and data, the compiled controller and the renderer are rebuilt."""
+        return {"config": self.config, "render_mode": self.render_mode,
+                "episode": self.snapshot() if self.scenario is not None else None,
+                "rng": self._np_random.bit_generator.state if self._np_random is not None
+                else None,
+                "last": (self.last_gains, self.last_torque_nm.copy())}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(render_mode=state["render_mode"], config=state["config"])
+        if state["rng"] is not None:
+            self._np_random, _ = gym.utils.seeding.np_random(0)
+            self._np_random.bit_generator.state = state["rng"]
+        if state["episode"] is not None:
+            self.restore(state["episode"])
+        self.last_gains, self.last_torque_nm = state["last"]
+
     def stored_energy_j(self, gains: VMCGains | None = None,
                         state: tuple[np.ndarray, np.ndarray] | None = None,
                         cross_time_s: float = 0.0) -> float:

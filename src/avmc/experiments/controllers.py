@@ -38,6 +38,11 @@ class ResolvedController:
         return self.described[0].get("algo")
 
     @property
+    def notes(self) -> list[str]:
+        """What a user should know about how the controller is evaluated."""
+        return [note for d in self.described for note in d.get("notes", [])]
+
+    @property
     def label(self) -> str:
         """A short name for tables: the baseline's name, or ``algo (folder)``."""
         if self.name in FIXED_CONTROLLERS or self.algo is None:
@@ -65,14 +70,23 @@ def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedCo
     factories, described, trained_env = [], [], None
     for run in TrainedRun.open_all(Path(name)):
         env = run.env
-        if choice.configuration is not None and env.configuration != choice.configuration:
+        if run.recorded and choice.configuration not in (None, env.configuration):
             raise InputError(f"{run.path} was trained on {env.configuration}, not on "
                              f"{choice.configuration}")
         if trained_env is not None and env != trained_env:
             raise InputError(f"the policies under {name} were trained in different "
                              f"environments; evaluate them one by one")
         trained_env = env
+        run.check_env(choice.apply(env))
         policy = run.policy()
         factories.append(lambda _, p=policy: p)
-        described.append({"controller": str(run.path), "algo": run.algo})
+        normalisation = run.normalisation_path
+        described.append({"controller": str(run.path), "algo": run.algo,
+                          "normalisation": None if normalisation is None else str(normalisation),
+                          "notes": [] if run.recorded or normalisation is not None else [
+                              f"{run.model_path} has no training config and no "
+                              f"vecnormalize.pkl (or {run.model_path.stem}_vecnormalize.pkl) "
+                              f"beside it: evaluated without observation normalisation, in the "
+                              f"default env of the node configuration its action size "
+                              f"implies ({env.configuration}) changed by the options given"]})
     return ResolvedController(name, factories, described, choice.apply(trained_env))

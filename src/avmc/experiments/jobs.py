@@ -35,7 +35,7 @@ from typing import Any, ClassVar
 
 from pydantic import BaseModel, ValidationError
 
-from avmc.errors import InputError
+from avmc.errors import InputError, missing_extra
 from avmc.evaluation.records import differences, read_json, to_json, write_json
 
 __all__ = ["EXECUTORS", "Job", "RunSummary", "StudyInterrupted", "job_dir", "job_identity",
@@ -115,7 +115,8 @@ def run_job(job: Job, root: str, identity: str) -> dict:
     try:
         result = job.run(folder, Path(root))
     except Exception as err:  # noqa: BLE001 - a failed job is reported, the others go on
-        record = {"id": job.id, "error": f"{type(err).__name__}: {err}",
+        extra = missing_extra(err) if isinstance(err, ImportError) else None
+        record = {"id": job.id, "error": extra or f"{type(err).__name__}: {err}",
                   "traceback": traceback.format_exc()}
         write_json(folder / "error.json", record)
         return {"id": job.id, "ok": False, "error": record["error"],
@@ -128,9 +129,12 @@ def run_job(job: Job, root: str, identity: str) -> dict:
 
 
 def _one_core() -> None:
-    """One torch thread per worker: one job per core."""
-    from avmc.rl.policy import set_torch_threads
-
+    """One torch thread per worker: one job per core (nothing to set without torch: a job
+    that needs it then fails with the extra's name)."""
+    try:
+        from avmc.rl.policy import set_torch_threads
+    except ImportError:
+        return
     set_torch_threads(1)
 
 

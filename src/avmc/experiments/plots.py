@@ -19,7 +19,6 @@ from avmc.errors import InputError
 from avmc.evaluation.records import read_json, read_learning_curve
 from avmc.evaluation.stats import Summary, column_mean_ci
 from avmc.experiments.spec import CONFIGURATIONS, HEATMAP_CONFIGURATION, STAGES
-from avmc.rl.run import seed_folders as run_seed_folders
 
 if TYPE_CHECKING:
     from avmc.experiments.results import Results
@@ -75,14 +74,18 @@ def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarr
     return out
 
 
-def seed_folders(run: Path) -> list[Path]:
-    """A run folder itself, or its seed-N folders, that hold a learning curve."""
-    run = Path(run)
-    if (run / "curve.csv").exists():
+def seed_folders(run: Path, holding: str = "curve.csv") -> list[Path]:
+    """A run folder itself (or a study job's run, a refinement's last stage), or its seed-N
+    folders, that hold ``holding``."""
+    from avmc.rl.run import run_folder
+
+    run = run_folder(Path(run))
+    if (run / holding).exists():
         return [run]
-    folders = run_seed_folders(run, "curve.csv")
+    folders = [f for f in map(run_folder, sorted(run.glob("seed-*"))) if (f / holding).exists()]
     if not folders:
-        raise InputError(f"{run} holds no learning curve (curve.csv)")
+        what = "learning curve" if holding == "curve.csv" else "record of updates"
+        raise InputError(f"{run} holds no {what} ({holding})")
     return folders
 
 
@@ -147,11 +150,7 @@ def plot_actions(runs: list[Path], out: Path) -> Path:
     variance; one line per algorithm/configuration."""
     groups: dict[str, list[dict[str, np.ndarray]]] = {}
     for run in runs:
-        folders = [Path(run)] if (Path(run) / "updates.csv").exists() else run_seed_folders(
-            Path(run), "updates.csv")
-        if not folders:
-            raise InputError(f"{run} holds no updates.csv")
-        for folder in folders:
+        for folder in seed_folders(Path(run), "updates.csv"):
             groups.setdefault(_label(folder), []).append(_updates(folder))
     names = sorted({k[: -len("_mean")] for curves in groups.values() for c in curves
                     for k in c if k.endswith("_mean")},

@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from avmc.errors import require_extras
 from avmc.evaluation.manifest import manifest
 from avmc.evaluation.records import prepare_output_dir, write_json
 from avmc.experiments.jobs import run_jobs
@@ -28,6 +29,7 @@ def _earlier_wall_time_s(path: Path) -> float:
 def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2,
               ray_address: str | None = None, log=print) -> Path:
     """Run (or continue) the whole study into ``out`` and write its REPORT.md."""
+    require_extras("rl", "llm", "tune", "plot", "video", *(("ray",) if executor == "ray" else ()))
     if study.settings.llm == "openai":
         from avmc.llm.advisors import require_api_key
 

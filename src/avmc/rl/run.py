@@ -25,13 +25,15 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from avmc.control.configuration import CONFIGURATIONS
 from avmc.envs.config import EnvConfig
 from avmc.errors import InputError
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_json
 
-__all__ = ["MODEL_FILE", "TrainedRun", "algorithm_class", "policy_from_model", "run_folders",
-           "seed_folder", "seed_folders", "stage_folder", "stage_folders", "stage_of"]
+__all__ = ["MODEL_FILE", "TrainedRun", "algorithm_class", "policy_from_model", "run_folder",
+           "run_folders", "seed_folder", "seed_folders", "stage_folder", "stage_folders",
+           "stage_of"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
@@ -65,20 +67,36 @@ def stage_of(folder: Path) -> int:
     return int(name.split("-")[-1]) if name.startswith("stage-") else 1
 
 
-def run_folders(path: Path) -> list[Path]:
-    """Run folders (or model files) of a trained controller: ``path`` itself, or its seed-N
-    folders that hold a finished policy."""
+def run_folder(path: Path) -> Path:
+    """The run folder ``path`` names: itself, or, for a study's training job folder, its
+    ``run/`` or the last stage of its ``refine/``; for a refinement folder, its last stage."""
     path = Path(path)
-    if path.is_dir() and not (path / MODEL_FILE).exists():
-        seeds = seed_folders(path)
+    if not path.is_dir() or (path / MODEL_FILE).exists():
+        return path
+    if (path / "run" / MODEL_FILE).exists():
+        return path / "run"
+    for refinement in (path / "refine", path):
+        stages = [p for p in stage_folders(refinement) if (p / MODEL_FILE).exists()]
+        if stages:
+            return stages[-1]
+    return path
+
+
+def run_folders(path: Path) -> list[Path]:
+    """Run folders (or model files) of a trained controller: ``path`` itself (a run, a model
+    file, a study's job folder or a refinement), or its seed-N folders that hold one."""
+    path = Path(path)
+    if path.is_dir() and not (run_folder(path) / MODEL_FILE).exists():
+        seeds = [run_folder(p) for p in sorted(path.glob("seed-*"))]
+        seeds = [p for p in seeds if (p / MODEL_FILE).exists()]
         if not seeds:
             raise InputError(f"{path} holds no trained policy ({MODEL_FILE}) yet")
         return seeds
-    return [path]
+    return [run_folder(path)]
 
 
 def _model_file(path: Path) -> Path:
-    path = Path(path)
+    path = run_folder(Path(path))
     if path.is_dir():
         path = path / MODEL_FILE
     if path.suffix != ".zip" or not path.is_file():
@@ -87,13 +105,28 @@ def _model_file(path: Path) -> Path:
     return path
 
 
-def _saved_algorithm(model_path: Path) -> str | None:
-    """The SB3 algorithm a model zip was saved by (its policy class's package), or None."""
+def _saved_data(model_path: Path) -> dict:
+    """The JSON an SB3 model zip keeps its class and spaces in ({} if unreadable)."""
     try:
         with zipfile.ZipFile(model_path) as archive:
             data = json.loads(archive.read("data"))
-        module = data["policy_class"]["__module__"]  # e.g. stable_baselines3.sac.policies
-    except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile):
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _saved_shape(model_path: Path, space: str) -> tuple[int, ...] | None:
+    try:
+        return tuple(int(n) for n in _saved_data(model_path)[space]["_shape"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _saved_algorithm(model_path: Path) -> str | None:
+    """The SB3 algorithm a model zip was saved by (its policy class's package), or None."""
+    try:
+        module = _saved_data(model_path)["policy_class"]["__module__"]
+    except (KeyError, TypeError):
         return None
     parts = module.split(".")
     return parts[1] if len(parts) > 2 and parts[0] in ("stable_baselines3", "sb3_contrib") \
@@ -173,9 +206,46 @@ class TrainedRun:
         return self.record.get("algo") or _saved_algorithm(self.model_path) or "ppo"
 
     @property
+    def recorded(self) -> bool:
+        """Whether the run's training config is there (a bare zip has none)."""
+        return bool(self.record)
+
+    @property
     def env(self) -> EnvConfig:
-        """The env settings the policy was trained in."""
-        return EnvConfig(**self.record.get("env", {}))
+        """The env settings the policy was trained in; for a bare zip, the defaults on the node
+        configuration its action size implies."""
+        if self.recorded:
+            return EnvConfig(**self.record.get("env", {}))
+        shape = _saved_shape(self.model_path, "action_space")
+        by_size = {EnvConfig(configuration=c).gain_box().action_dim: c for c in CONFIGURATIONS}
+        configuration = by_size.get(shape[0]) if shape is not None and len(shape) == 1 else None
+        return EnvConfig() if configuration is None else EnvConfig(configuration=configuration)
+
+    def check_env(self, env: EnvConfig) -> None:
+        """InputError unless the model's observation and action sizes are the env's."""
+        from avmc.envs.reach import ReachEnv
+
+        reach = ReachEnv(config=env)
+        for space, size in (("observation_space", reach.observation_space.shape[0]),
+                            ("action_space", reach.action_space.shape[0])):
+            shape = _saved_shape(self.model_path, space)
+            if shape is not None and shape != (size,):
+                raise InputError(
+                    f"{self.path} expects {space.split('_')[0]}s of size {shape[0]}, the env "
+                    f"({env.configuration}, {env.reading}) has {size}; give the env options it "
+                    f"was trained with (--nodes, ...)")
+
+    @property
+    def normalisation_path(self) -> Path | None:
+        """The VecNormalize file beside the model: vecnormalize.pkl (a run folder),
+        vecnormalize_N.pkl (a checkpoint), or <model>_vecnormalize.pkl (a bare zip)."""
+        steps = self.model_path.stem.split("_")[-1]
+        for candidate in (self.folder / NORMALISATION_FILE,
+                          self.folder / f"vecnormalize_{steps}.pkl",
+                          self.folder / f"{self.model_path.stem}_vecnormalize.pkl"):
+            if candidate.exists():
+                return candidate
+        return None
 
     @property
     def guidance(self):
@@ -190,17 +260,20 @@ class TrainedRun:
         return stage_of(self.folder)
 
     def load_model(self) -> tuple[Any, Any]:
-        """(SB3 model, its VecNormalize or None), on the CPU, normalisation frozen."""
+        """(SB3 model, its VecNormalize or None), on the CPU, normalisation frozen; InputError
+        if the run was trained on normalised observations and their statistics are gone."""
         model = algorithm_class(self.algo).load(self.model_path, device="cpu")
-        steps = self.model_path.stem.split("_")[-1]
-        for candidate in (self.folder / NORMALISATION_FILE,
-                          self.folder / f"vecnormalize_{steps}.pkl"):
-            if candidate.exists():
-                with candidate.open("rb") as f:
-                    vec_normalize = pickle.load(f)
-                vec_normalize.training = False
-                return model, vec_normalize
-        return model, None
+        path = self.normalisation_path
+        if path is None:
+            if self.recorded and self.record.get("normalize_observations", True):
+                raise InputError(f"{self.folder} was trained on normalised observations but "
+                                 f"{NORMALISATION_FILE} is missing: its policy cannot be "
+                                 f"evaluated without it")
+            return model, None
+        with path.open("rb") as f:
+            vec_normalize = pickle.load(f)
+        vec_normalize.training = False
+        return model, vec_normalize
 
     def policy(self, model: Any = None, vec_normalize: Any = None) -> Policy:
         """The deterministic policy (raw observation -> action), inside a refined stage's gain
