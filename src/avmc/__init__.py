@@ -64,7 +64,8 @@ def __getattr__(name: str):
 
 
 if ENV_ID not in registry:
-    # The passive checker re-validates every step (tests run Gymnasium's full checker instead);
-    # the env itself refuses step() before reset(), so the order-enforcing wrapper is redundant.
-    register(id=ENV_ID, entry_point="avmc.envs.reach:ReachEnv", disable_env_checker=True,
+    # max_episode_steps: the default episode (600 steps of 1/240 s); gym.make's TimeLimit then
+    # ends it where the env does; with a longer episode_steps pass max_episode_steps too. The
+    # env itself refuses step() before reset(), so the order-enforcing wrapper is redundant.
+    register(id=ENV_ID, entry_point="avmc.envs.reach:ReachEnv", max_episode_steps=600,
              order_enforce=False)

@@ -1,4 +1,4 @@
-"""The ``avmc`` command line: train, evaluate, tune, render, refine and study adaptive VMC.
+"""The avmc command line: train, evaluate, tune, render, refine and study adaptive VMC.
 
 A thin parser over library calls, one module per group of commands (``evaluation``,
 ``training``, ``advice``, ``study``; what they share is in ``options``). Conventions, the same in
@@ -34,8 +34,14 @@ MACHINE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.E
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="avmc", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    from avmc import __version__
+
+    parser = Parser(prog="avmc", description=__doc__.splitlines()[0],
+                    epilog="Each command's options: avmc COMMAND --help. Docs: README.md and "
+                           "docs/ in the repository.")
+    parser.add_argument("--version", action="version", version=f"avmc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser,
+                                metavar="COMMAND")
     evaluation.add_commands(sub)
     training.add_commands(sub, Parser)
     advice.add_commands(sub)

@@ -60,7 +60,7 @@ def cmd_tune_baseline(args: argparse.Namespace) -> int:
     require_extras("tune")
     env = env_choice(args).apply()
     out = out_dir(args.out)
-    record = tune_fixed_gains(env, args.trials, args.seed, args.episodes_per_trial)
+    record = tune_fixed_gains(env, args.trials, args.seed, args.episodes_per_trial, log=print)
     record["manifest"] = manifest(args.seed, record["wall_time_s"])
     path = write_json(out / "best_fixed.json", record)
     gains = ", ".join(f"{k}={v:.3g}" for k, v in record["gains"].items())

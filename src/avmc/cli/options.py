@@ -22,8 +22,36 @@ class UsageError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
+    """One line on an error, and an unknown option named before a missing required one."""
+
     def error(self, message: str) -> None:  # one line instead of usage + message
         raise UsageError(message)
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        unknown = self._first_unknown_option(args)
+        if unknown is not None:
+            what = "options" if " " in self.prog else "commands"
+            raise UsageError(f"unrecognized argument {unknown!r} ({self.prog} --help lists the "
+                             f"{what})")
+        return super().parse_known_args(args, namespace)
+
+    def _first_unknown_option(self, args: list[str]) -> str | None:
+        """The first option this parser does not know, among the arguments that are its own
+        (up to its subcommand, if it has subcommands)."""
+        commands = self._subparsers is not None
+        for token in args:
+            if token == "--":
+                return None
+            parsed = self._parse_optional(token)
+            if parsed is None:  # a positional or a value
+                if commands:
+                    return None
+                continue
+            found = parsed[0] if isinstance(parsed, tuple) else parsed[0][0]  # 3.11 / 3.12+
+            if found is None and not token.lstrip("-")[:1].isdigit():
+                return token.split("=", 1)[0]
+        return None
 
 
 # ----------------------------------------------------------------------------- value types

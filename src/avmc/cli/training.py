@@ -66,6 +66,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     resume = args.resume is not None
     for folder, config in zip(folders, configs, strict=True):
         print(f"{folder}: {plan_run(folder, config, resume)}")  # refuses before any run starts
+        episode = -(-config.env.episode_steps // config.env.control_every)  # env steps
+        if config.total_steps // config.n_envs < episode:
+            print(f"{folder}: note: {config.total_steps} steps over {config.n_envs} envs end "
+                  f"before any episode does ({episode} steps each): curve.csv will be empty",
+                  file=sys.stderr)
     if args.jobs > 1:
         inference_threads()
     jobs = [TrainRunJob(str(folder), config.model_dump(mode="json"), resume)
@@ -110,6 +115,7 @@ def cmd_plot_curves(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import prepare_output_file
     from avmc.experiments.plots import plot_learning_curves
 
+    require_extras("plot")
     out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
     path = plot_learning_curves([Path(p) for p in args.runs], out)
     print(f"learning curves -> {path}")
@@ -120,6 +126,7 @@ def cmd_plot_actions(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import prepare_output_file
     from avmc.experiments.plots import plot_actions
 
+    require_extras("plot")
     out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
     print(f"actions over training -> {plot_actions([Path(p) for p in args.runs], out)}")
     return 0

@@ -23,7 +23,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+from avmc.robot.scene import UNSTABLE_SPEED_RAD_S
+
 __all__ = ["NODE_BLOCK", "ERROR", "POSITION", "VELOCITY", "ObservationLayout"]
+
+# Bounds of the observation space (ObservationLayout.bounds), per coordinate:
+WORKSPACE_M = 2.0  # positions: the Panda reaches 0.855 m from its shoulder at 0.333 m
+# node speeds: 7 joints at the speed an episode is ended at, each on a lever of at most 1.2 m
+NODE_SPEED_M_S = 7 * UNSTABLE_SPEED_RAD_S * 1.2
+CONTACT_FORCE_N = 1e4  # the hand on obstacles of at most 5000 N/m, far beyond any penetration
 
 # Offsets inside one node's block (numba kernels read these module constants).
 POSITION, VELOCITY, ERROR = 0, 3, 6
@@ -95,6 +105,27 @@ class ObservationLayout:
     @property
     def size(self) -> int:
         return self.obstacle_costs.stop
+
+    def bounds(self, torque_limit_nm: np.ndarray, position_noise_m: float = 0.0,
+               velocity_noise_m_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of every entry: physical bounds, wide enough for any state the env
+        returns (an episode ends before a joint exceeds its unstable speed) and for 10 sigma
+        of sensor noise."""
+        high = np.empty(self.size)
+        for node in range(self.n_nodes):
+            high[self.position(node)] = WORKSPACE_M + 10 * position_noise_m
+            high[self.velocity(node)] = NODE_SPEED_M_S + 10 * velocity_noise_m_s
+            high[self.error(node)] = 2 * WORKSPACE_M + 10 * position_noise_m
+        high[self.target] = WORKSPACE_M
+        high[self.obstacles] = WORKSPACE_M  # centres; radii are far below it
+        high[self.contact] = CONTACT_FORCE_N
+        high[self.torques] = torque_limit_nm[: self.joint_torques]
+        high[self.time] = 1.0
+        high[self.obstacle_costs] = 1.0  # log10(cost) / 2 of costs in [0.01, 100]
+        low = -high
+        low[self.obstacles][3::4] = 0.0
+        low[self.time] = 0.0
+        return low, high
 
     def names(self, node_names: tuple[str, ...]) -> list[str]:
         """A name per entry, e.g. ``p_E.x``, ``v_4.z``, ``e_6.y``, ``p_tar.x``."""

@@ -128,7 +128,8 @@ CROSS_TIME_S = 0.02
 class ReachEnv(gym.Env):
     """Gymnasium environment ``avmc/PandaReach-v1`` (see module docstring)."""
 
-    # one frame per step: what Gymnasium's RecordVideo plays back in real time
+    # one frame per step: what Gymnasium's RecordVideo plays back in real time (an instance's
+    # render_fps is 240 / control_every)
     metadata = {"render_modes": ["rgb_array"], "render_fps": 240}
 
     def __init__(self, render_mode: str | None = None, config: EnvConfig | None = None,
@@ -173,7 +174,13 @@ class ReachEnv(gym.Env):
             obstacle_cost=self.config.n_obstacles if self.config.observe_obstacle_cost else 0)
         self._extras = self.layout.size > self.layout.core_size
         obs_dim = self.layout.size
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        low, high = self.layout.bounds(self.scene.torque_limit_nm,
+                                       self.disturbances.position_noise_m,
+                                       self.disturbances.velocity_noise_m_s)
+        self.observation_space = gym.spaces.Box(low.astype(np.float32),
+                                                high.astype(np.float32), (obs_dim,), np.float32)
+        # one frame per step, played back in real time (Gymnasium's RecordVideo reads it)
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.step_s, 6)}
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
         limit = self.scene.torque_limit_nm
         self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)

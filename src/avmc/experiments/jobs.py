@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import shutil
 import signal
 import time
@@ -367,11 +368,16 @@ class _RayBackend:
         import ray
 
         self.ray = ray
+        # workers of a cluster started by hand do not inherit the driver's environment: pass
+        # what the jobs read (the OpenGL platform of the video jobs)
+        runtime_env = {"env_vars": {k: os.environ[k] for k in ("MUJOCO_GL",)
+                                    if k in os.environ}}
         if not ray.is_initialized():
             if address:
-                ray.init(address=address, log_to_driver=False)
+                ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
             else:
-                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                         runtime_env=runtime_env)
         self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
         self.refs: dict[Any, str] = {}
 

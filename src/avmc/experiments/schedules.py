@@ -39,7 +39,7 @@ from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.fixed_gains import hand_tuned_action
-from avmc.experiments.tuning import mean_return
+from avmc.experiments.tuning import mean_return, progress
 from avmc.robot.scenario import sample_scenarios
 
 __all__ = ["FEATURES", "LAWS", "GainLaw", "headroom", "law_env", "tune_gain_law"]
@@ -112,7 +112,7 @@ class GainLaw:
 
 
 def tune_gain_law(law: str, env: EnvConfig, trials: int, seed: int = 0,
-                  episodes_per_trial: int = 8, start: np.ndarray | None = None
+                  episodes_per_trial: int = 8, start: np.ndarray | None = None, log=None
                   ) -> tuple[GainLaw, dict]:
     """CMA-ES over the law's coefficients on training scenarios (as best-fixed is tuned);
     returns the law and a record of the search. ``start``: an action the search starts from
@@ -152,7 +152,8 @@ def tune_gain_law(law: str, env: EnvConfig, trials: int, seed: int = 0,
         return mean_return(env, law_of(params), scenarios)
 
     started = time.perf_counter()
-    study.optimize(objective, n_trials=trials)
+    callback = progress(log, trials, f"{law}: trial")
+    study.optimize(objective, n_trials=trials, callbacks=[callback] if callback else None)
     best = law_of(study.best_params)
     return best, {"law": law, "env": settings.model_dump(mode="json"),
                   "train_mean_return": study.best_value, "trials": trials,
@@ -169,7 +170,7 @@ def headroom(env: EnvConfig, laws: list[str], trials: int, episodes: int, seed: 
     rows, start = [], None
     for law in ["constant", *[law for law in laws if law != "constant"]]:
         tuned, record = tune_gain_law(law, env, trials, seed, episodes_per_trial,
-                                      start=start)
+                                      start=start, log=log)
         if law == "constant":  # the richer laws start where the constant one ended
             start = tuned.coefficients[:, 0]
             if "constant" not in laws:

@@ -23,7 +23,7 @@ from avmc.llm.guidance import Guidance
 from avmc.llm.shaping import episode_penalty, prior_action_bounds
 from avmc.robot.scenario import sample_scenarios
 
-__all__ = ["mean_return", "tune_fixed_gains"]
+__all__ = ["mean_return", "progress", "tune_fixed_gains"]
 
 START_STEP = 0.3  # CMA-ES's initial step (action units) when the search starts at ``start``
 
@@ -41,9 +41,25 @@ def mean_return(env: ReachEnv, policy: Policy, scenarios,
     return float(np.mean(returns))
 
 
+def progress(log, trials: int, what: str = "trial"):
+    """An optuna callback that logs the best value about ten times over a search (None if
+    ``log`` is None)."""
+    if log is None:
+        return None
+    every, started = max(1, trials // 10), time.perf_counter()
+
+    def report(study, trial) -> None:
+        done = trial.number + 1
+        if done % every == 0 or done == trials:
+            log(f"{what} {done}/{trials}: best return {study.best_value:.3f} "
+                f"({time.perf_counter() - started:.0f} s)")
+
+    return report
+
+
 def tune_fixed_gains(
     env: EnvConfig, trials: int, seed: int = 0, episodes_per_trial: int = 8,
-    guidance: Guidance | None = None, start: np.ndarray | None = None,
+    guidance: Guidance | None = None, start: np.ndarray | None = None, log=None,
 ) -> dict:
     """Search the action box (within ``guidance``'s gain priors) for the best constant action
     (CMA-ES via optuna) on training scenarios; returns a record with the action, the gains and
@@ -76,7 +92,8 @@ def tune_fixed_gains(
                            for n, lo, hi in zip(names, low, high, strict=True)])
         return mean_return(env, constant_policy(action), scenarios, guidance)
 
-    study.optimize(objective, n_trials=trials)
+    callback = progress(log, trials)
+    study.optimize(objective, n_trials=trials, callbacks=[callback] if callback else None)
     best = np.array([study.best_params[n] for n in names])
     gains = box.to_gains(best)
     values = np.concatenate([gains.stiffness_n_per_m, gains.damping_n_s_per_m,
