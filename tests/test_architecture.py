@@ -11,12 +11,15 @@ PACKAGE = ROOT / "src" / "avmc"
 # bottom to top (docs/design.md): a module may import its own layer and the ones below
 LAYERS = ("errors", "assets", "robot", "control", "envs", "evaluation", "llm", "rl",
           "experiments", "cli")
+BOTTOM = ("_headless",)  # no avmc imports: below every layer
 
 
 def _layer(module: str) -> int:
     parts = module.split(".")
     if parts == ["avmc"]:
         return len(LAYERS)  # the package's public API sits on top
+    if parts[1] in BOTTOM:
+        return -1
     return LAYERS.index(parts[1])
 
 

@@ -337,7 +337,7 @@ def test_a_trained_run_of_another_sb3_algorithm_loads_as_that_algorithm(tmp_path
     model.save(tmp_path / "sac.zip")
     venv.save(tmp_path / "vecnormalize.pkl")
     run = TrainedRun.open(tmp_path / "sac.zip")
-    assert run.algo == "sac" and run.record == {} and run.env.configuration == "4-6-E"
+    assert run.algo == "sac" and run.record == {} and run.env.configuration == "E"  # its size
     loaded, vec_normalize = run.load_model()
     assert isinstance(loaded, SAC) and vec_normalize is not None and not vec_normalize.training
     obs = ReachEnv(configuration="E").reset(seed=0)[0]

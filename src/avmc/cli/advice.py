@@ -126,7 +126,7 @@ def add_commands(sub) -> None:
                    help="repetitions of each hand-written training text (0: generated only)")
     p.add_argument("--cross-validate", action="store_true",
                    help="print the leave-one-set-out scores that chose the weight; train nothing")
-    p.add_argument("--out", default="src/avmc/llm/reader.npz",
-                   help="weights file (.npz; the shipped reader's path by default, from the "
-                        "repository root)")
+    p.add_argument("--out", default="reader.npz",
+                   help="weights file (.npz, default reader.npz here; the shipped reader is "
+                        "src/avmc/llm/reader.npz of the repository)")
     p.set_defaults(func=cmd_train_reader)

@@ -78,11 +78,12 @@ def seed_folders(run: Path, holding: str = "curve.csv") -> list[Path]:
     """A run folder itself (or a study job's run, a refinement's last stage), or its seed-N
     folders, that hold ``holding``."""
     from avmc.rl.run import run_folder
+    from avmc.rl.run import seed_folders as seeds
 
     run = run_folder(Path(run))
     if (run / holding).exists():
         return [run]
-    folders = [f for f in map(run_folder, sorted(run.glob("seed-*"))) if (f / holding).exists()]
+    folders = seeds(run, holding)
     if not folders:
         what = "learning curve" if holding == "curve.csv" else "record of updates"
         raise InputError(f"{run} holds no {what} ({holding})")

@@ -46,8 +46,10 @@ def seed_folder(root: Path, seed: int) -> Path:
 
 
 def seed_folders(root: Path, holding: str = MODEL_FILE) -> list[Path]:
-    """The seed-N folders under ``root`` that hold ``holding`` (a finished policy by default)."""
-    return sorted(p for p in Path(root).glob("seed-*") if (p / holding).exists())
+    """The run folders of the seed-N folders under ``root`` (each itself, or a study job's run
+    or last stage: :func:`run_folder`) that hold ``holding`` (a finished policy by default)."""
+    found = (run_folder(p) for p in sorted(Path(root).glob("seed-*")))
+    return [p for p in found if (p / holding).exists()]
 
 
 def stage_folder(refinement: Path, stage: int) -> Path:
@@ -87,8 +89,7 @@ def run_folders(path: Path) -> list[Path]:
     file, a study's job folder or a refinement), or its seed-N folders that hold one."""
     path = Path(path)
     if path.is_dir() and not (run_folder(path) / MODEL_FILE).exists():
-        seeds = [run_folder(p) for p in sorted(path.glob("seed-*"))]
-        seeds = [p for p in seeds if (p / MODEL_FILE).exists()]
+        seeds = seed_folders(path)
         if not seeds:
             raise InputError(f"{path} holds no trained policy ({MODEL_FILE}) yet")
         return seeds
