@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from avmc.cli.options import (
@@ -15,6 +14,7 @@ from avmc.cli.options import (
     seed,
 )
 from avmc.errors import InputError
+from avmc.evaluation.records import redact, to_json
 
 __all__ = ["add_commands"]
 
@@ -41,16 +41,16 @@ def cmd_advise(args: argparse.Namespace) -> int:
             record = {"guidance": record, "explanation": call.explanation, "notes": call.notes,
                       "backend": call.backend, "fallback": call.fallback,
                       "errors": call.errors}
-        print(json.dumps(record, indent=2))
+        print(to_json(record))  # strict JSON, secrets redacted
     else:
         guidance = call.parsed()
         print(f"labels: {', '.join(guidance.present()) or 'none'}")
         for label in guidance.present():
             print(f"  {label}: lambda {guidance.weights[label]:.4f}")
         print(f"thresholds: {guidance.thresholds.model_dump()}")
-        print(f"rationale: {guidance.rationale}")
+        print(redact(f"rationale: {guidance.rationale}"))
         if args.explain:
-            print(json.dumps(call.explanation, indent=2))
+            print(to_json(call.explanation))
     return 0
 
 
@@ -70,7 +70,7 @@ def _advise_batch(args: argparse.Namespace, advisor, feedback, stage: int) -> in
         record = {"task": task, **call.parsed().model_dump(mode="json")}
         if args.explain:
             record["explanation"] = call.explanation
-        print(json.dumps(record))
+        print(to_json(record, indent=None))
     return 0
 
 

@@ -34,6 +34,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from avmc.evaluation.evaluate import evaluate, merge_evaluations
     from avmc.evaluation.manifest import manifest
 
+    if (Path(args.out) / "metrics.json").exists() and not args.overwrite:
+        raise UsageError(f"--out {args.out} holds an evaluation (metrics.json); choose another "
+                         f"folder or pass --overwrite")
     chosen = controller(args.controller, args)
     out = out_dir(args.out)
     start = time.perf_counter()
@@ -189,6 +192,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     """eval, tune-baseline, shaped-optimum, render, certify, robustness, schedule, sweep."""
+    _add_evaluations(sub)
+    _add_checks(sub)
+
+
+def _add_evaluations(sub) -> None:
     from avmc.experiments.spec import TEXT_CONFIGURATION
     from avmc.experiments.start import StageStart
 
@@ -196,6 +204,8 @@ def add_commands(sub) -> None:
     env_options(p)
     p.add_argument("--controller", default="hand-tuned", help=CONTROLLER_HELP)
     p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an evaluation already in --out")
     run_options(p, "output folder (metrics.json, traces.npz)")
     p.set_defaults(func=cmd_eval)
 
@@ -226,6 +236,8 @@ def add_commands(sub) -> None:
     run_options(p, "FILE.mp4, FILE.gif or FILE.png")
     p.set_defaults(func=cmd_render)
 
+
+def _add_checks(sub) -> None:
     p = sub.add_parser("certify", help="check Lyapunov candidates of a trained run")
     env_options(p)
     p.add_argument("--controller", required=True,

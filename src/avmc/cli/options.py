@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 from avmc.control.configuration import CONFIGURATIONS, DEFAULT_CONFIGURATION, NodeConfiguration
@@ -87,8 +88,9 @@ def seed(text: str) -> int:
         value = int(text)
     except ValueError:
         value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a seed >= 0, got {text!r}")
+    if not 0 <= value <= 2**32 - 1:
+        raise argparse.ArgumentTypeError(f"expected a seed >= 0 (and at most {2**32 - 1}), "
+                                         f"got {text!r}")
     return value
 
 
@@ -97,22 +99,35 @@ def items(values: list[str] | None) -> list[str]:
     return [item for value in values or () for item in value.split(",") if item]
 
 
+MAX_SEEDS = 1000  # runs one command may train
+MAX_SEED = 2**32 - 1  # what numpy's and torch's generators take
+
+
 def seeds(values: list[str]) -> list[int]:
-    """"0-4" -> [0, 1, 2, 3, 4]; "0,3,7" or "0 3 7" -> [0, 3, 7]; each seed once."""
+    """"0-4" -> [0, 1, 2, 3, 4]; "0,3,7" or "0 3 7" -> [0, 3, 7]; each seed once, at most
+    MAX_SEEDS of them, each in [0, MAX_SEED]."""
     found: list[int] = []
     for item in items(values):
         try:
-            if "-" in item:
+            if "-" in item[1:]:
                 low, high = (int(x) for x in item.split("-", 1))
+                if high < low:
+                    raise UsageError(f"--seeds: the range {item!r} runs backwards; write "
+                                     f"{high}-{low}")
+                if high - low + 1 + len(found) > MAX_SEEDS:
+                    raise UsageError(f"--seeds: more than {MAX_SEEDS} seeds ({item!r})")
                 found += list(range(low, high + 1))
             else:
                 found.append(int(item))
         except ValueError:
             raise UsageError(f"--seeds: expected seeds like 0-4, 0,2,5 or 3, got {item!r}") \
                 from None
-    if not found or min(found) < 0:
-        raise UsageError(f"--seeds: expected seeds >= 0, got {' '.join(values)!r}")
-    repeated = sorted({s for s in found if found.count(s) > 1})
+    if not found or min(found) < 0 or max(found) > MAX_SEED:
+        raise UsageError(f"--seeds: expected seeds >= 0 (and at most {MAX_SEED}), got "
+                         f"{' '.join(values)!r}")
+    if len(found) > MAX_SEEDS:
+        raise UsageError(f"--seeds: more than {MAX_SEEDS} seeds")
+    repeated = sorted(s for s, n in Counter(found).items() if n > 1)
     if repeated:
         raise UsageError(f"--seeds: seed {repeated[0]} is given twice; each seed trains one "
                          f"run folder")

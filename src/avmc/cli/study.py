@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from avmc.cli.options import (
@@ -16,6 +17,7 @@ from avmc.cli.options import (
     seed,
 )
 from avmc.envs.readings import DEFAULT_READING
+from avmc.evaluation.records import read_json
 
 __all__ = ["add_commands"]
 
@@ -27,8 +29,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     choice = env_choice(args, reading=False, configuration=False)
     settings = StudySettings(args.llm, args.task, args.llm_model, args.llm_base_url,
                              args.reading or DEFAULT_READING, choice.overrides())
-    reproduce(Path(args.out), Study(SCALES[args.scale], settings), args.executor, args.jobs,
-              args.ray_address)
+    report = reproduce(Path(args.out), Study(SCALES[args.scale], settings), args.executor,
+                       args.jobs, args.ray_address)
+    jobs = read_json(report.with_name("study.json"), "study record")["jobs"]
+    if jobs["failed"] or jobs["blocked"]:
+        print(f"avmc: error: {len(jobs['failed'])} jobs failed and {len(jobs['blocked'])} "
+              f"were blocked: {report} is incomplete (its Jobs section says why)",
+              file=sys.stderr)
+        return 1
     return 0
 
 

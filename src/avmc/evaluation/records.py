@@ -38,6 +38,7 @@ __all__ = [
     "read_json",
     "read_learning_curve",
     "redact",
+    "redact_values",
     "to_json",
     "write_csv_rows",
     "write_json",
@@ -56,11 +57,32 @@ def _secrets() -> list[str]:
     return [v for name in SECRET_ENV_VARS if len(v := os.environ.get(name, "")) >= 4]
 
 
+def _forms(secret: str) -> list[str]:
+    """A secret as it may appear in text: itself and escaped inside a JSON string (with and
+    without ASCII escapes), longest first."""
+    forms = {secret, json.dumps(secret)[1:-1], json.dumps(secret, ensure_ascii=False)[1:-1]}
+    return sorted(forms, key=len, reverse=True)
+
+
 def redact(text: str) -> str:
-    """``text`` with every known secret replaced by ``[redacted]``."""
+    """``text`` with every known secret, in every form it may take, replaced by
+    ``[redacted]``."""
     for secret in _secrets():
-        text = text.replace(secret, REDACTED)
+        for form in _forms(secret):
+            text = text.replace(form, REDACTED)
     return text
+
+
+def redact_values(value: Any) -> Any:
+    """A copy of a JSON-like record with every secret redacted in its strings (keys too)."""
+    if isinstance(value, str):
+        return redact(value)
+    if isinstance(value, dict):
+        return {redact_values(k) if isinstance(k, str) else k: redact_values(v)
+                for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [redact_values(v) for v in value]
+    return value
 
 
 # ----------------------------------------------------------------------------- JSON
@@ -81,7 +103,8 @@ def _finite(value: Any) -> Any:
 
 def to_json(record: Any, indent: int | None = 2) -> str:
     """Strict JSON text of ``record`` (non-finite numbers as null), secrets redacted."""
-    return redact(json.dumps(_finite(record), indent=indent, allow_nan=False))
+    record = redact_values(_finite(record)) if _secrets() else _finite(record)
+    return redact(json.dumps(record, indent=indent, allow_nan=False))
 
 
 def write_text(path: Path, text: str) -> Path:
@@ -117,6 +140,8 @@ def read_json(path: Path, what: str = "file") -> Any:
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise InputError(f"{what} {path} is not valid JSON: {err}") from None
+    except RecursionError:
+        raise InputError(f"{what} {path} is nested too deeply to be a record") from None
 
 
 def differences(old: dict, new: dict, prefix: str = "") -> list[str]:

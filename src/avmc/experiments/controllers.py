@@ -65,10 +65,12 @@ def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedCo
         env = choice.apply()
         factory, described = fixed_gain_factory(name, env)
         return ResolvedController(name, [factory], [described], env)
-    from avmc.rl.run import TrainedRun
+    from avmc.rl.run import TrainedRun, unfinished_seeds
 
     factories, described, trained_env = [], [], None
-    for run in TrainedRun.open_all(Path(name)):
+    runs = TrainedRun.open_all(Path(name))
+    unfinished = unfinished_seeds(Path(name))
+    for run in runs:
         env = run.env
         if run.recorded and choice.configuration not in (None, env.configuration):
             raise InputError(f"{run.path} was trained on {env.configuration}, not on "
@@ -89,4 +91,8 @@ def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedCo
                               f"beside it: evaluated without observation normalisation, in the "
                               f"default env of the node configuration its action size "
                               f"implies ({env.configuration}) changed by the options given"]})
+    if unfinished:
+        described[0]["notes"].append(
+            f"{name}: pooled {len(runs)} finished seed(s); not yet finished, left out: "
+            f"{', '.join(p.name for p in unfinished)}")
     return ResolvedController(name, factories, described, choice.apply(trained_env))

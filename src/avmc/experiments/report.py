@@ -254,6 +254,10 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
     draw_study_figures(r, figure_samples(root, study), TEXT_CONFIGURATION, root / "figures")
     rows = claims(r, heat)
     lines = [f"# avmc study — scale `{study.scale.name}`", ""]
+    if summary.failed or summary.blocked:
+        lines += [f"**Incomplete: {len(summary.failed)} jobs failed and {len(summary.blocked)} "
+                  f"were blocked by them (see Jobs); the claims below lack their results.**",
+                  ""]
     lines += setup_section(study, wall_s, total_wall_s)
     lines += claims_section(r, rows)
     lines += [""] + readings_section(study, sweeps, trained_mechanism(r, heat))

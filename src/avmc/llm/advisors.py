@@ -314,10 +314,20 @@ def default_cache_dir() -> Path:
 
 
 def require_api_key() -> None:
-    """Fail before any work if the openai backend has no key to use."""
-    if not os.environ.get("OPENAI_API_KEY"):
+    """Fail before any work if the openai backend has no key it can send and we can redact:
+    set, at least 4 characters (a shorter one could not be told apart from ordinary text in
+    what is written), printable ASCII (an HTTP header)."""
+    key = os.environ.get("OPENAI_API_KEY", "")
+    if not key:
         raise InputError("--llm openai needs an API key: set OPENAI_API_KEY (for a local "
-                         "server that ignores keys, any non-empty value)")
+                         "server that ignores keys, any value of 4 or more characters)")
+    if len(key) < 4:
+        raise InputError(f"OPENAI_API_KEY is {len(key)} character(s) long: too short to be "
+                         f"kept out of the files written safely; use at least 4 (a local "
+                         f"server that ignores keys takes any)")
+    if not (key.isascii() and key.isprintable()):
+        raise InputError("OPENAI_API_KEY holds characters an HTTP header cannot carry "
+                         "(non-ASCII or control characters)")
 
 
 STRUCTURED_MODES = ("json_schema", "json_object", "none")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -38,7 +38,7 @@ class GuidanceError(ValueError):
 class Thresholds(BaseModel):
     """Thresholds of the fixed step-level predicates that ground the labels (SI units)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     stiffness_n_per_m: float = 800.0
     speed_m_s: float = 0.5
@@ -49,7 +49,7 @@ class Thresholds(BaseModel):
 class GainPriors(BaseModel):
     """Optional narrower ranges [low, high] of the node gains; they can only narrow the box."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     stiffness_n_per_m: tuple[float, float] | None = None
     damping_n_s_per_m: tuple[float, float] | None = None
@@ -58,7 +58,7 @@ class GainPriors(BaseModel):
 class Guidance(BaseModel):
     """The advisor's answer for one stage (the fields are documented in docs/advisor.md)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     labels: dict[Label, bool] = Field(default_factory=lambda: dict.fromkeys(LABELS, False))
     weights: dict[Label, float] = Field(default_factory=lambda: dict.fromkeys(LABELS, 0.0))
@@ -67,7 +67,8 @@ class Guidance(BaseModel):
     rationale: str = ""
     # the task's priorities the weights were scaled by, and where they came from: "task" (read
     # from the text), "user" (--priority), "neutral" (the reader was unsure: equal), "llm"
-    priorities: dict[str, float] | None = None
+    priorities: dict[Literal["safety", "compliance", "efficiency"],
+                     Annotated[float, Field(ge=0.0, le=1.0)]] | None = None
     priority_source: Literal["task", "user", "neutral", "llm"] | None = None
 
     def present(self) -> list[Label]:

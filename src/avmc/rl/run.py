@@ -52,6 +52,12 @@ def seed_folders(root: Path, holding: str = MODEL_FILE) -> list[Path]:
     return [p for p in found if (p / holding).exists()]
 
 
+def unfinished_seeds(root: Path) -> list[Path]:
+    """The seed-N folders under ``root`` that hold no finished policy yet."""
+    return [p for p in sorted(Path(root).glob("seed-*"))
+            if p.is_dir() and not (run_folder(p) / MODEL_FILE).exists()]
+
+
 def stage_folder(refinement: Path, stage: int) -> Path:
     """The run folder of one refinement stage."""
     return Path(refinement) / f"stage-{stage}"

@@ -1,0 +1,119 @@
+"""Reliability II: no secret on stdout or disk in any form, bad answers and files named in one
+line, damaged inputs refused (issue: Reliability II)."""
+
+import json
+
+import pytest
+
+from avmc.cli import main
+from avmc.evaluation.records import read_json, redact, to_json, write_json
+from tests.test_llm import GOOD, TASK, ChatServer
+
+QUOTED_KEY = 'sk-"q"\\b\\s-XYZ987'  # a key with a quote and backslashes
+
+
+def _everything_written(root) -> str:
+    return "\n".join(p.read_text(errors="ignore") for p in root.rglob("*") if p.is_file())
+
+
+def test_a_key_with_quotes_is_redacted_in_escaped_json_too(monkeypatch, tmp_path):
+    monkeypatch.setenv("OPENAI_API_KEY", QUOTED_KEY)
+    record = {"error": f"401: incorrect API key {QUOTED_KEY}", QUOTED_KEY: [QUOTED_KEY]}
+    text = to_json(record)
+    escaped = json.dumps(QUOTED_KEY)[1:-1]
+    assert QUOTED_KEY not in text and escaped not in text and "XYZ987" not in text
+    write_json(tmp_path / "r.json", record)
+    assert "XYZ987" not in (tmp_path / "r.json").read_text()
+    assert redact(f"said {escaped}") == "said [redacted]"
+
+
+def test_advise_json_explain_never_prints_an_echoed_key(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("OPENAI_API_KEY", QUOTED_KEY)
+    monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))
+    echo = {**GOOD, "rationale": f"your key is {QUOTED_KEY}"}
+    server = ChatServer([(401, f"Incorrect API key provided: {QUOTED_KEY}"),
+                         (200, json.dumps(echo)), (200, json.dumps(echo))])
+    try:
+        for extra in (["--json", "--explain"], []):
+            main(["advise", "--task", TASK, "--llm", "openai", "--llm-base-url", server.url,
+                  "--llm-model", "scripted", *extra])
+            out = capsys.readouterr()
+            for stream in (out.out, out.err):
+                assert "XYZ987" not in stream
+    finally:
+        server.close()
+    assert "XYZ987" not in _everything_written(tmp_path)
+
+
+@pytest.mark.parametrize("key, message", [("abc", "too short"), ("sk-ключ-1234", "HTTP header")])
+def test_a_key_that_cannot_be_sent_or_redacted_is_refused(monkeypatch, capsys, key, message):
+    monkeypatch.setenv("OPENAI_API_KEY", key)
+    assert main(["advise", "--task", TASK, "--llm", "openai"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("priorities", [{"safety": 1e999}, {"safety": "NaN"},
+                                        {"x": 0.5}, {"safety": -0.2}])
+def test_an_answer_with_non_finite_or_unknown_fields_is_not_a_guidance(priorities):
+    from pydantic import ValidationError
+
+    from avmc.llm.guidance import Guidance
+
+    with pytest.raises(ValidationError):
+        Guidance(**{**GOOD, "priorities": priorities})
+    with pytest.raises(ValidationError):
+        Guidance(**{**GOOD, "thresholds": {**GOOD["thresholds"], "force_n": float("inf")}})
+
+
+def test_a_deeply_nested_file_is_one_line(tmp_path, capsys):
+    path = tmp_path / "gains.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(Exception) as err:
+        read_json(path, "gain file")
+    assert "nested too deeply" in str(err.value)
+    assert main(["eval", "--controller", str(path), "--episodes", "1",
+                 "--out", str(tmp_path / "e")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("seeds, message", [("0-100000", "more than 1000"),
+                                            ("5-3", "runs backwards"),
+                                            ("4294967296", "at most")])
+def test_seed_lists_are_bounded_and_checked_before_any_folder(tmp_path, capsys, seeds, message):
+    assert main(["train", "--seeds", seeds, "--steps", "10", "--out", str(tmp_path / "r")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_eval_neither_overwrites_nor_pools_silently(tmp_path, capsys):
+    out = tmp_path / "e"
+    assert main(["eval", "--episodes", "1", "--out", str(out)]) == 0
+    before = (out / "metrics.json").read_text()
+    assert main(["eval", "--episodes", "2", "--out", str(out)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "metrics.json").read_text() == before
+    assert main(["eval", "--episodes", "2", "--out", str(out), "--overwrite"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["final_error_m"]["n"] == 2
+
+
+def test_eval_of_a_run_with_an_unfinished_seed_says_what_it_pooled(tmp_path, capsys):
+    from stable_baselines3 import PPO
+
+    from avmc.envs.reach import ReachEnv
+    from avmc.rl.config import build_config
+
+    config = build_config({"env": {"configuration": "E"}, "normalize_observations": False,
+                           "normalize_rewards": False})
+    for seed in (0, 1):
+        folder = tmp_path / "runs" / f"seed-{seed}"
+        folder.mkdir(parents=True)
+        write_json(folder / "config.json", config.model_dump(mode="json"))
+    PPO("MlpPolicy", ReachEnv(configuration="E"), n_steps=64, batch_size=32,
+        device="cpu").save(tmp_path / "runs" / "seed-0" / "model.zip")
+    assert main(["eval", "--controller", str(tmp_path / "runs"), "--episodes", "1",
+                 "--out", str(tmp_path / "e")]) == 0
+    err = capsys.readouterr().err
+    assert "pooled 1 finished seed(s)" in err and "seed-1" in err
+    described = json.loads((tmp_path / "e" / "metrics.json").read_text())["controllers"]
+    assert any("seed-1" in note for note in described[0]["notes"])
