@@ -6,7 +6,7 @@ import json
 import pytest
 
 from avmc.cli import main
-from avmc.evaluation.records import read_json, redact, to_json, write_json
+from avmc.evaluation.records import read_csv_rows, read_json, redact, to_json, write_json
 from tests.test_llm import GOOD, TASK, ChatServer
 
 QUOTED_KEY = 'sk-"q"\\b\\s-XYZ987'  # a key with a quote and backslashes
@@ -117,3 +117,74 @@ def test_eval_of_a_run_with_an_unfinished_seed_says_what_it_pooled(tmp_path, cap
     assert "pooled 1 finished seed(s)" in err and "seed-1" in err
     described = json.loads((tmp_path / "e" / "metrics.json").read_text())["controllers"]
     assert any("seed-1" in note for note in described[0]["notes"])
+
+
+@pytest.mark.slow
+def test_a_damaged_latest_checkpoint_falls_back_to_the_one_before(tmp_path, capsys):
+    from avmc.rl.config import build_config
+    from avmc.rl.train import train_run
+
+    settings = {"env": {"configuration": "E", "episode_steps": 100}, "total_steps": 2048,
+                "rollout_steps": 256, "n_envs": 2, "checkpoint_every": 512, "eval_every": 10**9,
+                "batch_size": 64, "n_epochs": 1}
+    run = tmp_path / "run"
+    train_run(run, build_config(settings))
+    checkpoints = sorted((run / "checkpoints").glob("model_*.zip"),
+                         key=lambda p: int(p.stem.split("_")[1]))
+    latest = checkpoints[-1]
+    latest.write_bytes(latest.read_bytes()[:100])  # a disk that filled up
+    with (run / "curve.csv").open("a") as f:
+        f.write("99,12")  # and a torn last line
+    status = train_run(run, build_config({**settings, "total_steps": 3072}), resume=True)
+    err = capsys.readouterr().err
+    assert "cannot be loaded" in err and "resuming from the checkpoint at" in err
+    assert status["state"] == "finished" and status["num_timesteps"] >= 3072
+    rows = read_csv_rows(run / "curve.csv")
+    episodes = [int(r["episode"]) for r in rows]
+    assert episodes == list(range(episodes[0], episodes[0] + len(episodes)))  # no gap, no dup
+
+
+def test_an_unfinished_study_job_made_with_other_settings_starts_again(tmp_path):
+    from avmc.experiments.jobs import run_jobs
+    from avmc.experiments.study import EvalJob
+
+    job = EvalJob("E", 1, baseline="hand-tuned")
+    folder = tmp_path / "jobs" / job.id
+    folder.mkdir(parents=True)
+    write_json(folder / "job.json", {"id": job.id, "identity": "another", "spec": {
+        **job.spec(), "episodes": 5}})
+    (folder / "partial.txt").write_text("left by an interrupted run")
+    messages = []
+    summary = run_jobs([job], tmp_path, "inline", log=messages.append)
+    assert summary.rerun == [job.id] and summary.done == [job.id]
+    assert any("other settings" in m and "episodes" in m for m in messages)
+    assert not (folder / "partial.txt").exists()
+
+
+def test_two_studies_in_one_folder_are_refused(tmp_path):
+    from avmc.evaluation.records import folder_lock
+    from avmc.experiments.reproduce import reproduce
+    from avmc.experiments.study import SCALES, Study
+
+    with folder_lock(tmp_path / "study", "study folder"), pytest.raises(Exception) as err:
+        reproduce(tmp_path / "study", Study(SCALES["smoke"]), "inline", 1)
+    assert "in use" in str(err.value)
+
+
+def test_traces_are_written_whole_before_the_metrics(tmp_path, monkeypatch):
+    import numpy as np
+
+    from avmc.envs.config import EnvConfig
+    from avmc.evaluation.evaluate import evaluate
+    from avmc.evaluation.fixed_gains import constant_policy
+
+    result = evaluate(constant_policy(np.zeros(2)), EnvConfig(configuration="E"), 1, 0)
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez_compressed", full_disk)
+    with pytest.raises(OSError) as err:
+        result.save(tmp_path / "e")
+    assert "traces.npz" in str(err.value)
+    assert not list((tmp_path / "e").iterdir())  # neither a partial file nor metrics.json

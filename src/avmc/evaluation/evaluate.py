@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -51,9 +52,18 @@ class Evaluation:
         out_dir.mkdir(parents=True, exist_ok=True)
         record = {**self.summary.to_dict(), "episodes": [asdict(e) for e in self.episodes],
                   "env_config": self.env.model_dump(mode="json"), **(extra or {})}
+        # traces first, atomically: a metrics.json always has its complete traces.npz
+        path = out_dir / "traces.npz"
+        partial = out_dir / ".traces.npz.partial"
+        try:
+            with partial.open("wb") as f:
+                np.savez_compressed(f, **stack_traces(self.traces),
+                                    action_names=np.array(self.action_names))
+            os.replace(partial, path)
+        except OSError as err:
+            partial.unlink(missing_ok=True)
+            raise OSError(err.errno, f"cannot write {path}: {err.strerror}", str(path)) from None
         write_json(out_dir / "metrics.json", record)
-        np.savez_compressed(out_dir / "traces.npz", **stack_traces(self.traces),
-                            action_names=np.array(self.action_names))
         return out_dir / "metrics.json"
 
     TRACE_FIELDS: ClassVar = ("time_s", "error_m", "force_rep_n", "reward", "reward_terms",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import errno
 import fcntl
+import io
 import json
 import math
 import os
@@ -158,12 +159,17 @@ def differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 # ----------------------------------------------------------------------------- CSV
 def read_csv_rows(path: Path) -> list[dict[str, str]]:
-    """Rows of a CSV file with a header; [] if it does not exist."""
+    """The complete rows of a CSV file with a header; [] if it does not exist. A last line
+    without its newline (a process killed while writing it) and rows with too few or too many
+    fields are left out."""
     path = Path(path)
     if not path.exists():
         return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
+    text = path.read_text(errors="replace")
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    rows = csv.DictReader(io.StringIO(text, newline=""))
+    return [r for r in rows if None not in r and all(v is not None for v in r.values())]
 
 
 def write_csv_rows(path: Path, fields, rows: list[dict]) -> None:
@@ -184,6 +190,16 @@ class CsvLog:
         self.path, self.fields = Path(path), tuple(fields)
         if not self.path.exists():
             write_csv_rows(self.path, self.fields, [])
+        else:
+            self._drop_torn_row()
+
+    def _drop_torn_row(self) -> None:
+        """A process killed mid-write leaves a last line without its newline: cut it, so that
+        the rows appended next start on a line of their own."""
+        data = self.path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            with self.path.open("r+b") as f:
+                f.truncate(data.rfind(b"\n") + 1)
 
     def append(self, row: dict) -> None:
         with self.path.open("a", newline="") as f:
@@ -193,10 +209,20 @@ class CsvLog:
 def read_learning_curve(folder: Path) -> dict[str, np.ndarray] | None:
     """The columns of ``folder/curve.csv`` as float arrays; None if it has no row yet."""
     rows = read_csv_rows(Path(folder) / "curve.csv")
-    if not rows:
+    columns: dict[str, list[float]] = {}
+    for row in rows:  # a row that is not all numbers (a torn or foreign line) is left out
+        try:
+            values = {k: float(v) if v not in ("", None) else math.nan for k, v in row.items()
+                      if k is not None}
+        except (TypeError, ValueError):
+            continue
+        if None in row or any(v is None for v in row.values()):  # too many or too few fields
+            continue
+        for k, v in values.items():
+            columns.setdefault(k, []).append(v)
+    if not columns:
         return None
-    return {k: np.array([float(r[k]) if r[k] not in ("", None) else math.nan for r in rows])
-            for k in rows[0]}
+    return {k: np.array(v) for k, v in columns.items()}
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -181,7 +181,7 @@ def _check_finished(root: Path, job: Job, identity: str, log) -> bool | None:
     corrupt result was found and cleared (the job runs again)."""
     folder = job.folder(root)
     if not (folder / "result.json").exists():
-        return False
+        return _check_unfinished(folder, job, identity, log)
     try:
         stored = read_json(folder / "job.json", "job record")
         if stored.get("identity") != identity:
@@ -198,6 +198,26 @@ def _check_finished(root: Path, job: Job, identity: str, log) -> bool | None:
         (folder / "result.json").unlink(missing_ok=True)
         return None
     return True
+
+
+def _check_unfinished(folder: Path, job: Job, identity: str, log) -> bool | None:
+    """An interrupted job resumes only with the settings it was started with: a folder made
+    with other settings (or with an unreadable job.json) is cleared (None); else False."""
+    if not (folder / "job.json").exists():
+        return False
+    try:
+        stored = read_json(folder / "job.json", "job record")
+        same = isinstance(stored, dict) and stored.get("identity") == identity
+    except InputError:
+        stored, same = {}, False
+    if same:
+        return False
+    spec = stored.get("spec", {}) if isinstance(stored, dict) else {}
+    changed = differences(spec, job.spec()) if isinstance(spec, dict) else []
+    log(f"jobs/{job.id} holds an unfinished job made with other settings "
+        f"({'; '.join((changed or ['its inputs'])[:3])}): cleared, it starts again")
+    shutil.rmtree(folder)
+    return None
 
 
 @contextmanager

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from avmc.errors import require_extras
 from avmc.evaluation.manifest import manifest
-from avmc.evaluation.records import prepare_output_dir, write_json
+from avmc.evaluation.records import folder_lock, prepare_output_dir, write_json
 from avmc.experiments.jobs import run_jobs
 from avmc.experiments.report import write_report
 from avmc.experiments.study import Study
@@ -35,15 +35,16 @@ def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2
 
         require_api_key()  # before any job starts
     out = prepare_output_dir(Path(out), "study folder")
-    earlier_s = _earlier_wall_time_s(out / "study.json")
-    start = time.perf_counter()
-    summary = run_jobs(study.jobs(), out, executor, workers, ray_address, log=log)
-    wall = time.perf_counter() - start
-    write_json(out / "study.json", {
-        "scale": study.scale.__dict__, "settings": study.settings.__dict__,
-        "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall),
-        "wall_time_total_s": earlier_s + wall})
-    report = write_report(out, study, summary, wall, earlier_s + wall)
+    with folder_lock(out, "study folder"):  # one study at a time in a folder
+        earlier_s = _earlier_wall_time_s(out / "study.json")
+        start = time.perf_counter()
+        summary = run_jobs(study.jobs(), out, executor, workers, ray_address, log=log)
+        wall = time.perf_counter() - start
+        write_json(out / "study.json", {
+            "scale": study.scale.__dict__, "settings": study.settings.__dict__,
+            "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall),
+            "wall_time_total_s": earlier_s + wall})
+        report = write_report(out, study, summary, wall, earlier_s + wall)
     log(f"{len(summary.done)} jobs run, {len(summary.skipped)} skipped, "
         f"{len(summary.failed)} failed in {wall / 60:.1f} min -> {report}")
     return report

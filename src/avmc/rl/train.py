@@ -544,6 +544,31 @@ def train_run(
         return _train_locked(run_dir, config, action, warm_start)
 
 
+def _restore_latest_usable(run: _Run, checkpoint: int) -> tuple[int, PPO, dict | None]:
+    """(steps, model, curve state) of the latest checkpoint up to ``checkpoint`` that loads: a
+    damaged or missing one (a disk that filled up, a file deleted) is said and skipped."""
+    import zipfile
+
+    folder = run.run_dir / "checkpoints"
+    saved = sorted((int(p.stem.split("_")[-1]) for p in folder.glob("model_*.zip")
+                    if p.stem.split("_")[-1].isdigit()), reverse=True)
+    for steps in [s for s in saved if s <= checkpoint]:
+        try:
+            model, curve_state = run.restore(steps)
+        except (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, OSError, ValueError,
+                KeyError, RuntimeError) as err:
+            print(f"{run.run_dir}: checkpoint at {steps} steps cannot be loaded "
+                  f"({type(err).__name__}: {str(err)[:120]}); trying the one before",
+                  file=sys.stderr)
+            continue
+        if steps != checkpoint:
+            print(f"{run.run_dir}: resuming from the checkpoint at {steps} steps (the one at "
+                  f"{checkpoint} is missing or damaged)", file=sys.stderr)
+        return steps, model, curve_state
+    raise InputError(f"{run.run_dir} holds no checkpoint that loads (the last was at "
+                     f"{checkpoint} steps); train into another --out")
+
+
 def _train_locked(run_dir: Path, config: TrainConfig, action: str,
                   warm_start: Path | None) -> dict:
     set_torch_threads(config.torch_threads)
@@ -555,7 +580,8 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
                status.get("wall_time_s", 0.0) if checkpoint is not None else 0.0)
     curve_state = None
     if checkpoint is not None:
-        model, curve_state = run.restore(checkpoint)
+        checkpoint, model, curve_state = _restore_latest_usable(run, checkpoint)
+        start_steps = checkpoint
         # the curve continues from the checkpoint: drop rows written after it
         rows = [r for r in read_csv_rows(run_dir / "curve.csv")
                 if int(r["timesteps"]) <= checkpoint]
