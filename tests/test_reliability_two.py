@@ -188,3 +188,157 @@ def test_traces_are_written_whole_before_the_metrics(tmp_path, monkeypatch):
         result.save(tmp_path / "e")
     assert "traces.npz" in str(err.value)
     assert not list((tmp_path / "e").iterdir())  # neither a partial file nor metrics.json
+
+
+class RawServer:
+    """Answers every POST with one fixed (content type, body), optionally a byte at a time."""
+
+    def __init__(self, content_type: str, body: bytes, drip_s: float = 0.0):
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_POST(self):
+                self.rfile.read(int(self.headers.get("content-length", 0)))
+                self.send_response(200)
+                self.send_header("content-type", content_type)
+                self.send_header("content-length", str(len(body)))
+                self.end_headers()
+                try:
+                    for i in range(len(body)):
+                        self.wfile.write(body[i:i + 1])
+                        self.wfile.flush()
+                        if drip_s:
+                            import time
+
+                            time.sleep(drip_s)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        threading.Thread(target=self.httpd.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.httpd.shutdown()
+
+
+@pytest.mark.parametrize("content_type, body", [
+    ("text/html", b"<html><body>502 Bad Gateway</body></html>"),
+    ("application/json", b"<html><body>maintenance</body></html>"),
+    ("application/json", b"[1, 2, 3]"),
+    ("application/json", b'"just a string"')])
+def test_an_answer_that_is_no_chat_completion_falls_back(monkeypatch, tmp_path, content_type,
+                                                         body):
+    from avmc.llm.advisors import OpenAIAdvisor
+    from tests.test_llm import LIMITS
+
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
+    server = RawServer(content_type, body)
+    try:
+        advisor = OpenAIAdvisor(LIMITS, model="m", base_url=server.url,
+                                cache_dir=tmp_path / "cache", attempts=2, log=lambda _: None)
+        call = advisor.advise(TASK, None, 1)
+    finally:
+        server.close()
+    assert call.fallback and call.errors and call.parsed() is not None
+
+
+def test_the_deadline_bounds_a_server_that_drips_its_answer(monkeypatch, tmp_path):
+    import time
+
+    from avmc.llm.advisors import OpenAIAdvisor
+    from tests.test_llm import LIMITS
+
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
+    answer = json.dumps({"id": "c", "object": "chat.completion", "created": 0, "model": "m",
+                         "choices": [{"index": 0, "finish_reason": "stop", "message": {
+                             "role": "assistant", "content": json.dumps(GOOD)}}]})
+    server = RawServer("application/json", answer.encode(), drip_s=0.2)
+    try:
+        advisor = OpenAIAdvisor(LIMITS, model="m", base_url=server.url,
+                                cache_dir=tmp_path / "cache", deadline_s=2.0, timeout_s=2.0,
+                                log=lambda _: None)
+        start = time.perf_counter()
+        call = advisor.advise(TASK, None, 1)
+        took = time.perf_counter() - start
+    finally:
+        server.close()
+    assert took < 4.0 and call.fallback  # the late answer is not used
+    assert any("deadline" in e for e in call.errors)
+
+
+@pytest.mark.parametrize("entry", [{}, {"raw_answer": "not json at all"}, [1, 2]])
+def test_a_damaged_cache_entry_is_asked_again(monkeypatch, tmp_path, entry):
+    from avmc.llm.advisors import OpenAIAdvisor, build_messages
+    from tests.test_llm import LIMITS
+
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
+    server = ChatServer([(200, json.dumps(GOOD))])
+    try:
+        advisor = OpenAIAdvisor(LIMITS, model="scripted", base_url=server.url,
+                                cache_dir=tmp_path / "cache", log=lambda _: None)
+        key = advisor.cache_key(build_messages(TASK, None, 1, "guidance"))
+        (tmp_path / "cache").mkdir()
+        write_json(tmp_path / "cache" / f"{key}.json", entry)
+        (tmp_path / "cache" / "servers.json").write_text('{"trunc')
+        call = advisor.advise(TASK, None, 1)
+    finally:
+        server.close()
+    assert not call.fallback and not call.cache_hit and len(server.requests) == 1
+    assert isinstance(read_json(tmp_path / "cache" / "servers.json"), dict)
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("b.toml", b"\xff\xfe\x00binary", "not text"),
+    ("e.toml", b'env = "E"\n', "env must be a table"),
+    ("d.yaml", b"seed: 1\nseed: 2\n", "twice"),
+    ("n.yaml", b"[" * 5000 + b"]" * 5000, "not valid")])
+def test_a_bad_config_file_is_one_line(tmp_path, capsys, name, content, message):
+    path = tmp_path / name
+    path.write_bytes(content)
+    assert main(["train", "--config-file", str(path), "--steps", "10",
+                 "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert main(["train", "--config-file", str(tmp_path), "--steps", "10",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "is a folder" in capsys.readouterr().err
+
+
+def _a_run(folder):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from avmc.envs.reach import ReachEnv
+    from avmc.rl.config import build_config
+
+    folder.mkdir(parents=True)
+    venv = VecNormalize(DummyVecEnv([lambda: ReachEnv(configuration="E")]))
+    PPO("MlpPolicy", venv, n_steps=64, batch_size=32, device="cpu").save(folder / "model.zip")
+    venv.save(folder / "vecnormalize.pkl")
+    write_json(folder / "config.json",
+               build_config({"env": {"configuration": "E"}}).model_dump(mode="json"))
+    return folder
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("config.json", None), ("model.zip", "cannot be loaded"),
+    ("vecnormalize.pkl", "is not a VecNormalize")])
+def test_a_broken_run_folder_is_one_line_or_evaluates(tmp_path, capsys, damage, message):
+    run = _a_run(tmp_path / "run")
+    if damage == "config.json":
+        (run / damage).unlink()  # a bare model beside its normalisation: evaluated
+    else:
+        (run / damage).write_bytes((run / damage).read_bytes()[:50])
+    status = main(["eval", "--controller", str(run), "--episodes", "1",
+                   "--out", str(tmp_path / "e")])
+    err = capsys.readouterr().err
+    if message is None:
+        assert status == 0
+    else:
+        assert status == 2 and message in err and len(err.strip().splitlines()) == 1

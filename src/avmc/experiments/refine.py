@@ -25,6 +25,7 @@ task, advisor, stage count or training config is refused before any work, naming
 
 from __future__ import annotations
 
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,7 +38,7 @@ from avmc.evaluation.records import differences, folder_lock, read_json, write_j
 from avmc.experiments.start import DEFAULT_START, START_MODES, StageStart
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
-from avmc.llm.guidance import Guidance
+from avmc.llm.guidance import Guidance, GuidanceError
 from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.run import TrainedRun, stage_folder, stage_folders
 from avmc.rl.train import train_run
@@ -66,8 +67,14 @@ def stage_budgets(total_steps: int, stages: int, rollout_steps: int) -> list[int
 
 def _advise(advisor: Advisor, record: Path, task: str, feedback: Feedback | None,
             stage: int) -> AdvisorCall:
-    if record.exists():  # a rerun reuses the recorded call
-        return AdvisorCall(**read_json(record, "advisor record"))
+    if record.exists():  # a rerun reuses the recorded call, if it is one
+        try:
+            recorded = AdvisorCall(**read_json(record, "advisor record"))
+            recorded.parsed()
+            return recorded
+        except (InputError, TypeError, ValueError, GuidanceError) as err:
+            print(f"{record} is not a usable advisor record ({str(err).splitlines()[0][:120]}):"
+                  f" the advisor is asked again", file=sys.stderr)
     call = advisor.advise(task, feedback, stage)
     call.save(record)
     return call

@@ -10,11 +10,13 @@ client and is never put into a record, a log or the cache.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -333,6 +335,10 @@ def require_api_key() -> None:
 STRUCTURED_MODES = ("json_schema", "json_object", "none")
 
 
+class _PastDeadline(Exception):
+    """The call's deadline passed while a request was still open."""
+
+
 def _stderr(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -393,19 +399,42 @@ class OpenAIAdvisor:
     def _server(self) -> str:
         return f"{self.base_url or 'https://api.openai.com/v1'}|{self.model}"
 
+    def _known_servers(self) -> dict:
+        """What the cache remembers of each server's response format ({} for a missing,
+        damaged or foreign servers.json: it is only a hint, rewritten on the next answer)."""
+        path = self._cache / "servers.json"
+        try:
+            known = read_json(path, "advisor server record") if path.exists() else {}
+        except InputError:
+            return {}
+        return known if isinstance(known, dict) else {}
+
     def _start_mode(self) -> str:
         if not self.structured_output:
             return "none"
-        path = self._cache / "servers.json"
-        known = read_json(path, "advisor server record") if path.exists() else {}
-        mode = known.get(self._server, STRUCTURED_MODES[0])
+        mode = self._known_servers().get(self._server, STRUCTURED_MODES[0])
         return mode if mode in STRUCTURED_MODES else STRUCTURED_MODES[0]
 
     def _remember_mode(self, mode: str) -> None:
-        path = self._cache / "servers.json"
-        known = read_json(path, "advisor server record") if path.exists() else {}
+        known = self._known_servers()
         if known.get(self._server) != mode:
-            write_json(path, {**known, self._server: mode})
+            write_json(self._cache / "servers.json", {**known, self._server: mode})
+
+    def _cached(self, path: Path, messages: list[dict], task: str,
+                feedback: Feedback | None) -> AdvisorCall | None:
+        """The cached call of these messages, or None (a damaged entry is discarded)."""
+        try:
+            entry = read_json(path, "advisor cache entry")
+            guidance, notes = self._parse(entry["raw_answer"], task, feedback)
+        except (InputError, KeyError, TypeError, GuidanceError) as err:
+            (self.log or _stderr)(f"advisor: cache entry {path.name} is not usable "
+                                  f"({str(err).splitlines()[0][:100]}): asked again")
+            path.unlink(missing_ok=True)
+            return None
+        return AdvisorCall("openai", self.model, messages, entry["raw_answer"],
+                           guidance.model_dump(mode="json"), notes, 0.0,
+                           entry.get("prompt_tokens"), entry.get("completion_tokens"),
+                           attempts=0, cache_hit=True)
 
     def _client(self):
         from openai import OpenAI
@@ -429,13 +458,8 @@ class OpenAIAdvisor:
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
         messages = build_messages(task, feedback, stage, self.protocol)
         cached = self._cache / f"{self.cache_key(messages)}.json"
-        if cached.exists():
-            entry = read_json(cached, "advisor cache entry")
-            guidance, notes = self._parse(entry["raw_answer"], task, feedback)
-            return AdvisorCall("openai", self.model, messages, entry["raw_answer"],
-                               guidance.model_dump(mode="json"), notes, 0.0,
-                               entry.get("prompt_tokens"), entry.get("completion_tokens"),
-                               attempts=0, cache_hit=True)
+        if cached.exists() and (hit := self._cached(cached, messages, task, feedback)):
+            return hit
         from openai import APIConnectionError, APIStatusError, APITimeoutError
 
         log = self.log or _stderr
@@ -453,8 +477,13 @@ class OpenAIAdvisor:
             log(f"advisor: asking {self.model} (attempt {attempt}/{self.attempts}, response "
                 f"format {mode}; giving up in {left:.0f} s)")
             try:
-                answer, usage = self._ask(client, messages, mode, min(self.timeout_s, left))
+                answer, usage = self._ask_within(client, messages, mode,
+                                                 min(self.timeout_s, left), left)
                 guidance, notes = self._parse(answer, task, feedback)
+            except _PastDeadline:
+                errors.append(f"gave up after {self.deadline_s:g} s (the call's deadline): the "
+                              f"server was still answering")
+                break
             except GuidanceError as err:
                 errors.append(f"attempt {attempt}: {err}")
                 attempt, retries_left = attempt + 1, self.http_retries
@@ -495,6 +524,30 @@ class OpenAIAdvisor:
         fallback.messages = messages
         return fallback
 
+    def _ask_within(self, client, messages: list[dict], mode: str, timeout_s: float,
+                    left_s: float) -> tuple[str, dict]:
+        """:meth:`_ask`, but given up when the call's deadline passes even while the server
+        is still sending (a read timeout only bounds the gaps between bytes): the request runs
+        in a daemon thread, and its connection is closed at the deadline."""
+        outcome: dict = {}
+
+        def ask() -> None:
+            try:
+                outcome["value"] = self._ask(client, messages, mode, timeout_s)
+            except BaseException as err:  # noqa: BLE001 - handed to the caller's thread
+                outcome["error"] = err
+
+        worker = threading.Thread(target=ask, daemon=True, name="avmc-advisor-request")
+        worker.start()
+        worker.join(left_s)
+        if worker.is_alive():
+            with contextlib.suppress(Exception):
+                client.close()  # the late answer is never used
+            raise _PastDeadline
+        if "error" in outcome:
+            raise outcome["error"]
+        return outcome["value"]
+
     def _ask(self, client, messages: list[dict], mode: str, timeout_s: float
              ) -> tuple[str, dict]:
         kwargs = {}
@@ -505,9 +558,15 @@ class OpenAIAdvisor:
                 "name": self.protocol, "schema": schema}}
         elif mode == "json_object":
             kwargs["response_format"] = {"type": "json_object"}
-        response = client.with_options(timeout=timeout_s).chat.completions.create(
-            model=self.model, messages=messages, temperature=self.temperature,
-            max_tokens=self.max_tokens, **kwargs)
+        try:
+            response = client.with_options(timeout=timeout_s).chat.completions.create(
+                model=self.model, messages=messages, temperature=self.temperature,
+                max_tokens=self.max_tokens, **kwargs)
+        except ValueError as err:  # a 200 whose body is not JSON (an HTML page, a proxy's)
+            raise GuidanceError(f"the server's answer is not JSON: {str(err)[:100]}") from None
+        if not hasattr(response, "choices"):  # a JSON array, a string, another API's object
+            raise GuidanceError(f"the server's answer is not a chat completion "
+                                f"({type(response).__name__}: {str(response)[:80]!r})")
         if not response.choices:
             raise GuidanceError("no choices in the answer")
         message = response.choices[0].message

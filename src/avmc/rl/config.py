@@ -90,21 +90,45 @@ class TrainConfig(BaseModel):
 def read_overrides(path: Path) -> dict[str, Any]:
     """Key-value overrides from a TOML (.toml) or YAML (.yaml/.yml) file."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"config file {path} is a folder, not a file")
     if not path.is_file():
         raise InputError(f"config file {path} does not exist")
-    text = path.read_text()
+    if path.suffix not in (".toml", ".yaml", ".yml"):
+        raise InputError(f"config file {path} must end in .toml, .yaml or .yml")
     try:
+        text = path.read_text(encoding="utf-8")
         if path.suffix == ".toml":
             data = tomllib.loads(text)
-        elif path.suffix in (".yaml", ".yml"):
-            data = yaml.safe_load(text) or {}
         else:
-            raise InputError(f"config file {path} must end in .toml, .yaml or .yml")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError, UnicodeDecodeError) as err:
-        raise InputError(f"config file {path} is not valid: {err}".splitlines()[0]) from None
+            data = yaml.load(text, Loader=_UniqueKeyLoader) or {}
+    except UnicodeDecodeError:
+        raise InputError(f"config file {path} is not text (UTF-8)") from None
+    except (tomllib.TOMLDecodeError, yaml.YAMLError, RecursionError) as err:
+        reason = " ".join(str(err).split())[:200] or type(err).__name__
+        raise InputError(f"config file {path} is not valid: {reason}") from None
     if not isinstance(data, dict):
         raise InputError(f"config file {path} must hold a table of settings")
+    for table in ("env", "lyapunov", "guidance"):
+        if table in data and data[table] is not None and not isinstance(data[table], dict):
+            raise InputError(f"config file {path}: {table} must be a table of settings "
+                             f"(e.g. [{table}] in TOML), got {data[table]!r}")
     return data
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping (as TOML does)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"found the key {key!r} twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def initial_action(config: TrainConfig) -> np.ndarray | None:

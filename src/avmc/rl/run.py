@@ -130,14 +130,21 @@ def _saved_shape(model_path: Path, space: str) -> tuple[int, ...] | None:
 
 
 def _saved_algorithm(model_path: Path) -> str | None:
-    """The SB3 algorithm a model zip was saved by (its policy class's package), or None."""
+    """The SB3 algorithm a model zip was saved by (its policy class's package; for the shared
+    actor-critic policy, PPO's or A2C's settings), or None."""
+    data = _saved_data(model_path)
     try:
-        module = _saved_data(model_path)["policy_class"]["__module__"]
+        module = data["policy_class"]["__module__"]  # e.g. stable_baselines3.sac.policies
     except (KeyError, TypeError):
         return None
+    if module.startswith("avmc.rl.lyapunov"):
+        return "lyapunov-ppo"
     parts = module.split(".")
-    return parts[1] if len(parts) > 2 and parts[0] in ("stable_baselines3", "sb3_contrib") \
-        else None
+    if len(parts) < 3 or parts[0] not in ("stable_baselines3", "sb3_contrib"):
+        return None
+    if parts[1] == "common":  # ActorCriticPolicy: PPO has a clip range, A2C none
+        return "ppo" if "clip_range" in data else "a2c" if "n_steps" in data else None
+    return parts[1]
 
 
 def algorithm_class(algo: str) -> type:
@@ -269,7 +276,15 @@ class TrainedRun:
     def load_model(self) -> tuple[Any, Any]:
         """(SB3 model, its VecNormalize or None), on the CPU, normalisation frozen; InputError
         if the run was trained on normalised observations and their statistics are gone."""
-        model = algorithm_class(self.algo).load(self.model_path, device="cpu")
+        damaged = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError, KeyError,
+                   RuntimeError, AttributeError, ImportError, OSError)
+        try:
+            model = algorithm_class(self.algo).load(self.model_path, device="cpu")
+        except damaged as err:
+            if isinstance(err, ImportError) and getattr(err, "name", None):
+                raise
+            raise InputError(f"{self.model_path} cannot be loaded as an SB3 {self.algo} model "
+                             f"({type(err).__name__}: {str(err)[:120]})") from None
         path = self.normalisation_path
         if path is None:
             if self.recorded and self.record.get("normalize_observations", True):
@@ -277,9 +292,15 @@ class TrainedRun:
                                  f"{NORMALISATION_FILE} is missing: its policy cannot be "
                                  f"evaluated without it")
             return model, None
-        with path.open("rb") as f:
-            vec_normalize = pickle.load(f)
-        vec_normalize.training = False
+        try:
+            with path.open("rb") as f:
+                vec_normalize = pickle.load(f)
+            vec_normalize.training = False
+            vec_normalize.normalize_obs  # noqa: B018 - a VecNormalize, not any pickle
+        except (pickle.UnpicklingError, EOFError, ValueError, AttributeError, TypeError,
+                ImportError, IndexError, KeyError) as err:
+            raise InputError(f"{path} is not a VecNormalize ({type(err).__name__}: "
+                             f"{str(err)[:100]})") from None
         return model, vec_normalize
 
     def policy(self, model: Any = None, vec_normalize: Any = None) -> Policy:
