@@ -342,3 +342,61 @@ def test_a_broken_run_folder_is_one_line_or_evaluates(tmp_path, capsys, damage, 
         assert status == 0
     else:
         assert status == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def _children(pid: int) -> list[int]:
+    from pathlib import Path
+
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="/proc")
+def test_pool_workers_die_with_a_killed_study(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    tests = Path(__file__).parent
+    script = (f"import sys; sys.path.insert(0, {str(tests)!r})\n"
+              "from jobs_for_tests import WaitJob\n"
+              "from avmc.experiments.jobs import run_jobs\n"
+              f"run_jobs([WaitJob('a', 120), WaitJob('b', 120)], {str(tmp_path)!r}, 'local', 2)\n")
+    study = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.monotonic() + 120
+    while len(list(tmp_path.glob("jobs/wait/*/started"))) < 2:
+        assert time.monotonic() < deadline and study.poll() is None
+        time.sleep(0.5)
+    workers = [p for p in _children(study.pid)
+               if "multiprocessing" in Path(f"/proc/{p}/cmdline").read_text(errors="ignore")]
+    assert len(workers) >= 2
+    os.kill(study.pid, signal.SIGKILL)
+    study.wait()
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{p}").exists() and "Z" not in
+              Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0]
+              for p in workers if Path(f"/proc/{p}").exists()):
+        assert time.monotonic() < deadline, "a worker outlived the study"
+        time.sleep(0.2)
+
+
+def test_an_unreachable_ray_address_fails_in_seconds(tmp_path, capsys):
+    import time
+
+    start = time.perf_counter()
+    assert main(["reproduce", "--scale", "smoke", "--executor", "ray", "--ray-address",
+                 "127.0.0.1:1", "--out", str(tmp_path / "s")]) == 2
+    assert time.perf_counter() - start < 15
+    assert "no Ray cluster answers" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()

@@ -23,6 +23,7 @@ import math
 import os
 import shutil
 import signal
+import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -39,8 +40,8 @@ from pydantic import BaseModel, ValidationError
 from avmc.errors import InputError, missing_extra
 from avmc.evaluation.records import differences, read_json, to_json, write_json
 
-__all__ = ["EXECUTORS", "Job", "RunSummary", "StudyInterrupted", "job_dir", "job_identity",
-           "read_result", "run_jobs"]
+__all__ = ["EXECUTORS", "Job", "RunSummary", "StudyInterrupted", "check_ray_address", "job_dir",
+           "job_identity", "read_result", "run_jobs"]
 
 EXECUTORS = ("local", "ray", "inline")
 # Bumped when what a job writes changes meaning: every older result is then stale.
@@ -139,9 +140,33 @@ def _one_core() -> None:
     set_torch_threads(1)
 
 
+def _die_with_parent() -> None:
+    """Linux: the kernel kills this process when the one that started it dies (a SIGKILLed
+    study leaves no worker behind); elsewhere a thread watches the parent's pid."""
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+            if os.getppid() != parent:  # the parent died before the call
+                os._exit(1)
+            return
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="avmc-parent-watch").start()
+
+
 def _worker_init() -> None:
-    """A pool worker leaves Ctrl-C to the main process (which stops it) and uses one core."""
+    """A pool worker leaves Ctrl-C to the main process (which stops it), dies with it, and
+    uses one core."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
     _one_core()
 
 
@@ -381,6 +406,23 @@ class _InlineBackend:
         pass
 
 
+def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
+    """InputError in seconds unless a Ray head answers at HOST:PORT ("auto" and ray:// are
+    left to Ray)."""
+    import socket
+
+    if address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(f"--ray-address must be HOST:PORT (or auto), got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise InputError(f"no Ray cluster answers at {address} ({err.strerror or err}); start "
+                         f"one with `ray start --head` or leave out --ray-address") from None
+
+
 class _RayBackend:
     """The same jobs as Ray tasks (a local Ray, or a cluster at ``address``)."""
 
@@ -394,6 +436,7 @@ class _RayBackend:
                                     if k in os.environ}}
         if not ray.is_initialized():
             if address:
+                check_ray_address(address)
                 ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
             else:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,

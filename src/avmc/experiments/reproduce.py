@@ -9,7 +9,7 @@ from pathlib import Path
 from avmc.errors import require_extras
 from avmc.evaluation.manifest import manifest
 from avmc.evaluation.records import folder_lock, prepare_output_dir, write_json
-from avmc.experiments.jobs import run_jobs
+from avmc.experiments.jobs import check_ray_address, run_jobs
 from avmc.experiments.report import write_report
 from avmc.experiments.study import Study
 
@@ -30,6 +30,8 @@ def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2
               ray_address: str | None = None, log=print) -> Path:
     """Run (or continue) the whole study into ``out`` and write its REPORT.md."""
     require_extras("rl", "llm", "tune", "plot", "video", *(("ray",) if executor == "ray" else ()))
+    if executor == "ray" and ray_address:
+        check_ray_address(ray_address)  # in seconds, before any folder is made
     if study.settings.llm == "openai":
         from avmc.llm.advisors import require_api_key
 
