@@ -400,3 +400,52 @@ def test_an_unreachable_ray_address_fails_in_seconds(tmp_path, capsys):
     assert time.perf_counter() - start < 15
     assert "no Ray cluster answers" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "--steps", "1000000000000"], "at most 1000000000"),
+    (["advise", "--llm-base-url", "not-a-url"], "http(s) URL"),
+    (["advise", "--task", "x" * 20_000], "at most 10000"),
+    (["eval", "--controller", ""], "no controller named"),
+])
+def test_questionable_inputs_are_one_line(tmp_path, capsys, argv, message):
+    argv = [*argv, "--out", str(tmp_path / "o")] if argv[0] != "advise" else argv
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_zero_width_network_is_refused(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("hidden_units = [0]\n")
+    assert main(["train", "--config-file", str(config), "--out", str(tmp_path / "r")]) == 2
+    assert "hidden_units" in capsys.readouterr().err
+
+
+def test_a_run_is_not_trained_inside_a_run(tmp_path, capsys):
+    run = tmp_path / "runs" / "seed-0"
+    run.mkdir(parents=True)
+    write_json(run / "config.json", {})
+    assert main(["train", "--steps", "10", "--out", str(run / "more")]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert not (run / "more").exists()
+
+
+def test_a_refused_refine_leaves_no_folder(tmp_path, capsys):
+    fresh = tmp_path / "fresh"
+    assert main(["refine", "--steps", "2048", "--out", str(fresh)]) == 2
+    assert "less than one rollout" in capsys.readouterr().err and not fresh.exists()
+    out = tmp_path / "refine"
+    (out / "stage-1").mkdir(parents=True)  # an unrecorded refinement's: refused, kept
+    assert main(["refine", "--steps", "6144", "--out", str(out)]) == 2
+    assert (out / "stage-1").exists() and "unrecorded" in capsys.readouterr().err
+
+
+def test_written_records_get_the_usual_file_mode(tmp_path):
+    import os
+    import stat
+
+    path = write_json(tmp_path / "r.json", {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask

@@ -73,6 +73,33 @@ def positive_int(text: str) -> int:
     return value
 
 
+def steps(text: str) -> int:
+    value = positive_int(text)
+    if value > 10**9:
+        raise argparse.ArgumentTypeError(f"expected at most 1000000000 steps, got {text!r}")
+    return value
+
+
+MAX_TASK_CHARS = 10_000  # a task is a paragraph: the reader takes seconds per 10 kB
+
+
+def task(text: str) -> str:
+    if len(text) > MAX_TASK_CHARS:
+        raise argparse.ArgumentTypeError(f"expected a task of at most {MAX_TASK_CHARS} "
+                                         f"characters, got {len(text)}")
+    return text
+
+
+def url(text: str) -> str:
+    from urllib.parse import urlparse
+
+    parsed = urlparse(text)
+    if parsed.scheme not in ("http", "https") or not parsed.netloc:
+        raise argparse.ArgumentTypeError(f"expected an http(s) URL like "
+                                         f"http://localhost:11434/v1, got {text!r}")
+    return text
+
+
 def non_negative_float(text: str) -> float:
     try:
         value = float(text)
@@ -188,11 +215,12 @@ def env_choice(args: argparse.Namespace, reading: bool = True,
 def llm_options(p: argparse.ArgumentParser) -> None:
     from avmc.experiments.spec import DEFAULT_TASK
 
-    p.add_argument("--task", default=DEFAULT_TASK, help="the task in natural language")
+    p.add_argument("--task", type=task, default=DEFAULT_TASK,
+                   help="the task in natural language")
     p.add_argument("--llm", choices=("offline", "openai"), default="offline",
                    help="advisor backend (default offline: rules + sentence encoder)")
     p.add_argument("--llm-model", default=None, help="chat model (default gpt-4o)")
-    p.add_argument("--llm-base-url", default=None,
+    p.add_argument("--llm-base-url", type=url, default=None,
                    help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1")
     p.add_argument("--llm-protocol", choices=("guidance", "classify"), default="guidance",
                    help="what the model writes: the whole Guidance, or only the task's "
@@ -207,7 +235,7 @@ def training_options(p: argparse.ArgumentParser, algo_default: str | None) -> No
     p.add_argument("--algo", choices=("ppo", "lyapunov-ppo"), default=algo_default,
                    help="the learner (default: the config file's, else "
                         f"{algo_default or 'ppo'})")
-    p.add_argument("--steps", type=positive_int, default=None,
+    p.add_argument("--steps", type=steps, default=None,
                    help="environment steps per run (default 300000)")
     p.add_argument("--config-file", default=None, help="TOML or YAML training overrides")
 

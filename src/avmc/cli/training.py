@@ -20,7 +20,7 @@ from avmc.cli.options import (
     training_options,
 )
 from avmc.control.configuration import DEFAULT_CONFIGURATION
-from avmc.errors import require_extras
+from avmc.errors import InputError, require_extras
 
 __all__ = ["add_commands"]
 
@@ -45,7 +45,7 @@ def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from avmc.experiments.jobs import read_result, run_jobs
+    from avmc.experiments.jobs import StudyInterrupted, read_result, run_jobs
     from avmc.experiments.runs import TrainRunJob
     from avmc.rl.config import build_config
     from avmc.rl.run import seed_folder
@@ -61,6 +61,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise UsageError("--out is required (or --resume RUNDIR)")
         chosen = seeds(args.seeds or ["0"])
         configs = [build_config({**overrides, "seed": s}, source) for s in chosen]
+        _refuse_a_run_inside_a_run(Path(args.out))
         root = out_dir(args.out, "run folder")
         folders = [seed_folder(root, s) for s in chosen]
     resume = args.resume is not None
@@ -75,8 +76,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         inference_threads()
     jobs = [TrainRunJob(str(folder), config.model_dump(mode="json"), resume)
             for folder, config in zip(folders, configs, strict=True)]
-    summary = run_jobs(jobs, root, "local" if args.jobs > 1 else "inline", args.jobs,
-                       log=lambda *_: None, skip_finished=False)
+    try:
+        summary = run_jobs(jobs, root, "local" if args.jobs > 1 else "inline", args.jobs,
+                           log=lambda *_: None, skip_finished=False)
+    except StudyInterrupted as err:  # the runs keep their checkpoints
+        raise KeyboardInterrupt(f"{err}".replace("rerun the same command to resume",
+                                                 f"continue with: avmc train --resume {root}")
+                                ) from None
     for job in jobs:
         result = read_result(root, job) if job.id in summary.done else None
         if result is not None:
@@ -84,6 +90,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         else:
             print(f"{job.run_dir}: failed: {_job_error(job)}", file=sys.stderr)
     return 0 if len(summary.done) == len(jobs) else 1
+
+
+def _refuse_a_run_inside_a_run(out: Path) -> None:
+    """``--out`` names the folder that holds the seed-N runs: not a run folder itself, nor a
+    folder inside one (``train --out RUN/seed-0`` would nest RUN/seed-0/seed-0)."""
+    for folder in (out, *out.resolve().parents):
+        if (folder / "config.json").exists():
+            raise UsageError(f"--out {out} is {'' if folder == out else 'inside '}the training "
+                             f"run {folder}; train into a new folder, or continue that run with "
+                             f"--resume {folder}")
 
 
 def _job_error(job) -> str:
@@ -103,10 +119,16 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if not args.task.strip():
         raise UsageError("--task must describe the task")
     advisor = make_advisor(args, config.env)  # fails here, before any work, without a key
+    existed = Path(args.out).exists()
     out = out_dir(args.out, "refinement folder")
     start = StageStart(args.start, args.start_trials, args.start_episodes)
-    results = refine(out, config, args.stages, args.task, advisor,
-                     eval_episodes=args.eval_episodes, eval_seed=args.seed, start=start)
+    try:
+        results = refine(out, config, args.stages, args.task, advisor,
+                         eval_episodes=args.eval_episodes, eval_seed=args.seed, start=start)
+    except InputError:
+        if not existed and not any(out.iterdir()):  # a refused refine leaves no folder
+            out.rmdir()
+        raise
     print(f"{len(results)} stages -> {out / 'refine.json'}")
     return 0
 

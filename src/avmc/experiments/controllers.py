@@ -53,7 +53,8 @@ class ResolvedController:
 def is_trained(name: str) -> bool:
     """Whether ``name`` points to a training run folder or a model file."""
     path = Path(name)
-    return name not in FIXED_CONTROLLERS and (path.is_dir() or path.suffix == ".zip")
+    return bool(name.strip()) and name not in FIXED_CONTROLLERS and (
+        path.is_dir() or path.suffix == ".zip")
 
 
 def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedController:
@@ -61,6 +62,9 @@ def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedCo
     or of a trained run's own settings; a trained run's configuration must match the chosen
     one, if any."""
     choice = choice or EnvChoice()
+    if not name.strip():
+        raise InputError("no controller named: give hand-tuned, best-fixed, a fixed-gain JSON "
+                         "file or a training run folder / model .zip")
     if not is_trained(name):
         env = choice.apply()
         factory, described = fixed_gain_factory(name, env)

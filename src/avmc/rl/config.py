@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -20,6 +20,9 @@ __all__ = ["Algorithm", "TrainConfig", "build_config", "initial_action", "read_o
 Algorithm = Literal["ppo", "lyapunov-ppo"]
 
 
+MAX_TOTAL_STEPS = 10**9  # days of training on this machine per run: more is a typo
+
+
 class TrainConfig(BaseModel):
     """Everything a training run depends on (written to the run folder as config.json)."""
 
@@ -27,7 +30,7 @@ class TrainConfig(BaseModel):
 
     algo: Algorithm = "ppo"
     env: EnvConfig = EnvConfig()
-    total_steps: int = Field(300_000, ge=1)  # 500 episodes x 600 steps
+    total_steps: int = Field(300_000, ge=1, le=MAX_TOTAL_STEPS)  # 500 episodes x 600 steps
     seed: int = Field(0, ge=0)
     # PPO, the paper's Table 1; "rollout_steps" is per update, whatever the number of envs.
     learning_rate: float = Field(3e-4, gt=0)
@@ -39,7 +42,7 @@ class TrainConfig(BaseModel):
     rollout_steps: int = Field(2048, ge=1)
     batch_size: int = Field(256, ge=1)
     n_epochs: int = Field(10, ge=1)
-    hidden_units: tuple[int, ...] = (128, 128)
+    hidden_units: tuple[Annotated[int, Field(ge=1)], ...] = Field((128, 128), min_length=1)
     ent_coef: float = Field(0.0, ge=0)
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
