@@ -1,0 +1,68 @@
+"""A probe of the command line: classes of bad input (Reliability II), each answered with one
+line on stderr and exit status 2, no traceback, no secret in any stream or file (in any form),
+and no file left half-written."""
+
+import json
+
+import pytest
+
+from avmc.cli import main
+
+KEY = 'sk-"q"\\b\\s-PROBE4242'
+
+
+def _with(path, content, argv):
+    """Write ``content`` to ``path`` (its folder made), then the arguments."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    return argv
+
+
+def _files(root):
+    return [p for p in root.rglob("*") if p.is_file()]
+
+
+CASES = {
+    "nested gain file": lambda d: _with(d / "g.json", "[" * 100_000 + "]" * 100_000, [
+        "eval", "--controller", str(d / "g.json"), "--out", str(d / "o")]),
+    "binary config": lambda d: _with(d / "c.toml", b"\xff\x00", [
+        "train", "--config-file", str(d / "c.toml"), "--out", str(d / "o")]),
+    "env as a string": lambda d: _with(d / "c.toml", 'env = "E"', [
+        "train", "--config-file", str(d / "c.toml"), "--out", str(d / "o")]),
+    "duplicate yaml": lambda d: _with(d / "c.yaml", "seed: 1\nseed: 2\n", [
+        "train", "--config-file", str(d / "c.yaml"), "--out", str(d / "o")]),
+    "config is a folder": lambda d: ["train", "--config-file", str(d), "--out", str(d / "o")],
+    "seeds too many": lambda d: ["train", "--seeds", "0-100000", "--out", str(d / "o")],
+    "seeds backwards": lambda d: ["train", "--seeds", "5-3", "--out", str(d / "o")],
+    "seed too large": lambda d: ["train", "--seeds", "4294967296", "--out", str(d / "o")],
+    "steps too many": lambda d: ["train", "--steps", "1000000000000", "--out", str(d / "o")],
+    "unknown option": lambda d: ["eval", "--bogus", "--out", str(d / "o")],
+    "unknown command option": lambda d: ["--bogus"],
+    "empty controller": lambda d: ["eval", "--controller", "", "--out", str(d / "o")],
+    "no such controller": lambda d: ["eval", "--controller", str(d / "nothing.json"),
+                                     "--out", str(d / "o")],
+    "bad url": lambda d: ["advise", "--llm-base-url", "not-a-url"],
+    "huge task": lambda d: ["advise", "--task", "reach " * 5000],
+    "unreachable ray": lambda d: ["reproduce", "--executor", "ray", "--ray-address",
+                                  "127.0.0.1:1", "--out", str(d / "o")],
+    "short key": lambda d: ["advise", "--llm", "openai", "--task", "reach"],
+    "bad curve rows": lambda d: _with(d / "run" / "curve.csv", "episode,timesteps\nx,y\n", [
+        "plot", "curves", str(d / "run"), "--out", str(d / "c.png")]),
+}
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_bad_input_is_one_line_and_leaves_nothing_behind(case, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("OPENAI_API_KEY", "abc" if case == "short key" else KEY)
+    monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))
+    argv = CASES[case](tmp_path)
+    status = main(argv)
+    out = capsys.readouterr()
+    lines = out.err.strip().splitlines()
+    assert status == 2 and len(lines) == 1 and lines[0].startswith("avmc: error: "), out.err
+    assert "Traceback" not in out.err
+    forms = (KEY, json.dumps(KEY)[1:-1], "PROBE4242")
+    written = "\n".join(p.read_text(errors="ignore") for p in _files(tmp_path))
+    for form in forms:
+        assert form not in out.out and form not in out.err and form not in written
+    assert not [p for p in _files(tmp_path) if p.name.endswith((".tmp", ".partial"))]
