@@ -46,6 +46,14 @@ CASES = {
     "unreachable ray": lambda d: ["reproduce", "--executor", "ray", "--ray-address",
                                   "127.0.0.1:1", "--out", str(d / "o")],
     "short key": lambda d: ["advise", "--llm", "openai", "--task", "reach"],
+    "null gain": lambda d: _with(d / "g.json", '{"configuration": "E", "gains": {"Kp_E": null, '
+                                               '"Kd_E": 40}}', [
+        "eval", "--controller", str(d / "g.json"), "--nodes", "E", "--out", str(d / "o")]),
+    "boolean gain": lambda d: _with(d / "g.json", '{"configuration": "E", "gains": {"Kp_E": '
+                                                  'true, "Kd_E": 40}}', [
+        "eval", "--controller", str(d / "g.json"), "--nodes", "E", "--out", str(d / "o")]),
+    "dangling link out": lambda d: (d / "link").symlink_to(d / "nowhere" / "x") or [
+        "eval", "--episodes", "1", "--out", str(d / "link")],
     "bad curve rows": lambda d: _with(d / "run" / "curve.csv", "episode,timesteps\nx,y\n", [
         "plot", "curves", str(d / "run"), "--out", str(d / "c.png")]),
 }

@@ -20,6 +20,7 @@ A gain file is JSON with ``"configuration"`` and either ``"gains"`` (SI units, n
 from __future__ import annotations
 
 import hashlib
+import json
 from importlib import resources
 from pathlib import Path
 
@@ -117,12 +118,18 @@ def fixed_gain_action(record: dict, box: GainBox, name: str = "gain file") -> np
         gains = record["gains"]
         if not isinstance(gains, dict) or set(gains) != set(names):
             raise InputError(f"{name}: gains must give exactly {', '.join(names)}")
+        for key in names:  # a number each: not null, not true/false, not text
+            if isinstance(gains[key], bool) or not isinstance(gains[key], int | float):
+                raise InputError(f"{name}: gain {key} must be a number, got "
+                                 f"{json.dumps(gains[key])}")
         try:
             values = np.array([float(gains[n]) for n in names])
             return box.to_action(box.split(values))
         except (TypeError, ValueError) as err:
             raise InputError(f"{name}: {err}") from None
     action = record.get("action")
+    if isinstance(action, list) and any(isinstance(a, bool) for a in action):
+        raise InputError(f"{name}: action must be {box.action_dim} numbers, not true/false")
     try:
         action = np.asarray(action, dtype=float)
     except (TypeError, ValueError):

@@ -246,6 +246,8 @@ def _check_writable(folder: Path, what: str) -> None:
 def prepare_output_dir(path: Path, what: str = "output folder") -> Path:
     """Create ``path`` (and parents) and check it can be written, before any work starts."""
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise InputError(f"{what} {path} is a link to {os.readlink(path)}, which does not exist")
     if path.exists() and not path.is_dir():
         raise InputError(f"{what} {path} exists and is not a folder")
     try:
