@@ -118,8 +118,8 @@ def fixed_gain_action(record: dict, box: GainBox, name: str = "gain file") -> np
         gains = record["gains"]
         if not isinstance(gains, dict) or set(gains) != set(names):
             raise InputError(f"{name}: gains must give exactly {', '.join(names)}")
-        for key in names:  # a number each: not null, not true/false, not text
-            if isinstance(gains[key], bool) or not isinstance(gains[key], int | float):
+        for key in names:  # a number each (or its text): not null, not true/false
+            if isinstance(gains[key], bool) or not isinstance(gains[key], int | float | str):
                 raise InputError(f"{name}: gain {key} must be a number, got "
                                  f"{json.dumps(gains[key])}")
         try:
