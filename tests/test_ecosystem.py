@@ -256,3 +256,44 @@ def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
         head.wait(timeout=60)
         log.close()
         shutil.rmtree(sessions, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
+    """A real virtualenv with the base package only (no extras, no torch): every command
+    either works or is one line naming its extra, exit 2; reproduce stops at once."""
+    import os
+    import time
+
+    root = Path(__file__).resolve().parents[1]
+    venv = tmp_path / "base"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    subprocess.run([str(venv / "bin" / "pip"), "install", "--quiet", "-e", str(root)],
+                   check=True, capture_output=True, timeout=600)
+    avmc_bin = str(venv / "bin" / "avmc")
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    out = tmp_path / "out"
+    works = [["eval", "--episodes", "1", "--out", str(out / "eval")], ["--version"],
+             ["sweep", "--reading", "literal", "--episodes", "1", "--out", str(out / "sweep")]]
+    named = [["train", "--steps", "100", "--out", str(out / "t")],
+             ["refine", "--out", str(out / "r")], ["tune-baseline", "--out", str(out / "tb")],
+             ["schedule", "--out", str(out / "s")], ["advise"],
+             ["certify", "--controller", str(out), "--out", str(out / "c")],
+             ["render", "--out", str(out / "v.mp4")],
+             ["robustness", "--out", str(out / "rb")],
+             ["plot", "curves", str(out), "--out", str(out / "c.png")],
+             ["shaped-optimum", "--out", str(out / "so")],
+             ["reproduce", "--scale", "smoke", "--out", str(out / "study")]]
+    for argv in works:
+        done = subprocess.run([avmc_bin, *argv], capture_output=True, text=True, env=env,
+                              timeout=300)
+        assert done.returncode == 0, (argv, done.stderr)
+    for argv in named:
+        start = time.monotonic()
+        done = subprocess.run([avmc_bin, *argv], capture_output=True, text=True, env=env,
+                              timeout=120)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(lines) == 1, (argv, done.stderr)
+        assert "pip install 'avmc[" in lines[0], (argv, lines)
+        assert time.monotonic() - start < 60
+    assert not (out / "study").exists()
