@@ -449,3 +449,27 @@ def test_written_records_get_the_usual_file_mode(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+
+
+def test_a_study_with_failed_jobs_says_so_in_its_report_and_exit_status(tmp_path, monkeypatch,
+                                                                        capsys):
+    from avmc.experiments import reproduce as reproduce_module
+    from avmc.experiments.jobs import RunSummary, job_dir
+    from avmc.experiments.report import write_report
+    from avmc.experiments.study import SCALES, Study
+
+    study = Study(SCALES["smoke"])
+    failed = study.videos()[0].id
+    write_json(job_dir(tmp_path, failed) / "error.json", {"id": failed, "error": "FatalError"})
+    summary = RunSummary(failed=[failed], blocked=["eval/x"])
+    report = write_report(tmp_path, study, summary, 1.0).read_text()
+    assert report.splitlines()[2].startswith("**Incomplete: 1 jobs failed and 1 were blocked")
+
+    def fake_reproduce(out, study, *args, **kwargs):
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "study.json", {"jobs": summary.__dict__})
+        return (out / "REPORT.md")
+
+    monkeypatch.setattr(reproduce_module, "reproduce", fake_reproduce)
+    assert main(["reproduce", "--scale", "smoke", "--out", str(tmp_path / "s")]) == 1
+    assert "1 jobs failed" in capsys.readouterr().err
