@@ -83,7 +83,8 @@ def cmd_shaped_optimum(args: argparse.Namespace) -> int:
     call = make_advisor(args, env).advise(args.task, None, 1)
     out = out_dir(args.out)
     record = diagnose_guidance(call.parsed(), env, args.trials, args.episodes_per_trial,
-                               args.episodes, search_seed=args.seed + 1, eval_seed=args.seed)
+                               args.episodes, search_seed=args.seed + 1, eval_seed=args.seed,
+                               log=print)
     record["task"] = args.task
     path = write_json(out / "optimum.json", record)
     print(f"{env.configuration}, {args.episodes} held-out episodes; R^LLM under Stage 1's "
@@ -184,6 +185,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for name in names:
         sweeps[name] = fixed_gain_sweep(name, args.episodes)
         write_json(out / f"sweep-{name}.json", sweeps[name].model_dump())
+        print(f"{name}: swept ({time.perf_counter() - start:.0f} s)")
     path = write_text(out / "mechanism.md", "\n".join(sweep_table(sweeps)) + "\n")
     print(f"{len(names)} readings x {args.episodes} episodes per cell in "
           f"{time.perf_counter() - start:.0f} s -> {path}")
