@@ -190,6 +190,7 @@ def test_every_option_has_help():
 BLOCKER = Path(__file__).with_name("without_extras.py")
 
 
+@pytest.mark.slow  # eleven interpreters: the development loop has the probe instead
 @pytest.mark.parametrize("argv", [
     ["train", "--steps", "100"], ["refine", "--steps", "100"], ["tune-baseline"],
     ["schedule"], ["robustness", "--episodes", "1"], ["render"], ["advise"],
