@@ -557,3 +557,14 @@ def test_the_classify_protocol_maps_a_one_word_answer_to_a_guidance(chat):
     later = advisor.advise("another task", feedback, 2)  # a prose answer is retried
     assert later.attempts == 2 and later.parsed().labels == answer["labels"]
     assert later.parsed().priorities["efficiency"] == 0.6
+
+
+def test_the_outside_style_split_is_labelled_and_never_trained_on():
+    from avmc.llm.corpus import OUTSIDE, PRIORITIES, handwritten_training, load, training_corpus
+
+    texts, pairs = load(OUTSIDE[0]), load(OUTSIDE[1])
+    assert len(texts) >= 100 and len(pairs) >= 20
+    assert {t["label"] for t in texts} == set(PRIORITIES)
+    assert len({t["text"] for t in texts}) == len(texts)
+    seen = {t["text"] for t in handwritten_training() + training_corpus()}
+    assert not seen & ({t["text"] for t in texts} | {p[k] for p in pairs for k in p})

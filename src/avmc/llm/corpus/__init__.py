@@ -15,6 +15,10 @@ Each line of a ``.jsonl`` set is a JSON object:
   weighted by repetition, the weight chosen by leave-one-set-out cross-validation).
 * ``test3.jsonl`` (60) and ``test3_pairs.jsonl`` (20): written before today's reader was
   trained, never trained or tuned on: its test split.
+* ``test4.jsonl`` (109) and ``test4_pairs.jsonl`` (20): styles the generator and the earlier
+  splits do not use (operator notes, rambling requests, questions, lists, passing hazards,
+  numbers with units, concessions, self-corrections, yielding, harmless contact), written
+  before any change for the outside-texts gap; never trained or tuned on (:data:`OUTSIDE`).
 
 The label is the dominant priority: ``safety`` (the obstacle, people, damage), ``compliance``
 (smooth, soft, no oscillation or rigidity) or ``efficiency`` (speed, time, accuracy).
@@ -27,8 +31,8 @@ from importlib import resources
 
 import numpy as np
 
-__all__ = ["CLASSES", "HANDWRITTEN", "PRIORITIES", "TEST", "clause_corpus", "handwritten_training",
-           "load", "pair_texts", "training_corpus"]
+__all__ = ["CLASSES", "HANDWRITTEN", "OUTSIDE", "PRIORITIES", "TEST", "clause_corpus",
+           "handwritten_training", "load", "pair_texts", "training_corpus"]
 
 # the task-level cues a text ranks (Sec. 2.3); the behaviour labels are llm/guidance.LABELS
 PRIORITIES = ("safety", "compliance", "efficiency")
@@ -36,6 +40,7 @@ CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"))
 TEST = ("test3", "test3_pairs")
+OUTSIDE = ("test4", "test4_pairs")  # the outside-style split (docs/advisor.md)
 
 OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop", "lab flask",
            "ceramic bowl", "test tube rack", "fixture", "drone", "sample holder", "screen",
