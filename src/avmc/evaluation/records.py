@@ -19,7 +19,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,6 @@ __all__ = [
     "read_json",
     "read_learning_curve",
     "redact",
-    "redact_values",
     "to_json",
     "write_csv_rows",
     "write_json",
@@ -74,29 +73,21 @@ def redact(text: str) -> str:
     return text
 
 
-def redact_values(value: Any) -> Any:
-    """A copy of a JSON-like record with every secret redacted in its strings (keys too)."""
-    if isinstance(value, str):
-        return redact(value)
-    if isinstance(value, dict):
-        return {redact_values(k) if isinstance(k, str) else k: redact_values(v)
-                for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [redact_values(v) for v in value]
-    return value
-
-
 # ----------------------------------------------------------------------------- JSON
-def _finite(value: Any) -> Any:
-    """A copy with NaN/inf floats as None and numpy scalars/arrays as Python values."""
+def _plain(value: Any, text: Callable[[str], str] = str) -> Any:
+    """A copy with NaN/inf floats as None, numpy scalars/arrays as Python values and ``text``
+    applied to every string, keys too (:func:`redact`: secrets gone before encoding, where an
+    escape could hide them from a redaction of the encoded text)."""
     if isinstance(value, dict):
-        return {str(k): _finite(v) for k, v in value.items()}
+        return {text(str(k)): _plain(v, text) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
+        return [_plain(v, text) for v in value]
     if isinstance(value, np.ndarray):
-        return _finite(value.tolist())
+        return _plain(value.tolist(), text)
     if isinstance(value, np.generic):
         value = value.item()
+    if isinstance(value, str):
+        return text(value)
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
@@ -104,7 +95,7 @@ def _finite(value: Any) -> Any:
 
 def to_json(record: Any, indent: int | None = 2) -> str:
     """Strict JSON text of ``record`` (non-finite numbers as null), secrets redacted."""
-    record = redact_values(_finite(record)) if _secrets() else _finite(record)
+    record = _plain(record, redact if _secrets() else str)
     return redact(json.dumps(record, indent=indent, allow_nan=False))
 
 

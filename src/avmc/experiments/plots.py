@@ -19,6 +19,7 @@ from avmc.errors import InputError
 from avmc.evaluation.records import read_json, read_learning_curve
 from avmc.evaluation.stats import Summary, column_mean_ci
 from avmc.experiments.spec import CONFIGURATIONS, HEATMAP_CONFIGURATION, STAGES
+from avmc.rl.run import run_folders
 
 if TYPE_CHECKING:
     from avmc.experiments.results import Results
@@ -74,22 +75,6 @@ def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarr
     return out
 
 
-def seed_folders(run: Path, holding: str = "curve.csv") -> list[Path]:
-    """A run folder itself (or a study job's run, a refinement's last stage), or its seed-N
-    folders, that hold ``holding``."""
-    from avmc.rl.run import run_folder
-    from avmc.rl.run import seed_folders as seeds
-
-    run = run_folder(Path(run))
-    if (run / holding).exists():
-        return [run]
-    folders = seeds(run, holding)
-    if not folders:
-        what = "learning curve" if holding == "curve.csv" else "record of updates"
-        raise InputError(f"{run} holds no {what} ({holding})")
-    return folders
-
-
 def _label(folder: Path) -> str:
     config = read_json(folder / "config.json", "run config")
     return f"{config['algo']} {config['env']['configuration']}"
@@ -115,7 +100,7 @@ def plot_learning_curves(runs: list[Path], out: Path, n_bins: int = 30) -> Path:
     """Return, final error and peak F_rep against steps; one line per algorithm/configuration."""
     groups: dict[str, list[dict[str, np.ndarray]]] = {}
     for run in runs:
-        for folder in seed_folders(Path(run)):
+        for folder in run_folders(Path(run), "curve.csv"):
             groups.setdefault(_label(folder), []).append(_curve(folder))
     max_steps = max(c["timesteps"].max() for curves in groups.values() for c in curves)
     edges = np.linspace(0, max_steps, n_bins + 1)
@@ -151,7 +136,7 @@ def plot_actions(runs: list[Path], out: Path) -> Path:
     variance; one line per algorithm/configuration."""
     groups: dict[str, list[dict[str, np.ndarray]]] = {}
     for run in runs:
-        for folder in seed_folders(Path(run), "updates.csv"):
+        for folder in run_folders(Path(run), "updates.csv"):
             groups.setdefault(_label(folder), []).append(_updates(folder))
     names = sorted({k[: -len("_mean")] for curves in groups.values() for c in curves
                     for k in c if k.endswith("_mean")},

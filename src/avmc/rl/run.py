@@ -90,16 +90,19 @@ def run_folder(path: Path) -> Path:
     return path
 
 
-def run_folders(path: Path) -> list[Path]:
-    """Run folders (or model files) of a trained controller: ``path`` itself (a run, a model
-    file, a study's job folder or a refinement), or its seed-N folders that hold one."""
+def run_folders(path: Path, holding: str = MODEL_FILE) -> list[Path]:
+    """The run folders ``path`` names that hold ``holding`` (a finished policy by default):
+    ``path`` itself (a run, a model file, a study's job folder, a refinement), or its seed-N
+    runs."""
     path = Path(path)
-    if path.is_dir() and not (run_folder(path) / MODEL_FILE).exists():
-        seeds = seed_folders(path)
-        if not seeds:
-            raise InputError(f"{path} holds no trained policy ({MODEL_FILE}) yet")
-        return seeds
-    return [run_folder(path)]
+    if (run_folder(path) / holding).exists() or (holding == MODEL_FILE and not path.is_dir()):
+        return [run_folder(path)]
+    seeds = seed_folders(path, holding)
+    if not seeds:
+        what = {MODEL_FILE: "trained policy", "curve.csv": "learning curve",
+                "updates.csv": "record of updates"}.get(holding, holding)
+        raise InputError(f"{path} holds no {what} ({holding}) yet")
+    return seeds
 
 
 def _model_file(path: Path) -> Path:
