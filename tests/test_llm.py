@@ -230,6 +230,25 @@ def test_schema_export_names_the_fields():
 
 
 # ----------------------------------------------------------------------------- offline advisor
+def test_numpy_encoder_is_the_sentence_transformers_model():
+    """Eq. 10's encoder, written in NumPy, gives sentence-transformers' embeddings (float32
+    rounding apart) on short, long (truncated at 256 tokens) and odd texts."""
+    sentence_transformers = pytest.importorskip("sentence_transformers")
+    from avmc.llm.encoder import MAX_TOKENS, embed, model_dir
+
+    texts = ["Be careful near the vase.", "tgt next to glass. no contact.", "Hurry!!",
+             "Ünïcödé — naïve café, 12 N max", " ".join(["keep the force low"] * 120),
+             "a", "Speed matters, but safety matters more."]
+    reference = sentence_transformers.SentenceTransformer(
+        str(model_dir()), device="cpu", local_files_only=True)
+    assert reference.max_seq_length == MAX_TOKENS
+    want = reference.encode(texts, normalize_embeddings=True, show_progress_bar=False)
+    got = embed(texts)
+    assert got.shape == want.shape == (len(texts), 384)
+    assert np.abs(got - want).max() < 1e-5
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
+
+
 def test_encoder_orders_priorities_sensibly():
     advisor = OfflineAdvisor(LIMITS)
     fragile = advisor.advise("the obstacle is fragile — never press on it", None, 1).parsed()
@@ -568,3 +587,21 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
     assert len({t["text"] for t in texts}) == len(texts)
     seen = {t["text"] for t in handwritten_training() + training_corpus()}
     assert not seen & ({t["text"] for t in texts} | {p[k] for p in pairs for k in p})
+
+
+def test_advise_json_cold_prints_only_the_guidance_without_torch():
+    """A cold `avmc advise --json`: the Guidance alone on stdout, nothing on stderr (no
+    progress bar), and neither torch nor transformers imported (the reason it takes ~1 s)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from avmc.cli import main; code = main(['advise', '--task', "
+            "'keep away from the vase', '--llm', 'offline', '--json']); "
+            "print(sorted(m for m in ('torch', 'transformers', 'sentence_transformers') "
+            "if m in sys.modules), file=sys.stderr); sys.exit(code)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.strip() == "[]"
+    guidance = json.loads(done.stdout)
+    assert guidance["priorities"]["safety"] == max(guidance["priorities"].values())

@@ -37,7 +37,7 @@ __version__ = "0.1.0"
 
 ENV_ID = "avmc/PandaReach-v1"
 
-# name -> module, for what is imported on first use (torch, sentence-transformers)
+# name -> module, for what is imported on first use (torch, the sentence encoder)
 _LAZY = {
     "TrainConfig": "avmc.rl.config",
     "train_run": "avmc.rl.train",
