@@ -50,8 +50,32 @@ def cmd_advise(args: argparse.Namespace) -> int:
         print(f"thresholds: {guidance.thresholds.model_dump()}")
         print(redact(f"rationale: {guidance.rationale}"))
         if args.explain:
-            print(to_json(call.explanation))
+            print(redact("\n".join(explanation_lines(call.explanation))))
     return 0
+
+
+def explanation_lines(explanation: dict | None) -> list[str]:
+    """``--explain`` for a reader: each clause's reading and weight, the weighted evidence
+    that ranked the priorities, the thresholds the text states, the rule of each label."""
+    if not explanation:
+        return ["explanation: none (the answer came from the cache or a model)"]
+    lines = [f"priorities from: {explanation.get('priority_source')}"]
+    reading = explanation.get("reading") or {}
+    if reading.get("clauses"):
+        lines.append("clauses (weight, read as, p, why):")
+        for c in reading["clauses"]:
+            why = "; ".join(c.get("markers", [])) or "plain"
+            lines.append(f"  {c['weight']:>5.2f}  {c['read_as']:<12} {c['p']:.2f}  "
+                         f"{c['clause']!r}  [{why}]")
+        evidence = ", ".join(f"{k} {v:+.2f}" for k, v in reading.get("evidence", {}).items())
+        lines.append(f"ranking (weighted asked minus dismissed): {evidence} -> "
+                     f"{reading.get('note', '')}")
+    stated = explanation.get("stated_thresholds") or []
+    lines.append("stated thresholds: " + (", ".join(
+        f"{t['name']} = {t['value']:g} ({t['phrase']!r})" for t in stated) or "none"))
+    for label, rule in (explanation.get("rules") or {}).items():
+        lines.append(f"{label}: {rule}")
+    return lines
 
 
 def _advise_batch(args: argparse.Namespace, advisor, feedback, stage: int) -> int:

@@ -38,12 +38,14 @@ from avmc.llm.guidance import (
     guidance_from_answer,
     guidance_json_schema,
 )
+from avmc.llm.quantities import stated_thresholds, strictest
 
 __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LABEL",
            "default_cache_dir", "DEFAULT_MODEL", "HOLD_FRACTION", "load_prompt", "make_advisor",
            "OfflineAdvisor", "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
 
-PROMPT_VERSION = "advisor-v2"  # v2: the Guidance decides Stage 1's start
+# v2: the Guidance decides Stage 1's start; v3: thresholds the task states with units
+PROMPT_VERSION = "advisor-v3"
 OFFLINE_MODEL = "rules+reader(all-MiniLM-L6-v2)"
 PRIORITY_FLOOR = 0.02  # a priority of 0 (--priority safety) would put a threshold at infinity
 DEFAULT_MODEL = "gpt-4o"
@@ -117,8 +119,10 @@ def build_messages(task: str, feedback: Feedback | None, stage: int,
     (the model writes the whole Guidance) or ``classify`` (it names the task's priority and
     the labels it sees; the offline rules make the Guidance)."""
     previous = feedback.previous.model_dump_json() if feedback and feedback.previous else "none"
+    stated = "; ".join(f"{s.name} = {s.value:g} (\"{s.phrase}\")"
+                       for s in strictest(stated_thresholds(task)).values()) or "none"
     user = load_prompt("user", protocol).format(
-        task=task.strip(), stage=stage,
+        task=task.strip(), stage=stage, stated=stated,
         feedback=feedback.text() if feedback is not None else "none yet (first stage)",
         previous_guidance=previous,
     )
@@ -260,6 +264,9 @@ class OfflineAdvisor:
         thresholds = Thresholds(stiffness_n_per_m=STIFFNESS_AT_EQUAL_N_PER_M / scale("compliance"),
                                 force_n=20.0 / scale("safety"),
                                 time_s=min(0.5 / scale("efficiency"), LATEST_ARRIVAL_S))
+        # a threshold the task states with a unit ("at most 10 N") replaces the cue's
+        stated = strictest(stated_thresholds(task))
+        thresholds = thresholds.model_copy(update={n: t.value for n, t in stated.items()})
         weights = {label: BASE_WEIGHT * n * cues[CUE_OF_LABEL[label]] for label in LABELS}
         weights["inefficient"] = max(weights["inefficient"], ARRIVAL_WEIGHT)
         rules: dict[str, str] = {}
@@ -301,10 +308,14 @@ class OfflineAdvisor:
                "llm": (reading or {}).get("note", "named by the model")}[source]
         rationale = (f"priorities {', '.join(f'{k} {v:.2f}' for k, v in cues.items())} "
                      f"({why}); labels {', '.join(present) or 'none'}")
+        if stated:
+            rationale += "; stated: " + ", ".join(f"{n} {t.value:g} ({t.phrase!r})"
+                                                  for n, t in stated.items())
         guidance = Guidance(labels=labels, weights=weights, thresholds=thresholds,
                             gain_priors=GainPriors(), rationale=rationale,
                             priorities=cues, priority_source=source)
         return guidance, {"cue_priorities": cues, "priority_source": source, "reading": reading,
+                          "stated_thresholds": [asdict(t) for t in stated.values()],
                           "rules": rules}
 
 

@@ -2,27 +2,31 @@
 
 Eq. 10 embeds the task, z = Enc(T) (all-MiniLM-L6-v2, ``llm/encoder.py``). One mean-pooled
 vector carries the topic of a text, not its polarity ("speed does not matter" lies next to
-"speed matters"), and a text often states its priority in one clause and dismisses another in
-the next. So the reader has two stages, both multinomial logistic regressions on the encoder's
-embeddings, trained on the project's corpus (``llm/corpus``: generated texts and the
-hand-written sets already read as tests) by ``avmc train-reader``:
+"speed matters"), and people rank their wishes with the structure of a sentence ("X would be
+nice, but Y"; "go fast. Actually, no: ..."). So the reader reads clauses and lets the
+structure rank them, in three steps:
 
-1. every clause of the text (split at sentence ends, ",", ";", ":" and "but", "however", "so",
-   "though", "as long as", ...) is read as asking for a priority (``safety+``), dismissing one
-   (``safety-``) or neither (``neutral``);
-2. the text's class (safety, compliance, efficiency or ``balanced``: no priority stated) comes
-   from its whole embedding and the clauses' readings: per priority, asked minus dismissed,
-   summed over the clauses, in the first and in the last clause.
+1. ``llm/discourse.py`` splits the text into clauses and weighs each by its discourse markers
+   (a contrast outranks what came before, a correction withdraws it, a hedge or a conceded
+   clause counts less, emphasis and a condition more);
+2. each clause's embedding is read as a **topic** (safety, compliance, efficiency or neutral)
+   times a **polarity** (asks for it or dismisses it; from the embedding and a few polarity
+   words, learnt across topics so "acceptable" dismisses speed as it dismisses contact);
+   a clause stating a threshold with a unit ("under 5 N") asks for its priority;
+3. the text's class (safety, compliance, efficiency or ``balanced``: no priority stated) is a
+   logistic regression on the weighted sum of the clauses' asked-minus-dismissed readings and
+   their class probabilities: the ranking is the weighted evidence (``Reading.evidence``).
 
-The reading is **unsure** when the top class is ``balanced`` or its probability is below
-``CONFIDENT``; the advisor then uses equal priorities, the documented neutral baseline, and
-says why. The weights ship with the package (``reader.npz``, a few hundred kB); their accuracy
-on held-out text is in docs/advisor.md.
+Both learnt stages are multinomial logistic regressions trained on the project's corpus
+(``llm/corpus``: generated clauses and texts, and the hand-written sets already read as
+tests) by ``avmc train-reader``. The reading is **unsure** when the top class is ``balanced``
+or its probability is below ``CONFIDENT``; the advisor then uses equal priorities, the
+documented neutral baseline, and says why. The weights ship with the package (``reader.npz``,
+about 10 kB); their accuracy on held-out text is in docs/advisor.md.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
@@ -31,7 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from avmc.errors import InputError
+from avmc.llm import discourse
 from avmc.llm.corpus import CLASSES, PRIORITIES
+from avmc.llm.quantities import stated_thresholds
 
 __all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
            "cross_validate_reader", "load_reader", "reader_scores", "save_weights",
@@ -40,15 +46,30 @@ __all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
 CLAUSE_CLASSES = (*[f"{c}+" for c in PRIORITIES], *[f"{c}-" for c in PRIORITIES], "neutral")
 CONFIDENT = 0.4  # below this the reader says it is unsure (chosen on the validation split)
 WEIGHTS_FILE = "reader.npz"
-_SPLIT = re.compile(
-    r"[.;!?:,]+|\s+\b(?:but|however|so|while|whereas|though|although|as long as|unless|yet|"
-    r"even if|even though)\b", re.IGNORECASE)
+# the discourse-weighted clause readings enter the text stage this much larger than the unit
+# embedding's coordinates, so the L2 penalty lets them decide where they are clear
+DISCOURSE_SCALE = 4.0
+CUE_SCALE = 0.3  # a polarity cue's feature, against the unit embedding's coordinates
+# a stated threshold is evidence for its priority ("under 5 N": safety)
+EVIDENCE_OF_THRESHOLD = {"force_n": "safety", "stiffness_n_per_m": "compliance",
+                         "speed_m_s": "compliance", "time_s": "efficiency"}
 
 
 def clauses(text: str) -> list[str]:
-    """The clauses of a task description (at least one)."""
-    parts = [p.strip(" ,") for p in _SPLIT.split(text) if p]
-    return [p for p in parts if len(p) > 2] or [text.strip()]
+    """The clauses of a task description (at least one), ``llm/discourse.py``."""
+    return [c.text for c in discourse.clauses(text)]
+
+
+def clause_features(embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
+    """A clause as the clause stage sees it: its embedding and its polarity cues."""
+    cues = np.array([discourse.polarity_cues(t) for t in texts]).reshape(len(texts), -1)
+    return np.hstack([embeddings, CUE_SCALE * cues])
+
+
+def stated_evidence(text: str) -> np.ndarray:
+    """Per priority, 1 where the text states a threshold of it with a number and unit."""
+    named = {EVIDENCE_OF_THRESHOLD[s.name] for s in stated_thresholds(text)}
+    return np.array([float(c in named) for c in PRIORITIES])
 
 
 @dataclass(frozen=True)
@@ -61,6 +82,8 @@ class Reading:
     unsure: bool
     probabilities: dict[str, float]  # every class, as the reader gave them
     clauses: list[dict] = field(default_factory=list)  # each clause and how it was read
+    # per priority, asked minus dismissed over the clauses, weighted by discourse: the ranking
+    evidence: dict[str, float] = field(default_factory=dict)
     note: str = ""
 
 
@@ -98,23 +121,40 @@ class TaskReader:
     def __init__(self, weights: dict[str, np.ndarray]) -> None:
         self.w = {k: np.asarray(v) for k, v in weights.items()}
 
-    def _clause_probabilities(self, embeddings: np.ndarray) -> np.ndarray:
-        return _softmax(embeddings @ self.w["clause_w"].T + self.w["clause_b"])
+    def _clause_probabilities(self, embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
+        """(n, 7) over CLAUSE_CLASSES: the topic (a priority or neutral, from the embedding)
+        times the polarity (asks or dismisses, from the embedding and the polarity cues)."""
+        topic = _softmax(embeddings @ self.w["topic_w"].T + self.w["topic_b"])
+        polarity = _softmax(clause_features(embeddings, texts) @ self.w["polarity_w"].T
+                            + self.w["polarity_b"])
+        k = len(PRIORITIES)
+        return np.hstack([topic[:, :k] * polarity[:, :1], topic[:, :k] * polarity[:, 1:],
+                          topic[:, k:]])
 
-    def features(self, texts: list[str]) -> tuple[np.ndarray, list[list[str]], np.ndarray]:
+    def features(self, texts: list[str]
+                 ) -> tuple[np.ndarray, list[list[discourse.Clause]], np.ndarray]:
+        """The text stage's inputs (one row per text: the discourse-weighted clause readings,
+        asked minus dismissed per priority, and their class probabilities; the priorities
+        whose thresholds it states), the weighed clauses and each clause's probabilities."""
         from avmc.llm.encoder import embed
 
-        split = [clauses(t) for t in texts]
-        flat = [c for parts in split for c in parts]
-        vectors = embed(list(texts) + flat)
-        whole, per_clause = vectors[: len(texts)], self._clause_probabilities(vectors[len(texts):])
+        split = [discourse.weigh(discourse.clauses(t)) for t in texts]
+        flat = [c.text for parts in split for c in parts]
+        per_clause = self._clause_probabilities(embed(flat), flat)
         rows, k = [], 0
-        for parts in split:
+        for text, parts in zip(texts, split, strict=True):
             p = per_clause[k : k + len(parts)]
             k += len(parts)
             net = p[:, :3] - p[:, 3:6]
-            rows.append(np.concatenate([net.sum(0), net[0], net[-1], p.sum(0)]))
-        return np.hstack([whole, np.array(rows)]), split, per_clause
+            # a clause that states a threshold with a unit asks for its priority
+            net = np.clip(net + np.array([stated_evidence(c.text) for c in parts]), -1.0, 1.0)
+            for i, c in enumerate(parts):  # "Cycle time? Irrelevant.": the verdict flips it
+                if c.dismisses_previous and i > 0:
+                    net[i], net[i - 1] = -np.abs(net[i - 1]) * (net[i - 1] > 0), 0.0
+            w = np.array([c.weight for c in parts])
+            rows.append(np.concatenate([DISCOURSE_SCALE * (w @ net / w.sum()),
+                                        w @ p / w.sum(), stated_evidence(text)]))
+        return np.array(rows), split, per_clause
 
     def read_many(self, texts: list[str]) -> list[Reading]:
         """One :class:`Reading` per task description (the encoder runs once for all)."""
@@ -123,7 +163,7 @@ class TaskReader:
         x, split, per_clause = self.features(texts)
         probabilities = _softmax(x @ self.w["text_w"].T + self.w["text_b"])
         readings, k = [], 0
-        for text_p, parts in zip(probabilities, split, strict=True):
+        for text_p, parts, row in zip(probabilities, split, x, strict=True):
             clause_p = per_clause[k : k + len(parts)]
             k += len(parts)
             top = int(text_p.argmax())
@@ -141,8 +181,11 @@ class TaskReader:
             readings.append(Reading(
                 priorities=priorities, label=label, confidence=confidence, unsure=unsure,
                 probabilities={c: float(v) for c, v in zip(CLASSES, text_p, strict=True)},
-                clauses=[{"clause": c, "read_as": CLAUSE_CLASSES[int(q.argmax())],
-                          "p": float(q.max())} for c, q in zip(parts, clause_p, strict=True)],
+                clauses=[{"clause": c.text, "read_as": CLAUSE_CLASSES[int(q.argmax())],
+                          "p": float(q.max()), "weight": c.weight, "markers": c.markers}
+                         for c, q in zip(parts, clause_p, strict=True)],
+                evidence={c: float(v) / DISCOURSE_SCALE
+                          for c, v in zip(PRIORITIES, row[: len(PRIORITIES)], strict=True)},
                 note=note))
         return readings
 
@@ -162,16 +205,28 @@ def load_reader() -> TaskReader:
 def _clause_stage(seed: int, clause_l2: float) -> tuple[TaskReader, float, int]:
     """The reader with its clause stage trained (text stage empty), its training accuracy and
     the number of clauses."""
-    from avmc.llm.corpus import clause_corpus
+    from avmc.llm.corpus import clause_corpus, handwritten_training
     from avmc.llm.encoder import embed
 
-    clause_items = clause_corpus(seed)
-    cx = embed([i["text"] for i in clause_items])
+    # the generated clauses, and the hand-written training texts that are one clause (people's
+    # own phrasing of asking for a priority; their label is that priority's "+")
+    clause_items = clause_corpus(seed) + [
+        {"text": d["text"], "label": f"{d['label']}+"} for d in handwritten_training()
+        if d["label"] in PRIORITIES and len(discourse.clauses(d["text"])) == 1]
+    texts = [i["text"] for i in clause_items]
+    vectors = embed(texts)
+    topics = (*PRIORITIES, "neutral")
+    topic_y = np.array([topics.index(i["label"].rstrip("+-")) for i in clause_items])
+    topic_w, topic_b = fit_logistic(vectors, topic_y, len(topics), clause_l2)
+    signed = np.array([i["label"] != "neutral" for i in clause_items])
+    polarity_y = np.array([int(i["label"].endswith("-")) for i in clause_items])[signed]
+    polarity_w, polarity_b = fit_logistic(clause_features(vectors, texts)[signed], polarity_y, 2,
+                                          clause_l2)
+    reader = TaskReader({"topic_w": topic_w, "topic_b": topic_b, "polarity_w": polarity_w,
+                         "polarity_b": polarity_b, "text_w": np.zeros((len(CLASSES), 1)),
+                         "text_b": np.zeros(len(CLASSES))})
     cy = np.array([CLAUSE_CLASSES.index(i["label"]) for i in clause_items])
-    clause_w, clause_b = fit_logistic(cx, cy, len(CLAUSE_CLASSES), clause_l2)
-    reader = TaskReader({"clause_w": clause_w, "clause_b": clause_b,
-                         "text_w": np.zeros((len(CLASSES), 1)), "text_b": np.zeros(len(CLASSES))})
-    accuracy = float(np.mean(_softmax(cx @ clause_w.T + clause_b).argmax(1) == cy))
+    accuracy = float(np.mean(reader._clause_probabilities(vectors, texts).argmax(1) == cy))
     return reader, accuracy, len(clause_items)
 
 

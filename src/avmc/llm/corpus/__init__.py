@@ -27,6 +27,7 @@ The label is the dominant priority: ``safety`` (the obstacle, people, damage), `
 from __future__ import annotations
 
 import json
+import re
 from importlib import resources
 
 import numpy as np
@@ -44,9 +45,11 @@ OUTSIDE = ("test4", "test4_pairs")  # the outside-style split (docs/advisor.md)
 
 OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop", "lab flask",
            "ceramic bowl", "test tube rack", "fixture", "drone", "sample holder", "screen",
-           "model", "specimen", "tablet", "mirror", "circuit board", "bottle", "lamp")
+           "model", "specimen", "tablet", "mirror", "circuit board", "bottle", "lamp",
+           "hard drive", "telescope", "pottery", "aquarium", "stained glass", "museum piece",
+           "oscilloscope", "petri dish", "light bulb", "vial")
 PEOPLE = ("person", "worker", "nurse", "patient", "child", "visitor", "colleague", "operator",
-          "technician", "student")
+          "technician", "student", "toddler", "baby", "dog", "surgeon", "customer")
 ROBUST = ("foam block", "rubber pad", "cushion", "steel post", "padded wall", "sandbag",
           "mattress", "plastic crate", "bumper", "sponge")
 
@@ -66,6 +69,14 @@ EMPHASIS = {
         "Under no circumstances lean on the {obj}.", "Prevent damage to the equipment nearby.",
         "Keep well away from the {obj}.", "A careful approach is needed near the {obj}.",
         "The surroundings are delicate.", "Treat everything around the target with care.",
+        # the scene alone, stated as a fact
+        "The {obj} beside the target is the only one we have.",
+        "A {person}'s hand rests next to the target.", "A {person} leans over the bench.",
+        "The {obj} next to the goal cracks easily.", "There is a {person} right by the target.",
+        "The {obj} near the target is irreplaceable.", "A {person} is asleep beside the goal.",
+        "Could you make sure you don't bump the {obj}?", "Keep the force on the {obj} tiny.",
+        "The {obj} would shatter if touched.", "Mind the {person}.",
+        "Keep the force on the {obj} under {force} N.", "The {obj} breaks at {force} N.",
     ),
     "compliance": (
         "Move smoothly.", "Avoid oscillations at the target.", "No overshoot, please.",
@@ -78,6 +89,14 @@ EMPHASIS = {
         "Bouncing around the goal is unacceptable.", "Reduce stiffness and damp the motion well.",
         "A relaxed, springy reach is preferred.", "The wrist camera blurs if the arm vibrates.",
         "Stiff behaviour wears the gears; stay compliant.", "Arrive softly, without wobble.",
+        # compliance as yielding
+        "Give way when pushed.", "Yield to any resistance.",
+        "Comply if the operator guides the arm by hand.",
+        "Conform to the surface instead of pushing into it.", "Keep a soft, springy touch.",
+        "Let a person push the arm aside easily.", "Don't fight contact; comply with it.",
+        "The arm holds a full glass of water; don't spill it.", "Be less rigid than last time.",
+        "It felt as stiff as a rod; loosen up.", "Back off softly when something resists.",
+        "Keep the stiffness below {stiffness} N/m.", "No stiffer than {stiffness} N/m.",
     ),
     "efficiency": (
         "Reach the target as fast as possible.", "Minimise the time to the goal.",
@@ -103,6 +122,10 @@ DISMISSAL = {
         "The {obj} is switched off.", "The {obj} is only a plastic copy.",
         "The {person} is behind glass.", "A light touch on the {robust} is acceptable.",
         "You can ignore contact.", "Safety is handled by a fence.",
+        # contact declared harmless
+        "Touching the {robust} does no harm.", "Bumping the {robust} is no problem.",
+        "Grazing the {robust} won't hurt anything.", "The {robust} can take a knock.",
+        "Nothing breakable is nearby.", "The cell is fenced off and empty.",
     ),
     "compliance": (
         "A bit of wobble is fine.", "Stiffness is not a problem.", "Oscillations don't matter.",
@@ -115,6 +138,11 @@ DISMISSAL = {
         "The reach time is irrelevant.", "We can wait.", "Even if that makes the reach slower.",
         "Even if it takes longer.", "Approach slowly if needed.", "Speed is secondary.",
         "A slow reach is acceptable.",
+        # negated urgency
+        "No need to rush.", "There's no time pressure.", "No rush at all.",
+        "It doesn't have to be quick.", "Don't rush it.", "Speed is not the point.",
+        "We are not in a hurry today.", "Go slow.", "Take it slow.", "Nice and slow.",
+        "Slow down.", "Slowly does it.",
     ),
 }
 NOUN = {"safety": ("safety", "contact force", "the obstacle", "avoiding collisions",
@@ -133,6 +161,8 @@ ORDERING = (
     "{a} matters, but {b} matters more.", "{b} comes before {a}.", "{a} is nice to have; {b} is "
     "essential.", "First {b}, then {a}.", "{b} overrides {a}.", "Put {b} above {a}.",
     "Prefer {b} over {a}.", "{a} is secondary to {b}.", "{b} first, {a} a distant second.",
+    "{b} is more important than {a}.", "{b} matters more than {a}.",
+    "{b} counts for more than {a}.",
 )
 # texts that state no priority (or all of them alike): the reader should say it is unsure
 BALANCED = ("Reach the target.", "Move the hand to the goal.", "Bring the end-effector to the "
@@ -146,7 +176,46 @@ FILLER = ("Reach the target.", "Move the hand to the goal.", "The target is on t
 
 def _fill(phrase: str, rng: np.random.Generator) -> str:
     return phrase.format(obj=rng.choice(OBJECTS), person=rng.choice(PEOPLE),
-                         robust=rng.choice(ROBUST))
+                         robust=rng.choice(ROBUST), force=rng.choice((2, 5, 8, 10, 15, 30)),
+                         stiffness=rng.choice((100, 150, 250, 300, 500)),
+                         time=rng.choice((0.3, 0.5, 0.8, 1, 2)), ms=rng.choice((300, 500, 800)))
+
+
+# the discourse shapes that rank one wish over another (llm/discourse.py weighs them): a
+# wish granted then outranked, withdrawn, or put below an emphasis
+HEDGED = ("{n} would be nice", "{n} is a bonus", "{n} would help", "{n} is nice to have",
+          "ideally, {n} too", "{n} helps, sure", "if you can, {n} as well", "{n} is welcome")
+OUTRANK = ("but {e}", "but the main thing: {e}", "still, {e}", "that said, {e}",
+           "but above all, {e}", "however, what really counts: {e}", "but mostly, {e}")
+CORRECT = ("Actually, scratch that: {e}", "On second thought, {e}", "No wait, {e}",
+           "Hmm, no. {e}", "Forget that; {e}", "Actually, {e}", "Never mind that, {e}")
+EMPHASISE = ("Above all, {e}", "Most importantly, {e}", "More than anything, {e}",
+             "What matters most: {e}", "The main thing is this: {e}")
+
+
+def _lower(text: str) -> str:
+    first = text.split(" ", 1)[0]
+    return text if len(first) > 1 and first.isupper() else text[:1].lower() + text[1:]
+
+
+def _ranked(label: str, other: str, rng: np.random.Generator) -> str:
+    """A text that states ``other`` first and ranks ``label`` above it."""
+    ask = lambda c: _fill(str(rng.choice(EMPHASIS[c])), rng)  # noqa: E731
+    kind = rng.random()
+    if kind < 0.4:
+        granted = str(rng.choice(HEDGED)).format(n=rng.choice(NOUN[other]))
+        return _sentence(f"{granted}, {str(rng.choice(OUTRANK)).format(e=_lower(ask(label)))}")
+    if kind < 0.7:
+        return f"{ask(other)} {str(rng.choice(CORRECT)).format(e=_lower(ask(label)))}"
+    if kind < 0.85:
+        return f"{ask(other)} {str(rng.choice(EMPHASISE)).format(e=_lower(ask(label)))}"
+    return _sentence(f"even if {str(rng.choice(NOUN[other]))} suffers, {_lower(ask(label))}")
+
+
+def _ranked_text(label: str, other: str, rng: np.random.Generator) -> str:
+    """:func:`_ranked` with each sentence capitalised."""
+    return re.sub(r"([.!?]\s+)([a-z])", lambda m: m[1] + m[2].upper(),
+                  _ranked(label, other, rng))
 
 
 def _sentence(text: str) -> str:
@@ -162,13 +231,14 @@ def training_corpus(n: int = 3000, seed: int = 0) -> list[dict]:
         if rng.random() < 0.08:
             texts.append({"text": str(rng.choice(BALANCED)), "label": "balanced"})
             continue
-        if rng.random() < 0.06:  # only a dismissal: no priority is stated
+        if rng.random() < 0.06:  # only a dismissal: no priority stated, except that contact
+            # declared harmless means "go for the target" (efficiency)
             dismissed = str(rng.choice(PRIORITIES))
             phrase = (_fill(str(rng.choice(DISMISSAL[dismissed])), rng) if rng.random() < 0.5
                       else _sentence(str(rng.choice(DISMISSES)).format(
                           n=rng.choice(NOUN[dismissed]))) + ".")
             texts.append({"text": f"{phrase} {rng.choice(FILLER)}".strip(),
-                          "label": "balanced"})
+                          "label": "efficiency" if dismissed == "safety" else "balanced"})
             continue
         label = PRIORITIES[int(rng.integers(3))]
         others = [c for c in PRIORITIES if c != label]
@@ -184,8 +254,12 @@ def training_corpus(n: int = 3000, seed: int = 0) -> list[dict]:
             parts = [_sentence(str(rng.choice(ASKS)).format(n=rng.choice(NOUN[label]))) + ".",
                      _sentence(str(rng.choice(DISMISSES)).format(
                          n=rng.choice(NOUN[str(rng.choice(others))]))) + "."]
-        elif kind < 0.7:  # a second emphasis of the same
+        elif kind < 0.65:  # a second emphasis of the same
             parts.append(_fill(str(rng.choice(EMPHASIS[label])), rng))
+        elif kind < 0.85:  # another wish stated first, then outranked (not reversed)
+            texts.append({"text": _ranked_text(label, str(rng.choice(others)), rng),
+                          "label": label})
+            continue
         if rng.random() < 0.5:
             parts.insert(int(rng.integers(len(parts) + 1)), str(rng.choice(FILLER)))
         if rng.random() < 0.5:
@@ -211,6 +285,81 @@ def handwritten_training(sets: tuple[tuple[str, str], ...] = HANDWRITTEN) -> lis
     return [item for texts, pairs in sets for item in load(texts) + pair_texts(load(pairs))]
 
 
+# compliance as yielding: the arm gives way to what pushes it (a person in the sentence does
+# not make it a safety text)
+YIELD = ("give way", "yield", "comply", "give", "back off", "let itself be pushed aside",
+         "go along with the push", "not resist", "not fight it", "move out of the way softly")
+PUSHES = ("when pushed", "when a {person} pushes it", "when it touches the wall",
+          "if someone leans on it", "when the {person} guides it by hand",
+          "when it meets resistance", "if a {person} walks into it", "on contact with the table")
+
+
+# polarity families for the clause stage: the same thing asked for or dismissed, so the reader
+# learns what "no", "fine", "don't worry" do to it rather than which nouns it met
+THINGS = {
+    "safety": ("contact", "touching the {obj}", "bumping the {obj}", "pressing on the {obj}",
+               "hitting the {obj}", "a collision", "knocking the {obj} over",
+               "any force on the {obj}", "grazing the {person}", "leaning on it",
+               "touching it", "pressing on it"),
+    "compliance": ("wobble", "shaking", "overshoot", "vibration", "ringing", "bouncing",
+                   "jerky motion", "stiffness", "oscillation", "sloshing"),
+    "efficiency": ("delay", "a slow reach", "wasted time", "dawdling", "a long cycle",
+                   "lost seconds", "sluggishness", "a sluggish arm", "idle time"),
+}
+AVOIDS = ("no {t}", "without {t}", "avoid {t}", "{t} must be avoided", "there must be no {t}",
+          "keep {t} to zero", "{t} is not acceptable", "{t} is the one thing to avoid",
+          "make sure there is no {t}", "{t} is unacceptable")
+ALLOWS = ("{t} is fine", "a bit of {t} is okay", "{t} doesn't matter", "don't worry about {t}",
+          "{t} is acceptable", "some {t} is no problem", "{t} does no harm", "{t} is allowed",
+          "nobody minds {t}", "{t} is harmless here")
+INTACT = ("the {obj} stays untouched", "leave the {obj} untouched", "the {obj} must stay intact",
+          "keep the {obj} intact", "the {obj} must not get a scratch", "the {obj} stays whole")
+HURRY = ("rush", "hurry", "be quick", "race", "speed up")
+NO_HURRY = ("no need to {v}", "don't {v}", "you don't have to {v}", "there is no reason to {v}",
+            "no one needs you to {v}")
+DO_HURRY = ("please {v}", "you need to {v}", "{v}, we are late", "we need you to {v}")
+# "don't slow down": a negated slowness asks for speed
+SLOWNESS = ("slow down", "hold back", "dawdle", "hesitate", "take your time", "linger")
+# asking for more of a quality: "a bit more springy", "less rigid", "calm it down"
+MORE_OF = {"compliance": ("a bit more springy", "more compliant", "less rigid", "softer",
+                          "calmer", "less stiff", "smoother", "more relaxed"),
+           "safety": ("more careful", "more cautious", "gentler with the {obj}",
+                      "further from the {obj}"),
+           "efficiency": ("faster", "quicker", "a bit snappier", "less sluggish")}
+ASK_MORE = ("can it be {m}?", "could you make it {m}", "be {m}", "it should be {m}",
+            "make it {m}, please", "we need it {m}")
+MADE_TO_HIT = ("the {robust} is made to be hit", "the {robust} is there to take hits",
+               "the {robust} is meant for contact", "the {robust} is built to be bumped")
+
+
+def polarity_clauses(rng: np.random.Generator) -> list[dict]:
+    """Clauses asking for or dismissing each priority in the polarity families above (an
+    efficiency "thing" is a cost of time: avoiding it asks for speed)."""
+    items = []
+    for label, things in THINGS.items():
+        for thing in things:
+            for form in AVOIDS:
+                items.append({"text": _fill(form.format(t=thing), rng), "label": f"{label}+"})
+            if label != "efficiency" or thing in ("a slow reach", "a long cycle"):
+                for form in ALLOWS:
+                    t = thing.replace("{obj}", "{robust}") if label == "safety" else thing
+                    items.append({"text": _fill(form.format(t=t), rng),
+                                  "label": f"{label}-"})
+    items += [{"text": _fill(f, rng), "label": "safety+"} for f in INTACT for _ in range(3)]
+    items += [{"text": _fill(f"the arm should {y} {p}", rng), "label": "compliance+"}
+              for y in YIELD for p in PUSHES if rng.random() < 0.5]
+    items += [{"text": f"don't {v}", "label": "efficiency+"} for v in SLOWNESS for _ in range(3)]
+    items += [{"text": _fill(f.format(m=m), rng), "label": f"{label}+"}
+              for label, more in MORE_OF.items() for m in more for f in ASK_MORE]
+    items += [{"text": "calm it down", "label": "compliance+"}, {"text": "tone it down",
+                                                                  "label": "compliance+"}]
+    items += [{"text": _fill(f, rng), "label": "safety-"} for f in MADE_TO_HIT for _ in range(3)]
+    for verb in HURRY:
+        items += [{"text": f.format(v=verb), "label": "efficiency-"} for f in NO_HURRY]
+        items += [{"text": f.format(v=verb), "label": "efficiency+"} for f in DO_HURRY]
+    return items
+
+
 def clause_corpus(seed: int = 0, copies: int = 4) -> list[dict]:
     """Short clauses labelled with what they say of one priority: ``<label>+`` (asks for it),
     ``<label>-`` (dismisses it) or ``neutral``; the reader's first stage learns these."""
@@ -228,4 +377,10 @@ def clause_corpus(seed: int = 0, copies: int = 4) -> list[dict]:
     for phrase in (*FILLER, *BALANCED):
         if phrase:
             items += [{"text": phrase, "label": "neutral"} for _ in range(copies)]
-    return items
+    for b in PRIORITIES:  # "b matters more than a": b asked for, whatever a is
+        for a in PRIORITIES:
+            if a != b:
+                items += [{"text": _sentence(str(rng.choice(ORDERING)).format(
+                    a=rng.choice(NOUN[a]), b=rng.choice(NOUN[b]))), "label": f"{b}+"}
+                    for _ in range(copies)]
+    return items + polarity_clauses(rng)

@@ -1,0 +1,243 @@
+"""The clauses of a task description and how much each one counts (its discourse weight).
+
+People rank their wishes with a handful of words: "X would be nice, **but** Y" (the clause after
+a contrast outranks the one before), "go fast. **Actually, scratch that**: ..." (a correction
+withdraws what came before), "**above all** ..." (emphasis), "if you can ...", "... would be
+great" (a concession: a wish granted, not insisted on), "**even if** it is slower, ..." (a
+conceded condition), "... **as long as** ..." (the condition is the constraint). The reader
+(``llm/reader.py``) reads each clause's priority with its classifier and sums the readings
+with these weights, so the ranking is decided by the sentence's structure, not by which words
+it happens to share with the training corpus. Every weight comes with the markers that set it
+(``avmc advise --explain`` prints them).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+__all__ = ["MARKERS", "POLARITY_CUES", "WEIGHTS", "Clause", "clauses", "polarity_cues", "weigh"]
+
+# conjunctions and discourse words that start a clause, by what they do to the ranking
+MARKERS: dict[str, tuple[str, ...]] = {
+    "contrast": ("but", "however", "yet", "still", "that said", "having said that",
+                 "nevertheless", "nonetheless", "then again", "on the other hand", "except",
+                 "though"),
+    "correction": ("no", "nope", "hmm", "actually", "on second thought", "on second thoughts",
+                   "scratch that", "forget that", "forget what i said", "never mind", "no wait",
+                   "wait", "correction", "i mean", "rather", "instead", "hmm no", "no no",
+                   "strike that", "let me rephrase", "change of plan", "change of plans"),
+    # a conceded clause when it opens its sentence ("Although it is slower, ..."); after a
+    # main clause "although" and "even though" add a reservation that outranks it, "while"
+    # is mostly temporal, and "even if" concedes wherever it stands
+    "concessive": ("although", "even though", "even if", "while", "whilst", "granted",
+                   "whereas"),
+    "condition": ("as long as", "so long as", "provided that", "provided", "only if",
+                  "on condition that"),
+}
+# inside a clause: a wish granted but not insisted on, or a wish put first
+HEDGES = ("would be nice", "would be great", "would be good", "would be ideal",
+          "would help", "nice to have", "a bonus", "is a plus", "if you can",
+          "if possible", "if it's possible", "if it is possible", "where possible",
+          "ideally", "doesn't hurt", "does not hurt", "is welcome", "i don't mind",
+          "i do not mind", "if time allows", "it'd be nice", "helps", "not a must",
+          "not essential", "optional", "if convenient", "for what it's worth", "preferably",
+          "if you like", "if you want", "bonus points", "no big deal if not",
+          "counts for something", "i suppose")
+# hedges only when they stand as their own clause ("Sure, ...", but "make sure" is no hedge)
+LEADING_HEDGES = ("sure", "granted", "fair enough", "okay fine", "of course", "yes")
+EMPHASES = ("above all", "most important", "main thing", "main concern", "the priority",
+            "top priority", "first priority", "what counts", "what really counts",
+            "what matters", "first and foremost", "more important", "matters more",
+            "crucial", "whatever you do", "whatever happens", "key thing", "first thing",
+            "the point is", "number one", "critical", "non-negotiable", "must", "essential",
+            "the real concern", "my concern", "what i need", "what i really need",
+            "what i want", "all that matters", "only thing", "priority is", "mainly",
+            "mostly", "most of all", "primarily", "more than anything", "counts for more",
+            "counts more", "first of all")
+WEIGHTS = {"contrast": 2.0, "before_contrast": 0.5, "withdrawn": 0.1, "emphasis": 2.0,
+           "hedge": 0.3, "concessive": 0.3, "condition": 2.0}
+
+_LEADS = sorted((w for words in MARKERS.values() for w in words), key=len, reverse=True)
+_LEAD_KIND = {w: kind for kind, words in MARKERS.items() for w in words}
+# separators: sentence ends, commas, dashes, and (after a space) the conjunctions that join
+# clauses; "so" and "unless" split without a ranking role
+_CONJUNCTIONS = ("but", "however", "yet", "although", "even though", "even if",
+                 "whereas", "while", "whilst", "as long as", "so long as", "provided that",
+                 "unless", "so", "except")
+_SEPARATOR = re.compile(
+    r"(?P<punct>\.{2,}|[;!?:()\n]+|[.,](?!\d)|(?<!\d)[.,]|\s[-–—]+\s|[–—])|\s+(?P<conj>"
+    + "|".join(re.escape(c) for c in sorted(_CONJUNCTIONS, key=len, reverse=True)) + r")\b",
+    re.IGNORECASE)
+_WORDS = re.compile(r"[a-z']+")
+
+
+@dataclass
+class Clause:
+    """One clause, the markers that weigh it, and its weight (1 = plain)."""
+
+    text: str
+    markers: list[str] = field(default_factory=list)
+    weight: float = 1.0
+    opens_sentence: bool = True
+    dismisses_previous: bool = False  # a bare verdict ("Irrelevant.") on the clause before
+
+
+_FILLERS = {"please", "really", "just", "and", "then", "also", "oh", "well", "ok",
+            "okay", "so", "but", "of", "all", "though", "i", "think", "guess"}
+# these lead a clause only alone or before a comma ("no, ..." but not "no contact")
+_COMMA_ONLY = ("no", "nope", "hmm", "wait", "still", "rather", "though", "instead")
+
+
+def _lead(text: str) -> tuple[str | None, str]:
+    """(the discourse word a clause starts with, the clause without it)."""
+    low = text.lower()
+    for word in _LEADS:
+        if low == word or low.startswith(word + ",") or (
+                low.startswith(word + " ") and word not in _COMMA_ONLY):
+            return word, text[len(word):].strip(" ,")
+    return None, text
+
+
+def _standalone(piece: str) -> str | None:
+    """A hedge or emphasis standing as its own clause ("if you can,", "above all,"): it
+    weighs the next clause."""
+    words = _WORDS.findall(piece.lower())
+    for tag, phrases in (("hedge", HEDGES + LEADING_HEDGES), ("emphasis", EMPHASES)):
+        phrase = _contains(piece, phrases)
+        if phrase is not None and set(words) - set(_WORDS.findall(phrase)) <= _FILLERS:
+            return f"{tag}: {phrase}"
+    return None
+
+
+# a clause that is only a verdict on the one before ("Cycle time? Irrelevant."): it dismisses it
+VERDICTS = ("irrelevant", "doesn't matter", "does not matter", "not important", "who cares",
+            "no matter", "not a concern", "no concern", "unimportant", "not an issue",
+            "don't care", "not needed", "not relevant", "secondary", "meh", "whatever")
+# words that tell a clause's polarity whatever its topic: the clause stage sees which occur
+# (llm/reader.py), so "acceptable" or "no need" dismisses speed as it dismisses contact
+POLARITY_CUES = ("fine", "okay", "ok", "acceptable", "allowed", "no problem", "no harm",
+                 "harmless", "doesn't matter", "does not matter", "don't worry", "no need",
+                 "irrelevant", "not critical", "not important", "secondary", "no concern",
+                 "ignore", "forget", "don't care", "can take", "won't hurt", "no big deal",
+                 "not the point", "not required", "not needed", "not a concern", "nobody",
+                 "no", "not", "never", "don't", "avoid", "without", "must", "careful",
+                 "keep", "stay", "please", "minimise", "as possible", "break", "damage",
+                 "fragile", "easily", "would", "too", "more", "less", "only", "slow",
+                 "slowly", "unhurried", "take your time")
+_NEGATIONS = ("not", "no", "never", "isn't", "aren't", "wasn't", "don't", "doesn't", "hardly",
+              "nothing")
+
+
+def polarity_cues(text: str) -> list[float]:
+    """Which of ``POLARITY_CUES`` occur in ``text`` (1.0 or 0.0 each, as whole words)."""
+    low = " " + " ".join(_WORDS.findall(text.lower().replace("’", "'"))) + " "
+    return [float(" " + " ".join(_WORDS.findall(c)) + " " in low) for c in POLARITY_CUES]
+
+
+def _contains(text: str, phrases: tuple[str, ...]) -> str | None:
+    """The first of ``phrases`` in ``text`` (as whole words) that no negation precedes within
+    three words ("not critical" is no emphasis)."""
+    words = _WORDS.findall(text.lower().replace("’", "'"))
+    low = " " + " ".join(words) + " "
+    for phrase in phrases:
+        key = " " + " ".join(_WORDS.findall(phrase)) + " "
+        at = low.find(key)
+        if at >= 0:
+            before = low[:at].split()[-3:]
+            if not any(w in _NEGATIONS for w in before):
+                return phrase
+    return None
+
+
+def clauses(text: str) -> list[Clause]:
+    """The clauses of ``text`` (at least one), each with the discourse words that lead it
+    (a conjunction that split it off, or a word it starts with) still unweighted."""
+    pieces: list[tuple[str | None, str, bool]] = []
+    start, conj, opens = 0, None, True
+    for m in _SEPARATOR.finditer(text):
+        pieces.append((conj, text[start : m.start()], opens))
+        conj = m["conj"].lower() if m["conj"] else None
+        opens = bool(m["punct"]) and bool(re.search(r"[.;!?\n]", m["punct"]))
+        start = m.end()
+    pieces.append((conj, text[start:], opens))
+    out: list[Clause] = []
+    pending: list[str] = []  # markers standing alone ("Actually," "But:") lead the next clause
+    sentence_start = True
+    for conj, piece, opens in pieces:
+        sentence_start = sentence_start or opens
+        piece = piece.strip(" \"'")
+        markers = [*pending, *([conj] if conj else [])]
+        while True:
+            word, rest = _lead(piece)
+            if word is None:
+                break
+            markers.append(word)
+            piece = rest
+        if len(piece) <= 2 or set(_WORDS.findall(piece.lower())) <= _FILLERS:
+            pending = markers  # nothing to read ("sure", "ok"): its markers lead the next
+            continue
+        if (alone := _standalone(piece)) is not None:
+            pending = [*markers, alone]
+            continue
+        if piece.lower().endswith((" though", " however")):
+            markers.append("though")  # "careful with the vase, though": this clause outranks
+        pending = []
+        words = _WORDS.findall(piece.lower())
+        if (out and not sentence_start and not markers and len(words) <= 2
+                and _contains(piece, VERDICTS) is None):
+            out[-1].text = f"{out[-1].text}, {piece}"  # "a smooth, soft arrival": one clause
+            continue
+        verdict = _contains(piece, VERDICTS)
+        bare = (bool(out) and verdict is not None
+                and set(words) - set(_WORDS.findall(verdict)) <= _FILLERS | {"is", "it", "that"})
+        out.append(Clause(piece, markers, opens_sentence=sentence_start,
+                          dismisses_previous=bare))
+        sentence_start = False
+    return out or [Clause(text.strip())]
+
+
+def weigh(parts: list[Clause]) -> list[Clause]:
+    """Set each clause's weight from its markers (``WEIGHTS``), earliest first: a contrast
+    halves what came before and doubles its own clause, a correction withdraws what came
+    before, a hedge or a concessive clause counts less, emphasis and a condition more."""
+    for i, part in enumerate(parts):
+        kinds = [_LEAD_KIND.get(m) for m in part.markers]
+        notes = []
+        if "correction" in kinds:
+            for earlier in parts[:i]:
+                earlier.weight *= WEIGHTS["withdrawn"]
+            notes.append("corrects what came before")
+        elif "contrast" in kinds:
+            for earlier in parts[:i]:
+                earlier.weight *= WEIGHTS["before_contrast"]
+            part.weight *= WEIGHTS["contrast"]
+            notes.append("contrast: outranks what came before")
+        concessive = [m for m, k in zip(part.markers, kinds, strict=True) if k == "concessive"]
+        if concessive and (part.opens_sentence or "even if" in concessive
+                           or "granted" in concessive):
+            part.weight *= WEIGHTS["concessive"]
+            notes.append("conceded")
+        elif concessive and i > 0 and set(concessive) & {"although", "even though", "whereas"}:
+            for earlier in parts[:i]:
+                earlier.weight *= WEIGHTS["before_contrast"]
+            part.weight *= WEIGHTS["contrast"]
+            notes.append("a reservation: outranks what came before")
+        if "condition" in kinds:
+            part.weight *= WEIGHTS["condition"]
+            notes.append("a condition: the constraint")
+        hedge, emphasis = _contains(part.text, HEDGES), _contains(part.text, EMPHASES)
+        for m in part.markers:
+            tag, _, phrase = m.partition(": ")
+            hedge, emphasis = (phrase, None) if tag == "hedge" else (
+                (None, phrase) if tag == "emphasis" else (hedge, emphasis))
+        if hedge and not emphasis:
+            part.weight *= WEIGHTS["hedge"]
+            notes.append(f"hedged ({hedge!r})")
+        elif emphasis and not hedge:
+            part.weight *= WEIGHTS["emphasis"]
+            notes.append(f"emphasis ({emphasis!r})")
+        if part.dismisses_previous:
+            notes.append("a verdict: dismisses the clause before")
+        part.markers = [*part.markers, *notes] if notes else part.markers
+    return parts

@@ -1,0 +1,102 @@
+"""Numbers with units in a task description, read into the predicate thresholds.
+
+"at most 10 N" sets F* (``force_n``), "within half a second" t* (``time_s``), "no stiffer than
+300 N/m" K* (``stiffness_n_per_m``), "slower than 0.2 m/s at the goal" v* (``speed_m_s``):
+the thresholds of ``llm/guidance.Thresholds``, in SI units. A number is a digit string
+("0.4", ".5", "1,5", "1e3" is not one) or a number word ("half a", "two"); units are matched
+as whole words, so "5 Nm" (a torque) and "3 min" are not read. Where a quantity is stated more
+than once the strictest value is kept (the smallest; bounds are checked later, in
+``guidance.clamp_guidance``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+__all__ = ["StatedThreshold", "stated_thresholds", "strictest"]
+
+WORDS = {"a quarter of a": 0.25, "a quarter": 0.25, "quarter of a": 0.25, "half a": 0.5,
+         "a half": 0.5, "a tenth of a": 0.1, "a": 1.0, "an": 1.0, "one": 1.0, "two": 2.0,
+         "three": 3.0, "four": 4.0, "five": 5.0, "six": 6.0, "seven": 7.0, "eight": 8.0,
+         "nine": 9.0, "ten": 10.0, "fifteen": 15.0, "twenty": 20.0, "thirty": 30.0,
+         "fifty": 50.0, "hundred": 100.0, "a hundred": 100.0, "one hundred": 100.0}
+_WORD = "|".join(sorted((re.escape(w) for w in WORDS), key=len, reverse=True))
+_NUMBER = rf"(?P<number>\d{{1,3}}(?:,\d{{3}})+(?!\d)|\d+(?:[.,]\d+)?|[.,]\d+|\b(?:{_WORD}))"
+_LENGTH = {"m": 1.0, "metre": 1.0, "meter": 1.0, "cm": 0.01, "centimetre": 0.01,
+           "centimeter": 0.01, "mm": 0.001, "millimetre": 0.001, "millimeter": 0.001}
+_FORCE = {"n": 1.0, "newton": 1.0, "kn": 1000.0, "kilonewton": 1000.0, "mn": 0.001,
+          "millinewton": 0.001}
+_TIME = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "ms": 0.001, "msec": 0.001,
+         "millisecond": 0.001}
+_LENGTHS = r"m|metres?|meters?|cm|centimetres?|centimeters?|mm|millimetres?|millimeters?"
+_FORCES = r"kN|mN|N|kilonewtons?|millinewtons?|newtons?"
+_TIMES = r"ms|msecs?|milliseconds?|s|secs?|seconds?"
+_PER = r"\s*(?:/|per|an?|each)\s*"
+# one pattern, the most specific units first: N/m before N, m/s before m
+QUANTITY = re.compile(
+    rf"{_NUMBER}\s*(?:-\s*)?(?:"
+    rf"(?P<stiffness>(?P<sf>{_FORCES}){_PER}(?P<sl>{_LENGTHS}))\b|"
+    rf"(?P<speed>(?P<vl>{_LENGTHS}){_PER}(?P<vt>{_TIMES}))\b|"
+    rf"(?P<force>{_FORCES})\b(?!\s*[·*-]?\s*m\b)|"
+    rf"(?P<time>{_TIMES})\b)", re.IGNORECASE)
+IDIOM = re.compile(r"\b(?:wait|hang on|hold on|just)\s*$", re.IGNORECASE)
+NAMES = {"stiffness": "stiffness_n_per_m", "speed": "speed_m_s", "force": "force_n",
+         "time": "time_s"}
+
+
+@dataclass(frozen=True)
+class StatedThreshold:
+    """A threshold a task states: its ``Thresholds`` field, value in SI units, and the words."""
+
+    name: str
+    value: float
+    phrase: str
+
+
+def _unit(table: dict[str, float], word: str) -> float:
+    word = word.lower()
+    if word in table:
+        return table[word]
+    return table[word.rstrip("s")]
+
+
+def _number(text: str) -> float:
+    text = text.lower()
+    if text in WORDS:
+        return WORDS[text]
+    if re.fullmatch(r"\d{1,3}(?:,\d{3})+", text):  # 1,500: thousands
+        return float(text.replace(",", ""))
+    return float(text.replace(",", "."))
+
+
+def stated_thresholds(text: str) -> list[StatedThreshold]:
+    """Every number with a force, time, stiffness or speed unit in ``text``, in order."""
+    found = []
+    for m in QUANTITY.finditer(text):
+        if m["number"].lower() in ("a", "one") and IDIOM.search(text[: m.start()]):
+            continue  # "wait a second" is not a time
+        n = _number(m["number"])
+        if m["stiffness"]:
+            value, kind = n * _unit(_FORCE, m["sf"]) / _unit(_LENGTH, m["sl"]), "stiffness"
+        elif m["speed"]:
+            value, kind = n * _unit(_LENGTH, m["vl"]) / _unit(_TIME, m["vt"]), "speed"
+        elif m["force"]:
+            if m["number"].lower() in WORDS and m["force"] != m["force"].capitalize():
+                continue  # a number word before "n" or "mn" is not a force
+            value, kind = n * _unit(_FORCE, m["force"]), "force"
+        else:
+            if m["time"].lower() == "s" and m["number"].lower() in WORDS:
+                continue  # "a s" is not a time
+            value, kind = n * _unit(_TIME, m["time"]), "time"
+        found.append(StatedThreshold(NAMES[kind], value, m.group(0).strip()))
+    return found
+
+
+def strictest(stated: list[StatedThreshold]) -> dict[str, StatedThreshold]:
+    """Per threshold, the smallest value stated."""
+    best: dict[str, StatedThreshold] = {}
+    for s in stated:
+        if s.name not in best or s.value < best[s.name].value:
+            best[s.name] = s
+    return best
