@@ -43,20 +43,27 @@ HEDGES = ("would be nice", "would be great", "would be good", "would be ideal",
           "i do not mind", "if time allows", "it'd be nice", "helps", "not a must",
           "not essential", "optional", "if convenient", "for what it's worth", "preferably",
           "if you like", "if you want", "bonus points", "no big deal if not",
-          "counts for something", "i suppose")
+          "counts for something", "i suppose", "i know", "usually", "normally",
+          "typically", "of course", "in general", "if it must", "if you must", "if need be",
+          "if necessary", "if needed", "so be it")
 # hedges only when they stand as their own clause ("Sure, ...", but "make sure" is no hedge)
-LEADING_HEDGES = ("sure", "granted", "fair enough", "okay fine", "of course", "yes")
+LEADING_HEDGES = ("sure", "granted", "fair enough", "okay fine", "of course")
 EMPHASES = ("above all", "most important", "main thing", "main concern", "the priority",
             "top priority", "first priority", "what counts", "what really counts",
             "what matters", "first and foremost", "more important", "matters more",
             "crucial", "whatever you do", "whatever happens", "key thing", "first thing",
             "the point is", "number one", "critical", "non-negotiable", "must", "essential",
-            "the real concern", "my concern", "what i need", "what i really need",
+            "the real concern", "my concern", "the real point", "real issue", "real goal",
+            "the point is", "what i need", "what i really need",
             "what i want", "all that matters", "only thing", "priority is", "mainly",
             "mostly", "most of all", "primarily", "more than anything", "counts for more",
             "counts more", "first of all")
+# a bare answer to a question clause ("Glass intact? Must be."): it emphasises the question
+AFFIRMATIONS = ("must be", "absolutely", "definitely", "essential", "critical", "a must",
+                "non-negotiable", "mandatory", "yes please", "top priority", "crucial", "yes")
 WEIGHTS = {"contrast": 2.0, "before_contrast": 0.5, "withdrawn": 0.1, "emphasis": 2.0,
-           "hedge": 0.3, "concessive": 0.3, "condition": 2.0}
+           "hedge": 0.3, "concessive": 0.3, "condition": 2.0,
+           "outranked": 0.2}
 
 _LEADS = sorted((w for words in MARKERS.values() for w in words), key=len, reverse=True)
 _LEAD_KIND = {w: kind for kind, words in MARKERS.items() for w in words}
@@ -66,7 +73,7 @@ _CONJUNCTIONS = ("but", "however", "yet", "although", "even though", "even if",
                  "whereas", "while", "whilst", "as long as", "so long as", "provided that",
                  "unless", "so", "except")
 _SEPARATOR = re.compile(
-    r"(?P<punct>\.{2,}|[;!?:()\n]+|[.,](?!\d)|(?<!\d)[.,]|\s[-–—]+\s|[–—])|\s+(?P<conj>"
+    r"(?P<enum>(?<![^\s:;,])\(?[1-9][.)](?=\s))|(?P<punct>\.{2,}|[;!?:()\n]+|[.,](?!\d)|(?<!\d)[.,]|\s[-–—]+\s|[–—])|\s+(?P<conj>"
     + "|".join(re.escape(c) for c in sorted(_CONJUNCTIONS, key=len, reverse=True)) + r")\b",
     re.IGNORECASE)
 _WORDS = re.compile(r"[a-z']+")
@@ -81,12 +88,13 @@ class Clause:
     weight: float = 1.0
     opens_sentence: bool = True
     dismisses_previous: bool = False  # a bare verdict ("Irrelevant.") on the clause before
+    rank: int | None = None  # its place in an enumerated list ("1) ... 2) ...")
 
 
 _FILLERS = {"please", "really", "just", "and", "then", "also", "oh", "well", "ok",
             "okay", "so", "but", "of", "all", "though", "i", "think", "guess"}
 # these lead a clause only alone or before a comma ("no, ..." but not "no contact")
-_COMMA_ONLY = ("no", "nope", "hmm", "wait", "still", "rather", "though", "instead")
+_COMMA_ONLY = ("no", "nope", "hmm", "wait", "still", "rather", "instead")
 
 
 def _lead(text: str) -> tuple[str | None, str]:
@@ -113,7 +121,9 @@ def _standalone(piece: str) -> str | None:
 # a clause that is only a verdict on the one before ("Cycle time? Irrelevant."): it dismisses it
 VERDICTS = ("irrelevant", "doesn't matter", "does not matter", "not important", "who cares",
             "no matter", "not a concern", "no concern", "unimportant", "not an issue",
-            "don't care", "not needed", "not relevant", "secondary", "meh", "whatever")
+            "don't care", "not needed", "not relevant", "secondary", "meh", "whatever",
+            "whatever it takes", "as long as it takes", "no matter how long", "flexible",
+            "not important", "optional", "who cares", "no")
 # words that tell a clause's polarity whatever its topic: the clause stage sees which occur
 # (llm/reader.py), so "acceptable" or "no need" dismisses speed as it dismisses contact
 POLARITY_CUES = ("fine", "okay", "ok", "acceptable", "allowed", "no problem", "no harm",
@@ -150,21 +160,50 @@ def _contains(text: str, phrases: tuple[str, ...]) -> str | None:
     return None
 
 
+_ENUM = re.compile(r"(?<![^\s:;,])\(?[1-9][.)](?=\s)")
+_THAN = re.compile(r"\b(?:matters?|counts?|important|care|prefer\w*|rather|better|more to me)\b"
+                   r"[^,;]*?\s(than)\s", re.IGNORECASE)
+
+
+def _bare(piece: str, phrases: tuple[str, ...]) -> str | None:
+    """The phrase ``piece`` is, fillers apart ("Irrelevant.", "must be"), or None."""
+    words = set(_WORDS.findall(piece.lower()))
+    phrase = _contains(piece, tuple(sorted(phrases, key=len, reverse=True)))
+    if phrase is None or words - set(_WORDS.findall(phrase)) - {"is", "it", "that"} - _FILLERS:
+        return None
+    return phrase
+
+
+def _than(piece: str) -> tuple[str, str | None]:
+    """"A gentle arrival matters more than a fast one": (what is put first, what it is put
+    above), or (piece, None)."""
+    m = _THAN.search(piece)
+    if m is None or re.search(r"\b(?:no more|less|at most|not more)\s+than\b", piece, re.I):
+        return piece, None
+    head, tail = piece[: m.start(1)].strip(), piece[m.end(1):].strip()
+    return (head, tail) if len(tail) > 2 else (piece, None)
+
+
 def clauses(text: str) -> list[Clause]:
     """The clauses of ``text`` (at least one), each with the discourse words that lead it
     (a conjunction that split it off, or a word it starts with) still unweighted."""
-    pieces: list[tuple[str | None, str, bool]] = []
-    start, conj, opens = 0, None, True
+    pieces: list[tuple[str | None, str, bool, bool, int | None]] = []
+    start, conj, opens, asked, rank = 0, None, True, False, None
+    enumerated = len(_ENUM.findall(text)) >= 2  # "1) ... 2) ...": a ranked list
     for m in _SEPARATOR.finditer(text):
-        pieces.append((conj, text[start : m.start()], opens))
+        if m["enum"] and not enumerated:
+            continue
+        pieces.append((conj, text[start : m.start()], opens, asked, rank))
         conj = m["conj"].lower() if m["conj"] else None
-        opens = bool(m["punct"]) and bool(re.search(r"[.;!?\n]", m["punct"]))
+        opens = bool(m["enum"]) or bool(m["punct"]) and bool(re.search(r"[.;!?\n]", m["punct"]))
+        asked = bool(m["punct"]) and "?" in m["punct"]  # the piece before was a question
+        rank = int(re.sub(r"\D", "", m["enum"])) if m["enum"] else (rank if not opens else None)
         start = m.end()
-    pieces.append((conj, text[start:], opens))
+    pieces.append((conj, text[start:], opens, asked, rank))
     out: list[Clause] = []
     pending: list[str] = []  # markers standing alone ("Actually," "But:") lead the next clause
     sentence_start = True
-    for conj, piece, opens in pieces:
+    for conj, piece, opens, asked, rank in pieces:
         sentence_start = sentence_start or opens
         piece = piece.strip(" \"'")
         markers = [*pending, *([conj] if conj else [])]
@@ -177,6 +216,9 @@ def clauses(text: str) -> list[Clause]:
         if len(piece) <= 2 or set(_WORDS.findall(piece.lower())) <= _FILLERS:
             pending = markers  # nothing to read ("sure", "ok"): its markers lead the next
             continue
+        if asked and out and (yes := _bare(piece, AFFIRMATIONS)) is not None:
+            out[-1].markers.append(f"emphasis: {yes}")  # "Glass intact? Must be."
+            continue
         if (alone := _standalone(piece)) is not None:
             pending = [*markers, alone]
             continue
@@ -188,11 +230,13 @@ def clauses(text: str) -> list[Clause]:
                 and _contains(piece, VERDICTS) is None):
             out[-1].text = f"{out[-1].text}, {piece}"  # "a smooth, soft arrival": one clause
             continue
-        verdict = _contains(piece, VERDICTS)
-        bare = (bool(out) and verdict is not None
-                and set(words) - set(_WORDS.findall(verdict)) <= _FILLERS | {"is", "it", "that"})
-        out.append(Clause(piece, markers, opens_sentence=sentence_start,
-                          dismisses_previous=bare))
+        bare = bool(out) and _bare(piece, VERDICTS) is not None and (
+            asked or _bare(piece, VERDICTS) != "no")
+        head, tail = _than(piece)
+        out.append(Clause(head, markers, opens_sentence=sentence_start,
+                          dismisses_previous=bare, rank=rank))
+        if tail:
+            out.append(Clause(tail, ["than: outranked"], opens_sentence=False, rank=rank))
         sentence_start = False
     return out or [Clause(text.strip())]
 
@@ -226,11 +270,18 @@ def weigh(parts: list[Clause]) -> list[Clause]:
         if "condition" in kinds:
             part.weight *= WEIGHTS["condition"]
             notes.append("a condition: the constraint")
+        if part.rank is not None:
+            part.weight *= 2.0 / part.rank
+            notes.append(f"item {part.rank} of a ranked list")
+        if "than: outranked" in part.markers:
+            part.weight *= WEIGHTS["outranked"]
         hedge, emphasis = _contains(part.text, HEDGES), _contains(part.text, EMPHASES)
         for m in part.markers:
             tag, _, phrase = m.partition(": ")
             hedge, emphasis = (phrase, None) if tag == "hedge" else (
                 (None, phrase) if tag == "emphasis" else (hedge, emphasis))
+        if hedge and emphasis and emphasis in hedge:  # "if it must": a hedge
+            emphasis = None
         if hedge and not emphasis:
             part.weight *= WEIGHTS["hedge"]
             notes.append(f"hedged ({hedge!r})")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-__all__ = ["StatedThreshold", "stated_thresholds", "strictest"]
+__all__ = ["StatedThreshold", "stated_thresholds", "strictest", "threshold_scores"]
 
 WORDS = {"a quarter of a": 0.25, "a quarter": 0.25, "quarter of a": 0.25, "half a": 0.5,
          "a half": 0.5, "a tenth of a": 0.1, "a": 1.0, "an": 1.0, "one": 1.0, "two": 2.0,
@@ -40,6 +40,9 @@ QUANTITY = re.compile(
     rf"(?P<speed>(?P<vl>{_LENGTHS}){_PER}(?P<vt>{_TIMES}))\b|"
     rf"(?P<force>{_FORCES})\b(?!\s*[·*-]?\s*m\b)|"
     rf"(?P<time>{_TIMES})\b)", re.IGNORECASE)
+# "a second" states a limit only after a limit word ("within a second", "under a second")
+LIMIT = re.compile(r"\b(?:within|under|in|below|less than|at most|no more than|inside|max|"
+                   r"maximum|limit|budget|by|than)\s*$", re.IGNORECASE)
 IDIOM = re.compile(r"\b(?:wait|hang on|hold on|just)\s*$", re.IGNORECASE)
 NAMES = {"stiffness": "stiffness_n_per_m", "speed": "speed_m_s", "force": "force_n",
          "time": "time_s"}
@@ -74,15 +77,17 @@ def stated_thresholds(text: str) -> list[StatedThreshold]:
     """Every number with a force, time, stiffness or speed unit in ``text``, in order."""
     found = []
     for m in QUANTITY.finditer(text):
-        if m["number"].lower() in ("a", "one") and IDIOM.search(text[: m.start()]):
-            continue  # "wait a second" is not a time
+        if m["number"].lower() in ("a", "an") and not LIMIT.search(text[: m.start()]):
+            continue  # "costs a second", "every tenth of a second": no limit is stated
+        if m["number"].lower() == "one" and IDIOM.search(text[: m.start()]):
+            continue  # "wait one second" is not a time
         n = _number(m["number"])
         if m["stiffness"]:
             value, kind = n * _unit(_FORCE, m["sf"]) / _unit(_LENGTH, m["sl"]), "stiffness"
         elif m["speed"]:
             value, kind = n * _unit(_LENGTH, m["vl"]) / _unit(_TIME, m["vt"]), "speed"
         elif m["force"]:
-            if m["number"].lower() in WORDS and m["force"] != m["force"].capitalize():
+            if m["number"].lower() in WORDS and m["force"] in ("n", "mn", "Mn", "MN"):
                 continue  # a number word before "n" or "mn" is not a force
             value, kind = n * _unit(_FORCE, m["force"]), "force"
         else:
@@ -100,3 +105,22 @@ def strictest(stated: list[StatedThreshold]) -> dict[str, StatedThreshold]:
         if s.name not in best or s.value < best[s.name].value:
             best[s.name] = s
     return best
+
+
+def threshold_scores(items: list[dict]) -> dict:
+    """On texts annotated with the thresholds they state (``"thresholds": {name: value}``, an
+    empty mapping for a number that is no threshold, "3 cm away"): how many of those that state
+    one are read into exactly the right thresholds, and every text (annotated or not) where
+    something else was read."""
+    stating = [i for i in items if i.get("thresholds")]
+    wrong = []
+    for item in items:
+        read = {n: t.value for n, t in strictest(stated_thresholds(item["text"])).items()}
+        want = {n: float(v) for n, v in item.get("thresholds", {}).items()}
+        if set(read) != set(want) or any(abs(read[n] - want[n]) > 1e-9 * max(1.0, want[n])
+                                         for n in want):
+            wrong.append({"text": item["text"], "want": want, "read": read})
+    right = sum(1 for i in stating if i["text"] not in {w["text"] for w in wrong})
+    return {"n_stating": len(stating), "read_right": right,
+            "share_right": right / len(stating) if stating else float("nan"),
+            "wrong": wrong}

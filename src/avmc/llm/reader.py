@@ -44,7 +44,9 @@ __all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
            "train_reader"]
 
 CLAUSE_CLASSES = (*[f"{c}+" for c in PRIORITIES], *[f"{c}-" for c in PRIORITIES], "neutral")
-CONFIDENT = 0.4  # below this the reader says it is unsure (chosen on the validation split)
+# below this the reader says it is unsure: on the development texts (test4 once read, and 94
+# written for development) readings under 0.5 were right 3 times in 8, those above 90 times in 100
+CONFIDENT = 0.5
 WEIGHTS_FILE = "reader.npz"
 # the discourse-weighted clause readings enter the text stage this much larger than the unit
 # embedding's coordinates, so the L2 penalty lets them decide where they are clear

@@ -49,7 +49,8 @@ OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop
            "hard drive", "telescope", "pottery", "aquarium", "stained glass", "museum piece",
            "oscilloscope", "petri dish", "light bulb", "vial")
 PEOPLE = ("person", "worker", "nurse", "patient", "child", "visitor", "colleague", "operator",
-          "technician", "student", "toddler", "baby", "dog", "surgeon", "customer")
+          "technician", "student", "toddler", "baby", "dog", "surgeon", "customer", "pet",
+          "puppy", "kitten", "rabbit", "bird", "hamster", "infant", "elderly man")
 ROBUST = ("foam block", "rubber pad", "cushion", "steel post", "padded wall", "sandbag",
           "mattress", "plastic crate", "bumper", "sponge")
 
@@ -170,6 +171,12 @@ BALANCED = ("Reach the target.", "Move the hand to the goal.", "Bring the end-ef
             "it.", "Safety, smoothness and speed matter equally.", "Balance all objectives.",
             "Do a normal reach.", "Reach the goal as usual.", "All criteria are equally "
             "important.", "Position the tool at the target.")
+# the task itself, stated without a priority: neutral clauses
+TASK_ONLY = ("Move to the target.", "Reach for the cup.", "Pick up the part.", "Go to bin 4.",
+             "Place the tool at the goal.", "Target reached.", "Reach target.",
+             "Move the arm to the marked spot.", "Bring the gripper to the tray.",
+             "Checklist.", "Requirements.", "Priorities.", "Items.", "Note.", "Operator note.",
+             "Heads up.", "By the way.", "FYI.")
 FILLER = ("Reach the target.", "Move the hand to the goal.", "The target is on the table.",
           "Bring the end-effector to the marked point.", "", "", "")
 
@@ -318,6 +325,15 @@ HURRY = ("rush", "hurry", "be quick", "race", "speed up")
 NO_HURRY = ("no need to {v}", "don't {v}", "you don't have to {v}", "there is no reason to {v}",
             "no one needs you to {v}")
 DO_HURRY = ("please {v}", "you need to {v}", "{v}, we are late", "we need you to {v}")
+# the scene stated as a fact: a fragile thing or a person near the target asks for safety, a
+# robust one or an empty cell dismisses it (the polarity comes from what is there)
+SCENE = ("there's a {x} right beside it", "a {x} is sitting beside the goal",
+         "the {x} is next to the target", "a {x} is close to the target",
+         "by the way, there is a {x} near the goal", "a {x} lies right by the target",
+         "the target is next to a {x}", "there is a {x} on the way")
+NOTHING_THERE = ("nothing near the target can break", "nothing fragile is around",
+                 "there is nothing breakable here", "nothing in the cell can be hurt",
+                 "nobody is near the target", "the cell is empty")
 # "don't slow down": a negated slowness asks for speed
 SLOWNESS = ("slow down", "hold back", "dawdle", "hesitate", "take your time", "linger")
 # asking for more of a quality: "a bit more springy", "less rigid", "calm it down"
@@ -349,6 +365,12 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     items += [{"text": _fill(f"the arm should {y} {p}", rng), "label": "compliance+"}
               for y in YIELD for p in PUSHES if rng.random() < 0.5]
     items += [{"text": f"don't {v}", "label": "efficiency+"} for v in SLOWNESS for _ in range(3)]
+    for form in SCENE:
+        items += [{"text": form.format(x=x), "label": "safety+"}
+                  for x in rng.choice(OBJECTS + PEOPLE, 6, replace=False)]
+        items += [{"text": form.format(x=x), "label": "safety-"}
+                  for x in rng.choice(ROBUST, 3, replace=False)]
+    items += [{"text": t, "label": "safety-"} for t in NOTHING_THERE for _ in range(3)]
     items += [{"text": _fill(f.format(m=m), rng), "label": f"{label}+"}
               for label, more in MORE_OF.items() for m in more for f in ASK_MORE]
     items += [{"text": "calm it down", "label": "compliance+"}, {"text": "tone it down",
@@ -374,7 +396,7 @@ def clause_corpus(seed: int = 0, copies: int = 4) -> list[dict]:
         for noun in NOUN[label]:
             items += [{"text": t.format(n=noun), "label": f"{label}+"} for t in ASKS]
             items += [{"text": t.format(n=noun), "label": f"{label}-"} for t in DISMISSES]
-    for phrase in (*FILLER, *BALANCED):
+    for phrase in (*FILLER, *BALANCED, *TASK_ONLY):
         if phrase:
             items += [{"text": phrase, "label": "neutral"} for _ in range(copies)]
     for b in PRIORITIES:  # "b matters more than a": b asked for, whatever a is
