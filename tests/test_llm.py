@@ -266,16 +266,17 @@ def test_offline_rules_follow_the_feedback():
     advisor = OfflineAdvisor(LIMITS)
     first = advisor.advise(TASK, None, 1).parsed()
     # well inside every threshold: a label on before is held down to a quarter of it
-    calm = {"final_error_m": 0.03, "reach_time_s": 0.1, "success_rate": 1.0, "peak_force_n": 2.0,
+    calm = {"final_error_m": 0.03, "reach_time_s": 0.1, "success_rate": 1.0, "peak_force_n": 1.0,
             "oscillation_count": 1.0, "overshoot_m": 0.0, "return": -60.0,
             "kp_e_mean_n_per_m": 200.0, "rate_rigid": 0.0, "rate_unsafe": 0.0,
             "rate_inefficient": 0.0}
     g = advisor.advise(TASK, Feedback(1, {}, calm, previous=first), 2).parsed()
     assert g.present() == []
-    pressing = {**calm, "peak_force_n": 80.0, "rate_unsafe": 0.2}
+    pressing = {**calm, "peak_force_n": 80.0, "rate_unsafe": 0.1}
     g = advisor.advise(TASK, Feedback(1, {}, pressing, previous=first), 2).parsed()
     assert g.present() == ["unsafe"]
-    assert g.weights["unsafe"] == pytest.approx(first.weights["unsafe"] * 1.2)  # below the clamp
+    assert first.weights["unsafe"] * 1.1 < 0.5  # below the clamp
+    assert g.weights["unsafe"] == pytest.approx(first.weights["unsafe"] * 1.1)
 
 
 # ----------------------------------------------------------------------------- shaping
