@@ -464,11 +464,11 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 # ----------------------------------------------------------------------------- the task reader
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
-    """Measured when the reader was frozen (docs/advisor.md): on the test split, written before
-    it was trained and never trained on, the largest lambda falls on the label for 0.933 of the
-    texts and the safety text of a pair has the higher safety/efficiency ratio in 0.95 of the
-    pairs (the issue's goals: 0.85 and 0.90). The margins allow for another machine's float
-    arithmetic moving a text or two across the confidence bar."""
+    """On test3, written before an earlier reader was trained and never trained on, the shipped
+    reader's largest lambda falls on the label for 0.900 of the texts and the safety text of a
+    pair has the higher safety/efficiency ratio in all pairs (docs/advisor.md). The margins
+    allow for another machine's float arithmetic moving a text or two across the confidence
+    bar."""
     from avmc.llm.corpus import HANDWRITTEN, TEST, load
     from avmc.llm.reader import reader_scores
 
@@ -579,15 +579,41 @@ def test_the_classify_protocol_maps_a_one_word_answer_to_a_guidance(chat):
     assert later.parsed().priorities["efficiency"] == 0.6
 
 
-def test_the_outside_style_split_is_labelled_and_never_trained_on():
-    from avmc.llm.corpus import OUTSIDE, PRIORITIES, handwritten_training, load, training_corpus
+@pytest.mark.parametrize("split", [0, 1])
+def test_the_outside_style_splits_are_labelled_and_never_trained_on(split):
+    from avmc.llm.corpus import (
+        OUTSIDE,
+        PRIORITIES,
+        clause_corpus,
+        handwritten_training,
+        load,
+        training_corpus,
+    )
 
-    texts, pairs = load(OUTSIDE[0]), load(OUTSIDE[1])
+    names = OUTSIDE[split]
+    texts, pairs = load(names[0]), load(names[1])
     assert len(texts) >= 100 and len(pairs) >= 20
     assert {t["label"] for t in texts} == set(PRIORITIES)
     assert len({t["text"] for t in texts}) == len(texts)
-    seen = {t["text"] for t in handwritten_training() + training_corpus()}
-    assert not seen & ({t["text"] for t in texts} | {p[k] for p in pairs for k in p})
+    seen = {t["text"].lower() for t in handwritten_training() + training_corpus()
+            + clause_corpus()}
+    assert not seen & ({t["text"].lower() for t in texts}
+                       | {p[k].lower() for p in pairs for k in p})
+
+
+def test_the_reader_on_the_outside_split_it_never_saw():
+    """test5, read once by the shipped reader (docs/advisor.md): the largest lambda on the label
+    for 0.838 of the texts (the issue's goal, 0.90, is not met), 0.95 of the pairs, 7.6 %
+    unsure, and a safety text read as speed-first twice in 35 (the old reader: 8). The margins
+    allow another machine's arithmetic to move a text or two."""
+    from avmc.llm.corpus import OUTSIDE, load
+    from avmc.llm.reader import reader_scores
+
+    scores = reader_scores(load_reader(), load(OUTSIDE[1][0]), load(OUTSIDE[1][1]))
+    assert scores["largest_lambda_on_label"] >= 0.80
+    assert scores["pairs_safety_ratio_higher"] >= 0.9
+    assert sum(row["unsure"] for row in scores["confusion"].values()) <= 10  # <= 10 %
+    assert scores["confusion"]["safety"]["efficiency"] <= 3
 
 
 def test_advise_json_cold_prints_only_the_guidance_without_torch():

@@ -1,0 +1,137 @@
+"""How a task text reaches the Guidance: discourse weights, numbers with units, --explain."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from avmc.cli import main
+from avmc.llm.advisors import OfflineAdvisor, build_messages
+from avmc.llm.discourse import WEIGHTS, clauses, weigh
+from avmc.llm.quantities import stated_thresholds, strictest, threshold_scores
+from avmc.llm.reader import load_reader
+
+LIMITS = {"stiffness_n_per_m": (20.0, 1500.0), "damping_n_s_per_m": (2.0, 120.0)}
+
+
+def weights_of(text: str) -> list[tuple[str, float]]:
+    return [(c.text, c.weight) for c in weigh(clauses(text))]
+
+
+# ----------------------------------------------------------------------------- discourse
+def test_a_contrast_outranks_a_hedged_wish():
+    (first, w1), (second, w2) = weights_of("Speed would be nice, but the vase must stay whole.")
+    assert first == "Speed would be nice" and second == "the vase must stay whole"
+    assert w1 == pytest.approx(WEIGHTS["hedge"] * WEIGHTS["before_contrast"])
+    assert w2 == pytest.approx(WEIGHTS["contrast"] * WEIGHTS["emphasis"])
+
+
+def test_a_correction_withdraws_what_came_before():
+    parts = weights_of("Go fast. Actually, scratch that: keep away from the lamp.")
+    assert parts == [("Go fast", WEIGHTS["withdrawn"]), ("keep away from the lamp", 1.0)]
+
+
+def test_a_conceded_clause_and_a_condition():
+    assert weights_of("Even if it is slower, keep clear of the glass.") == [
+        ("it is slower", WEIGHTS["concessive"]), ("keep clear of the glass", 1.0)]
+    parts = weights_of("I don't mind a longer reach, as long as nothing wobbles.")
+    assert parts[0][1] < 1.0 < parts[1][1]
+
+
+def test_a_ranked_list_weighs_its_items_by_rank():
+    parts = weights_of("Priorities: 1) no contact with the vase 2) accuracy 3) speed.")
+    ranked = [w for text, w in parts if text != "Priorities"]
+    assert ranked == sorted(ranked, reverse=True) and len(ranked) == 3
+
+
+def test_a_bare_verdict_dismisses_the_clause_before():
+    parts = weigh(clauses("Cycle time? Irrelevant. Don't crack the lens."))
+    assert [c.dismisses_previous for c in parts] == [False, True, False]
+    reading = load_reader().read("Cycle time? Irrelevant. Don't crack the lens.")
+    assert reading.label == "safety" and reading.evidence["efficiency"] < 0
+
+
+def test_decimal_points_and_small_words_do_not_split_clauses():
+    assert weights_of("Reach within 0.4 s.") == [("Reach within 0.4 s", 1.0)]
+    sure = weigh(clauses("Make sure the vase is safe."))
+    assert [(c.text, c.weight) for c in sure] == [("Make sure the vase is safe", 1.0)]
+
+
+@pytest.mark.parametrize("text, label", [
+    ("Speed would be nice, but the vase next to the target must not be touched.", "safety"),
+    ("Go as fast as you can. Actually, no: the vase beside the target is priceless.", "safety"),
+    ("Be gentle. On second thought, the line is waiting, so reach as fast as you can.",
+     "efficiency"),
+    ("Touching the foam block does no harm, so go straight for the target.", "efficiency"),
+    ("No need to hurry; a child's hand rests right beside the target.", "safety"),
+    ("The arm should give way when someone pushes it.", "compliance"),
+])
+def test_the_structure_decides_the_reading(text, label):
+    reading = load_reader().read(text)
+    assert reading.label == label and not reading.unsure
+    assert max(reading.evidence, key=reading.evidence.get) == label
+
+
+# ----------------------------------------------------------------------------- numbers
+@pytest.mark.parametrize("text, want", [
+    ("at most 10 N on the vase", {"force_n": 10.0}),
+    ("within half a second", {"time_s": 0.5}),
+    ("no stiffer than 300 N/m", {"stiffness_n_per_m": 300.0}),
+    ("slower than 0.2 m/s near the goal", {"speed_m_s": 0.2}),
+    ("reach in 400 ms", {"time_s": 0.4}),
+    ("keep it under 1.5 kN, ideally under 0.2 kN", {"force_n": 200.0}),
+    ("stiffness 2 kN/m; 30 cm/s at most", {"stiffness_n_per_m": 2000.0, "speed_m_s": 0.3}),
+    ("two newtons max", {"force_n": 2.0}),
+    ("in under a second", {"time_s": 1.0}),
+    ("1,5 N max", {"force_n": 1.5}),
+    ("a torque of 5 Nm", {}), ("5 N·m", {}), ("3 min left", {}), ("the cup is 3 m away", {}),
+    ("wait a second", {}), ("even if it costs a second", {}), ("every tenth of a second", {}),
+    ("on second thought", {}), ("3 sensors", {}),
+])
+def test_numbers_with_units_become_thresholds(text, want):
+    got = {name: t.value for name, t in strictest(stated_thresholds(text)).items()}
+    assert got == pytest.approx(want)
+
+
+def test_the_outside_splits_numbers_are_read_into_the_right_threshold():
+    """The table of docs/advisor.md: every text of test4 and test5 that states a threshold
+    with a unit (12 and 10) is read into it; the issue's goal is 95 %."""
+    from avmc.llm.corpus import OUTSIDE, load
+
+    for texts, _ in OUTSIDE:
+        scores = threshold_scores(load(texts))
+        assert scores["n_stating"] >= 10
+        assert scores["share_right"] >= 0.95 and not scores["wrong"]
+
+
+def test_a_stated_threshold_replaces_the_cues_and_is_clamped():
+    advisor = OfflineAdvisor(LIMITS)
+    g = advisor.advise("Keep the force on the vase under 8 N and arrive within 0.6 s.",
+                       None, 1).parsed()
+    assert g.thresholds.force_n == 8.0 and g.thresholds.time_s == 0.6
+    assert "8 N" in g.rationale
+    call = advisor.advise("Press the sensor with at most 0.1 N.", None, 1)
+    assert call.parsed().thresholds.force_n == 1.0  # the lower bound of F*
+    assert any("force_n" in note and "clamped" in note for note in call.notes)
+
+
+def test_the_prompt_lists_the_thresholds_the_task_states():
+    user = build_messages("Stay below 5 newtons and 250 N/m.", None, 1)[1]["content"]
+    assert 'force_n = 5 ("5 newtons")' in user and "stiffness_n_per_m = 250" in user
+    assert "with units: none" in build_messages("Be careful.", None, 1)[1]["content"]
+
+
+# ----------------------------------------------------------------------------- --explain
+def test_explain_shows_each_clause_and_the_ranking(capsys):
+    task = "Speed would be nice, but the vase must not be touched. Keep it under 5 N."
+    assert main(["advise", "--task", task, "--llm", "offline", "--explain"]) == 0
+    out = capsys.readouterr().out
+    assert "'Speed would be nice'" in out and "hedged" in out and "contrast" in out
+    assert "ranking (weighted asked minus dismissed): safety +" in out
+    assert "stated thresholds: force_n = 5 ('5 N')" in out
+    assert main(["advise", "--task", task, "--llm", "offline", "--json", "--explain"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    clauses_read = record["explanation"]["reading"]["clauses"]
+    assert [c["weight"] for c in clauses_read][0] < 1.0 < clauses_read[1]["weight"]
+    assert record["explanation"]["stated_thresholds"][0]["name"] == "force_n"
