@@ -94,15 +94,15 @@ def test_numbers_with_units_become_thresholds(text, want):
     assert got == pytest.approx(want)
 
 
-def test_the_outside_splits_numbers_are_read_into_the_right_threshold():
-    """The table of docs/advisor.md: every text of test4 and test5 that states a threshold
-    with a unit (12 and 10) is read into it; the issue's goal is 95 %."""
-    from avmc.llm.corpus import OUTSIDE, load
+@pytest.mark.parametrize("split", ["test4", "test5", "test6"])
+def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
+    """The table of docs/advisor.md: every text of the outside-style splits that states a
+    threshold with a unit is read into it; the issue's goal is 95 %."""
+    from avmc.llm.corpus import load
 
-    for texts, _ in OUTSIDE:
-        scores = threshold_scores(load(texts))
-        assert scores["n_stating"] >= 10
-        assert scores["share_right"] >= 0.95 and not scores["wrong"]
+    scores = threshold_scores(load(split))
+    assert scores["n_stating"] >= 7
+    assert scores["share_right"] >= 0.95 and not scores["wrong"]
 
 
 def test_a_stated_threshold_replaces_the_cues_and_is_clamped():

@@ -15,14 +15,15 @@ Each line of a ``.jsonl`` set is a JSON object:
   weighted by repetition, the weight chosen by leave-one-set-out cross-validation).
 * ``test3.jsonl`` (60) and ``test3_pairs.jsonl`` (20): written before today's reader was
   trained, never trained or tuned on: its test split.
-* the outside-style splits (:data:`OUTSIDE`), in styles the generator and the earlier splits do
-  not use (operator notes, rambling requests, questions, lists, passing hazards, numbers with
-  units, concessions, self-corrections, yielding, harmless contact), never trained on:
-  ``test4.jsonl`` (109) and ``test4_pairs.jsonl`` (20), written before the reader of
-  ``llm/discourse.py`` and read once by it, then used to develop it (its misses were read);
-  ``test5.jsonl`` (105) and ``test5_pairs.jsonl`` (20), written after that and read once by
-  the shipped reader: its outside score. Texts that state a number with a unit carry the
-  thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a number that sets none).
+* outside-style splits, in styles the generator and the earlier splits do not use (operator
+  notes, rambling requests, questions, lists, passing hazards, numbers with units, concessions,
+  self-corrections, yielding, harmless contact; e-mails, tags, metaphors): ``test4`` (109, 20
+  pairs), read once by the first discourse reader, then developed on; ``test5`` (105, 20),
+  read once by the next; both are trained on now, like the sets above. ``test6.jsonl`` (105)
+  and ``test6_pairs.jsonl`` (20), written before that, read once by the shipped reader and
+  never trained or tuned on, is its outside score (:data:`OUTSIDE`). Texts that state a number
+  with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
+  number that sets none).
 
 The label is the dominant priority: ``safety`` (the obstacle, people, damage), ``compliance``
 (smooth, soft, no oscillation or rigidity) or ``efficiency`` (speed, time, accuracy).
@@ -43,10 +44,12 @@ __all__ = ["CLASSES", "HANDWRITTEN", "OUTSIDE", "PRIORITIES", "TEST", "clause_co
 PRIORITIES = ("safety", "compliance", "efficiency")
 CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
-HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"))
+HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
+               ("test4", "test4_pairs"), ("test5", "test5_pairs"))
 TEST = ("test3", "test3_pairs")
-# the outside-style splits (docs/advisor.md): test4 was read, then developed on; test5 is the score
-OUTSIDE = (("test4", "test4_pairs"), ("test5", "test5_pairs"))
+# the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
+# test4 and test5, were read once each and are trained on now
+OUTSIDE = ("test6", "test6_pairs")
 
 OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop", "lab flask",
            "ceramic bowl", "test tube rack", "fixture", "drone", "sample holder", "screen",
