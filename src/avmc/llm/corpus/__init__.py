@@ -215,7 +215,9 @@ def _lower(text: str) -> str:
 
 def _ranked(label: str, other: str, rng: np.random.Generator) -> str:
     """A text that states ``other`` first and ranks ``label`` above it."""
-    ask = lambda c: _fill(str(rng.choice(EMPHASIS[c])), rng)  # noqa: E731
+    def ask(priority: str) -> str:
+        return _fill(str(rng.choice(EMPHASIS[priority])), rng)
+
     kind = rng.random()
     if kind < 0.4:
         granted = str(rng.choice(HEDGED)).format(n=rng.choice(NOUN[other]))
