@@ -16,7 +16,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
-__all__ = ["MARKERS", "POLARITY_CUES", "WEIGHTS", "Clause", "clauses", "polarity_cues", "weigh"]
+__all__ = ["MARKERS", "NEGATABLE", "POLARITY_CUES", "WEIGHTS", "Clause", "clauses", "polarity_cues",
+           "weigh"]
 
 # conjunctions and discourse words that start a clause, by what they do to the ranking
 MARKERS: dict[str, tuple[str, ...]] = {
@@ -134,15 +135,37 @@ POLARITY_CUES = ("fine", "okay", "ok", "acceptable", "allowed", "no problem", "n
                  "no", "not", "never", "don't", "avoid", "without", "must", "careful",
                  "keep", "stay", "please", "minimise", "as possible", "break", "damage",
                  "fragile", "easily", "would", "too", "more", "less", "only", "slow",
-                 "slowly", "unhurried", "take your time")
+                 "slowly", "unhurried", "take your time",
+                 # asking without a negation ("smooth is mandatory", "damping is everything")
+                 "mandatory", "required", "essential", "everything", "crucial", "vital",
+                 "matters", "important", "key", "priority", "need", "needs", "necessary",
+                 "care", "want", "insist", "have to", "has to",
+                 # granting a cost ("we can lose a few seconds", "it can wait")
+                 "can lose", "can wait", "can afford", "can spare", "can be", "may")
+# words whose polarity a negation before them turns ("not fine to wobble" asks, "fine" grants;
+# "cannot lose the lens" asks, "can lose a few seconds" grants): the clause stage sees each
+# of these negated as a cue of its own
+NEGATABLE = ("fine", "okay", "ok", "acceptable", "allowed", "problem", "harmless", "matter",
+             "matters", "important", "required", "needed", "necessary", "care", "worry",
+             "hurry", "rush", "mind", "want", "lose", "afford", "good", "need", "have",
+             "flatten", "touch", "break", "dent", "scratch", "bump", "hit")
 _NEGATIONS = ("not", "no", "never", "isn't", "aren't", "wasn't", "don't", "doesn't", "hardly",
-              "nothing")
+              "nothing", "cannot", "can't", "won't", "mustn't", "shouldn't", "without")
+
+
+def _negated(words: list[str], word: str) -> bool:
+    """Whether ``word`` occurs with a negation among the three words before it."""
+    return any(w == word and any(b in _NEGATIONS for b in words[max(0, i - 3):i])
+               for i, w in enumerate(words))
 
 
 def polarity_cues(text: str) -> list[float]:
-    """Which of ``POLARITY_CUES`` occur in ``text`` (1.0 or 0.0 each, as whole words)."""
-    low = " " + " ".join(_WORDS.findall(text.lower().replace("’", "'"))) + " "
-    return [float(" " + " ".join(_WORDS.findall(c)) + " " in low) for c in POLARITY_CUES]
+    """Which of ``POLARITY_CUES`` occur in ``text`` (as whole words), then which of
+    ``NEGATABLE`` occur negated (1.0 or 0.0 each)."""
+    words = _WORDS.findall(text.lower().replace("’", "'"))
+    low = " " + " ".join(words) + " "
+    return ([float(" " + " ".join(_WORDS.findall(c)) + " " in low) for c in POLARITY_CUES]
+            + [float(_negated(words, w)) for w in NEGATABLE])
 
 
 def _contains(text: str, phrases: tuple[str, ...]) -> str | None:

@@ -247,12 +247,18 @@ def _fit_text_stage(x_generated: np.ndarray, y_generated: np.ndarray, x_written:
     return w, b, float(np.mean(_softmax(x @ w.T + b).argmax(1) == y))
 
 
-def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3,
-                 text_l2: float = 1e-3, handwritten_weight: int = 30
+# the clause stage's L2 penalty: at 1e-3 it fit 89 % of its training clauses and misread
+# "we can lose a few seconds"; 1e-5 fits 99.6 % and scored best left-one-set-out
+# (docs/advisor.md)
+CLAUSE_L2 = 1e-5
+
+
+def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
+                 text_l2: float = 1e-4, handwritten_weight: int = 30
                  ) -> tuple[dict[str, np.ndarray], dict]:
     """Train the clause stage on the generated clauses and the text stage on the generated
     texts plus the hand-written training sets, each of those repeated ``handwritten_weight``
-    times (0: generated only; 30 and text_l2 1e-3 won :func:`cross_validate_reader`,
+    times (0: generated only; 30 and text_l2 1e-4 won :func:`cross_validate_reader`,
     docs/advisor.md); (weights, a record with the corpus sizes and the training accuracy)."""
     from avmc.llm.corpus import handwritten_training, training_corpus
 
@@ -270,7 +276,8 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3,
 
 
 def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[float, ...] = (
-        1e-3, 3e-3), seed: int = 0, texts: int = 3000, clause_l2: float = 1e-3) -> list[dict]:
+        1e-4, 1e-3, 3e-3), seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2
+        ) -> list[dict]:
     """Leave one hand-written training set out: for each (weight, text_l2), train on the
     generated texts and the other sets, score on the one left out (the test split is not
     touched); one row per setting, with the scores per left-out set and their mean."""

@@ -38,18 +38,20 @@ from importlib import resources
 import numpy as np
 
 __all__ = ["CLASSES", "HANDWRITTEN", "OUTSIDE", "PRIORITIES", "TEST", "clause_corpus",
-           "handwritten_training", "load", "pair_texts", "training_corpus"]
+           "handwritten_training", "load", "pair_texts", "training_corpus", "written_clauses"]
 
 # the task-level cues a text ranks (Sec. 2.3); the behaviour labels are llm/guidance.LABELS
 PRIORITIES = ("safety", "compliance", "efficiency")
 CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
-               ("test4", "test4_pairs"), ("test5", "test5_pairs"))
+               ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 and test5, were read once each and are trained on now
-OUTSIDE = ("test6", "test6_pairs")
+# test4 to test6, were read once each and are trained on now
+OUTSIDE = ("test7", "test7_pairs")
+# hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
+WRITTEN_CLAUSES = "clauses"
 
 OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop", "lab flask",
            "ceramic bowl", "test tube rack", "fixture", "drone", "sample holder", "screen",
@@ -392,11 +394,19 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     return items
 
 
+def written_clauses() -> list[dict]:
+    """The hand-written clauses (``clauses.jsonl``): people's phrasings of asking for or
+    dismissing a priority (a payload that must not spill, a foam obstacle, "we can lose a few
+    seconds"), and neutral ones (greetings, the task itself)."""
+    return load(WRITTEN_CLAUSES)
+
+
 def clause_corpus(seed: int = 0, copies: int = 4) -> list[dict]:
     """Short clauses labelled with what they say of one priority: ``<label>+`` (asks for it),
-    ``<label>-`` (dismisses it) or ``neutral``; the reader's first stage learns these."""
+    ``<label>-`` (dismisses it) or ``neutral``, generated and hand-written (each of those
+    ``copies`` times); the reader's first stage learns these."""
     rng = np.random.default_rng(seed)
-    items = []
+    items = [dict(c) for c in written_clauses() for _ in range(copies)]
     for label in PRIORITIES:
         for phrase in EMPHASIS[label]:
             items += [{"text": _fill(phrase, rng), "label": f"{label}+"} for _ in range(copies)]
