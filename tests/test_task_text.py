@@ -45,6 +45,60 @@ def test_a_ranked_list_weighs_its_items_by_rank():
     assert ranked == sorted(ranked, reverse=True) and len(ranked) == 3
 
 
+def test_ordinal_words_rank_a_list_and_a_sequence_of_moves_is_no_list():
+    parts = weigh(clauses("The rule is simple: people first, parts second, cycle time last."))
+    assert [(c.text, c.rank) for c in parts][1:] == [
+        ("people first", 1), ("parts second", 2), ("cycle time last", 3)]
+    chain = weigh(clauses("Priorities, in order: the child's hand, then accuracy, then time."))
+    assert [c.rank for c in chain] == [None, 1, 2, 3]
+    assert chain[1].weight > chain[2].weight > chain[3].weight
+    # "then" in a text that speaks of no order, and after "if", is a sequence, not a ranking
+    for text in ("Go fast, then settle softly.", "If it rings, then damp it more."):
+        assert all(c.rank is None and c.weight == 1.0 for c in weigh(clauses(text)))
+
+
+def test_however_with_a_degree_word_concedes_and_would_rather_accepts_a_cost():
+    parts = weights_of("Don't touch the cello, however slow that makes you.")
+    assert parts == [("Don't touch the cello", 1.0),
+                     ("slow that makes you", WEIGHTS["concessive"])]
+    assert weights_of("However, the vase matters.")[0][1] == WEIGHTS["contrast"]
+    late, vial = weigh(clauses("We would rather be late than break the vial."))
+    assert (late.text, vial.text) == ("We would rather be late", "break the vial")
+    assert late.weight == WEIGHTS["accepted"] and vial.weight == WEIGHTS["avoided"]
+    # plain "X rather than Y" puts X above Y
+    first, second = weights_of("Let it slide along the wall rather than push harder.")
+    assert first[1] == 1.0 and second[1] == WEIGHTS["outranked"]
+
+
+def test_a_negation_before_a_cue_word_is_a_cue_of_its_own():
+    from avmc.llm.discourse import NEGATABLE, POLARITY_CUES, polarity_cues
+
+    def negated(text):
+        flags = polarity_cues(text)[len(POLARITY_CUES):]
+        return {w for w, f in zip(NEGATABLE, flags, strict=True) if f}
+
+    assert len(polarity_cues("x")) == len(POLARITY_CUES) + len(NEGATABLE)
+    assert negated("It is not fine to wobble.") == {"fine"}
+    assert negated("Wobble is fine.") == set()
+    assert negated("We cannot lose the lens.") == {"lose"}
+    assert negated("We can lose a few seconds.") == set()
+
+
+def test_the_written_clauses_are_labelled_and_hold_no_outside_clause():
+    """corpus/clauses.jsonl trains the clause stage; written while the outside split (test8)
+    existed, it shares no clause of four words or more with it (paraphrases were removed too,
+    docs/advisor.md)."""
+    from avmc.llm.corpus import OUTSIDE, load, written_clauses
+    from avmc.llm.reader import CLAUSE_CLASSES
+
+    written = written_clauses()
+    assert len(written) >= 300 and {c["label"] for c in written} == set(CLAUSE_CLASSES)
+    assert len({c["text"] for c in written}) == len(written)
+    outside = {c.text.lower() for t in load(OUTSIDE[0]) + [
+        {"text": p[k]} for p in load(OUTSIDE[1]) for k in p] for c in clauses(t["text"])}
+    assert not {c["text"].lower() for c in written if len(c["text"].split()) >= 4} & outside
+
+
 def test_a_bare_verdict_dismisses_the_clause_before():
     parts = weigh(clauses("Cycle time? Irrelevant. Don't crack the lens."))
     assert [c.dismisses_previous for c in parts] == [False, True, False]
@@ -66,6 +120,9 @@ def test_decimal_points_and_small_words_do_not_split_clauses():
     ("Touching the foam block does no harm, so go straight for the target.", "efficiency"),
     ("No need to hurry; a child's hand rests right beside the target.", "safety"),
     ("The arm should give way when someone pushes it.", "compliance"),
+    ("We can spare a few seconds; we cannot spare the microscope slide.", "safety"),
+    ("I would rather be a little late than chip the teacup beside the goal.", "safety"),
+    ("Order of importance: the toddler's fingers, then precision, then speed.", "safety"),
 ])
 def test_the_structure_decides_the_reading(text, label):
     reading = load_reader().read(text)
@@ -88,13 +145,15 @@ def test_the_structure_decides_the_reading(text, label):
     ("a torque of 5 Nm", {}), ("5 N·m", {}), ("3 min left", {}), ("the cup is 3 m away", {}),
     ("wait a second", {}), ("even if it costs a second", {}), ("every tenth of a second", {}),
     ("on second thought", {}), ("3 sensors", {}),
+    ("it took four seconds last time", {}), ("one second or ten, it doesn't matter", {}),
+    ("under two seconds", {"time_s": 2.0}), ("half a second, tops", {"time_s": 0.5}),
 ])
 def test_numbers_with_units_become_thresholds(text, want):
     got = {name: t.value for name, t in strictest(stated_thresholds(text)).items()}
     assert got == pytest.approx(want)
 
 
-@pytest.mark.parametrize("split", ["test4", "test5", "test6"])
+@pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """The table of docs/advisor.md: every text of the outside-style splits that states a
     threshold with a unit is read into it; the issue's goal is 95 %."""

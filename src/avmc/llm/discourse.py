@@ -32,7 +32,7 @@ MARKERS: dict[str, tuple[str, ...]] = {
     # main clause "although" and "even though" add a reservation that outranks it, "while"
     # is mostly temporal, and "even if" concedes wherever it stands
     "concessive": ("although", "even though", "even if", "while", "whilst", "granted",
-                   "whereas"),
+                   "whereas", "no matter how", "no matter what"),
     "condition": ("as long as", "so long as", "provided that", "provided", "only if",
                   "on condition that"),
 }
@@ -64,7 +64,7 @@ AFFIRMATIONS = ("must be", "absolutely", "definitely", "essential", "critical", 
                 "non-negotiable", "mandatory", "yes please", "top priority", "crucial", "yes")
 WEIGHTS = {"contrast": 2.0, "before_contrast": 0.5, "withdrawn": 0.1, "emphasis": 2.0,
            "hedge": 0.3, "concessive": 0.3, "condition": 2.0,
-           "outranked": 0.2}
+           "outranked": 0.2, "accepted": 0.3, "avoided": 2.0}
 
 _LEADS = sorted((w for words in MARKERS.values() for w in words), key=len, reverse=True)
 _LEAD_KIND = {w: kind for kind, words in MARKERS.items() for w in words}
@@ -141,7 +141,8 @@ POLARITY_CUES = ("fine", "okay", "ok", "acceptable", "allowed", "no problem", "n
                  "matters", "important", "key", "priority", "need", "needs", "necessary",
                  "care", "want", "insist", "have to", "has to",
                  # granting a cost ("we can lose a few seconds", "it can wait")
-                 "can lose", "can wait", "can afford", "can spare", "can be", "may")
+                 "can lose", "can wait", "can afford", "can spare", "can be", "may",
+                 "unimportant", "unnecessary", "least")
 # words whose polarity a negation before them turns ("not fine to wobble" asks, "fine" grants;
 # "cannot lose the lens" asks, "can lose a few seconds" grants): the clause stage sees each
 # of these negated as a cue of its own
@@ -184,8 +185,49 @@ def _contains(text: str, phrases: tuple[str, ...]) -> str | None:
 
 
 _ENUM = re.compile(r"(?<![^\s:;,])\(?[1-9][.)](?=\s)")
+# "however long it takes", "however slow that makes you": "however" before a degree word
+# concedes (no matter how), it does not contrast
+_HOW_WORDS = ("long", "slow", "slowly", "much", "many", "hard", "fast", "quickly", "late",
+              "little", "far", "tedious", "boring", "awkward", "ugly")
+# "I'd rather be late than break the vial": what one would rather do is an accepted cost, what
+# comes after "than" is what must not happen (plain "X rather than Y" puts X above Y)
+_WOULD_RATHER = re.compile(r"\b(?:would|'d|’d|had)\s+(?:\w+\s+)?rather\b", re.IGNORECASE)
 _THAN = re.compile(r"\b(?:matters?|counts?|important|care|prefer\w*|rather|better|more to me)\b"
                    r"[^,;]*?\s(than)\s", re.IGNORECASE)
+
+
+_ORDINALS = {"first": 1, "firstly": 1, "second": 2, "secondly": 2, "third": 3, "thirdly": 3,
+             "fourth": 4}
+_AFTER = ("then", "next", "last", "lastly", "finally")  # the place after the one before
+_RANKING = re.compile(r"\b(?:order|priorit\w*|rank\w*|importance|first)\b", re.IGNORECASE)
+
+
+def _ordinal_ranks(pieces: list) -> list:
+    """Ranks from ordinal words, where at least two pieces carry one: "people first, parts
+    second, cycle time last", "priorities: the child's hand, then accuracy, then time" (the
+    piece before the first "then" is first; a "then" ranks only in a text that speaks of an
+    order or says "first": "go fast, then settle softly" is a sequence of moves)."""
+    ranking = _RANKING.search(" ".join(p[1] for p in pieces)) is not None
+    ranks: list[int | None] = [None] * len(pieces)
+    current = 0
+    for i, (_, piece, *_rest) in enumerate(pieces):
+        words = _WORDS.findall(piece.lower())
+        if not words:
+            continue
+        place = _ORDINALS.get(words[0]) or _ORDINALS.get(words[-1])
+        if place is None and (words[0] in _AFTER and ranking or words[-1] == "last"):
+            if current == 0 and i > 0 and ranks[i - 1] is None:
+                before = _WORDS.findall(pieces[i - 1][1].lower())
+                if not before or before[0] in ("if", "when", "once", "until", "unless"):
+                    continue
+                ranks[i - 1] = current = 1
+            place = current + 1 if current else None
+        if place is not None:
+            ranks[i] = current = place
+    if sum(r is not None for r in ranks) < 2:
+        return pieces
+    return [(c, p, o, a, r if r is not None else rank)
+            for (c, p, o, a, rank), r in zip(pieces, ranks, strict=True)]
 
 
 def _bare(piece: str, phrases: tuple[str, ...]) -> str | None:
@@ -223,6 +265,8 @@ def clauses(text: str) -> list[Clause]:
         rank = int(re.sub(r"\D", "", m["enum"])) if m["enum"] else (rank if not opens else None)
         start = m.end()
     pieces.append((conj, text[start:], opens, asked, rank))
+    if not enumerated:
+        pieces = _ordinal_ranks(pieces)
     out: list[Clause] = []
     pending: list[str] = []  # markers standing alone ("Actually," "But:") lead the next clause
     sentence_start = True
@@ -245,21 +289,25 @@ def clauses(text: str) -> list[Clause]:
         if (alone := _standalone(piece)) is not None:
             pending = [*markers, alone]
             continue
+        if markers and markers[-1] == "however" and piece.lower().startswith(_HOW_WORDS):
+            markers[-1] = "even if"  # "however long it takes": conceded wherever it stands
         if piece.lower().endswith((" though", " however")):
             markers.append("though")  # "careful with the vase, though": this clause outranks
         pending = []
         words = _WORDS.findall(piece.lower())
-        if (out and not sentence_start and not markers and len(words) <= 2
+        if (out and not sentence_start and not markers and rank is None and len(words) <= 2
                 and _contains(piece, VERDICTS) is None):
             out[-1].text = f"{out[-1].text}, {piece}"  # "a smooth, soft arrival": one clause
             continue
         bare = bool(out) and _bare(piece, VERDICTS) is not None and (
             asked or _bare(piece, VERDICTS) != "no")
         head, tail = _than(piece)
-        out.append(Clause(head, markers, opens_sentence=sentence_start,
-                          dismisses_previous=bare, rank=rank))
+        rather = bool(tail) and _WOULD_RATHER.search(head) is not None
+        out.append(Clause(head, [*markers, *(["rather: accepted"] if rather else [])],
+                          opens_sentence=sentence_start, dismisses_previous=bare, rank=rank))
         if tail:
-            out.append(Clause(tail, ["than: outranked"], opens_sentence=False, rank=rank))
+            out.append(Clause(tail, ["than: avoided" if rather else "than: outranked"],
+                              opens_sentence=False, rank=rank))
         sentence_start = False
     return out or [Clause(text.strip())]
 
@@ -298,6 +346,10 @@ def weigh(parts: list[Clause]) -> list[Clause]:
             notes.append(f"item {part.rank} of a ranked list")
         if "than: outranked" in part.markers:
             part.weight *= WEIGHTS["outranked"]
+        if "rather: accepted" in part.markers:
+            part.weight *= WEIGHTS["accepted"]
+        if "than: avoided" in part.markers:
+            part.weight *= WEIGHTS["avoided"]
         hedge, emphasis = _contains(part.text, HEDGES), _contains(part.text, EMPHASES)
         for m in part.markers:
             tag, _, phrase = m.partition(": ")

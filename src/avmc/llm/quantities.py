@@ -40,9 +40,13 @@ QUANTITY = re.compile(
     rf"(?P<speed>(?P<vl>{_LENGTHS}){_PER}(?P<vt>{_TIMES}))\b|"
     rf"(?P<force>{_FORCES})\b(?!\s*[·*-]?\s*m\b)|"
     rf"(?P<time>{_TIMES})\b)", re.IGNORECASE)
-# "a second" states a limit only after a limit word ("within a second", "under a second")
+# a time in words ("a second", "two seconds") states a limit only after a limit word
+# ("within a second", "under two seconds")
 LIMIT = re.compile(r"\b(?:within|under|in|below|less than|at most|no more than|inside|max|"
                    r"maximum|limit|budget|by|than)\s*$", re.IGNORECASE)
+# ... or after it ("half a second, tops")
+LIMIT_AFTER = re.compile(r"^\s*,?\s*(?:tops|max|maximum|at most|at the most|or less|or under)\b",
+                         re.IGNORECASE)
 IDIOM = re.compile(r"\b(?:wait|hang on|hold on|just)\s*$", re.IGNORECASE)
 NAMES = {"stiffness": "stiffness_n_per_m", "speed": "speed_m_s", "force": "force_n",
          "time": "time_s"}
@@ -77,8 +81,11 @@ def stated_thresholds(text: str) -> list[StatedThreshold]:
     """Every number with a force, time, stiffness or speed unit in ``text``, in order."""
     found = []
     for m in QUANTITY.finditer(text):
-        if m["number"].lower() in ("a", "an") and not LIMIT.search(text[: m.start()]):
+        limited = LIMIT.search(text[: m.start()]) or LIMIT_AFTER.search(text[m.end():])
+        if m["number"].lower() in ("a", "an") and not limited:
             continue  # "costs a second", "every tenth of a second": no limit is stated
+        if m["time"] and m["number"].lower() in WORDS and not limited:
+            continue  # "took four seconds", "one second or ten": a time in words, no limit
         if m["number"].lower() == "one" and IDIOM.search(text[: m.start()]):
             continue  # "wait one second" is not a time
         n = _number(m["number"])

@@ -10,19 +10,20 @@ structure rank them, in three steps:
    (a contrast outranks what came before, a correction withdraws it, a hedge or a conceded
    clause counts less, emphasis and a condition more);
 2. each clause's embedding is read as a **topic** (safety, compliance, efficiency or neutral)
-   times a **polarity** (asks for it or dismisses it; from the embedding and a few polarity
-   words, learnt across topics so "acceptable" dismisses speed as it dismisses contact);
+   times a **polarity** (asks for it or dismisses it; from the embedding, polarity words and
+   those words negated, learnt across topics so "acceptable" dismisses speed as it dismisses
+   contact and "not fine" asks for either);
    a clause stating a threshold with a unit ("under 5 N") asks for its priority;
 3. the text's class (safety, compliance, efficiency or ``balanced``: no priority stated) is a
    logistic regression on the weighted sum of the clauses' asked-minus-dismissed readings and
    their class probabilities: the ranking is the weighted evidence (``Reading.evidence``).
 
 Both learnt stages are multinomial logistic regressions trained on the project's corpus
-(``llm/corpus``: generated clauses and texts, and the hand-written sets already read as
-tests) by ``avmc train-reader``. The reading is **unsure** when the top class is ``balanced``
-or its probability is below ``CONFIDENT``; the advisor then uses equal priorities, the
-documented neutral baseline, and says why. The weights ship with the package (``reader.npz``,
-about 10 kB); their accuracy on held-out text is in docs/advisor.md.
+(``llm/corpus``: generated clauses and texts, hand-written clauses, and the hand-written sets
+already read as tests) by ``avmc train-reader``. The reading is **unsure** when the top
+class is ``balanced`` or its probability is below ``CONFIDENT``; the advisor then uses equal
+priorities, the documented neutral baseline, and says why. The weights ship with the package
+(``reader.npz``, about 10 kB); their accuracy on held-out text is in docs/advisor.md.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ __all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
 
 CLAUSE_CLASSES = (*[f"{c}+" for c in PRIORITIES], *[f"{c}-" for c in PRIORITIES], "neutral")
 # below this the reader says it is unsure: on the development texts (test4 once read, and 94
-# written for development) readings under 0.5 were right 3 times in 8, those above 90 times in 100
+# written for development) readings under 0.5 were right 3 times in 8, those above 90 times in
+# 100 (set for the fifth reader, kept since)
 CONFIDENT = 0.5
 WEIGHTS_FILE = "reader.npz"
 # the discourse-weighted clause readings enter the text stage this much larger than the unit

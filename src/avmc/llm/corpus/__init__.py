@@ -17,13 +17,16 @@ Each line of a ``.jsonl`` set is a JSON object:
   trained, never trained or tuned on: its test split.
 * outside-style splits, in styles the generator and the earlier splits do not use (operator
   notes, rambling requests, questions, lists, passing hazards, numbers with units, concessions,
-  self-corrections, yielding, harmless contact; e-mails, tags, metaphors): ``test4`` (109, 20
-  pairs), read once by the first discourse reader, then developed on; ``test5`` (105, 20),
-  read once by the next; both are trained on now, like the sets above. ``test6.jsonl`` (105)
-  and ``test6_pairs.jsonl`` (20), written before that, read once by the shipped reader and
-  never trained or tuned on, is its outside score (:data:`OUTSIDE`). Texts that state a number
-  with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
-  number that sets none).
+  self-corrections, yielding, harmless contact; e-mails, tags, metaphors; dialogues, work
+  orders, typos, shouting; transcribed speech, "shall" specifications, analogies): ``test4``
+  (109, 20 pairs) to ``test7`` (105, 20), each read once by the reader of its day and trained
+  on now, like the sets above. ``test8.jsonl`` (105) and ``test8_pairs.jsonl`` (20), written
+  before the shipped reader's last change, read once by it and never trained or tuned on, is
+  its outside score (:data:`OUTSIDE`). Texts that state a number with a unit carry the
+  thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a number that sets none).
+* ``clauses.jsonl`` (:func:`written_clauses`): hand-written clauses, each labelled with what it
+  says of one priority (``safety+`` asks for it, ``safety-`` dismisses it, ``neutral``),
+  written from the misses of the read splits; the clause stage trains on them.
 
 The label is the dominant priority: ``safety`` (the obstacle, people, damage), ``compliance``
 (smooth, soft, no oscillation or rigidity) or ``efficiency`` (speed, time, accuracy).
@@ -45,11 +48,12 @@ PRIORITIES = ("safety", "compliance", "efficiency")
 CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
-               ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"))
+               ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
+               ("test7", "test7_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test6, were read once each and are trained on now
-OUTSIDE = ("test7", "test7_pairs")
+# test4 to test7, were read once each and are trained on now
+OUTSIDE = ("test8", "test8_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
