@@ -154,33 +154,34 @@ _NEGATIONS = ("not", "no", "never", "isn't", "aren't", "wasn't", "don't", "doesn
               "nothing", "cannot", "can't", "won't", "mustn't", "shouldn't", "without")
 
 
-def _negated(words: list[str], word: str) -> bool:
-    """Whether ``word`` occurs with a negation among the three words before it."""
-    return any(w == word and any(b in _NEGATIONS for b in words[max(0, i - 3):i])
-               for i, w in enumerate(words))
+def _words(text: str) -> list[str]:
+    return _WORDS.findall(text.lower().replace("’", "'"))
+
+
+def _negated_at(words: list[str], i: int) -> bool:
+    """Whether a negation stands among the three words before ``words[i]``."""
+    return any(w in _NEGATIONS for w in words[max(0, i - 3):i])
 
 
 def polarity_cues(text: str) -> list[float]:
     """Which of ``POLARITY_CUES`` occur in ``text`` (as whole words), then which of
     ``NEGATABLE`` occur negated (1.0 or 0.0 each)."""
-    words = _WORDS.findall(text.lower().replace("’", "'"))
+    words = _words(text)
     low = " " + " ".join(words) + " "
+    negated = {w for i, w in enumerate(words) if _negated_at(words, i)}
     return ([float(" " + " ".join(_WORDS.findall(c)) + " " in low) for c in POLARITY_CUES]
-            + [float(_negated(words, w)) for w in NEGATABLE])
+            + [float(w in negated) for w in NEGATABLE])
 
 
 def _contains(text: str, phrases: tuple[str, ...]) -> str | None:
     """The first of ``phrases`` in ``text`` (as whole words) that no negation precedes within
     three words ("not critical" is no emphasis)."""
-    words = _WORDS.findall(text.lower().replace("’", "'"))
+    words = _words(text)
     low = " " + " ".join(words) + " "
     for phrase in phrases:
-        key = " " + " ".join(_WORDS.findall(phrase)) + " "
-        at = low.find(key)
-        if at >= 0:
-            before = low[:at].split()[-3:]
-            if not any(w in _NEGATIONS for w in before):
-                return phrase
+        at = low.find(" " + " ".join(_WORDS.findall(phrase)) + " ")
+        if at >= 0 and not _negated_at(words, len(low[:at].split())):
+            return phrase
     return None
 
 

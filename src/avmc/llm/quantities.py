@@ -81,12 +81,12 @@ def stated_thresholds(text: str) -> list[StatedThreshold]:
     """Every number with a force, time, stiffness or speed unit in ``text``, in order."""
     found = []
     for m in QUANTITY.finditer(text):
-        limited = LIMIT.search(text[: m.start()]) or LIMIT_AFTER.search(text[m.end():])
-        if m["number"].lower() in ("a", "an") and not limited:
-            continue  # "costs a second", "every tenth of a second": no limit is stated
-        if m["time"] and m["number"].lower() in WORDS and not limited:
-            continue  # "took four seconds", "one second or ten": a time in words, no limit
-        if m["number"].lower() == "one" and IDIOM.search(text[: m.start()]):
+        word = m["number"].lower()
+        # "costs a second", "took four seconds", "one second or ten": no limit is stated
+        if (word in ("a", "an") or word in WORDS and m["time"]) and not (
+                LIMIT.search(text[: m.start()]) or LIMIT_AFTER.search(text[m.end():])):
+            continue
+        if word == "one" and IDIOM.search(text[: m.start()]):
             continue  # "wait one second" is not a time
         n = _number(m["number"])
         if m["stiffness"]:
@@ -94,11 +94,11 @@ def stated_thresholds(text: str) -> list[StatedThreshold]:
         elif m["speed"]:
             value, kind = n * _unit(_LENGTH, m["vl"]) / _unit(_TIME, m["vt"]), "speed"
         elif m["force"]:
-            if m["number"].lower() in WORDS and m["force"] in ("n", "mn", "Mn", "MN"):
+            if word in WORDS and m["force"] in ("n", "mn", "Mn", "MN"):
                 continue  # a number word before "n" or "mn" is not a force
             value, kind = n * _unit(_FORCE, m["force"]), "force"
         else:
-            if m["time"].lower() == "s" and m["number"].lower() in WORDS:
+            if m["time"].lower() == "s" and word in WORDS:
                 continue  # "a s" is not a time
             value, kind = n * _unit(_TIME, m["time"]), "time"
         found.append(StatedThreshold(NAMES[kind], value, m.group(0).strip()))
