@@ -58,7 +58,8 @@ EMPHASES = ("above all", "most important", "main thing", "main concern", "the pr
             "the point is", "what i need", "what i really need",
             "what i want", "all that matters", "only thing", "priority is", "mainly",
             "mostly", "most of all", "primarily", "more than anything", "counts for more",
-            "counts more", "first of all")
+            "counts more", "first of all", "under any circumstances", "at all costs",
+            "at any cost")
 # a bare answer to a question clause ("Glass intact? Must be."): it emphasises the question
 AFFIRMATIONS = ("must be", "absolutely", "definitely", "essential", "critical", "a must",
                 "non-negotiable", "mandatory", "yes please", "top priority", "crucial", "yes")
@@ -90,6 +91,12 @@ class Clause:
     opens_sentence: bool = True
     dismisses_previous: bool = False  # a bare verdict ("Irrelevant.") on the clause before
     rank: int | None = None  # its place in an enumerated list ("1) ... 2) ...")
+    # a cost granted ("even at the cost of cycle time", "whether it takes one second or ten"):
+    # what it names is dismissed, whatever its words ask for
+    accepts_cost: bool = False
+    # an alternative turned down ("a pit stop, not a Sunday drive"; "fast beats smooth"): read
+    # without its "not", the opposite of what it names is asked
+    rejected: bool = False
 
 
 _FILLERS = {"please", "really", "just", "and", "then", "also", "oh", "well", "ok",
@@ -240,6 +247,18 @@ def _bare(piece: str, phrases: tuple[str, ...]) -> str | None:
     return phrase
 
 
+_NOT_MORE = re.compile(r"\b(?:not|never|\w+n[’']t)\b[^,;]*\b(?:matters?|counts?|important)\b",
+                       re.IGNORECASE)
+
+
+# "X, not a Y": Y is the alternative turned down (a determiner after "not": "fast, not hitting
+# anything" asks for safety and is read as it stands)
+_NOT_ALTERNATIVE = re.compile(r"^not\s+(?=(?:a|an|the|our|your|my|their|his|her|some|any|this|"
+                              r"that)\s)", re.IGNORECASE)
+# "fast beats smooth", "people trump parts": what comes after is turned down
+_BEATS = re.compile(r"\s(beats|trumps?|outranks?|wins over)\s", re.IGNORECASE)
+
+
 def _than(piece: str) -> tuple[str, str | None]:
     """"A gentle arrival matters more than a fast one": (what is put first, what it is put
     above), or (piece, None)."""
@@ -248,6 +267,71 @@ def _than(piece: str) -> tuple[str, str | None]:
         return piece, None
     head, tail = piece[: m.start(1)].strip(), piece[m.end(1):].strip()
     return (head, tail) if len(tail) > 2 else (piece, None)
+
+
+# a clause that grants a cost: "(even) at the cost of X", "at the expense of X", "whether it
+# takes one second or ten", "even if it costs X", "we can spare / lose / afford X"
+_COST = re.compile(r"^(?:even\s+)?(?:at\s+the\s+(?:cost|expense)\s+of|if\s+it\s+costs|"
+                   r"even\s+if\s+it\s+costs|whether\s+(?:it|that|this)\s+takes|"
+                   r"(?:we|you|i|they)\s+(?:can|could)\s+(?:easily\s+)?(?:spare|lose|afford|"
+                   r"sacrifice|give\s+up))\b", re.IGNORECASE)
+# "reach slowly if that's what it takes to leave the glass standing": the first part is the
+# cost granted, the purpose after it is what is asked
+_WHAT_IT_TAKES = re.compile(r"\s*,?\s+if\s+(?:that's|that\s+is|that’s|it's|it\s+is|it’s)\s+"
+                            r"what\s+it\s+takes\b\s*(?:to\s+)?", re.IGNORECASE)
+# "nothing near the target but a pile of rags": this "but" is "except", not a contrast
+_NOTHING_BUT = re.compile(r"^\s*(?:(?:there(?:'s|’s|\s+is)|there\s+are)\s+)?(?:nothing|nobody|"
+                          r"no\s+one|none)\b[^,;:]*$", re.IGNORECASE)
+# a piece that is only a negation ("Do not, under any circumstances, crush it"): it negates
+# the next piece
+_BARE_NEGATION = {"do", "not", "don't", "dont", "never", "please", "no", "you", "must", "should",
+                  "mustn't", "shouldn't", "can't", "cannot"}
+# a pronoun that names the scene's thing after a verb of contact or room ("a guide dog lies by
+# the bench. Give it plenty of room"; "do not swing into it"): read with its antecedent
+_PRONOUN = re.compile(
+    r"\b(?P<verb>give|into|against|hit|bump|touch|knock|poke|crack|break|scratch|dent|crush|"
+    r"squash|tip|spare|avoid|protect|mind|leave|around|near|past|from|of|on|off|brush|graze|"
+    r"nudge|disturb|wake|startle|upset|topple|tap|jostle|scrape|clip|swipe)\s+(?P<pronoun>it|them)"
+    r"\b(?!\s*(?:is|was|takes|'s|’s))", re.IGNORECASE)
+_CARE = {"give", "spare", "avoid", "protect", "mind", "leave", "around", "past", "from"}
+_ANTECEDENT = re.compile(
+    r"\b(?:the|a|an|my|our|your|his|her|their|this|that|some)\s+(?P<np>(?:[\w'’-]+\s+){0,3}?"
+    r"[\w'’-]+?)(?=\s+(?:is|are|was|were|sits?|sitting|lies|lying|stands?|standing|of|next|"
+    r"by|beside|near|on|in|at|right|has|have|looks|just|still)\b|\s*$)", re.IGNORECASE)
+_NOT_ANTECEDENT = {"target", "goal", "arm", "robot", "bench", "table", "cell", "reach", "way",
+                   "end", "time", "motion", "move", "approach", "task", "run", "desk", "floor",
+                   "side", "left", "right", "front", "back", "corner", "shelf", "wall"}
+
+
+def _antecedent(text: str) -> str | None:
+    """The first thing a clause names with a determiner ("a guide dog is lying by the bench":
+    "guide dog"), places and the task's own nouns apart."""
+    for m in _ANTECEDENT.finditer(text):
+        np_ = m["np"].strip()
+        if _WORDS.findall(np_.lower())[-1:] and _WORDS.findall(np_.lower())[-1] not in (
+                _NOT_ANTECEDENT):
+            return np_
+    return None
+
+
+def _resolve_pronouns(parts: list[Clause]) -> list[Clause]:
+    """Replace "it"/"them" after a verb of contact or room by the thing the clause before
+    named, so the clause is read with what it is about (the marker says so)."""
+    for i in range(1, len(parts)):
+        m = _PRONOUN.search(parts[i].text)
+        words = _words(parts[i].text)
+        # only where the clause keeps away from it ("do not swing into it", "give it room");
+        # "knock it aside" says what the thing is not, and is read as it stands
+        if m is None or not (set(words) & set(_NEGATIONS) or m["verb"].lower() in _CARE):
+            continue
+        for earlier in reversed(parts[max(0, i - 2):i]):
+            thing = _antecedent(earlier.text)
+            if thing is not None:
+                parts[i].text = (parts[i].text[: m.start("pronoun")] + f"the {thing}"
+                                 + parts[i].text[m.end("pronoun"):])
+                parts[i].markers.append(f"{m['pronoun']}: the {thing}")
+                break
+    return parts
 
 
 def clauses(text: str) -> list[Clause]:
@@ -259,6 +343,9 @@ def clauses(text: str) -> list[Clause]:
     for m in _SEPARATOR.finditer(text):
         if m["enum"] and not enumerated:
             continue
+        if (m["conj"] and m["conj"].lower() == "but"
+                and _NOTHING_BUT.match(text[start : m.start()])):
+            continue  # "nothing near it but rags": except
         pieces.append((conj, text[start : m.start()], opens, asked, rank))
         conj = m["conj"].lower() if m["conj"] else None
         opens = bool(m["enum"]) or bool(m["punct"]) and bool(re.search(r"[.;!?\n]", m["punct"]))
@@ -270,10 +357,18 @@ def clauses(text: str) -> list[Clause]:
         pieces = _ordinal_ranks(pieces)
     out: list[Clause] = []
     pending: list[str] = []  # markers standing alone ("Actually," "But:") lead the next clause
+    negation = ""  # a piece that is only a negation ("Do not,") leads the next piece
     sentence_start = True
     for conj, piece, opens, asked, rank in pieces:
         sentence_start = sentence_start or opens
         piece = piece.strip(" \"'")
+        piece_words = set(_WORDS.findall(piece.lower().replace("’", "'")))
+        if piece_words and piece_words <= _BARE_NEGATION and piece_words & {
+                "not", "don't", "dont", "never", "mustn't", "shouldn't", "can't", "cannot"}:
+            negation = f"{negation} {piece}".strip()
+            continue
+        if negation and _standalone(piece) is None:
+            piece, negation = f"{negation} {piece}", ""
         markers = [*pending, *([conj] if conj else [])]
         while True:
             word, rest = _lead(piece)
@@ -302,15 +397,40 @@ def clauses(text: str) -> list[Clause]:
             continue
         bare = bool(out) and _bare(piece, VERDICTS) is not None and (
             asked or _bare(piece, VERDICTS) != "no")
+        if (takes := _WHAT_IT_TAKES.search(piece)) is not None and takes.start() > 2:
+            out.append(Clause(piece[: takes.start()], [*markers, "cost: what it takes"],
+                              opens_sentence=sentence_start, rank=rank, accepts_cost=True))
+            markers, piece, sentence_start = ["purpose: what it takes"], piece[takes.end():], False
+            if len(piece) <= 2:
+                continue
+        if out and not sentence_start and not markers and (
+                alt := _NOT_ALTERNATIVE.match(piece)) is not None:
+            out.append(Clause(piece[alt.end():], ["not: an alternative turned down"],
+                              opens_sentence=False, rank=rank, rejected=True))
+            continue
+        if (beats := _BEATS.search(piece)) is not None and beats.start() > 1:
+            out.append(Clause(piece[: beats.start()], [*markers, f"{beats[1].lower()}: put first"],
+                              opens_sentence=sentence_start, rank=rank))
+            out.append(Clause(piece[beats.end():], [f"{beats[1].lower()}: turned down"],
+                              opens_sentence=False, rank=rank, rejected=True))
+            sentence_start = False
+            continue
         head, tail = _than(piece)
         rather = bool(tail) and _WOULD_RATHER.search(head) is not None
-        out.append(Clause(head, [*markers, *(["rather: accepted"] if rather else [])],
-                          opens_sentence=sentence_start, dismisses_previous=bare, rank=rank))
+        cost = _COST.match(head) is not None
+        # "X doesn't matter more than Y": Y is put first
+        turned = bool(tail) and not rather and _NOT_MORE.search(head) is not None
+        out.append(Clause(head, [*markers, *(["rather: accepted"] if rather else []),
+                                 *(["cost: granted"] if cost else []),
+                                 *(["than: outranked"] if turned else [])],
+                          opens_sentence=sentence_start, dismisses_previous=bare, rank=rank,
+                          accepts_cost=cost))
         if tail:
-            out.append(Clause(tail, ["than: avoided" if rather else "than: outranked"],
+            out.append(Clause(tail, ["than: put first" if turned else
+                                     "than: avoided" if rather else "than: outranked"],
                               opens_sentence=False, rank=rank))
         sentence_start = False
-    return out or [Clause(text.strip())]
+    return _resolve_pronouns(out) or [Clause(text.strip())]
 
 
 def weigh(parts: list[Clause]) -> list[Clause]:
@@ -349,7 +469,7 @@ def weigh(parts: list[Clause]) -> list[Clause]:
             part.weight *= WEIGHTS["outranked"]
         if "rather: accepted" in part.markers:
             part.weight *= WEIGHTS["accepted"]
-        if "than: avoided" in part.markers:
+        if "than: avoided" in part.markers or "purpose: what it takes" in part.markers:
             part.weight *= WEIGHTS["avoided"]
         hedge, emphasis = _contains(part.text, HEDGES), _contains(part.text, EMPHASES)
         for m in part.markers:

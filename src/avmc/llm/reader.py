@@ -155,6 +155,10 @@ class TaskReader:
             for i, c in enumerate(parts):  # "Cycle time? Irrelevant.": the verdict flips it
                 if c.dismisses_previous and i > 0:
                     net[i], net[i - 1] = -np.abs(net[i - 1]) * (net[i - 1] > 0), 0.0
+                if c.accepts_cost:  # "even at the cost of cycle time": a cost granted
+                    net[i] = -np.abs(net[i])
+                if c.rejected:  # "a pit stop, not a Sunday drive": the opposite is asked
+                    net[i] = -net[i]
             w = np.array([c.weight for c in parts])
             rows.append(np.concatenate([DISCOURSE_SCALE * (w @ net / w.sum()),
                                         w @ p / w.sum(), stated_evidence(text)]))

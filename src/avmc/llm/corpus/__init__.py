@@ -49,11 +49,11 @@ CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
                ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
-               ("test7", "test7_pairs"))
+               ("test7", "test7_pairs"), ("test8", "test8_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
 # test4 to test7, were read once each and are trained on now
-OUTSIDE = ("test8", "test8_pairs")
+OUTSIDE = ("test9", "test9_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
@@ -61,12 +61,30 @@ OBJECTS = ("glass vase", "egg carton", "wine glass", "sensor", "camera", "laptop
            "ceramic bowl", "test tube rack", "fixture", "drone", "sample holder", "screen",
            "model", "specimen", "tablet", "mirror", "circuit board", "bottle", "lamp",
            "hard drive", "telescope", "pottery", "aquarium", "stained glass", "museum piece",
-           "oscilloscope", "petri dish", "light bulb", "vial")
+           "oscilloscope", "petri dish", "light bulb", "vial",
+           # everyday fragile and valuable things, written after test9 and kept only where no
+           # word of theirs occurs in test9 (so it tests the idea, not the words)
+           "chandelier", "snow globe", "houseplant", "wristwatch", "pair of glasses",
+           "terrarium", "ice sculpture", "orchid", "gingerbread house", "house of cards",
+           "hearing aid", "soufflé", "cello", "thermometer", "x-ray plate", "optical fibre",
+           "prism", "mercury barometer", "seismometer", "hourglass", "wedding cake",
+           "sandcastle", "origami crane", "server rack", "satellite dish", "jewellery box",
+           "saxophone", "keyboard", "projector")
 PEOPLE = ("person", "worker", "nurse", "patient", "child", "visitor", "colleague", "operator",
           "technician", "student", "toddler", "baby", "dog", "surgeon", "customer", "pet",
-          "puppy", "kitten", "rabbit", "bird", "hamster", "infant", "elderly man")
+          "puppy", "kitten", "rabbit", "bird", "hamster", "infant", "elderly man",
+          "grandfather", "pregnant woman", "jogger", "guide dog", "parrot", "schoolboy",
+          "intern", "pilot", "farmer", "chef", "goldfish", "pony", "ferret", "engineer",
+          "tourist", "man in a wheelchair", "newborn")
 ROBUST = ("foam block", "rubber pad", "cushion", "steel post", "padded wall", "sandbag",
-          "mattress", "plastic crate", "bumper", "sponge")
+          "mattress", "plastic crate", "bumper", "sponge",
+          # things that take a knock, chosen as the lists above
+          "old rag", "pile of rags", "yoga ball", "hay bale", "tennis ball", "stuffed toy",
+          "bath towel", "blanket", "duvet", "coil of rope", "plastic bucket", "tarpaulin",
+          "brick", "log", "inflatable", "old rug", "doormat", "sofa cushion", "newspaper",
+          "ball of cotton wool", "felt pad", "plush toy", "wooden stool", "cast-iron weight",
+          "bale of cloth", "sack of potatoes", "plastic chair", "exercise ball", "styrofoam",
+          "cork board", "laundry basket", "kettlebell", "anvil")
 
 EMPHASIS = {
     "safety": (
@@ -349,7 +367,12 @@ SCENE = ("there's a {x} right beside it", "a {x} is sitting beside the goal",
          "the target is next to a {x}", "there is a {x} on the way")
 NOTHING_THERE = ("nothing near the target can break", "nothing fragile is around",
                  "there is nothing breakable here", "nothing in the cell can be hurt",
-                 "nobody is near the target", "the cell is empty")
+                 "nobody is near the target", "the cell is empty",
+                 # "no X" where X is what could be hurt says nothing is there ("no collisions"
+                 # asks for safety, "no hazards" dismisses it)
+                 "no hazards", "there are no hazards", "no people around", "no people in the cell",
+                 "no humans nearby", "no one around", "no obstacles to worry about", "cell clear",
+                 "no breakables", "no fragile parts anywhere")
 # "don't slow down": a negated slowness asks for speed
 SLOWNESS = ("slow down", "hold back", "dawdle", "hesitate", "take your time", "linger")
 # asking for more of a quality: "a bit more springy", "less rigid", "calm it down"
@@ -385,7 +408,7 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
         items += [{"text": form.format(x=x), "label": "safety+"}
                   for x in rng.choice(OBJECTS + PEOPLE, 6, replace=False)]
         items += [{"text": form.format(x=x), "label": "safety-"}
-                  for x in rng.choice(ROBUST, 3, replace=False)]
+                  for x in rng.choice(ROBUST, 6, replace=False)]
     items += [{"text": t, "label": "safety-"} for t in NOTHING_THERE for _ in range(3)]
     items += [{"text": _fill(f.format(m=m), rng), "label": f"{label}+"}
               for label, more in MORE_OF.items() for m in more for f in ASK_MORE]
