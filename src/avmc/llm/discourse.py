@@ -46,7 +46,7 @@ HEDGES = ("would be nice", "would be great", "would be good", "would be ideal",
           "if you like", "if you want", "bonus points", "no big deal if not",
           "counts for something", "i suppose", "i know", "usually", "normally",
           "typically", "of course", "in general", "if it must", "if you must", "if need be",
-          "if necessary", "if needed", "so be it")
+          "if necessary", "if needed", "so be it", "is nice", "are nice")
 # hedges only when they stand as their own clause ("Sure, ...", but "make sure" is no hedge)
 LEADING_HEDGES = ("sure", "granted", "fair enough", "okay fine", "of course")
 EMPHASES = ("above all", "most important", "main thing", "main concern", "the priority",
@@ -59,7 +59,9 @@ EMPHASES = ("above all", "most important", "main thing", "main concern", "the pr
             "what i want", "all that matters", "only thing", "priority is", "mainly",
             "mostly", "most of all", "primarily", "more than anything", "counts for more",
             "counts more", "first of all", "under any circumstances", "at all costs",
-            "at any cost")
+            "at any cost", "is nicer", "are nicer", "is better", "are better", "is preferable")
+# emphases only as a heading of their own ("priority: throughput")
+LEADING_EMPHASES = ("priority", "objective", "focus", "main goal")
 # a bare answer to a question clause ("Glass intact? Must be."): it emphasises the question
 AFFIRMATIONS = ("must be", "absolutely", "definitely", "essential", "critical", "a must",
                 "non-negotiable", "mandatory", "yes please", "top priority", "crucial", "yes")
@@ -75,7 +77,7 @@ _CONJUNCTIONS = ("but", "however", "yet", "although", "even though", "even if",
                  "whereas", "while", "whilst", "as long as", "so long as", "provided that",
                  "unless", "so", "except")
 _SEPARATOR = re.compile(
-    r"(?P<enum>(?<![^\s:;,])\(?[1-9][.)](?=\s))|(?P<punct>\.{2,}|[;!?:()\n]+|[.,](?!\d)|(?<!\d)[.,]|\s[-–—]+\s|[–—])|\s+(?P<conj>"
+    r"(?P<enum>(?<![^\s:;,])\(?[1-9][.)](?=\s))|(?P<punct>\.{2,}|[;!?:()\n]+|[.,](?!\d)|(?<!\d)[.,]|\s[-–—]+\s|[–—]|\s#+\s)|\s+(?P<conj>"
     + "|".join(re.escape(c) for c in sorted(_CONJUNCTIONS, key=len, reverse=True)) + r")\b",
     re.IGNORECASE)
 _WORDS = re.compile(r"[a-z']+")
@@ -119,7 +121,8 @@ def _standalone(piece: str) -> str | None:
     """A hedge or emphasis standing as its own clause ("if you can,", "above all,"): it
     weighs the next clause."""
     words = _WORDS.findall(piece.lower())
-    for tag, phrases in (("hedge", HEDGES + LEADING_HEDGES), ("emphasis", EMPHASES)):
+    for tag, phrases in (("hedge", HEDGES + LEADING_HEDGES),
+                         ("emphasis", EMPHASES + LEADING_EMPHASES)):
         phrase = _contains(piece, phrases)
         if phrase is not None and set(words) - set(_WORDS.findall(phrase)) <= _FILLERS:
             return f"{tag}: {phrase}"
@@ -149,7 +152,9 @@ POLARITY_CUES = ("fine", "okay", "ok", "acceptable", "allowed", "no problem", "n
                  "care", "want", "insist", "have to", "has to",
                  # granting a cost ("we can lose a few seconds", "it can wait")
                  "can lose", "can wait", "can afford", "can spare", "can be", "may",
-                 "unimportant", "unnecessary", "least")
+                 "unimportant", "unnecessary", "least",
+                 # a cost denied ("rubbing against it costs nothing")
+                 "costs nothing", "cost nothing", "no cost")
 # words whose polarity a negation before them turns ("not fine to wobble" asks, "fine" grants;
 # "cannot lose the lens" asks, "can lose a few seconds" grants): the clause stage sees each
 # of these negated as a cue of its own
@@ -192,6 +197,10 @@ def _contains(text: str, phrases: tuple[str, ...]) -> str | None:
     return None
 
 
+# a question about what matters ("Q: what matters most in this run?"): its answer is the
+# priority, the question itself names none
+_PRIORITY_QUESTION = re.compile(r"^(?:so\s+|and\s+)?(?:what|which)\b.*\b(?:matters?|important|"
+                                r"priority|priorities|counts?|care\s+about|focus)\b", re.IGNORECASE)
 _ENUM = re.compile(r"(?<![^\s:;,])\(?[1-9][.)](?=\s)")
 # "however long it takes", "however slow that makes you": "however" before a degree word
 # concedes (no matter how), it does not contrast
@@ -379,6 +388,9 @@ def clauses(text: str) -> list[Clause]:
         if len(piece) <= 2 or set(_WORDS.findall(piece.lower())) <= _FILLERS:
             pending = markers  # nothing to read ("sure", "ok"): its markers lead the next
             continue
+        if asked and out and _PRIORITY_QUESTION.match(out[-1].text):
+            out.pop()  # "What matters most? Not scratching the mould.": the answer says it
+            markers.append("emphasis: the answer to what matters")
         if asked and out and (yes := _bare(piece, AFFIRMATIONS)) is not None:
             out[-1].markers.append(f"emphasis: {yes}")  # "Glass intact? Must be."
             continue

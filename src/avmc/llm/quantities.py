@@ -45,9 +45,13 @@ QUANTITY = re.compile(
 LIMIT = re.compile(r"\b(?:within|under|in|below|less than|at most|no more than|inside|max|"
                    r"maximum|limit|budget|by|than)\s*$", re.IGNORECASE)
 # ... or after it ("half a second, tops")
-LIMIT_AFTER = re.compile(r"^\s*,?\s*(?:tops|max|maximum|at most|at the most|or less|or under)\b",
+LIMIT_AFTER = re.compile(r"^\s*,?\s*(?:tops|max|maximum|at most|at the most|or less|or under|"
+                         r"or lower|or below)\b",
                          re.IGNORECASE)
 IDIOM = re.compile(r"\b(?:wait|hang on|hold on|just)\s*$", re.IGNORECASE)
+# "pressing for more than half a second", "wobbles for 2 s": a duration, not the reach's limit
+DURATION = re.compile(r"\bfor\s+(?:more\s+than|over|longer\s+than|at\s+least|about|around|"
+                      r"roughly|up\s+to)?\s*$", re.IGNORECASE)
 NAMES = {"stiffness": "stiffness_n_per_m", "speed": "speed_m_s", "force": "force_n",
          "time": "time_s"}
 
@@ -88,6 +92,8 @@ def stated_thresholds(text: str) -> list[StatedThreshold]:
             continue
         if word == "one" and IDIOM.search(text[: m.start()]):
             continue  # "wait one second" is not a time
+        if m["time"] and DURATION.search(text[: m.start()]):
+            continue  # "for more than half a second": how long something lasts
         n = _number(m["number"])
         if m["stiffness"]:
             value, kind = n * _unit(_FORCE, m["sf"]) / _unit(_LENGTH, m["sl"]), "stiffness"

@@ -49,11 +49,11 @@ CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
                ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
-               ("test7", "test7_pairs"), ("test8", "test8_pairs"))
+               ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
 # test4 to test7, were read once each and are trained on now
-OUTSIDE = ("test9", "test9_pairs")
+OUTSIDE = ("test10", "test10_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
@@ -189,7 +189,8 @@ ASKS = ("{n} matters", "{n} matters most", "{n} is what matters most", "what mat
 DISMISSES = ("{n} does not matter", "{n} doesn't matter", "{n} doesn't matter here",
              "{n} is not important", "forget about {n}", "{n} is irrelevant", "ignore {n}",
              "{n} is no concern", "{n} is secondary", "{n} a distant second",
-             "we don't care about {n}", "{n} is not needed")
+             "we don't care about {n}", "{n} is not needed", "{n} is a low priority",
+             "{n} is low on the list", "{n} is the least of our worries")
 ORDERING = (
     "{a} matters, but {b} matters more.", "{b} comes before {a}.", "{a} is nice to have; {b} is "
     "essential.", "First {b}, then {a}.", "{b} overrides {a}.", "Put {b} above {a}.",
@@ -386,6 +387,26 @@ ASK_MORE = ("can it be {m}?", "could you make it {m}", "be {m}", "it should be {
 MADE_TO_HIT = ("the {robust} is made to be hit", "the {robust} is there to take hits",
                "the {robust} is meant for contact", "the {robust} is built to be bumped")
 
+# how the arm should move, said of the motion itself ("the arm runs flat out", "go slowly",
+# "smoothly, please"): a manner asks for its priority or, slowness and stiffness, dismisses one
+MANNERS = {
+    "efficiency+": ("fast", "quickly", "flat out", "at full speed", "briskly", "in no time",
+                    "without delay", "promptly", "at top speed", "like a shot", "rapidly"),
+    "efficiency-": ("slowly", "leisurely", "at a crawl", "without hurrying", "at a gentle pace",
+                    "unhurriedly", "at walking pace"),
+    "compliance+": ("smoothly", "softly", "fluidly", "gracefully", "without a jolt", "springily",
+                    "like a feather", "without bouncing", "in one continuous glide"),
+    "compliance-": ("stiffly", "rigidly", "like a rigid rod"),
+    "safety+": ("carefully", "cautiously", "well clear of the {obj}", "with care around the {obj}",
+                "at a safe distance from the {person}", "keeping away from the {person}"),
+    "safety-": ("straight through the {robust}", "right over the {robust}",
+                "through the {robust} if it is in the way"),
+}
+MANNER_FRAMES = ("the arm {v}s {m}", "it should {v} {m}", "{v} {m}", "I want it to {v} {m}",
+                 "make it {v} {m}", "we need it to {v} {m}", "{m}, please", "let it {v} {m}",
+                 "the arm has to {v} {m}")
+MANNER_VERBS = ("move", "run", "go", "reach the goal", "arrive", "travel", "come in")
+
 
 def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     """Clauses asking for or dismissing each priority in the polarity families above (an
@@ -415,6 +436,15 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     items += [{"text": "calm it down", "label": "compliance+"}, {"text": "tone it down",
                                                                   "label": "compliance+"}]
     items += [{"text": _fill(f, rng), "label": "safety-"} for f in MADE_TO_HIT for _ in range(3)]
+    for label, manners in MANNERS.items():
+        for manner in manners:
+            for frame in rng.choice(MANNER_FRAMES, 4, replace=False):
+                verb = str(rng.choice(MANNER_VERBS))
+                text = frame.format(v=verb, m=manner)
+                if "{v}s" in frame:  # "the arm reach the goals": the verb takes the s
+                    head, _, rest = verb.partition(" ")
+                    text = frame.replace("{v}s", f"{head}s {rest}".strip()).format(m=manner)
+                items.append({"text": _fill(text, rng), "label": label})
     for verb in HURRY:
         items += [{"text": f.format(v=verb), "label": "efficiency-"} for f in NO_HURRY]
         items += [{"text": f.format(v=verb), "label": "efficiency+"} for f in DO_HURRY]
