@@ -467,7 +467,7 @@ def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     """On test3, written before an earlier reader was trained and never trained on, the shipped
     reader's largest lambda falls on the label for 0.950 of the texts and the safety text of a
     pair has the higher safety/efficiency ratio in all pairs; the sets it trains on it reads at
-    0.93-1.00 (docs/advisor.md). The margins allow for another machine's float arithmetic
+    0.91-1.00 (docs/advisor.md). The margins allow for another machine's float arithmetic
     moving a text or two across the confidence bar."""
     from avmc.llm.corpus import HANDWRITTEN, TEST, load
     from avmc.llm.reader import reader_scores
@@ -476,7 +476,7 @@ def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     test = reader_scores(reader, load(TEST[0]), load(TEST[1]))
     assert test["largest_lambda_on_label"] >= 0.90
     assert test["pairs_safety_ratio_higher"] >= 0.9
-    for texts, pairs in HANDWRITTEN:  # what it was trained on, it reads (0.93-1.00)
+    for texts, pairs in HANDWRITTEN:  # what it was trained on, it reads (0.91-1.00)
         fit = reader_scores(reader, load(texts), load(pairs))
         assert fit["largest_lambda_on_label"] >= 0.90 and fit["pairs_safety_ratio_higher"] >= 0.9
 
@@ -600,18 +600,18 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
 
 
 def test_the_reader_on_the_outside_split_it_never_saw():
-    """test8, read once by the shipped reader (docs/advisor.md): the largest lambda on the label
-    for 0.829 of the texts (the issue's goal, 0.90, is not met), 0.90 of the pairs, 2.9 %
-    unsure, and a safety text read as speed-first 4 times in 35. The margins allow another
+    """test10, read once by the shipped reader (docs/advisor.md): the largest lambda on the label
+    for 0.819 of the texts (the issue's goal, 0.90, is not met), 0.95 of the pairs, none
+    unsure, and a safety text read as speed-first 5 times in 35. The margins allow another
     machine's arithmetic to move a text or two."""
     from avmc.llm.corpus import OUTSIDE, load
     from avmc.llm.reader import reader_scores
 
     scores = reader_scores(load_reader(), load(OUTSIDE[0]), load(OUTSIDE[1]))
-    assert scores["largest_lambda_on_label"] >= 0.79
-    assert scores["pairs_safety_ratio_higher"] >= 0.85
+    assert scores["largest_lambda_on_label"] >= 0.78
+    assert scores["pairs_safety_ratio_higher"] >= 0.90
     assert sum(row["unsure"] for row in scores["confusion"].values()) <= 10  # <= 10 %
-    assert scores["confusion"]["safety"]["efficiency"] <= 6
+    assert scores["confusion"]["safety"]["efficiency"] <= 7
 
 
 def test_advise_json_cold_prints_only_the_guidance_without_torch():

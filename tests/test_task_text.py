@@ -85,8 +85,8 @@ def test_a_negation_before_a_cue_word_is_a_cue_of_its_own():
 
 
 def test_the_written_clauses_are_labelled_and_hold_no_outside_clause():
-    """corpus/clauses.jsonl trains the clause stage; written while the outside split (test8)
-    existed, it shares no clause of four words or more with it (paraphrases were removed too,
+    """corpus/clauses.jsonl trains the clause stage; it shares no clause of four words or more
+    with the outside split (those written after the split, and paraphrases, were removed,
     docs/advisor.md)."""
     from avmc.llm.corpus import OUTSIDE, load, written_clauses
     from avmc.llm.reader import CLAUSE_CLASSES
@@ -205,7 +205,8 @@ def test_numbers_with_units_become_thresholds(text, want):
 OVER_READ = {"test9": 1}
 
 
-@pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8", "test9"])
+@pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8", "test9",
+                                   "test10"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """The table of docs/advisor.md: every text of the outside-style splits that states a
     threshold with a unit is read into it; the issue's goal is 95 %."""
