@@ -18,12 +18,14 @@ Each line of a ``.jsonl`` set is a JSON object:
 * outside-style splits, in styles the generator and the earlier splits do not use (operator
   notes, rambling requests, questions, lists, passing hazards, numbers with units, concessions,
   self-corrections, yielding, harmless contact; e-mails, tags, metaphors; dialogues, work
-  orders, typos, shouting; transcribed speech, "shall" specifications, analogies): ``test4``
-  (109, 20 pairs) to ``test7`` (105, 20), each read once by the reader of its day and trained
-  on now, like the sets above. ``test8.jsonl`` (105) and ``test8_pairs.jsonl`` (20), written
-  before the shipped reader's last change, read once by it and never trained or tuned on, is
-  its outside score (:data:`OUTSIDE`). Texts that state a number with a unit carry the
-  thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a number that sets none).
+  orders, typos, shouting; transcribed speech, "shall" specifications, analogies; chat threads,
+  Given/When/Then, config comments, postmortems): ``test4`` (109, 20 pairs) to ``test9`` (105,
+  20), each read once by the reader of its day and trained on now, like the sets above.
+  ``test10.jsonl`` (105) and ``test10_pairs.jsonl`` (20: signs, telegrams, dash lists, begging,
+  cost comparisons), written before the shipped reader's last change, read once by it and
+  never trained or tuned on, is its outside score (:data:`OUTSIDE`). Texts that state a number
+  with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
+  number that sets none).
 * ``clauses.jsonl`` (:func:`written_clauses`): hand-written clauses, each labelled with what it
   says of one priority (``safety+`` asks for it, ``safety-`` dismisses it, ``neutral``),
   written from the misses of the read splits; the clause stage trains on them.
@@ -52,7 +54,7 @@ HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pa
                ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test7, were read once each and are trained on now
+# test4 to test9, were read once each and are trained on now
 OUTSIDE = ("test10", "test10_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
