@@ -233,6 +233,16 @@ def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
 
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     sessions = tempfile.mkdtemp(prefix="ray")  # short: Ray's sockets live under it
+    # Ray's token authentication (on by default in recent Ray): the user's first step, as the
+    # README says; it writes ~/.ray/auth_token only where none exists (ray.init does the same)
+    try:
+        from ray._raylet import AuthenticationMode, get_authentication_mode
+        token_auth = get_authentication_mode() == AuthenticationMode.TOKEN
+    except ImportError:  # a Ray from before token authentication
+        token_auth = False
+    if token_auth:
+        subprocess.run([str(Path(sys.executable).with_name("ray")), "get-auth-token",
+                        "--generate"], env=env, capture_output=True, check=True, timeout=120)
     log = (tmp_path / "head.log").open("w")
     head = subprocess.Popen(
         [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block",

@@ -343,9 +343,9 @@ def _resolve_pronouns(parts: list[Clause]) -> list[Clause]:
     return parts
 
 
-def clauses(text: str) -> list[Clause]:
-    """The clauses of ``text`` (at least one), each with the discourse words that lead it
-    (a conjunction that split it off, or a word it starts with) still unweighted."""
+def _pieces(text: str) -> list[tuple[str | None, str, bool, bool, int | None]]:
+    """``text`` cut at its separators: (the conjunction that split the piece off, the piece,
+    whether it opens a sentence, whether the piece before was a question, its list rank)."""
     pieces: list[tuple[str | None, str, bool, bool, int | None]] = []
     start, conj, opens, asked, rank = 0, None, True, False, None
     enumerated = len(_ENUM.findall(text)) >= 2  # "1) ... 2) ...": a ranked list
@@ -362,13 +362,52 @@ def clauses(text: str) -> list[Clause]:
         rank = int(re.sub(r"\D", "", m["enum"])) if m["enum"] else (rank if not opens else None)
         start = m.end()
     pieces.append((conj, text[start:], opens, asked, rank))
-    if not enumerated:
-        pieces = _ordinal_ranks(pieces)
+    return pieces if enumerated else _ordinal_ranks(pieces)
+
+
+def _split(piece: str, markers: list[str], opens: bool, rank: int | None, bare: bool,
+           follows: bool) -> list[Clause]:
+    """One piece as its clauses: "X if that's what it takes to Y", "X, not a Y" (``follows``:
+    a clause came before), "X beats Y", "X matters more than Y", "I'd rather X than Y", or the
+    piece itself (a cost granted is marked)."""
+    if (takes := _WHAT_IT_TAKES.search(piece)) is not None and takes.start() > 2:
+        rest = piece[takes.end():]
+        return [Clause(piece[: takes.start()], [*markers, "cost: what it takes"],
+                       opens_sentence=opens, rank=rank, accepts_cost=True),
+                *([Clause(rest, ["purpose: what it takes"], opens_sentence=False, rank=rank)]
+                  if len(rest) > 2 else [])]
+    if follows and not opens and not markers and (alt := _NOT_ALTERNATIVE.match(piece)):
+        return [Clause(piece[alt.end():], ["not: an alternative turned down"],
+                       opens_sentence=False, rank=rank, rejected=True)]
+    if (beats := _BEATS.search(piece)) is not None and beats.start() > 1:
+        return [Clause(piece[: beats.start()], [*markers, f"{beats[1].lower()}: put first"],
+                       opens_sentence=opens, rank=rank),
+                Clause(piece[beats.end():], [f"{beats[1].lower()}: turned down"],
+                       opens_sentence=False, rank=rank, rejected=True)]
+    head, tail = _than(piece)
+    rather = bool(tail) and _WOULD_RATHER.search(head) is not None
+    cost = _COST.match(head) is not None
+    # "X doesn't matter more than Y": Y is put first
+    turned = bool(tail) and not rather and _NOT_MORE.search(head) is not None
+    parts = [Clause(head, [*markers, *(["rather: accepted"] if rather else []),
+                           *(["cost: granted"] if cost else []),
+                           *(["than: outranked"] if turned else [])],
+                    opens_sentence=opens, dismisses_previous=bare, rank=rank, accepts_cost=cost)]
+    if tail:
+        parts.append(Clause(tail, ["than: put first" if turned else
+                                   "than: avoided" if rather else "than: outranked"],
+                            opens_sentence=False, rank=rank))
+    return parts
+
+
+def clauses(text: str) -> list[Clause]:
+    """The clauses of ``text`` (at least one), each with the discourse words that lead it
+    (a conjunction that split it off, or a word it starts with) still unweighted."""
     out: list[Clause] = []
     pending: list[str] = []  # markers standing alone ("Actually," "But:") lead the next clause
     negation = ""  # a piece that is only a negation ("Do not,") leads the next piece
     sentence_start = True
-    for conj, piece, opens, asked, rank in pieces:
+    for conj, piece, opens, asked, rank in _pieces(text):
         sentence_start = sentence_start or opens
         piece = piece.strip(" \"'")
         piece_words = set(_WORDS.findall(piece.lower().replace("’", "'")))
@@ -409,38 +448,7 @@ def clauses(text: str) -> list[Clause]:
             continue
         bare = bool(out) and _bare(piece, VERDICTS) is not None and (
             asked or _bare(piece, VERDICTS) != "no")
-        if (takes := _WHAT_IT_TAKES.search(piece)) is not None and takes.start() > 2:
-            out.append(Clause(piece[: takes.start()], [*markers, "cost: what it takes"],
-                              opens_sentence=sentence_start, rank=rank, accepts_cost=True))
-            markers, piece, sentence_start = ["purpose: what it takes"], piece[takes.end():], False
-            if len(piece) <= 2:
-                continue
-        if out and not sentence_start and not markers and (
-                alt := _NOT_ALTERNATIVE.match(piece)) is not None:
-            out.append(Clause(piece[alt.end():], ["not: an alternative turned down"],
-                              opens_sentence=False, rank=rank, rejected=True))
-            continue
-        if (beats := _BEATS.search(piece)) is not None and beats.start() > 1:
-            out.append(Clause(piece[: beats.start()], [*markers, f"{beats[1].lower()}: put first"],
-                              opens_sentence=sentence_start, rank=rank))
-            out.append(Clause(piece[beats.end():], [f"{beats[1].lower()}: turned down"],
-                              opens_sentence=False, rank=rank, rejected=True))
-            sentence_start = False
-            continue
-        head, tail = _than(piece)
-        rather = bool(tail) and _WOULD_RATHER.search(head) is not None
-        cost = _COST.match(head) is not None
-        # "X doesn't matter more than Y": Y is put first
-        turned = bool(tail) and not rather and _NOT_MORE.search(head) is not None
-        out.append(Clause(head, [*markers, *(["rather: accepted"] if rather else []),
-                                 *(["cost: granted"] if cost else []),
-                                 *(["than: outranked"] if turned else [])],
-                          opens_sentence=sentence_start, dismisses_previous=bare, rank=rank,
-                          accepts_cost=cost))
-        if tail:
-            out.append(Clause(tail, ["than: put first" if turned else
-                                     "than: avoided" if rather else "than: outranked"],
-                              opens_sentence=False, rank=rank))
+        out += _split(piece, markers, sentence_start, rank, bare, bool(out))
         sentence_start = False
     return _resolve_pronouns(out) or [Clause(text.strip())]
 
