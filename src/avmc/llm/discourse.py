@@ -316,10 +316,9 @@ def _antecedent(text: str) -> str | None:
     """The first thing a clause names with a determiner ("a guide dog is lying by the bench":
     "guide dog"), places and the task's own nouns apart."""
     for m in _ANTECEDENT.finditer(text):
-        np_ = m["np"].strip()
-        if _WORDS.findall(np_.lower())[-1:] and _WORDS.findall(np_.lower())[-1] not in (
-                _NOT_ANTECEDENT):
-            return np_
+        words = _words(m["np"])
+        if words and words[-1] not in _NOT_ANTECEDENT:
+            return m["np"].strip()
     return None
 
 
@@ -410,7 +409,7 @@ def clauses(text: str) -> list[Clause]:
     for conj, piece, opens, asked, rank in _pieces(text):
         sentence_start = sentence_start or opens
         piece = piece.strip(" \"'")
-        piece_words = set(_WORDS.findall(piece.lower().replace("’", "'")))
+        piece_words = set(_words(piece))
         if piece_words and piece_words <= _BARE_NEGATION and piece_words & {
                 "not", "don't", "dont", "never", "mustn't", "shouldn't", "can't", "cannot"}:
             negation = f"{negation} {piece}".strip()

@@ -404,7 +404,7 @@ MANNERS = {
     "safety-": ("straight through the {robust}", "right over the {robust}",
                 "through the {robust} if it is in the way"),
 }
-MANNER_FRAMES = ("the arm {v}s {m}", "it should {v} {m}", "{v} {m}", "I want it to {v} {m}",
+MANNER_FRAMES = ("the arm {vs} {m}", "it should {v} {m}", "{v} {m}", "I want it to {v} {m}",
                  "make it {v} {m}", "we need it to {v} {m}", "{m}, please", "let it {v} {m}",
                  "the arm has to {v} {m}")
 MANNER_VERBS = ("move", "run", "go", "reach the goal", "arrive", "travel", "come in")
@@ -442,10 +442,8 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
         for manner in manners:
             for frame in rng.choice(MANNER_FRAMES, 4, replace=False):
                 verb = str(rng.choice(MANNER_VERBS))
-                text = frame.format(v=verb, m=manner)
-                if "{v}s" in frame:  # "the arm reach the goals": the verb takes the s
-                    head, _, rest = verb.partition(" ")
-                    text = frame.replace("{v}s", f"{head}s {rest}".strip()).format(m=manner)
+                head, _, rest = verb.partition(" ")  # "the arm reaches the goal"
+                text = frame.format(v=verb, vs=f"{head}s {rest}".strip(), m=manner)
                 items.append({"text": _fill(text, rng), "label": label})
     for verb in HURRY:
         items += [{"text": f.format(v=verb), "label": "efficiency-"} for f in NO_HURRY]
