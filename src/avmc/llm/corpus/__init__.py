@@ -314,7 +314,7 @@ def training_corpus(n: int = 3000, seed: int = 0) -> list[dict]:
 
 def load(name: str) -> list[dict]:
     """A shipped set (``HANDWRITTEN`` and ``TEST`` name them)."""
-    text = resources.files("avmc.llm.corpus").joinpath(f"{name}.jsonl").read_text()
+    text = resources.files("avmc.llm.corpus").joinpath(f"{name}.jsonl").read_text(encoding="utf-8")
     return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
