@@ -614,6 +614,21 @@ def test_the_reader_on_the_outside_split_it_never_saw():
     assert scores["confusion"]["safety"]["efficiency"] <= 7
 
 
+def test_advise_into_a_closed_pipe_stops_quietly():
+    """`avmc advise ... | head -c 20`: when the reader of stdout has gone, no traceback, and
+    the status a shell gives a tool stopped by a closed pipe (128 + SIGPIPE)."""
+    import subprocess
+    import sys
+
+    code = ("import os, sys; r, w = os.pipe(); os.close(r); os.dup2(w, 1); "
+            "from avmc.cli import main; sys.exit(main(['advise', '--task', "
+            "'keep away from the vase', '--llm', 'offline', '--explain']))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 141, done.stderr
+    assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr
+
+
 def test_advise_json_cold_prints_only_the_guidance_without_torch():
     """A cold `avmc advise --json`: the Guidance alone on stdout, nothing on stderr (no
     progress bar), and neither torch nor transformers imported (the reason it takes ~1 s)."""

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import sys
 
 from pydantic import ValidationError
@@ -71,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(message, 2)
     except KeyboardInterrupt as err:
         return _fail(f"interrupted{': ' + str(err) if str(err) else ''}", 130)
+    except BrokenPipeError:  # whoever reads stdout stopped ("avmc advise ... | head -c 80")
+        # point stdout at /dev/null so the interpreter's final flush does not fail again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell reports a tool stopped by a closed pipe
     except OSError as err:
         if err.errno in MACHINE_ERRNOS:
             where = f" ({err.filename})" if err.filename else ""
