@@ -72,13 +72,15 @@ WEIGHTS = {"contrast": 2.0, "before_contrast": 0.5, "withdrawn": 0.1, "emphasis"
 _LEADS = sorted((w for words in MARKERS.values() for w in words), key=len, reverse=True)
 _LEAD_KIND = {w: kind for kind, words in MARKERS.items() for w in words}
 # separators: sentence ends, commas, dashes, and (after a space) the conjunctions that join
-# clauses; "so" and "unless" split without a ranking role
+# clauses, where a word follows ("thanks ever so." is one clause); "so" and "unless" split
+# without a ranking role
 _CONJUNCTIONS = ("but", "however", "yet", "although", "even though", "even if",
                  "whereas", "while", "whilst", "as long as", "so long as", "provided that",
                  "unless", "so", "except")
 _SEPARATOR = re.compile(
     r"(?P<enum>(?<![^\s:;,])\(?[1-9][.)](?=\s))|(?P<punct>\.{2,}|[;!?:()\n]+|[.,](?!\d)|(?<!\d)[.,]|\s[-–—]+\s|[–—]|\s#+\s)|\s+(?P<conj>"
-    + "|".join(re.escape(c) for c in sorted(_CONJUNCTIONS, key=len, reverse=True)) + r")\b",
+    + "|".join(re.escape(c) for c in sorted(_CONJUNCTIONS, key=len, reverse=True))
+    + r")\b(?=\s+\w|\s*,)",
     re.IGNORECASE)
 _WORDS = re.compile(r"[a-z']+")
 

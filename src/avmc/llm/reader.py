@@ -70,6 +70,15 @@ def clause_features(embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
     return np.hstack([embeddings, CUE_SCALE * cues])
 
 
+EFFICIENCY = PRIORITIES.index("efficiency")
+
+
+def caps_speed(text: str) -> bool:
+    """Whether the text bounds the speed with a number and unit: a limit on speed asks for a
+    slower arm, so it cannot ask for efficiency, whatever "speed" makes its embedding say."""
+    return any(s.name == "speed_m_s" for s in stated_thresholds(text))
+
+
 def stated_evidence(text: str) -> np.ndarray:
     """Per priority, 1 where the text states a threshold of it with a number and unit."""
     named = {EVIDENCE_OF_THRESHOLD[s.name] for s in stated_thresholds(text)}
@@ -159,6 +168,8 @@ class TaskReader:
                     net[i] = -np.abs(net[i])
                 if c.rejected:  # "a pit stop, not a Sunday drive": the opposite is asked
                     net[i] = -net[i]
+                if caps_speed(c.text):  # "end speed no higher than 3 cm/s": slowness asked
+                    net[i, EFFICIENCY] = -abs(net[i, EFFICIENCY])
             w = np.array([c.weight for c in parts])
             rows.append(np.concatenate([DISCOURSE_SCALE * (w @ net / w.sum()),
                                         w @ p / w.sum(), stated_evidence(text)]))

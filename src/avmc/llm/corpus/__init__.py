@@ -19,11 +19,13 @@ Each line of a ``.jsonl`` set is a JSON object:
   notes, rambling requests, questions, lists, passing hazards, numbers with units, concessions,
   self-corrections, yielding, harmless contact; e-mails, tags, metaphors; dialogues, work
   orders, typos, shouting; transcribed speech, "shall" specifications, analogies; chat threads,
-  Given/When/Then, config comments, postmortems): ``test4`` (109, 20 pairs) to ``test9`` (105,
-  20), each read once by the reader of its day and trained on now, like the sets above.
-  ``test10.jsonl`` (105) and ``test10_pairs.jsonl`` (20: signs, telegrams, dash lists, begging,
-  cost comparisons), written before the shipped reader's last change, read once by it and
-  never trained or tuned on, is its outside score (:data:`OUTSIDE`). Texts that state a number
+  Given/When/Then, config comments, postmortems; signs, telegrams, dash lists, begging, cost
+  comparisons): ``test4`` (109, 20 pairs) to ``test10`` (105, 20), each read once by the reader
+  of its day and trained on now, like the sets above. ``test11.jsonl`` (106) and
+  ``test11_pairs.jsonl`` (20: text-message slang, coach's shouts, Q/A, contract clauses,
+  scoring rules, grades, MoSCoW lists, pipe tables, "≤" notation), written before the shipped
+  reader's last change, read once by it and never trained or tuned on, is its outside score
+  (:data:`OUTSIDE`). Texts that state a number
   with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
   number that sets none).
 * ``clauses.jsonl`` (:func:`written_clauses`): hand-written clauses, each labelled with what it
@@ -51,11 +53,12 @@ CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 # the hand-written (texts, pairs) sets the reader trains on, and its test split
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
                ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
-               ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"))
+               ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"),
+               ("test10", "test10_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test9, were read once each and are trained on now
-OUTSIDE = ("test10", "test10_pairs")
+# test4 to test10, were read once each and are trained on now
+OUTSIDE = ("test11", "test11_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
@@ -409,6 +412,73 @@ MANNER_FRAMES = ("the arm {vs} {m}", "it should {v} {m}", "{v} {m}", "I want it 
                  "the arm has to {v} {m}")
 MANNER_VERBS = ("move", "run", "go", "reach the goal", "arrive", "travel", "come in")
 
+# how people describe the motion they want, or the fault they complain of ("the motion should
+# be snappy", "it's far too sluggish", "move like a cheetah"; a fault named asks for its
+# opposite), what a knock would cost ("one knock and the lamp is ruined"), polite requests
+# ("would you mind avoiding the tea set") and deadlines by an image ("beat the buzzer").
+# Written after test10 was read; new words that occur in test11 were dropped before it was read
+QUALITIES = {
+    "efficiency+": ("snappy", "brisk", "zippy", "nimble", "swift", "speedy", "rapid", "prompt",
+                    "lively", "energetic", "punchy", "crisp", "zappy", "like a cheetah",
+                    "like a greyhound", "like a racing car", "like a bullet train",
+                    "like a hare", "like a falcon", "like a rocket"),
+    "compliance+": ("silky", "buttery", "pliant", "elastic", "velvety", "graceful", "mellow",
+                    "unhurried and even", "limber", "like silk", "like a dancer",
+                    "like a ballerina", "like a pillow"),
+    "safety+": ("cautious", "mindful", "wary", "considerate", "attentive", "circumspect",
+                "respectful of the {obj}", "like a guest in a museum", "like a surgeon"),
+}
+COMPLAINTS = {  # a fault named asks for its opposite
+    "efficiency+": ("sluggish", "lethargic", "lazy", "hesitant", "timid", "ponderous",
+                    "like a snail", "like a tortoise", "like a glacier", "like molasses",
+                    "like a pensioner on ice", "like a slug"),
+    "compliance+": ("shaky", "juddery", "jittery", "wooden", "rattly", "abrupt", "harsh",
+                    "clunky", "brittle", "like a piston", "like a pneumatic drill",
+                    "like a rod", "like a metronome", "like a sewing machine"),
+    "safety+": ("careless", "reckless", "clumsy", "rough", "heavy-handed", "ham-fisted",
+                "pushy", "aggressive near the {obj}", "like a bull in a china shop",
+                "like a wrecking ball", "like a bowling ball", "like a bulldozer"),
+}
+QUALITY_FRAMES = ("the motion should be {q}", "make it {q}", "be {q}", "I want it {q}",
+                  "keep it {q}", "{q}, please", "the reach has to be {q}", "nice and {q}",
+                  "it needs to be {q}", "we want the arm {q}")
+IMAGE_FRAMES = ("move {q}", "it should move {q}", "the arm should go {q}", "{q}, please",
+                "I want it to move {q}", "make it move {q}", "be {q}")
+COMPLAINT_FRAMES = ("it's too {q}", "the motion is overly {q}", "stop being so {q}",
+                    "the arm is far too {q}", "it's so {q}", "less {q}, please",
+                    "the reach is much too {q}", "why is it so {q}", "too {q}")
+IMAGE_COMPLAINT_FRAMES = ("right now the arm moves {q}", "stop moving {q}",
+                          "no more moving {q}", "it currently goes {q}",
+                          "it moves {q}, which we can't have")
+COSTS = ("a week of repairs", "an incident report", "a month's budget", "my weekend",
+         "an awkward phone call", "the whole experiment", "a new one", "a lawsuit",
+         "a trip to hospital")
+CONSEQUENCES = ("one knock and the {obj} is ruined", "a bump means a new {obj}",
+                "if the {obj} gets hit, that's {cost}", "hitting the {obj} would cost {cost}",
+                "the {obj} jams at the slightest touch", "touch the {obj} and it's {cost}",
+                "{cost} if the {obj} is knocked", "the {obj} chips if you look at it wrong",
+                "a scratch on the {obj} means {cost}", "bumping the {person} would mean {cost}",
+                "the {obj} topples at a nudge")
+HARMLESS = ("if the {robust} gets hit, nothing happens",
+            "knocking the {robust} over costs us nothing", "a dent in the {robust} is no loss",
+            "the {robust} won't mind a bump", "nobody will cry over the {robust}",
+            "the {robust} has survived worse")
+POLITE = ("would you mind {g}", "would you mind terribly {g}", "do you mind {g}",
+          "I'd appreciate {g}", "could you try {g}", "I'd be grateful for you {g}",
+          "would it be possible to try {g}", "if you'd be so kind as to try {g}")
+GERUNDS = {"safety+": ("avoiding the {obj}", "keeping clear of the {obj}",
+                       "steering around the {person}", "not touching the {obj}",
+                       "giving the {obj} a wide berth", "staying away from the {person}"),
+           "compliance+": ("damping the wobble", "easing off the stiffness",
+                           "being a little softer", "taking the jolt out of the approach",
+                           "calming the ending"),
+           "efficiency+": ("hurrying up", "picking up the pace", "getting there sooner",
+                           "cutting the reach time", "moving a bit faster")}
+DEADLINES = ("be at the target before the bell", "the arm has to be there before the whistle",
+             "when the bell rings it should already be done", "beat the buzzer",
+             "finish before the timer runs out", "be there by the time I blink",
+             "be done before the conveyor moves on", "arrive before the next part comes")
+
 
 def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     """Clauses asking for or dismissing each priority in the polarity families above (an
@@ -448,6 +518,21 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     for verb in HURRY:
         items += [{"text": f.format(v=verb), "label": "efficiency-"} for f in NO_HURRY]
         items += [{"text": f.format(v=verb), "label": "efficiency+"} for f in DO_HURRY]
+    for label in QUALITIES:
+        items += [{"text": _fill(f.format(q=q), rng), "label": label}
+                  for q in QUALITIES[label]
+                  for f in rng.choice(IMAGE_FRAMES if q.startswith("like ") else QUALITY_FRAMES,
+                                      3, replace=False)]
+        items += [{"text": _fill(f.format(q=q), rng), "label": label}
+                  for q in COMPLAINTS[label]
+                  for f in rng.choice(IMAGE_COMPLAINT_FRAMES if q.startswith("like ")
+                                      else COMPLAINT_FRAMES, 3, replace=False)]
+        items += [{"text": _fill(str(rng.choice(POLITE)).format(g=g), rng), "label": label}
+                  for g in GERUNDS[label] for _ in range(2)]
+    items += [{"text": _fill(f.replace("{cost}", str(rng.choice(COSTS))), rng),
+               "label": "safety+"} for f in CONSEQUENCES for _ in range(2)]
+    items += [{"text": _fill(f, rng), "label": "safety-"} for f in HARMLESS for _ in range(2)]
+    items += [{"text": f, "label": "efficiency+"} for f in DEADLINES for _ in range(2)]
     return items
 
 
