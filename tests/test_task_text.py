@@ -201,12 +201,13 @@ def test_numbers_with_units_become_thresholds(text, want):
 
 
 # test9's "the arm clipped the microscope at 14 N. ... this must not happen again" is
-# annotated as stating no threshold and read as F* = 14 N (docs/advisor.md)
-OVER_READ = {"test9": 1}
+# annotated as stating no threshold and read as F* = 14 N; test11's "+10 per 100 ms saved" (a
+# scoring rule) as t* = 0.1 s (docs/advisor.md)
+OVER_READ = {"test9": 1, "test11": 1}
 
 
 @pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8", "test9",
-                                   "test10"])
+                                   "test10", "test11"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """The table of docs/advisor.md: every text of the outside-style splits that states a
     threshold with a unit is read into it; the issue's goal is 95 %."""
