@@ -48,7 +48,10 @@ HEDGES = ("would be nice", "would be great", "would be good", "would be ideal",
           "typically", "of course", "in general", "if it must", "if you must", "if need be",
           "if necessary", "if needed", "so be it", "is nice", "are nice")
 # hedges only when they stand as their own clause ("Sure, ...", but "make sure" is no hedge)
-LEADING_HEDGES = ("sure", "granted", "fair enough", "okay fine", "of course")
+LEADING_HEDGES = ("sure", "granted", "fair enough", "okay fine", "of course", "could",
+                  "could have", "nice to have")
+# a heading that dismisses what follows ("WON'T: chase cycle time", MoSCoW lists)
+LEADING_DISMISSALS = ("won't", "wont", "won't have", "will not")
 EMPHASES = ("above all", "most important", "main thing", "main concern", "the priority",
             "top priority", "first priority", "what counts", "what really counts",
             "what matters", "first and foremost", "more important", "matters more",
@@ -120,11 +123,12 @@ def _lead(text: str) -> tuple[str | None, str]:
 
 
 def _standalone(piece: str) -> str | None:
-    """A hedge or emphasis standing as its own clause ("if you can,", "above all,"): it
-    weighs the next clause."""
+    """A hedge, emphasis or dismissal standing as its own clause ("if you can,", "above all,",
+    "WON'T:"): it weighs the next clause."""
     words = _WORDS.findall(piece.lower())
     for tag, phrases in (("hedge", HEDGES + LEADING_HEDGES),
-                         ("emphasis", EMPHASES + LEADING_EMPHASES)):
+                         ("emphasis", EMPHASES + LEADING_EMPHASES),
+                         ("dismissal", LEADING_DISMISSALS)):
         phrase = _contains(piece, phrases)
         if phrase is not None and set(words) - set(_WORDS.findall(phrase)) <= _FILLERS:
             return f"{tag}: {phrase}"
@@ -267,7 +271,7 @@ _NOT_MORE = re.compile(r"\b(?:not|never|\w+n[’']t)\b[^,;]*\b(?:matters?|counts
 _NOT_ALTERNATIVE = re.compile(r"^not\s+(?=(?:a|an|the|our|your|my|their|his|her|some|any|this|"
                               r"that)\s)", re.IGNORECASE)
 # "fast beats smooth", "people trump parts": what comes after is turned down
-_BEATS = re.compile(r"\s(beats|trumps?|outranks?|wins over)\s", re.IGNORECASE)
+_BEATS = re.compile(r"\s(beats|trumps?|outranks?|wins over)\s|\s*(>>?|≫)\s*", re.IGNORECASE)
 
 
 def _than(piece: str) -> tuple[str, str | None]:
@@ -344,6 +348,23 @@ def _resolve_pronouns(parts: list[Clause]) -> list[Clause]:
     return parts
 
 
+# a rating at the end of a clause or standing after it ("care 80%", "Urgency: 1/10", "speed:
+# 2/5 important"): the clause weighs 2 x its share (80 % -> 1.6, 1/10 -> 0.2)
+_RATING = re.compile(r"(?:^|\s)(?P<a>\d+(?:[.,]\d+)?)\s*(?:%|percent\b|/\s*(?P<b>\d+)|"
+                     r"out\s+of\s+(?P<c>\d+))\s*(?:important|importance|priority)?\s*$",
+                     re.IGNORECASE)
+
+
+def _rating(piece: str) -> tuple[str, float] | None:
+    """(the piece without its rating, the rating as a share in [0, 1]), or None."""
+    m = _RATING.search(piece)
+    if m is None or len(_words(piece[: m.start()])) > 4:
+        return None
+    whole = float(m["b"] or m["c"] or 100.0)
+    return piece[: m.start()].strip(" :=-"), min(max(float(m["a"].replace(",", ".")) / whole
+                                                      if whole else 0.0, 0.0), 1.0)
+
+
 def _pieces(text: str) -> list[tuple[str | None, str, bool, bool, int | None]]:
     """``text`` cut at its separators: (the conjunction that split the piece off, the piece,
     whether it opens a sentence, whether the piece before was a question, its list rank)."""
@@ -381,9 +402,10 @@ def _split(piece: str, markers: list[str], opens: bool, rank: int | None, bare: 
         return [Clause(piece[alt.end():], ["not: an alternative turned down"],
                        opens_sentence=False, rank=rank, rejected=True)]
     if (beats := _BEATS.search(piece)) is not None and beats.start() > 1:
-        return [Clause(piece[: beats.start()], [*markers, f"{beats[1].lower()}: put first"],
+        verb = (beats[1] or beats[2]).lower()
+        return [Clause(piece[: beats.start()], [*markers, f"{verb}: put first"],
                        opens_sentence=opens, rank=rank),
-                Clause(piece[beats.end():], [f"{beats[1].lower()}: turned down"],
+                Clause(piece[beats.end():], [f"{verb}: turned down"],
                        opens_sentence=False, rank=rank, rejected=True)]
     head, tail = _than(piece)
     rather = bool(tail) and _WOULD_RATHER.search(head) is not None
@@ -401,9 +423,15 @@ def _split(piece: str, markers: list[str], opens: bool, rank: int | None, bare: 
     return parts
 
 
+# a run of four or more one-word sentences is one sentence said emphatically ("Cat. On. The.
+# Bench.")
+_DOTTED = re.compile(r"(?<![\w.])(?:[\w']+\.\s+){3,}[\w']+(?=\.|$)")
+
+
 def clauses(text: str) -> list[Clause]:
     """The clauses of ``text`` (at least one), each with the discourse words that lead it
     (a conjunction that split it off, or a word it starts with) still unweighted."""
+    text = _DOTTED.sub(lambda m: re.sub(r"\.\s+", " ", m[0]), text)
     out: list[Clause] = []
     pending: list[str] = []  # markers standing alone ("Actually," "But:") lead the next clause
     negation = ""  # a piece that is only a negation ("Do not,") leads the next piece
@@ -425,6 +453,12 @@ def clauses(text: str) -> list[Clause]:
                 break
             markers.append(word)
             piece = rest
+        if (rated := _rating(piece)) is not None:
+            piece = rated[0]
+            if not _words(piece) and out:  # "Urgency: 1/10": the rating of the clause before
+                out[-1].markers.append(f"rating: {rated[1]:.2f}")
+                continue
+            markers.append(f"rating: {rated[1]:.2f}")
         if len(piece) <= 2 or set(_WORDS.findall(piece.lower())) <= _FILLERS:
             pending = markers  # nothing to read ("sure", "ok"): its markers lead the next
             continue
@@ -449,7 +483,11 @@ def clauses(text: str) -> list[Clause]:
             continue
         bare = bool(out) and _bare(piece, VERDICTS) is not None and (
             asked or _bare(piece, VERDICTS) != "no")
-        out += _split(piece, markers, sentence_start, rank, bare, bool(out))
+        new = _split(piece, markers, sentence_start, rank, bare, bool(out))
+        if any(m.startswith("dismissal: ") for m in markers):  # "WON'T: chase cycle time"
+            for part in new:
+                part.accepts_cost = True
+        out += new
         sentence_start = False
     return _resolve_pronouns(out) or [Clause(text.strip())]
 
@@ -486,6 +524,10 @@ def weigh(parts: list[Clause]) -> list[Clause]:
         if part.rank is not None:
             part.weight *= 2.0 / part.rank
             notes.append(f"item {part.rank} of a ranked list")
+        for m in part.markers:
+            if m.startswith("rating: "):
+                part.weight *= 2.0 * float(m.removeprefix("rating: "))
+                notes.append(f"rated {m.removeprefix('rating: ')}")
         if "than: outranked" in part.markers:
             part.weight *= WEIGHTS["outranked"]
         if "rather: accepted" in part.markers:

@@ -20,11 +20,12 @@ Each line of a ``.jsonl`` set is a JSON object:
   self-corrections, yielding, harmless contact; e-mails, tags, metaphors; dialogues, work
   orders, typos, shouting; transcribed speech, "shall" specifications, analogies; chat threads,
   Given/When/Then, config comments, postmortems; signs, telegrams, dash lists, begging, cost
-  comparisons): ``test4`` (109, 20 pairs) to ``test10`` (105, 20), each read once by the reader
-  of its day and trained on now, like the sets above. ``test11.jsonl`` (106) and
-  ``test11_pairs.jsonl`` (20: text-message slang, coach's shouts, Q/A, contract clauses,
-  scoring rules, grades, MoSCoW lists, pipe tables, "≤" notation), written before the shipped
-  reader's last change, read once by it and never trained or tuned on, is its outside score
+  comparisons; text-message slang, Q/A, contract clauses, scoring rules, grades, MoSCoW lists):
+  ``test4`` (109, 20 pairs) to ``test11`` (106, 20), each read once by the reader of its day and
+  trained on now, like the sets above. ``test12.jsonl`` (105) and ``test12_pairs.jsonl`` (20:
+  mode/reason configs, multiple choice, reported speech, pros and cons, job ads, radio talk,
+  tempo words, code-switching, arrows, comma decimals), written before the shipped reader's
+  last change, read once by it and never trained or tuned on, is its outside score
   (:data:`OUTSIDE`). Texts that state a number
   with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
   number that sets none).
@@ -54,11 +55,11 @@ CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
                ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
                ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"),
-               ("test10", "test10_pairs"))
+               ("test10", "test10_pairs"), ("test11", "test11_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test10, were read once each and are trained on now
-OUTSIDE = ("test11", "test11_pairs")
+# test4 to test11, were read once each and are trained on now
+OUTSIDE = ("test12", "test12_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
