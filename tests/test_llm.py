@@ -249,6 +249,51 @@ def test_numpy_encoder_is_the_sentence_transformers_model():
     assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
 
 
+def test_the_adapter_trains_through_the_numpy_encoders_forward_pass():
+    """llm/adapter.py: its torch forward pass is the NumPy encoder's (no factors), the
+    factors merged into the NumPy weights give the torch embedding with them, and a few steps
+    of training move the adapted embeddings of two clause classes apart."""
+    torch = pytest.importorskip("torch")
+    from avmc.llm import adapter
+    from avmc.llm.encoder import embed, load_encoder
+
+    enc = load_encoder()
+    base = {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in enc.w.items()}
+    texts = ["The motion should be snappy.", "The motion should be smooth.", "Hurry!!",
+             "Don't touch the vase, it costs a fortune and we have no spare."]
+    with torch.no_grad():
+        assert np.abs(adapter.torch_embed(enc, base, {}, texts).numpy() - embed(texts)).max() < 1e-5
+    fast = ["move fast", "hurry up", "be quick", "go at full speed"]
+    smooth = ["move smoothly", "no wobble", "settle gently", "glide softly"]
+    factors = adapter.train_adapter(fast + smooth, [0] * 4 + [1] * 4, 2, seed=0, layers=1,
+                                    rank=4, epochs=20, batch=4)
+    assert set(factors) == {f"adapter/encoder.layer.5.{m}.{ab}" for m in adapter.ADAPTED
+                            for ab in "ab"}
+    params = {k.removeprefix("adapter/"): torch.from_numpy(v) for k, v in factors.items()}
+    with torch.no_grad():
+        want = adapter.torch_embed(enc, base, params, texts).numpy()
+    assert np.abs(embed(texts, adapter.factors_in(factors)) - want).max() < 1e-5
+
+    def gap(z):  # cosine between the two classes' mean embeddings
+        a, b = z[:4].mean(0), z[4:].mean(0)
+        return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+
+    adapted = embed(fast + smooth, adapter.factors_in(factors))
+    assert gap(adapted) < gap(embed(fast + smooth)) - 0.05  # 0.51 -> 0.43 here
+
+
+def test_the_shipped_reader_carries_its_adapter():
+    from avmc.llm.adapter import ADAPTED, factors_in
+    from avmc.llm.encoder import embed
+    from avmc.llm.reader import ADAPTER_LAYERS
+
+    reader = load_reader()
+    factors = factors_in(reader.w)
+    assert len(factors) == 2 * len(ADAPTED) * ADAPTER_LAYERS
+    text = ["The motion should be snappy."]
+    assert np.abs(reader.embed(text) - embed(text)).max() > 1e-3  # the adapted encoder reads it
+
+
 def test_encoder_orders_priorities_sensibly():
     advisor = OfflineAdvisor(LIMITS)
     fragile = advisor.advise("the obstacle is fragile — never press on it", None, 1).parsed()

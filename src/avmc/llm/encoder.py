@@ -10,6 +10,7 @@ into priorities.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from functools import lru_cache
@@ -121,6 +122,17 @@ class MiniLM:
         pooled = (h * mask[..., None]).sum(1) / np.maximum(mask.sum(1, keepdims=True), 1e-9)
         return pooled / np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-12)
 
+    def adapted(self, factors: dict[str, np.ndarray]) -> MiniLM:
+        """This encoder with low-rank updates merged into its weights (the task reader's
+        adapter, ``llm/adapter.py``); itself where there are none."""
+        if not factors:
+            return self
+        from avmc.llm.adapter import merge
+
+        other = copy.copy(self)
+        other.w = merge(self.w, factors)
+        return other
+
     def encode(self, texts: list[str], batch_size: int = 16) -> np.ndarray:
         """Unit-norm embeddings (n, 384); texts of like length are batched together."""
         order = np.argsort([len(t) for t in texts], kind="stable")
@@ -143,6 +155,6 @@ def load_encoder() -> MiniLM:
     return MiniLM(model_dir())
 
 
-def embed(texts: list[str]) -> np.ndarray:
-    """Unit-norm embeddings (n, 384), eq. 10."""
-    return load_encoder().encode(list(texts))
+def embed(texts: list[str], factors: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """Unit-norm embeddings (n, 384), eq. 10; with ``factors``, by the adapted encoder."""
+    return load_encoder().adapted(factors or {}).encode(list(texts))

@@ -37,6 +37,7 @@ import numpy as np
 
 from avmc.errors import InputError
 from avmc.llm import discourse
+from avmc.llm.adapter import EPOCHS, RANK
 from avmc.llm.corpus import CLASSES, PRIORITIES
 from avmc.llm.quantities import stated_thresholds
 
@@ -54,6 +55,8 @@ WEIGHTS_FILE = "reader.npz"
 # embedding's coordinates, so the L2 penalty lets them decide where they are clear
 DISCOURSE_SCALE = 4.0
 CUE_SCALE = 0.3  # a polarity cue's feature, against the unit embedding's coordinates
+# the encoder's adapted layers (llm/adapter.py): all six scored best left-one-set-out
+ADAPTER_LAYERS = 6
 # a stated threshold is evidence for its priority ("under 5 N": safety)
 EVIDENCE_OF_THRESHOLD = {"force_n": "safety", "stiffness_n_per_m": "compliance",
                          "speed_m_s": "compliance", "time_s": "efficiency"}
@@ -133,6 +136,16 @@ class TaskReader:
 
     def __init__(self, weights: dict[str, np.ndarray]) -> None:
         self.w = {k: np.asarray(v) for k, v in weights.items()}
+        self._encoder = None
+
+    def embed(self, texts: list[str]) -> np.ndarray:
+        """The clauses' embeddings by the encoder with this reader's adapter merged in."""
+        if self._encoder is None:
+            from avmc.llm.adapter import factors_in
+            from avmc.llm.encoder import load_encoder
+
+            self._encoder = load_encoder().adapted(factors_in(self.w))
+        return self._encoder.encode(list(texts))
 
     def _clause_probabilities(self, embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
         """(n, 7) over CLAUSE_CLASSES: the topic (a priority or neutral, from the embedding)
@@ -149,11 +162,9 @@ class TaskReader:
         """The text stage's inputs (one row per text: the discourse-weighted clause readings,
         asked minus dismissed per priority, and their class probabilities; the priorities
         whose thresholds it states), the weighed clauses and each clause's probabilities."""
-        from avmc.llm.encoder import embed
-
         split = [discourse.weigh(discourse.clauses(t)) for t in texts]
         flat = [c.text for parts in split for c in parts]
-        per_clause = self._clause_probabilities(embed(flat), flat)
+        per_clause = self._clause_probabilities(self.embed(flat), flat)
         rows, k = [], 0
         for text, parts in zip(texts, split, strict=True):
             p = per_clause[k : k + len(parts)]
@@ -221,19 +232,25 @@ def load_reader() -> TaskReader:
         return TaskReader({k: data[k] for k in data.files})
 
 
-def _clause_stage(seed: int, clause_l2: float) -> tuple[TaskReader, float, int]:
+def _clause_stage(seed: int, clause_l2: float, adapter_layers: int = ADAPTER_LAYERS
+                  ) -> tuple[TaskReader, float, int]:
     """The reader with its clause stage trained (text stage empty), its training accuracy and
-    the number of clauses."""
+    the number of clauses: the encoder's adapter on the clause corpus (``adapter_layers`` of
+    its layers; 0: none), then the topic and polarity read-outs on the adapted embeddings."""
+    from avmc.llm.adapter import train_adapter
     from avmc.llm.corpus import clause_corpus, handwritten_training
-    from avmc.llm.encoder import embed
 
+    generated = clause_corpus(seed)
+    adapter = {} if adapter_layers == 0 else train_adapter(
+        [i["text"] for i in generated], [CLAUSE_CLASSES.index(i["label"]) for i in generated],
+        len(CLAUSE_CLASSES), seed, layers=adapter_layers)
     # the generated clauses, and the hand-written training texts that are one clause (people's
     # own phrasing of asking for a priority; their label is that priority's "+")
-    clause_items = clause_corpus(seed) + [
+    clause_items = generated + [
         {"text": d["text"], "label": f"{d['label']}+"} for d in handwritten_training()
         if d["label"] in PRIORITIES and len(discourse.clauses(d["text"])) == 1]
     texts = [i["text"] for i in clause_items]
-    vectors = embed(texts)
+    vectors = TaskReader(adapter).embed(texts)
     topics = (*PRIORITIES, "neutral")
     topic_y = np.array([topics.index(i["label"].rstrip("+-")) for i in clause_items])
     topic_w, topic_b = fit_logistic(vectors, topic_y, len(topics), clause_l2)
@@ -241,9 +258,9 @@ def _clause_stage(seed: int, clause_l2: float) -> tuple[TaskReader, float, int]:
     polarity_y = np.array([int(i["label"].endswith("-")) for i in clause_items])[signed]
     polarity_w, polarity_b = fit_logistic(clause_features(vectors, texts)[signed], polarity_y, 2,
                                           clause_l2)
-    reader = TaskReader({"topic_w": topic_w, "topic_b": topic_b, "polarity_w": polarity_w,
-                         "polarity_b": polarity_b, "text_w": np.zeros((len(CLASSES), 1)),
-                         "text_b": np.zeros(len(CLASSES))})
+    reader = TaskReader({**adapter, "topic_w": topic_w, "topic_b": topic_b,
+                         "polarity_w": polarity_w, "polarity_b": polarity_b,
+                         "text_w": np.zeros((len(CLASSES), 1)), "text_b": np.zeros(len(CLASSES))})
     cy = np.array([CLAUSE_CLASSES.index(i["label"]) for i in clause_items])
     accuracy = float(np.mean(reader._clause_probabilities(vectors, texts).argmax(1) == cy))
     return reader, accuracy, len(clause_items)
@@ -289,7 +306,8 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
     return weights, {"seed": seed, "texts": len(generated), "handwritten_texts": len(written),
                      "handwritten_weight": handwritten_weight, "clauses": n_clauses,
                      "train_accuracy": train_accuracy, "clause_train_accuracy": clause_accuracy,
-                     "clause_l2": clause_l2, "text_l2": text_l2}
+                     "clause_l2": clause_l2, "text_l2": text_l2,
+                     "adapter": {"layers": ADAPTER_LAYERS, "rank": RANK, "epochs": EPOCHS}}
 
 
 def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[float, ...] = (

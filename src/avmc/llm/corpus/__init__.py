@@ -24,9 +24,11 @@ Each line of a ``.jsonl`` set is a JSON object:
   ``test4`` (109, 20 pairs) to ``test11`` (106, 20), each read once by the reader of its day and
   trained on now, like the sets above. ``test12.jsonl`` (105) and ``test12_pairs.jsonl`` (20:
   mode/reason configs, multiple choice, reported speech, pros and cons, job ads, radio talk,
-  tempo words, code-switching, arrows, comma decimals), written before the shipped reader's
-  last change, read once by it and never trained or tuned on, is its outside score
-  (:data:`OUTSIDE`). Texts that state a number
+  tempo words, code-switching, arrows, comma decimals) was read once by the eleventh reader
+  and is not trained on. ``test13.jsonl`` (105) and ``test13_pairs.jsonl`` (20: commit
+  messages, markdown headings, log lines, "You are a robot arm ...", trades, need / don't
+  need), written before the shipped reader's last change, read once by it and never trained or
+  tuned on, is its outside score (:data:`OUTSIDE`). Texts that state a number
   with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
   number that sets none).
 * ``clauses.jsonl`` (:func:`written_clauses`): hand-written clauses, each labelled with what it
@@ -59,7 +61,7 @@ HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pa
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
 # test4 to test11, were read once each and are trained on now
-OUTSIDE = ("test12", "test12_pairs")
+OUTSIDE = ("test13", "test13_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
