@@ -645,18 +645,29 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
 
 
 def test_the_reader_on_the_outside_split_it_never_saw():
-    """test11, read once by the shipped reader (docs/advisor.md): the largest lambda on the label
-    for 0.802 of the texts (the issue's goal, 0.90, is not met), 0.75 of the pairs (goal 0.95,
-    not met), 5 of 106 unsure, and a safety text read as speed-first 4 times in 35. The margins
-    allow another machine's arithmetic to move a text or a pair."""
+    """test13, read once by the shipped reader (docs/advisor.md): the largest lambda on the label
+    for 0.914 of the texts and 0.95 of the pairs (the issue's goals, 0.90 and 0.95), 2 of 105
+    unsure, one safety text in 35 read as speed-first. The margins allow another machine's
+    arithmetic to move a text or two (and a pair)."""
     from avmc.llm.corpus import OUTSIDE, load
     from avmc.llm.reader import reader_scores
 
     scores = reader_scores(load_reader(), load(OUTSIDE[0]), load(OUTSIDE[1]))
-    assert scores["largest_lambda_on_label"] >= 0.78
-    assert scores["pairs_safety_ratio_higher"] >= 0.70
+    assert scores["largest_lambda_on_label"] >= 0.89
+    assert scores["pairs_safety_ratio_higher"] >= 0.90
     assert sum(row["unsure"] for row in scores["confusion"].values()) <= 10  # <= 10 %
-    assert scores["confusion"]["safety"]["efficiency"] <= 6
+    assert scores["confusion"]["safety"]["efficiency"] <= 3
+
+
+def test_the_reader_on_the_split_an_earlier_reader_read():
+    """test12, read once by the eleventh reader (0.800, pairs 0.85) and, after the adapter, once
+    by the shipped one (0.895, 0.85); never trained on."""
+    from avmc.llm.corpus import load
+    from avmc.llm.reader import reader_scores
+
+    scores = reader_scores(load_reader(), load("test12"), load("test12_pairs"))
+    assert scores["largest_lambda_on_label"] >= 0.87
+    assert scores["pairs_safety_ratio_higher"] >= 0.80
 
 
 def test_advise_into_a_closed_pipe_stops_quietly():

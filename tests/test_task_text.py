@@ -207,7 +207,7 @@ OVER_READ = {"test9": 1, "test11": 1}
 
 
 @pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8", "test9",
-                                   "test10", "test11"])
+                                   "test10", "test11", "test12", "test13"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """The table of docs/advisor.md: every text of the outside-style splits that states a
     threshold with a unit is read into it; the issue's goal is 95 %."""
