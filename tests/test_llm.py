@@ -265,8 +265,8 @@ def test_the_adapter_trains_through_the_numpy_encoders_forward_pass():
         assert np.abs(adapter.torch_embed(enc, base, {}, texts).numpy() - embed(texts)).max() < 1e-5
     fast = ["move fast", "hurry up", "be quick", "go at full speed"]
     smooth = ["move smoothly", "no wobble", "settle gently", "glide softly"]
-    factors = adapter.train_adapter(fast + smooth, [0] * 4 + [1] * 4, 2, seed=0, layers=1,
-                                    rank=4, epochs=20, batch=4)
+    factors = adapter.train_adapter(enc, fast + smooth, [0] * 4 + [1] * 4, 2, seed=0,
+                                    layers=1, rank=4, epochs=20, batch=4)
     assert set(factors) == {f"adapter/encoder.layer.5.{m}.{ab}" for m in adapter.ADAPTED
                             for ab in "ab"}
     params = {k.removeprefix("adapter/"): torch.from_numpy(v) for k, v in factors.items()}

@@ -44,18 +44,16 @@ def merge(w: dict[str, np.ndarray], factors: dict[str, np.ndarray]) -> dict[str,
     return out
 
 
-def train_adapter(texts: list[str], labels: list[int], n_classes: int, seed: int = 0,
+def train_adapter(enc, texts: list[str], labels: list[int], n_classes: int, seed: int = 0,
                   layers: int = LAYERS, rank: int = RANK, epochs: int = EPOCHS,
                   lr: float = 1e-3, batch: int = 32) -> dict[str, np.ndarray]:
-    """The adapter's factors, trained with a linear head on (text, class) pairs: a torch
-    forward pass identical to ``encoder.MiniLM`` (a test compares the two), AdamW, the head at
-    a learning rate of 1e-2 on the embedding scaled by 10 (a cosine classifier)."""
+    """The adapter's factors for the encoder ``enc`` (an ``encoder.MiniLM``), trained with a
+    linear head on (text, class) pairs: a torch forward pass identical to the NumPy one (a test
+    compares the two), AdamW, the head at a learning rate of 1e-2 on the embedding scaled by 10
+    (a cosine classifier)."""
     import torch
 
-    from avmc.llm.encoder import load_encoder
-
     torch.manual_seed(seed)
-    enc = load_encoder()
     base = {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in enc.w.items()}
     top = range(enc.layers - layers, enc.layers)
     names = [f"encoder.layer.{i}.{m}" for i in top for m in ADAPTED]

@@ -9,21 +9,23 @@ structure rank them, in three steps:
 1. ``llm/discourse.py`` splits the text into clauses and weighs each by its discourse markers
    (a contrast outranks what came before, a correction withdraws it, a hedge or a conceded
    clause counts less, emphasis and a condition more);
-2. each clause's embedding is read as a **topic** (safety, compliance, efficiency or neutral)
-   times a **polarity** (asks for it or dismisses it; from the embedding, polarity words and
-   those words negated, learnt across topics so "acceptable" dismisses speed as it dismisses
-   contact and "not fine" asks for either);
+2. each clause's embedding (by the encoder with the reader's adapter merged in,
+   ``llm/adapter.py``: low-rank updates trained on the clause corpus) is read as a **topic**
+   (safety, compliance, efficiency or neutral) times a **polarity** (asks for it or dismisses
+   it; from the embedding, polarity words and those words negated, learnt across topics so
+   "acceptable" dismisses speed as it dismisses contact and "not fine" asks for either);
    a clause stating a threshold with a unit ("under 5 N") asks for its priority;
 3. the text's class (safety, compliance, efficiency or ``balanced``: no priority stated) is a
    logistic regression on the weighted sum of the clauses' asked-minus-dismissed readings and
    their class probabilities: the ranking is the weighted evidence (``Reading.evidence``).
 
-Both learnt stages are multinomial logistic regressions trained on the project's corpus
-(``llm/corpus``: generated clauses and texts, hand-written clauses, and the hand-written sets
-already read as tests) by ``avmc train-reader``. The reading is **unsure** when the top
-class is ``balanced`` or its probability is below ``CONFIDENT``; the advisor then uses equal
-priorities, the documented neutral baseline, and says why. The weights ship with the package
-(``reader.npz``, about 10 kB); their accuracy on held-out text is in docs/advisor.md.
+The adapter and both learnt stages (multinomial logistic regressions) are trained on the
+project's corpus (``llm/corpus``: generated clauses and texts, hand-written clauses, and the
+hand-written sets already read as tests) by ``avmc train-reader``. The reading is **unsure**
+when the top class is ``balanced`` or its probability is below ``CONFIDENT``; the advisor then
+uses equal priorities, the documented neutral baseline, and says why. The weights ship with
+the package (``reader.npz``, 1.3 MB, nearly all of it the adapter's factors); their accuracy on
+held-out text is in docs/advisor.md.
 """
 
 from __future__ import annotations
@@ -239,11 +241,13 @@ def _clause_stage(seed: int, clause_l2: float, adapter_layers: int = ADAPTER_LAY
     its layers; 0: none), then the topic and polarity read-outs on the adapted embeddings."""
     from avmc.llm.adapter import train_adapter
     from avmc.llm.corpus import clause_corpus, handwritten_training
+    from avmc.llm.encoder import load_encoder
 
     generated = clause_corpus(seed)
     adapter = {} if adapter_layers == 0 else train_adapter(
-        [i["text"] for i in generated], [CLAUSE_CLASSES.index(i["label"]) for i in generated],
-        len(CLAUSE_CLASSES), seed, layers=adapter_layers)
+        load_encoder(), [i["text"] for i in generated],
+        [CLAUSE_CLASSES.index(i["label"]) for i in generated], len(CLAUSE_CLASSES), seed,
+        layers=adapter_layers)
     # the generated clauses, and the hand-written training texts that are one clause (people's
     # own phrasing of asking for a priority; their label is that priority's "+")
     clause_items = generated + [
