@@ -249,6 +249,7 @@ def test_numpy_encoder_is_the_sentence_transformers_model():
     assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_the_adapter_trains_through_the_numpy_encoders_forward_pass():
     """llm/adapter.py: its torch forward pass is the NumPy encoder's (no factors), the
     factors merged into the NumPy weights give the torch embedding with them, and a few steps
