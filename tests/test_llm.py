@@ -509,6 +509,7 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 
 # ----------------------------------------------------------------------------- the task reader
+@pytest.mark.slow  # reads every hand-written set: 11 s
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     """On test3, written before an earlier reader was trained and never trained on, the shipped
     reader's largest lambda falls on the label for 0.950 of the texts and the safety text of a
