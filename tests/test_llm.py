@@ -273,13 +273,14 @@ def test_the_adapter_trains_through_the_numpy_encoders_forward_pass():
     params = {k.removeprefix("adapter/"): torch.from_numpy(v) for k, v in factors.items()}
     with torch.no_grad():
         want = adapter.torch_embed(enc, base, params, texts).numpy()
-    assert np.abs(embed(texts, adapter.factors_in(factors)) - want).max() < 1e-5
+    merged = enc.adapted(adapter.factors_in(factors))
+    assert np.abs(merged.encode(texts) - want).max() < 1e-5
 
     def gap(z):  # cosine between the two classes' mean embeddings
         a, b = z[:4].mean(0), z[4:].mean(0)
         return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
 
-    adapted = embed(fast + smooth, adapter.factors_in(factors))
+    adapted = merged.encode(fast + smooth)
     assert gap(adapted) < gap(embed(fast + smooth)) - 0.05  # 0.51 -> 0.43 here
 
 

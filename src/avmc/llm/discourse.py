@@ -98,8 +98,9 @@ class Clause:
     opens_sentence: bool = True
     dismisses_previous: bool = False  # a bare verdict ("Irrelevant.") on the clause before
     rank: int | None = None  # its place in an enumerated list ("1) ... 2) ...")
-    # a cost granted ("even at the cost of cycle time", "whether it takes one second or ten"):
-    # what it names is dismissed, whatever its words ask for
+    # a cost granted ("even at the cost of cycle time", "whether it takes one second or ten")
+    # or a heading that dismisses ("WON'T: chase cycle time"): what it names is dismissed,
+    # whatever its words ask for
     accepts_cost: bool = False
     # an alternative turned down ("a pit stop, not a Sunday drive"; "fast beats smooth"): read
     # without its "not", the opposite of what it names is asked

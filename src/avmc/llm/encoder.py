@@ -155,6 +155,6 @@ def load_encoder() -> MiniLM:
     return MiniLM(model_dir())
 
 
-def embed(texts: list[str], factors: dict[str, np.ndarray] | None = None) -> np.ndarray:
-    """Unit-norm embeddings (n, 384), eq. 10; with ``factors``, by the adapted encoder."""
-    return load_encoder().adapted(factors or {}).encode(list(texts))
+def embed(texts: list[str]) -> np.ndarray:
+    """Unit-norm embeddings (n, 384), eq. 10."""
+    return load_encoder().encode(list(texts))

@@ -78,16 +78,15 @@ def clause_features(embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
 EFFICIENCY = PRIORITIES.index("efficiency")
 
 
-def caps_speed(text: str) -> bool:
-    """Whether the text bounds the speed with a number and unit: a limit on speed asks for a
-    slower arm, so it cannot ask for efficiency, whatever "speed" makes its embedding say."""
-    return any(s.name == "speed_m_s" for s in stated_thresholds(text))
-
-
-def stated_evidence(text: str) -> np.ndarray:
-    """Per priority, 1 where the text states a threshold of it with a number and unit."""
-    named = {EVIDENCE_OF_THRESHOLD[s.name] for s in stated_thresholds(text)}
+def stated_evidence(names: set[str]) -> np.ndarray:
+    """Per priority, 1 where a threshold of it is stated (``names``: the thresholds a text
+    states with a number and unit, ``quantities.stated_thresholds``)."""
+    named = {EVIDENCE_OF_THRESHOLD[n] for n in names}
     return np.array([float(c in named) for c in PRIORITIES])
+
+
+def _stated(text: str) -> set[str]:
+    return {s.name for s in stated_thresholds(text)}
 
 
 @dataclass(frozen=True)
@@ -173,7 +172,8 @@ class TaskReader:
             k += len(parts)
             net = p[:, :3] - p[:, 3:6]
             # a clause that states a threshold with a unit asks for its priority
-            net = np.clip(net + np.array([stated_evidence(c.text) for c in parts]), -1.0, 1.0)
+            stated = [_stated(c.text) for c in parts]
+            net = np.clip(net + np.array([stated_evidence(n) for n in stated]), -1.0, 1.0)
             for i, c in enumerate(parts):  # "Cycle time? Irrelevant.": the verdict flips it
                 if c.dismisses_previous and i > 0:
                     net[i], net[i - 1] = -np.abs(net[i - 1]) * (net[i - 1] > 0), 0.0
@@ -181,11 +181,13 @@ class TaskReader:
                     net[i] = -np.abs(net[i])
                 if c.rejected:  # "a pit stop, not a Sunday drive": the opposite is asked
                     net[i] = -net[i]
-                if caps_speed(c.text):  # "end speed no higher than 3 cm/s": slowness asked
+                # "end speed no higher than 3 cm/s": a limit on speed asks for a slower arm,
+                # whatever "speed" makes the embedding say
+                if "speed_m_s" in stated[i]:
                     net[i, EFFICIENCY] = -abs(net[i, EFFICIENCY])
             w = np.array([c.weight for c in parts])
             rows.append(np.concatenate([DISCOURSE_SCALE * (w @ net / w.sum()),
-                                        w @ p / w.sum(), stated_evidence(text)]))
+                                        w @ p / w.sum(), stated_evidence(_stated(text))]))
         return np.array(rows), split, per_clause
 
     def read_many(self, texts: list[str]) -> list[Reading]:
