@@ -57,11 +57,12 @@ CLASSES = (*PRIORITIES, "balanced")  # what the reader tells apart
 HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pairs"),
                ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
                ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"),
-               ("test10", "test10_pairs"), ("test11", "test11_pairs"))
+               ("test10", "test10_pairs"), ("test11", "test11_pairs"), ("test12", "test12_pairs"),
+               ("test13", "test13_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test11, were read once each and are trained on now
-OUTSIDE = ("test13", "test13_pairs")
+# test4 to test13, were read once each and are trained on now
+OUTSIDE = ("test14", "test14_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
@@ -483,6 +484,25 @@ DEADLINES = ("be at the target before the bell", "the arm has to be there before
              "be done before the conveyor moves on", "arrive before the next part comes")
 
 
+# time pressure, absent or present: "no deadline today" dismisses speed as "there is no
+# deadline" does (the adapter had learnt "no" + a time word from "no delay" / "no wasted time",
+# which ask for speed, and read the short dismissals as speed requests; found after test13 was
+# read, written after test14 was written and before it was read; new words occurring in
+# test14 dropped)
+PRESSURES = ("deadline", "time pressure", "hurry", "rush", "time limit", "pressure")
+NO_PRESSURE = ("no {p} today", "there is no {p} today", "no {p} this time",
+               "there's no {p} on this one", "no {p} for this job", "no {p} whatsoever",
+               "zero {p}", "no {p} at all today", "there's no {p} here", "no {p} for once")
+UNDER_PRESSURE = ("the deadline is today", "the deadline is near", "the deadline is close",
+                  "we are under time pressure", "we are in a hurry today", "this is a rush job",
+                  "the time limit is strict", "the time limit is short", "we're under pressure",
+                  "there is a deadline looming")
+NO_DEADLINE_YET = ("the deadline is not today", "the deadline is next week",
+                   "the deadline is weeks away", "the deadline is far off",
+                   "the time limit is generous", "there is plenty of time", "we have all day",
+                   "the deadline is next month", "the deadline was moved back")
+
+
 def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     """Clauses asking for or dismissing each priority in the polarity families above (an
     efficiency "thing" is a cost of time: avoiding it asks for speed)."""
@@ -536,6 +556,10 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
                "label": "safety+"} for f in CONSEQUENCES for _ in range(2)]
     items += [{"text": _fill(f, rng), "label": "safety-"} for f in HARMLESS for _ in range(2)]
     items += [{"text": f, "label": "efficiency+"} for f in DEADLINES for _ in range(2)]
+    items += [{"text": f.format(p=p), "label": "efficiency-"} for f in NO_PRESSURE
+              for p in PRESSURES]
+    items += [{"text": f, "label": "efficiency+"} for f in UNDER_PRESSURE for _ in range(3)]
+    items += [{"text": f, "label": "efficiency-"} for f in NO_DEADLINE_YET for _ in range(3)]
     return items
 
 
