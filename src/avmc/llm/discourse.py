@@ -213,10 +213,13 @@ _ENUM = re.compile(r"(?<![^\s:;,])\(?[1-9][.)](?=\s)")
 # concedes (no matter how), it does not contrast
 _HOW_WORDS = ("long", "slow", "slowly", "much", "many", "hard", "fast", "quickly", "late",
               "little", "far", "tedious", "boring", "awkward", "ugly")
-# "I'd rather be late than break the vial": what one would rather do is an accepted cost, what
-# comes after "than" is what must not happen (plain "X rather than Y" puts X above Y)
-_WOULD_RATHER = re.compile(r"\b(?:would|'d|’d|had)\s+(?:\w+\s+)?rather\b", re.IGNORECASE)
-_THAN = re.compile(r"\b(?:matters?|counts?|important|care|prefer\w*|rather|better|more to me)\b"
+# "I'd rather (sooner) be late than break the vial": what one would rather do is an accepted
+# cost, what comes after "than" is what must not happen (plain "X rather than Y" puts X above
+# Y; "Rather than X, Y" and "Instead of X, Y" turn X down)
+_WOULD_RATHER = re.compile(r"\b(?:would|'d|’d|had)\s+(?:\w+\s+)?(?:rather|sooner)\b",
+                           re.IGNORECASE)
+_THAN = re.compile(r"\b(?:matters?|counts?|important|care|prefer\w*|rather|sooner|better|"
+                   r"more to me)\b"
                    r"[^,;]*?\s(than)\s", re.IGNORECASE)
 
 
@@ -272,6 +275,7 @@ _NOT_MORE = re.compile(r"\b(?:not|never|\w+n[’']t)\b[^,;]*\b(?:matters?|counts
 _NOT_ALTERNATIVE = re.compile(r"^not\s+(?=(?:a|an|the|our|your|my|their|his|her|some|any|this|"
                               r"that)\s)", re.IGNORECASE)
 # "fast beats smooth", "people trump parts": what comes after is turned down
+_RATHER_THAN = re.compile(r"^\s*(?:rather\s+than|instead\s+of)\s+(?=\w)", re.IGNORECASE)
 _BEATS = re.compile(r"\s(beats|trumps?|outranks?|wins over)\s|\s*(>>?|≫)\s*", re.IGNORECASE)
 
 
@@ -402,6 +406,12 @@ def _split(piece: str, markers: list[str], opens: bool, rank: int | None, bare: 
     if follows and not opens and not markers and (alt := _NOT_ALTERNATIVE.match(piece)):
         return [Clause(piece[alt.end():], ["not: an alternative turned down"],
                        opens_sentence=False, rank=rank, rejected=True)]
+    if (turned_down := _RATHER_THAN.match(piece)) is not None:
+        alternative, _, rest = piece[turned_down.end():].partition(",")
+        return [Clause(alternative, [*markers, "rather than: turned down"], opens_sentence=opens,
+                       rank=rank, rejected=True),
+                *([Clause(rest.strip(), [], opens_sentence=False, rank=rank)]
+                  if rest.strip() else [])]
     if (beats := _BEATS.search(piece)) is not None and beats.start() > 1:
         verb = (beats[1] or beats[2]).lower()
         return [Clause(piece[: beats.start()], [*markers, f"{verb}: put first"],
@@ -479,7 +489,7 @@ def clauses(text: str) -> list[Clause]:
         pending = []
         words = _WORDS.findall(piece.lower())
         if (out and not sentence_start and not markers and rank is None and len(words) <= 2
-                and _contains(piece, VERDICTS) is None):
+                and _contains(piece, VERDICTS) is None and not out[-1].rejected):
             out[-1].text = f"{out[-1].text}, {piece}"  # "a smooth, soft arrival": one clause
             continue
         bare = bool(out) and _bare(piece, VERDICTS) is not None and (

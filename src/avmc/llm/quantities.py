@@ -23,27 +23,36 @@ WORDS = {"a quarter of a": 0.25, "a quarter": 0.25, "quarter of a": 0.25, "half 
          "fifty": 50.0, "hundred": 100.0, "a hundred": 100.0, "one hundred": 100.0}
 _WORD = "|".join(sorted((re.escape(w) for w in WORDS), key=len, reverse=True))
 _NUMBER = rf"(?P<number>\d{{1,3}}(?:,\d{{3}})+(?!\d)|\d+(?:[.,]\d+)?|[.,]\d+|\b(?:{_WORD}))"
+POUND_FORCE_N = 4.4482216152605  # 1 lbf (exact, from the pound and standard gravity)
+INCH_M = 0.0254
 _LENGTH = {"m": 1.0, "metre": 1.0, "meter": 1.0, "cm": 0.01, "centimetre": 0.01,
-           "centimeter": 0.01, "mm": 0.001, "millimetre": 0.001, "millimeter": 0.001}
+           "centimeter": 0.01, "mm": 0.001, "millimetre": 0.001, "millimeter": 0.001,
+           "in": INCH_M, "inch": INCH_M, "inches": INCH_M}
 _FORCE = {"n": 1.0, "newton": 1.0, "kn": 1000.0, "kilonewton": 1000.0, "mn": 0.001,
-          "millinewton": 0.001}
+          "millinewton": 0.001, "lbf": POUND_FORCE_N, "pound-force": POUND_FORCE_N,
+          "pounds-force": POUND_FORCE_N, "pound of force": POUND_FORCE_N,
+          "pounds of force": POUND_FORCE_N}
 _TIME = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "ms": 0.001, "msec": 0.001,
          "millisecond": 0.001}
 _LENGTHS = r"m|metres?|meters?|cm|centimetres?|centimeters?|mm|millimetres?|millimeters?"
-_FORCES = r"kN|mN|N|kilonewtons?|millinewtons?|newtons?"
+# inches only after a force or before a time ("2 lbf/in", "4 in/s"): alone "in" is a word
+_RATE_LENGTHS = rf"{_LENGTHS}|in|inch(?:es)?"
+_FORCES = (r"kN|mN|N|kilonewtons?|millinewtons?|newtons?|lbf|pounds?[- ]force|"
+           r"pounds?\s+of\s+force")
 _TIMES = r"ms|msecs?|milliseconds?|s|secs?|seconds?"
 _PER = r"\s*(?:/|per|an?|each)\s*"
 # one pattern, the most specific units first: N/m before N, m/s before m
 QUANTITY = re.compile(
     rf"{_NUMBER}\s*(?:-\s*)?(?:"
-    rf"(?P<stiffness>(?P<sf>{_FORCES}){_PER}(?P<sl>{_LENGTHS}))\b|"
-    rf"(?P<speed>(?P<vl>{_LENGTHS}){_PER}(?P<vt>{_TIMES}))\b|"
+    rf"(?P<stiffness>(?P<sf>{_FORCES}){_PER}(?P<sl>{_RATE_LENGTHS}))\b|"
+    rf"(?P<speed>(?P<vl>{_RATE_LENGTHS}){_PER}(?P<vt>{_TIMES}))\b|"
     rf"(?P<force>{_FORCES})\b(?!\s*[·*-]?\s*m\b)|"
     rf"(?P<time>{_TIMES})\b)", re.IGNORECASE)
 # a time in words ("a second", "two seconds") states a limit only after a limit word
-# ("within a second", "under two seconds")
+# ("within a second", "under two seconds") or after the time it limits, named as a heading
+# ("Target reach time: a quarter of a second")
 LIMIT = re.compile(r"\b(?:within|under|in|below|less than|at most|no more than|inside|max|"
-                   r"maximum|limit|budget|by|than)\s*$", re.IGNORECASE)
+                   r"maximum|limit|budget|by|than)\s*$|\btime\s*[:=]\s*$", re.IGNORECASE)
 # ... or after it ("half a second, tops")
 LIMIT_AFTER = re.compile(r"^\s*,?\s*(?:tops|max|maximum|at most|at the most|or less|or under|"
                          r"or lower|or below)\b",
@@ -66,7 +75,8 @@ class StatedThreshold:
 
 
 def _unit(table: dict[str, float], word: str) -> float:
-    word = word.lower()
+    word = re.sub(r"[\s-]+", " ", word.lower()).replace("pound force", "pound-force").replace(
+        "pounds force", "pounds-force")
     if word in table:
         return table[word]
     return table[word.rstrip("s")]

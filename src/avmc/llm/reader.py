@@ -30,6 +30,7 @@ held-out text is in docs/advisor.md.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
@@ -76,6 +77,7 @@ def clause_features(embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
 
 
 EFFICIENCY = PRIORITIES.index("efficiency")
+_SPEED_WORD = re.compile(r"\b(?:speed|velocity)\b", re.IGNORECASE)
 
 
 def stated_evidence(names: set[str]) -> np.ndarray:
@@ -182,9 +184,12 @@ class TaskReader:
                 if c.rejected:  # "a pit stop, not a Sunday drive": the opposite is asked
                     net[i] = -net[i]
                 # "end speed no higher than 3 cm/s": a limit on speed asks for a slower arm,
-                # whatever "speed" makes the embedding say
+                # whatever "speed" makes the embedding say; so does the heading that names
+                # the speed limited ("Approach speed near the goal: under 3 cm per second")
                 if "speed_m_s" in stated[i]:
                     net[i, EFFICIENCY] = -abs(net[i, EFFICIENCY])
+                    if i > 0 and not c.opens_sentence and _SPEED_WORD.search(parts[i - 1].text):
+                        net[i - 1, EFFICIENCY] = -abs(net[i - 1, EFFICIENCY])
             w = np.array([c.weight for c in parts])
             rows.append(np.concatenate([DISCOURSE_SCALE * (w @ net / w.sum()),
                                         w @ p / w.sum(), stated_evidence(_stated(text))]))
@@ -287,6 +292,12 @@ def _fit_text_stage(x_generated: np.ndarray, y_generated: np.ndarray, x_written:
     return w, b, float(np.mean(_softmax(x @ w.T + b).argmax(1) == y))
 
 
+# added to the text stage's safety log-odds: a safety-first text read as speed-first is the
+# worst miss (the arm hurries past what it should spare), so the decision counts it twice;
+# 0.5 made the fewest such doubled misses on the strict left-one-set-out cross-validation of
+# the fourteen read sets (0 to 1 in steps of 1/8; docs/advisor.md). It shifts every text's
+# safety odds alike, so a pair's order is unchanged
+SAFETY_BIAS = 0.5
 # the clause stage's L2 penalty: at 1e-3 it fit 89 % of its training clauses and misread
 # "we can lose a few seconds"; 1e-5 fits 99.6 % and scored best left-one-set-out
 # (docs/advisor.md)
@@ -294,12 +305,13 @@ CLAUSE_L2 = 1e-5
 
 
 def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
-                 text_l2: float = 1e-4, handwritten_weight: int = 30
-                 ) -> tuple[dict[str, np.ndarray], dict]:
+                 text_l2: float = 1e-4, handwritten_weight: int = 30,
+                 safety_bias: float = SAFETY_BIAS) -> tuple[dict[str, np.ndarray], dict]:
     """Train the clause stage on the generated clauses and the text stage on the generated
     texts plus the hand-written training sets, each of those repeated ``handwritten_weight``
     times (0: generated only; 30 and text_l2 1e-4 won :func:`cross_validate_reader`,
-    docs/advisor.md); (weights, a record with the corpus sizes and the training accuracy)."""
+    docs/advisor.md), ``safety_bias`` added to the safety log-odds; (weights, a record with
+    the corpus sizes and the training accuracy)."""
     from avmc.llm.corpus import handwritten_training, training_corpus
 
     reader, clause_accuracy, n_clauses = _clause_stage(seed, clause_l2)
@@ -308,11 +320,12 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
     text_w, text_b, train_accuracy = _fit_text_stage(
         x[: len(generated)], _labels(generated), x[len(generated):], _labels(written),
         handwritten_weight, text_l2)
+    text_b[CLASSES.index("safety")] += safety_bias
     weights = {**reader.w, "text_w": text_w, "text_b": text_b}
     return weights, {"seed": seed, "texts": len(generated), "handwritten_texts": len(written),
                      "handwritten_weight": handwritten_weight, "clauses": n_clauses,
                      "train_accuracy": train_accuracy, "clause_train_accuracy": clause_accuracy,
-                     "clause_l2": clause_l2, "text_l2": text_l2,
+                     "clause_l2": clause_l2, "text_l2": text_l2, "safety_bias": safety_bias,
                      "adapter": {"layers": ADAPTER_LAYERS, "rank": RANK, "epochs": EPOCHS}}
 
 

@@ -58,11 +58,11 @@ HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pa
                ("test4", "test4_pairs"), ("test5", "test5_pairs"), ("test6", "test6_pairs"),
                ("test7", "test7_pairs"), ("test8", "test8_pairs"), ("test9", "test9_pairs"),
                ("test10", "test10_pairs"), ("test11", "test11_pairs"), ("test12", "test12_pairs"),
-               ("test13", "test13_pairs"))
+               ("test13", "test13_pairs"), ("test14", "test14_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test13, were read once each and are trained on now
-OUTSIDE = ("test14", "test14_pairs")
+# test4 to test14, were read once each and are trained on now
+OUTSIDE = ("test15", "test15_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
@@ -351,7 +351,8 @@ THINGS = {
     "safety": ("contact", "touching the {obj}", "bumping the {obj}", "pressing on the {obj}",
                "hitting the {obj}", "a collision", "knocking the {obj} over",
                "any force on the {obj}", "grazing the {person}", "leaning on it",
-               "touching it", "pressing on it"),
+               "touching it", "pressing on it", "incidents", "accidents",
+               "incidents with the {person}"),
     "compliance": ("wobble", "shaking", "overshoot", "vibration", "ringing", "bouncing",
                    "jerky motion", "stiffness", "oscillation", "sloshing"),
     "efficiency": ("delay", "a slow reach", "wasted time", "dawdling", "a long cycle",
@@ -359,7 +360,9 @@ THINGS = {
 }
 AVOIDS = ("no {t}", "without {t}", "avoid {t}", "{t} must be avoided", "there must be no {t}",
           "keep {t} to zero", "{t} is not acceptable", "{t} is the one thing to avoid",
-          "make sure there is no {t}", "{t} is unacceptable")
+          "make sure there is no {t}", "{t} is unacceptable",
+          # written after test14 was read: absence said with "excuse" and "zero"
+          "there's no excuse for {t}", "zero {t}", "there is no excuse for {t}")
 ALLOWS = ("{t} is fine", "a bit of {t} is okay", "{t} doesn't matter", "don't worry about {t}",
           "{t} is acceptable", "some {t} is no problem", "{t} does no harm", "{t} is allowed",
           "nobody minds {t}", "{t} is harmless here")
@@ -503,6 +506,49 @@ NO_DEADLINE_YET = ("the deadline is not today", "the deadline is next week",
                    "the deadline is next month", "the deadline was moved back")
 
 
+# Written after test14 was read, from its misses, before test15 was read (new words occurring
+# in test15 dropped). Slowing down for something fragile or a person asks for safety, whatever
+# the slowness words say of speed ("slow down near the kid" was read as a speed request)
+SLOW_NEAR = ("slow down near the {x}", "go slow around the {x}", "take it slow past the {x}",
+             "ease up by the {x}",
+             "creep past the {x}", "crawl past the {x}", "slowly past the {x}",
+             "slow near the {x}")
+CAREFUL_PACE = ("less speed, more care", "more care, less speed", "slower and safer",
+                "care before pace", "slow and careful")
+# a priority set aside for now ("cycle-time goals are paused") or praised as already good
+# ("good effort on the timing", "safe and smooth, well done"): neither asks for it
+SET_ASIDE = ("{n} goals are paused", "{n} is on hold", "{n} targets are suspended",
+             "{n} can wait", "{n} is parked for now", "{n} comes later",
+             "{n} is not today's concern")
+PRAISED = ("good effort on {n}", "well done on {n}", "nice work on {n}", "great job with {n}",
+           "{n} is already great", "{n} looks good already", "{n} is sorted",
+           "{n} was fine last time")
+# when, not what: a time frame names no priority ("next term" was read as a speed request)
+TIME_FRAMES = ("next term", "next time", "from now on", "going forward", "tomorrow",
+               "in future", "this week", "next run", "on the next attempt", "after lunch")
+# a collision reported asks for its opposite; caution over a thing that takes a knock
+# dismisses safety ("it spent the whole day tiptoeing around a pillow")
+COLLIDED = ("it clipped the {obj}", "it knocked the {obj} over", "the arm hit the {obj} again",
+            "it bumped the {person}", "it brushed the {obj}", "it ran into the {obj}",
+            "the {obj} got knocked", "it struck the {obj} on the way")
+# (no simile of fragility: "as if it were glass" labelled as dismissing safety taught the
+# adapter that "cracks easily" does)
+OVERCAUTIOUS = ("it tiptoes around the {robust}",
+                "it spends a long time steering around the {robust}",
+                "it's scared of the {robust}", "it creeps around the {robust}",
+                "it dodges the {robust} every time", "it handles the {robust} like a bomb")
+# following a surface asks for compliance ("match the contour of the panel as you press")
+CONFORMS = ("match the contour of the {s}", "trace the contour of the {s}",
+            "hug the surface of the {s}", "mould yourself to the {s}",
+            "press along the {s} without forcing it", "let the tool ride over the {s}")
+SURFACES = ("panel", "table top", "workpiece", "dome", "pipe", "car bonnet", "mould", "hull")
+# a choice framed, not made ("if I had to pick between a gentle reach and a quick one")
+CHOICES = ("if I had to pick between {a} and {b}", "choosing between {a} and {b}",
+           "between {a} and {b}", "if it comes down to {a} or {b}")
+OPTIONS = ("a gentle reach", "a quick one", "a fast reach", "a smooth one", "a careful reach",
+           "a soft arrival", "a rapid one", "a cautious one")
+
+
 def polarity_clauses(rng: np.random.Generator) -> list[dict]:
     """Clauses asking for or dismissing each priority in the polarity families above (an
     efficiency "thing" is a cost of time: avoiding it asks for speed)."""
@@ -560,6 +606,19 @@ def polarity_clauses(rng: np.random.Generator) -> list[dict]:
               for p in PRESSURES]
     items += [{"text": f, "label": "efficiency+"} for f in UNDER_PRESSURE for _ in range(3)]
     items += [{"text": f, "label": "efficiency-"} for f in NO_DEADLINE_YET for _ in range(3)]
+    items += [{"text": f.format(x=x), "label": "safety+"} for f in SLOW_NEAR
+              for x in rng.choice(OBJECTS + PEOPLE, 6, replace=False)]
+    items += [{"text": f, "label": "safety+"} for f in CAREFUL_PACE for _ in range(3)]
+    for label in PRIORITIES:
+        items += [{"text": f.format(n=n), "label": f"{label}-"} for f in SET_ASIDE + PRAISED
+                  for n in rng.choice(NOUN[label], 2, replace=False)]
+    items += [{"text": f, "label": "neutral"} for f in TIME_FRAMES for _ in range(3)]
+    items += [{"text": _fill(f, rng), "label": "safety+"} for f in COLLIDED for _ in range(3)]
+    items += [{"text": _fill(f, rng), "label": "safety-"} for f in OVERCAUTIOUS for _ in range(3)]
+    items += [{"text": f.format(s=x), "label": "compliance+"} for f in CONFORMS
+              for x in rng.choice(SURFACES, 3, replace=False)]
+    items += [{"text": f.format(a=a, b=b), "label": "neutral"} for f in CHOICES
+              for a, b in [rng.choice(OPTIONS, 2, replace=False) for _ in range(3)]]
     return items
 
 
