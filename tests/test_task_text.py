@@ -194,6 +194,14 @@ def test_the_structure_decides_the_reading(text, label):
     ("pressing for more than 2 s dents it", {}), ("it rang for 1.5 s", {}),
     ("if the reach takes more than 0.5 s we fail", {"time_s": 0.5}),
     ("stiffness of 120 N/m or lower", {"stiffness_n_per_m": 120.0}),
+    # imperial units, a time named as a heading, tenths, a time measured (test14, test15)
+    ("under half a pound-force", {"force_n": 0.5 * 4.4482216152605}),
+    ("at most 3 lbf", {"force_n": 3 * 4.4482216152605}),
+    ("no stiffer than 2 lbf/in", {"stiffness_n_per_m": 2 * 4.4482216152605 / 0.0254}),
+    ("4 in/s at most", {"speed_m_s": 4 * 0.0254}), ("check it in 5 minutes", {}),
+    ("reach time: a quarter of a second", {"time_s": 0.25}),
+    ("two-tenths of a second is the budget", {"time_s": 0.2}),
+    ("a reach takes 3 seconds now", {}),
 ])
 def test_numbers_with_units_become_thresholds(text, want):
     got = {name: t.value for name, t in strictest(stated_thresholds(text)).items()}
@@ -207,7 +215,8 @@ OVER_READ = {"test9": 1, "test11": 1}
 
 
 @pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8", "test9",
-                                   "test10", "test11", "test12", "test13"])
+                                   "test10", "test11", "test12", "test13", "test14",
+                                   "test15"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """The table of docs/advisor.md: every text of the outside-style splits that states a
     threshold with a unit is read into it; the issue's goal is 95 %."""

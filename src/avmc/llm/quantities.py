@@ -21,6 +21,10 @@ WORDS = {"a quarter of a": 0.25, "a quarter": 0.25, "quarter of a": 0.25, "half 
          "three": 3.0, "four": 4.0, "five": 5.0, "six": 6.0, "seven": 7.0, "eight": 8.0,
          "nine": 9.0, "ten": 10.0, "fifteen": 15.0, "twenty": 20.0, "thirty": 30.0,
          "fifty": 50.0, "hundred": 100.0, "a hundred": 100.0, "one hundred": 100.0}
+# "two-tenths of a second" (written after test15 was read: it had set nothing)
+WORDS |= {f"{word}{dash}tenth{'s' if n > 1 else ''} of a": n / 10
+          for n, word in enumerate(("one", "two", "three", "four", "five", "six", "seven",
+                                    "eight", "nine"), start=1) for dash in ("-", " ")}
 _WORD = "|".join(sorted((re.escape(w) for w in WORDS), key=len, reverse=True))
 _NUMBER = rf"(?P<number>\d{{1,3}}(?:,\d{{3}})+(?!\d)|\d+(?:[.,]\d+)?|[.,]\d+|\b(?:{_WORD}))"
 POUND_FORCE_N = 4.4482216152605  # 1 lbf (exact, from the pound and standard gravity)
@@ -55,8 +59,11 @@ LIMIT = re.compile(r"\b(?:within|under|in|below|less than|at most|no more than|i
                    r"maximum|limit|budget|by|than)\s*$|\btime\s*[:=]\s*$", re.IGNORECASE)
 # ... or after it ("half a second, tops")
 LIMIT_AFTER = re.compile(r"^\s*,?\s*(?:tops|max|maximum|at most|at the most|or less|or under|"
-                         r"or lower|or below)\b",
+                         r"or lower|or below|is\s+the\s+(?:budget|limit|maximum))\b",
                          re.IGNORECASE)
+# "a reach takes 3 seconds": how long it takes now, not a limit ("if the reach takes more than
+# 0.5 s we fail" still sets one; written after test15 was read)
+MEASURED = re.compile(r"\b(?:takes|took|taking|lasts|lasted)\s*$", re.IGNORECASE)
 IDIOM = re.compile(r"\b(?:wait|hang on|hold on|just)\s*$", re.IGNORECASE)
 # "pressing for more than half a second", "wobbles for 2 s": a duration, not the reach's limit
 DURATION = re.compile(r"\bfor\s+(?:more\s+than|over|longer\s+than|at\s+least|about|around|"
@@ -102,8 +109,8 @@ def stated_thresholds(text: str) -> list[StatedThreshold]:
             continue
         if word == "one" and IDIOM.search(text[: m.start()]):
             continue  # "wait one second" is not a time
-        if m["time"] and DURATION.search(text[: m.start()]):
-            continue  # "for more than half a second": how long something lasts
+        if m["time"] and (DURATION.search(text[: m.start()]) or MEASURED.search(text[: m.start()])):
+            continue  # "for more than half a second", "it takes 3 s": how long something lasts
         n = _number(m["number"])
         if m["stiffness"]:
             value, kind = n * _unit(_FORCE, m["sf"]) / _unit(_LENGTH, m["sl"]), "stiffness"

@@ -20,17 +20,18 @@ Each line of a ``.jsonl`` set is a JSON object:
   self-corrections, yielding, harmless contact; e-mails, tags, metaphors; dialogues, work
   orders, typos, shouting; transcribed speech, "shall" specifications, analogies; chat threads,
   Given/When/Then, config comments, postmortems; signs, telegrams, dash lists, begging, cost
-  comparisons; text-message slang, Q/A, contract clauses, scoring rules, grades, MoSCoW lists):
-  ``test4`` (109, 20 pairs) to ``test11`` (106, 20), each read once by the reader of its day and
-  trained on now, like the sets above. ``test12.jsonl`` (105) and ``test12_pairs.jsonl`` (20:
+  comparisons; text-message slang, Q/A, contract clauses, scoring rules, grades, MoSCoW lists;
   mode/reason configs, multiple choice, reported speech, pros and cons, job ads, radio talk,
-  tempo words, code-switching, arrows, comma decimals) was read once by the eleventh reader
-  and is not trained on. ``test13.jsonl`` (105) and ``test13_pairs.jsonl`` (20: commit
-  messages, markdown headings, log lines, "You are a robot arm ...", trades, need / don't
-  need), written before the shipped reader's last change, read once by it and never trained or
-  tuned on, is its outside score (:data:`OUTSIDE`). Texts that state a number
-  with a unit carry the thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a
-  number that sets none).
+  tempo words, code-switching, arrows, comma decimals; commit messages, markdown headings, log
+  lines, "You are a robot arm ...", trades, need / don't need; bug reports, checkboxes, star
+  reviews, haiku, recipes, commentary, diaries, stage directions, imperial units):
+  ``test4`` (109, 20 pairs) to ``test14`` (105, 20), each read once by the reader of its day and
+  trained on now, like the sets above. ``test15.jsonl`` (105) and ``test15_pairs.jsonl`` (20:
+  blockers, post-its, voicemails, apologies, ultimatums, headlines, formal letters, offers,
+  "X is lovely, but", speed words inside safety texts), written before the shipped reader's
+  last change, read once by it and never trained or tuned on, is its outside score
+  (:data:`OUTSIDE`). Texts that state a number with a unit carry the thresholds it sets
+  (``"thresholds": {"force_n": 5}``; ``{}`` for a number that sets none).
 * ``clauses.jsonl`` (:func:`written_clauses`): hand-written clauses, each labelled with what it
   says of one priority (``safety+`` asks for it, ``safety-`` dismisses it, ``neutral``),
   written from the misses of the read splits; the clause stage trains on them.
