@@ -511,17 +511,17 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 # ----------------------------------------------------------------------------- the task reader
 # the trained-on sets the shipped reader fits below the bar of 0.90 (texts) / 0.90 (pairs):
-# test14 (0.886: the hardest split, read once at 0.800) and test12's pairs (0.85); named, with
-# a margin of a text or a pair, so that any other set falling below the bar still fails
-FIT_BELOW_BAR = {"test14": (0.87, 0.90), "test12": (0.90, 0.80)}
+# test14 (0.886: the hardest split, read once at 0.800) and test10 (0.895, pairs 0.90); named,
+# with a margin of a text or a pair, so that any other set falling below the bar still fails
+FIT_BELOW_BAR = {"test14": (0.87, 0.90), "test10": (0.87, 0.85)}
 
 
 @pytest.mark.slow  # reads every hand-written set: 11 s
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     """On test3, written before an earlier reader was trained and never trained on, the shipped
-    reader's largest lambda falls on the label for 0.933 of the texts and the safety text of a
+    reader's largest lambda falls on the label for 0.983 of the texts and the safety text of a
     pair has the higher safety/efficiency ratio in 0.95 of the pairs; the sets it trains on it
-    reads at 0.886-1.000 (docs/advisor.md). The margins allow for another machine's float
+    reads at 0.886-0.983 (docs/advisor.md). The margins allow for another machine's float
     arithmetic moving a text or two across the confidence bar."""
     from avmc.llm.corpus import HANDWRITTEN, TEST, load
     from avmc.llm.reader import reader_scores

@@ -10,7 +10,8 @@ structure rank them, in three steps:
    (a contrast outranks what came before, a correction withdraws it, a hedge or a conceded
    clause counts less, emphasis and a condition more);
 2. each clause's embedding (by the encoder with the reader's adapter merged in,
-   ``llm/adapter.py``: low-rank updates trained on the clause corpus) is read as a **topic**
+   ``llm/adapter.py``: low-rank updates trained on the clause corpus and the one-clause
+   hand-written texts) is read as a **topic**
    (safety, compliance, efficiency or neutral) times a **polarity** (asks for it or dismisses
    it; from the embedding, polarity words and those words negated, learnt across topics so
    "acceptable" dismisses speed as it dismisses contact and "not fine" asks for either);
@@ -241,25 +242,32 @@ def load_reader() -> TaskReader:
         return TaskReader({k: data[k] for k in data.files})
 
 
+# the one-clause hand-written texts the adapter trains on, each this many times (as the written
+# clauses are, ``corpus.clause_corpus``); since the fifteenth reader (docs/advisor.md)
+PEOPLE_COPIES = 4
+
+
 def _clause_stage(seed: int, clause_l2: float, adapter_layers: int = ADAPTER_LAYERS
                   ) -> tuple[TaskReader, float, int]:
     """The reader with its clause stage trained (text stage empty), its training accuracy and
-    the number of clauses: the encoder's adapter on the clause corpus (``adapter_layers`` of
-    its layers; 0: none), then the topic and polarity read-outs on the adapted embeddings."""
+    the number of clauses: the encoder's adapter on the clause corpus and the one-clause
+    hand-written texts (``adapter_layers`` of its layers; 0: none), then the topic and
+    polarity read-outs on the adapted embeddings."""
     from avmc.llm.adapter import train_adapter
     from avmc.llm.corpus import clause_corpus, handwritten_training
     from avmc.llm.encoder import load_encoder
 
     generated = clause_corpus(seed)
+    # the hand-written training texts that are one clause: people's own phrasing of asking for
+    # a priority (their label is that priority's "+")
+    people = [{"text": d["text"], "label": f"{d['label']}+"} for d in handwritten_training()
+              if d["label"] in PRIORITIES and len(discourse.clauses(d["text"])) == 1]
+    adapted_on = generated + people * PEOPLE_COPIES
     adapter = {} if adapter_layers == 0 else train_adapter(
-        load_encoder(), [i["text"] for i in generated],
-        [CLAUSE_CLASSES.index(i["label"]) for i in generated], len(CLAUSE_CLASSES), seed,
+        load_encoder(), [i["text"] for i in adapted_on],
+        [CLAUSE_CLASSES.index(i["label"]) for i in adapted_on], len(CLAUSE_CLASSES), seed,
         layers=adapter_layers)
-    # the generated clauses, and the hand-written training texts that are one clause (people's
-    # own phrasing of asking for a priority; their label is that priority's "+")
-    clause_items = generated + [
-        {"text": d["text"], "label": f"{d['label']}+"} for d in handwritten_training()
-        if d["label"] in PRIORITIES and len(discourse.clauses(d["text"])) == 1]
+    clause_items = generated + people
     texts = [i["text"] for i in clause_items]
     vectors = TaskReader(adapter).embed(texts)
     topics = (*PRIORITIES, "neutral")
@@ -326,7 +334,8 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
                      "handwritten_weight": handwritten_weight, "clauses": n_clauses,
                      "train_accuracy": train_accuracy, "clause_train_accuracy": clause_accuracy,
                      "clause_l2": clause_l2, "text_l2": text_l2, "safety_bias": safety_bias,
-                     "adapter": {"layers": ADAPTER_LAYERS, "rank": RANK, "epochs": EPOCHS}}
+                     "adapter": {"layers": ADAPTER_LAYERS, "rank": RANK, "epochs": EPOCHS,
+                                 "people_copies": PEOPLE_COPIES}}
 
 
 def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[float, ...] = (
