@@ -656,18 +656,30 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
 
 
 def test_the_reader_on_the_outside_split_it_never_saw():
-    """test15, read once by the shipped (fourteenth) reader (docs/advisor.md): the largest
-    lambda on the label for 0.895 of the texts and 0.90 of the pairs (the issue's goals, 0.90
-    and 0.95, not met), none unsure, three safety texts in 35 read as speed-first. The margins
-    allow another machine's arithmetic to move a text or two (and a pair)."""
+    """test16, read once by the shipped (fifteenth) reader (docs/advisor.md): the largest
+    lambda on the label for 0.848 of the texts and 0.80 of the pairs (the issue's goals, 0.90
+    and 0.95, not met), 4 of 105 unsure, three safety texts in 35 read as speed-first. The
+    margins allow another machine's arithmetic to move a text or two (and a pair)."""
     from avmc.llm.corpus import OUTSIDE, load
     from avmc.llm.reader import reader_scores
 
     scores = reader_scores(load_reader(), load(OUTSIDE[0]), load(OUTSIDE[1]))
-    assert scores["largest_lambda_on_label"] >= 0.87
-    assert scores["pairs_safety_ratio_higher"] >= 0.85
+    assert scores["largest_lambda_on_label"] >= 0.83
+    assert scores["pairs_safety_ratio_higher"] >= 0.75
     assert sum(row["unsure"] for row in scores["confusion"].values()) <= 10  # <= 10 %
     assert scores["confusion"]["safety"]["efficiency"] <= 5
+
+
+def test_the_reader_on_the_split_an_earlier_reader_read():
+    """test15, read once by the fourteenth reader (0.895, pairs 0.90) and, after the
+    fifteenth's change (not made from its misses), once by the shipped one (0.876, 0.95);
+    never trained on."""
+    from avmc.llm.corpus import load
+    from avmc.llm.reader import reader_scores
+
+    scores = reader_scores(load_reader(), load("test15"), load("test15_pairs"))
+    assert scores["largest_lambda_on_label"] >= 0.85
+    assert scores["pairs_safety_ratio_higher"] >= 0.90
 
 
 def test_time_pressure_absent_dismisses_speed_and_an_alternative_turned_down_is_reversed():

@@ -3,13 +3,13 @@
 A linear read-out of the pretrained sentence vector cannot undo what mean pooling mixes: "the
 motion should be snappy" lies next to "the motion should be smooth". The adapter lets the
 encoder itself learn the clause classes (``reader.CLAUSE_CLASSES``) from the clause corpus
-(``corpus.clause_corpus``) and the one-clause hand-written texts: every dense layer of the adapted transformer layers gets
-``W + A @ B`` (A: in x rank, B: rank x out; B starts at zero, so training starts from the
-pretrained encoder), trained with a 7-class linear head on the unit-norm embedding. Only the
-factors ship (in ``reader.npz``, ``adapter/<tensor>.a`` and ``.b``); ``merge`` adds them to the
-NumPy encoder's weights at load, so reading stays NumPy-only. Training needs torch (the ``rl``
-extra). The choice of layers, rank and epochs was made by left-one-set-out cross-validation
-(docs/advisor.md).
+(``corpus.clause_corpus``) and the one-clause hand-written texts: every dense layer of the
+adapted transformer layers gets ``W + A @ B`` (A: in x rank, B: rank x out; B starts at zero,
+so training starts from the pretrained encoder), trained with a 7-class linear head on the
+unit-norm embedding. Only the factors ship (in ``reader.npz``, ``adapter/<tensor>.a`` and
+``.b``); ``merge`` adds them to the NumPy encoder's weights at load, so reading stays
+NumPy-only. Training needs torch (the ``rl`` extra). The choice of layers, rank and epochs was
+made by left-one-set-out cross-validation (docs/advisor.md).
 """
 
 from __future__ import annotations
