@@ -670,6 +670,7 @@ def test_the_reader_on_the_outside_split_it_never_saw():
     assert scores["confusion"]["safety"]["efficiency"] <= 5
 
 
+@pytest.mark.slow  # a second split, read every make test: keeps make test-fast under a minute
 def test_the_reader_on_the_split_an_earlier_reader_read():
     """test15, read once by the fourteenth reader (0.895, pairs 0.90) and, after the
     fifteenth's change (not made from its misses), once by the shipped one (0.876, 0.95);
