@@ -274,8 +274,9 @@ _NOT_MORE = re.compile(r"\b(?:not|never|\w+n[’']t)\b[^,;]*\b(?:matters?|counts
 # anything" asks for safety and is read as it stands)
 _NOT_ALTERNATIVE = re.compile(r"^not\s+(?=(?:a|an|the|our|your|my|their|his|her|some|any|this|"
                               r"that)\s)", re.IGNORECASE)
-# "fast beats smooth", "people trump parts": what comes after is turned down
+# "Rather than racing, creep past it", "Instead of X, Y": X is turned down
 _RATHER_THAN = re.compile(r"^\s*(?:rather\s+than|instead\s+of)\s+(?=\w)", re.IGNORECASE)
+# "fast beats smooth", "people trump parts": what comes after is turned down
 _BEATS = re.compile(r"\s(beats|trumps?|outranks?|wins over)\s|\s*(>>?|≫)\s*", re.IGNORECASE)
 
 

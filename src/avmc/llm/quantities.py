@@ -33,9 +33,8 @@ _LENGTH = {"m": 1.0, "metre": 1.0, "meter": 1.0, "cm": 0.01, "centimetre": 0.01,
            "centimeter": 0.01, "mm": 0.001, "millimetre": 0.001, "millimeter": 0.001,
            "in": INCH_M, "inch": INCH_M, "inches": INCH_M}
 _FORCE = {"n": 1.0, "newton": 1.0, "kn": 1000.0, "kilonewton": 1000.0, "mn": 0.001,
-          "millinewton": 0.001, "lbf": POUND_FORCE_N, "pound-force": POUND_FORCE_N,
-          "pounds-force": POUND_FORCE_N, "pound of force": POUND_FORCE_N,
-          "pounds of force": POUND_FORCE_N}
+          "millinewton": 0.001, "lbf": POUND_FORCE_N, "pound force": POUND_FORCE_N,
+          "pound of force": POUND_FORCE_N}
 _TIME = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "ms": 0.001, "msec": 0.001,
          "millisecond": 0.001}
 _LENGTHS = r"m|metres?|meters?|cm|centimetres?|centimeters?|mm|millimetres?|millimeters?"
@@ -82,8 +81,7 @@ class StatedThreshold:
 
 
 def _unit(table: dict[str, float], word: str) -> float:
-    word = re.sub(r"[\s-]+", " ", word.lower()).replace("pound force", "pound-force").replace(
-        "pounds force", "pounds-force")
+    word = re.sub(r"[\s-]+", " ", word.lower()).replace("pounds", "pound")  # "pounds-force"
     if word in table:
         return table[word]
     return table[word.rstrip("s")]

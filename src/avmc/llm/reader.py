@@ -290,14 +290,16 @@ def _labels(items: list[dict]) -> np.ndarray:
 
 
 def _fit_text_stage(x_generated: np.ndarray, y_generated: np.ndarray, x_written: np.ndarray,
-                    y_written: np.ndarray, weight: int, l2: float
+                    y_written: np.ndarray, weight: int, l2: float, safety_bias: float
                     ) -> tuple[np.ndarray, np.ndarray, float]:
-    """(W, b, training accuracy) of the text stage, each hand-written row repeated ``weight``
-    times."""
+    """(W, b, training accuracy of the fit) of the text stage, each hand-written row repeated
+    ``weight`` times, ``safety_bias`` then added to the safety log-odds."""
     x = np.vstack([x_generated] + [x_written] * weight)
     y = np.concatenate([y_generated] + [y_written] * weight)
     w, b = fit_logistic(x, y, len(CLASSES), l2)
-    return w, b, float(np.mean(_softmax(x @ w.T + b).argmax(1) == y))
+    accuracy = float(np.mean(_softmax(x @ w.T + b).argmax(1) == y))
+    b[CLASSES.index("safety")] += safety_bias
+    return w, b, accuracy
 
 
 # added to the text stage's safety log-odds: a safety-first text read as speed-first is the
@@ -327,8 +329,7 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
     x, _, _ = reader.features([d["text"] for d in generated + written])
     text_w, text_b, train_accuracy = _fit_text_stage(
         x[: len(generated)], _labels(generated), x[len(generated):], _labels(written),
-        handwritten_weight, text_l2)
-    text_b[CLASSES.index("safety")] += safety_bias
+        handwritten_weight, text_l2, safety_bias)
     weights = {**reader.w, "text_w": text_w, "text_b": text_b}
     return weights, {"seed": seed, "texts": len(generated), "handwritten_texts": len(written),
                      "handwritten_weight": handwritten_weight, "clauses": n_clauses,
@@ -361,7 +362,7 @@ def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[
                 others = [n for n in sets if n != held]
                 w, b, _ = _fit_text_stage(
                     x_generated, _labels(generated), np.vstack([features[n] for n in others]),
-                    np.concatenate([_labels(sets[n]) for n in others]), weight, l2)
+                    np.concatenate([_labels(sets[n]) for n in others]), weight, l2, SAFETY_BIAS)
                 s = reader_scores(TaskReader({**reader.w, "text_w": w, "text_b": b}),
                                   load(held), load(held_pairs))
                 scores[held] = (s["largest_lambda_on_label"], s["pairs_safety_ratio_higher"])
