@@ -68,8 +68,19 @@ def explanation_lines(explanation: dict | None) -> list[str]:
             lines.append(f"  {c['weight']:>5.2f}  {c['read_as']:<12} {c['p']:.2f}  "
                          f"{c['clause']!r}  [{why}]")
         evidence = ", ".join(f"{k} {v:+.2f}" for k, v in reading.get("evidence", {}).items())
-        lines.append(f"ranking (weighted asked minus dismissed): {evidence} -> "
-                     f"{reading.get('note', '')}")
+        whole = reading.get("whole_text_probabilities")
+        if not whole:
+            lines.append(f"ranking (weighted asked minus dismissed): {evidence} -> "
+                         f"{reading.get('note', '')}")
+        else:
+            def shown(p: dict) -> str:
+                return ", ".join(f"{k} {v:.2f}" for k, v in p.items())
+
+            lines.append(f"ranking (weighted asked minus dismissed): {evidence}")
+            lines.append(f"  read by the clauses: {shown(reading['discourse_probabilities'])}")
+            lines.append(f"  read as a whole:     {shown(whole)}")
+            lines.append(f"  their product:       {shown(reading['probabilities'])} -> "
+                         f"{reading.get('note', '')}")
     stated = explanation.get("stated_thresholds") or []
     lines.append("stated thresholds: " + (", ".join(
         f"{t['name']} = {t['value']:g} ({t['phrase']!r})" for t in stated) or "none"))

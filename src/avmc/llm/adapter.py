@@ -18,7 +18,8 @@ import math
 
 import numpy as np
 
-__all__ = ["ADAPTED", "EPOCHS", "LAYERS", "RANK", "factors_in", "merge", "train_adapter"]
+__all__ = ["ADAPTED", "EPOCHS", "HEAD_SCALE", "LAYERS", "PREFIX", "RANK", "factors_in", "merge",
+           "train_adapter", "train_classifier"]
 
 # the dense layers of a BERT layer the adapter updates
 ADAPTED = ("attention.self.query", "attention.self.key", "attention.self.value",
@@ -27,11 +28,13 @@ LAYERS = 6  # the adapted layers, counted from the top (all six of MiniLM)
 RANK = 8
 EPOCHS = 3
 PREFIX = "adapter/"
+HEAD_SCALE = 10.0  # the linear head reads the unit-norm embedding times this (a cosine classifier)
 
 
-def factors_in(weights: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The adapter's factors among a reader's weights, by tensor name (``...query.a``)."""
-    return {k.removeprefix(PREFIX): v for k, v in weights.items() if k.startswith(PREFIX)}
+def factors_in(weights: dict[str, np.ndarray], prefix: str = PREFIX) -> dict[str, np.ndarray]:
+    """The factors stored under ``prefix`` among a reader's weights, by tensor name
+    (``...query.a``)."""
+    return {k.removeprefix(prefix): v for k, v in weights.items() if k.startswith(prefix)}
 
 
 def merge(w: dict[str, np.ndarray], factors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -47,10 +50,19 @@ def merge(w: dict[str, np.ndarray], factors: dict[str, np.ndarray]) -> dict[str,
 def train_adapter(enc, texts: list[str], labels: list[int], n_classes: int, seed: int = 0,
                   layers: int = LAYERS, rank: int = RANK, epochs: int = EPOCHS,
                   lr: float = 1e-3, batch: int = 32) -> dict[str, np.ndarray]:
-    """The adapter's factors for the encoder ``enc`` (an ``encoder.MiniLM``), trained with a
-    linear head on (text, class) pairs: a torch forward pass identical to the NumPy one (a test
-    compares the two), AdamW, the head at a learning rate of 1e-2 on the embedding scaled by 10
-    (a cosine classifier)."""
+    """The adapter's factors (under ``PREFIX``) of :func:`train_classifier`, its head dropped."""
+    return train_classifier(enc, texts, labels, n_classes, seed, layers, rank, epochs, lr,
+                            batch)[0]
+
+
+def train_classifier(enc, texts: list[str], labels: list[int], n_classes: int, seed: int = 0,
+                     layers: int = LAYERS, rank: int = RANK, epochs: int = EPOCHS,
+                     lr: float = 1e-3, batch: int = 32, prefix: str = PREFIX
+                     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """(factors named ``prefix + tensor``, head W (classes, 384), head b) for the encoder
+    ``enc`` (an ``encoder.MiniLM``), trained with a linear head on (text, class) pairs: a torch
+    forward pass identical to the NumPy one (a test compares the two), AdamW, the head at a
+    learning rate of 1e-2 on the embedding scaled by ``HEAD_SCALE`` (a cosine classifier)."""
     import torch
 
     torch.manual_seed(seed)
@@ -72,11 +84,13 @@ def train_adapter(enc, texts: list[str], labels: list[int], n_classes: int, seed
         for start in range(0, len(texts), batch):
             idx = order[start : start + batch]
             z = torch_embed(enc, base, params, [texts[i] for i in idx])
-            loss = torch.nn.functional.cross_entropy(head(10.0 * z), y[idx])
+            loss = torch.nn.functional.cross_entropy(head(HEAD_SCALE * z), y[idx])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-    return {f"{PREFIX}{k}": v.detach().numpy().astype(np.float32) for k, v in params.items()}
+    factors = {f"{prefix}{k}": v.detach().numpy().astype(np.float32) for k, v in params.items()}
+    return (factors, head.weight.detach().numpy().astype(np.float32),
+            head.bias.detach().numpy().astype(np.float32))
 
 
 def torch_embed(enc, base: dict, params: dict, texts: list[str]):

@@ -18,14 +18,18 @@ structure rank them, in three steps:
    a clause stating a threshold with a unit ("under 5 N") asks for its priority;
 3. the text's class (safety, compliance, efficiency or ``balanced``: no priority stated) is a
    logistic regression on the weighted sum of the clauses' asked-minus-dismissed readings and
-   their class probabilities: the ranking is the weighted evidence (``Reading.evidence``).
+   their class probabilities: the ranking is the weighted evidence (``Reading.evidence``);
+4. since the sixteenth reader, a **whole-text model** reads the text as one: the encoder with
+   a second adapter of its own and a 4-class head, fine-tuned on the generated and the
+   hand-written texts. The reading's class probabilities are the normalised product of the
+   two (``Reading.discourse_probabilities`` times ``Reading.whole_text_probabilities``).
 
-The adapter and both learnt stages (multinomial logistic regressions) are trained on the
+The adapters, both learnt stages (multinomial logistic regressions) and the head are trained on the
 project's corpus (``llm/corpus``: generated clauses and texts, hand-written clauses, and the
 hand-written sets already read as tests) by ``avmc train-reader``. The reading is **unsure**
 when the top class is ``balanced`` or its probability is below ``CONFIDENT``; the advisor then
 uses equal priorities, the documented neutral baseline, and says why. The weights ship with
-the package (``reader.npz``, 1.3 MB, nearly all of it the adapter's factors); their accuracy on
+the package (``reader.npz``, 2.7 MB, nearly all of it the two adapters' factors); their accuracy on
 held-out text is in docs/advisor.md.
 """
 
@@ -41,7 +45,7 @@ import numpy as np
 
 from avmc.errors import InputError
 from avmc.llm import discourse
-from avmc.llm.adapter import EPOCHS, RANK
+from avmc.llm.adapter import EPOCHS, HEAD_SCALE, RANK
 from avmc.llm.corpus import CLASSES, PRIORITIES
 from avmc.llm.quantities import stated_thresholds
 
@@ -61,6 +65,15 @@ DISCOURSE_SCALE = 4.0
 CUE_SCALE = 0.3  # a polarity cue's feature, against the unit embedding's coordinates
 # the encoder's adapted layers (llm/adapter.py): all six scored best left-one-set-out
 ADAPTER_LAYERS = 6
+# the whole-text model (since the sixteenth reader): the encoder with a second adapter of its
+# own, fine-tuned with a 4-class head on whole texts (the generated texts and the hand-written
+# training sets, these ``WHOLE_TEXT_COPIES`` times) for ``WHOLE_TEXT_EPOCHS`` epochs; the first
+# setting tried, not tuned. Its probabilities multiply the discourse reading's, raised to
+# ``WHOLE_TEXT_WEIGHT`` (1: a product of the two; docs/advisor.md has the sweep)
+WHOLE_TEXT_PREFIX = "text_adapter/"
+WHOLE_TEXT_COPIES = 2
+WHOLE_TEXT_EPOCHS = 2
+WHOLE_TEXT_WEIGHT = 1.0
 # a stated threshold is evidence for its priority ("under 5 N": safety)
 EVIDENCE_OF_THRESHOLD = {"force_n": "safety", "stiffness_n_per_m": "compliance",
                          "speed_m_s": "compliance", "time_s": "efficiency"}
@@ -101,6 +114,10 @@ class Reading:
     confidence: float  # the top class's probability
     unsure: bool
     probabilities: dict[str, float]  # every class, as the reader gave them
+    # the two readings that ``probabilities`` combines (their normalised product): the clauses
+    # ranked by discourse, and the whole text by the fine-tuned encoder (empty without one)
+    discourse_probabilities: dict[str, float] = field(default_factory=dict)
+    whole_text_probabilities: dict[str, float] = field(default_factory=dict)
     clauses: list[dict] = field(default_factory=list)  # each clause and how it was read
     # per priority, asked minus dismissed over the clauses, weighted by discourse: the ranking
     evidence: dict[str, float] = field(default_factory=dict)
@@ -141,6 +158,7 @@ class TaskReader:
     def __init__(self, weights: dict[str, np.ndarray]) -> None:
         self.w = {k: np.asarray(v) for k, v in weights.items()}
         self._encoder = None
+        self._text_encoder = None
 
     def embed(self, texts: list[str]) -> np.ndarray:
         """The clauses' embeddings by the encoder with this reader's adapter merged in."""
@@ -150,6 +168,19 @@ class TaskReader:
 
             self._encoder = load_encoder().adapted(factors_in(self.w))
         return self._encoder.encode(list(texts))
+
+    def whole_text_probabilities(self, texts: list[str]) -> np.ndarray | None:
+        """(n, 4) over CLASSES by the whole-text model (the encoder with its own adapter and
+        head); None for a reader without one."""
+        if "text_model_w" not in self.w:
+            return None
+        if self._text_encoder is None:
+            from avmc.llm.adapter import factors_in
+            from avmc.llm.encoder import load_encoder
+
+            self._text_encoder = load_encoder().adapted(factors_in(self.w, WHOLE_TEXT_PREFIX))
+        z = self._text_encoder.encode(list(texts))
+        return _softmax(HEAD_SCALE * z @ self.w["text_model_w"].T + self.w["text_model_b"])
 
     def _clause_probabilities(self, embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
         """(n, 7) over CLAUSE_CLASSES: the topic (a priority or neutral, from the embedding)
@@ -201,9 +232,15 @@ class TaskReader:
         if any(not t or not t.strip() for t in texts):
             raise InputError("a task description is empty")
         x, split, per_clause = self.features(texts)
-        probabilities = _softmax(x @ self.w["text_w"].T + self.w["text_b"])
+        by_discourse = _softmax(x @ self.w["text_w"].T + self.w["text_b"])
+        whole = self.whole_text_probabilities(texts)
+        if whole is None:
+            probabilities = by_discourse
+        else:  # the product of the two readings, renormalised
+            probabilities = by_discourse * whole ** WHOLE_TEXT_WEIGHT
+            probabilities /= probabilities.sum(1, keepdims=True)
         readings, k = [], 0
-        for text_p, parts, row in zip(probabilities, split, x, strict=True):
+        for i, (text_p, parts, row) in enumerate(zip(probabilities, split, x, strict=True)):
             clause_p = per_clause[k : k + len(parts)]
             k += len(parts)
             top = int(text_p.argmax())
@@ -221,6 +258,10 @@ class TaskReader:
             readings.append(Reading(
                 priorities=priorities, label=label, confidence=confidence, unsure=unsure,
                 probabilities={c: float(v) for c, v in zip(CLASSES, text_p, strict=True)},
+                discourse_probabilities={c: float(v) for c, v in zip(
+                    CLASSES, by_discourse[i], strict=True)},
+                whole_text_probabilities={} if whole is None else {
+                    c: float(v) for c, v in zip(CLASSES, whole[i], strict=True)},
                 clauses=[{"clause": c.text, "read_as": CLAUSE_CLASSES[int(q.argmax())],
                           "p": float(q.max()), "weight": c.weight, "markers": c.markers}
                          for c, q in zip(parts, clause_p, strict=True)],
@@ -330,13 +371,33 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
     text_w, text_b, train_accuracy = _fit_text_stage(
         x[: len(generated)], _labels(generated), x[len(generated):], _labels(written),
         handwritten_weight, text_l2, safety_bias)
-    weights = {**reader.w, "text_w": text_w, "text_b": text_b}
+    whole = _whole_text_model(seed, generated, written)
+    weights = {**reader.w, "text_w": text_w, "text_b": text_b, **whole}
     return weights, {"seed": seed, "texts": len(generated), "handwritten_texts": len(written),
                      "handwritten_weight": handwritten_weight, "clauses": n_clauses,
                      "train_accuracy": train_accuracy, "clause_train_accuracy": clause_accuracy,
                      "clause_l2": clause_l2, "text_l2": text_l2, "safety_bias": safety_bias,
                      "adapter": {"layers": ADAPTER_LAYERS, "rank": RANK, "epochs": EPOCHS,
-                                 "people_copies": PEOPLE_COPIES}}
+                                 "people_copies": PEOPLE_COPIES},
+                     "whole_text_model": {"layers": ADAPTER_LAYERS, "rank": RANK,
+                                          "epochs": WHOLE_TEXT_EPOCHS,
+                                          "handwritten_copies": WHOLE_TEXT_COPIES,
+                                          "weight": WHOLE_TEXT_WEIGHT}}
+
+
+def _whole_text_model(seed: int, generated: list[dict], written: list[dict]
+                      ) -> dict[str, np.ndarray]:
+    """The whole-text model's weights: a second adapter of the encoder (under
+    ``WHOLE_TEXT_PREFIX``) and its 4-class head, trained on whole texts (the generated ones and
+    the hand-written ones ``WHOLE_TEXT_COPIES`` times)."""
+    from avmc.llm.adapter import train_classifier
+    from avmc.llm.encoder import load_encoder
+
+    items = generated + written * WHOLE_TEXT_COPIES
+    factors, head_w, head_b = train_classifier(
+        load_encoder(), [d["text"] for d in items], _labels(items).tolist(), len(CLASSES), seed,
+        layers=ADAPTER_LAYERS, epochs=WHOLE_TEXT_EPOCHS, prefix=WHOLE_TEXT_PREFIX)
+    return {**factors, "text_model_w": head_w, "text_model_b": head_b}
 
 
 def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[float, ...] = (
@@ -344,7 +405,9 @@ def cross_validate_reader(weights: tuple[int, ...] = (0, 3, 10, 30), l2s: tuple[
         ) -> list[dict]:
     """Leave one hand-written training set out: for each (weight, text_l2), train on the
     generated texts and the other sets, score on the one left out (the test split is not
-    touched); one row per setting, with the scores per left-out set and their mean."""
+    touched); one row per setting, with the scores per left-out set and their mean. It scores
+    the discourse reading alone, the one whose settings it chooses: the whole-text model is
+    trained once, not per fold (that would take about 2.5 min a fold; docs/advisor.md)."""
     from avmc.llm.corpus import HANDWRITTEN, handwritten_training, load, training_corpus
 
     reader, _, _ = _clause_stage(seed, clause_l2)
