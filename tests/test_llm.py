@@ -510,31 +510,24 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 
 # ----------------------------------------------------------------------------- the task reader
-# the trained-on sets the shipped reader fits below the bar of 0.90 (texts) / 0.90 (pairs):
-# test14 (0.886: the hardest split, read once at 0.800) and test10 (0.895, pairs 0.90); named,
-# with a margin of a text or a pair, so that any other set falling below the bar still fails
-FIT_BELOW_BAR = {"test14": (0.87, 0.90), "test10": (0.87, 0.85)}
-
-
 @pytest.mark.slow  # reads every hand-written set: 11 s
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     """On test3, written before an earlier reader was trained and never trained on, the shipped
-    reader's largest lambda falls on the label for 0.983 of the texts and the safety text of a
-    pair has the higher safety/efficiency ratio in 0.95 of the pairs; the sets it trains on it
-    reads at 0.886-0.983 (docs/advisor.md). The margins allow for another machine's float
-    arithmetic moving a text or two across the confidence bar."""
+    reader's largest lambda falls on the label for every text and the safety text of a pair
+    has the higher safety/efficiency ratio in every pair; the sets it trains on it reads at
+    0.988-1.000 (docs/advisor.md). The margins allow for another machine's float arithmetic
+    moving a text or two across the confidence bar."""
     from avmc.llm.corpus import HANDWRITTEN, TEST, load
     from avmc.llm.reader import reader_scores
 
     reader = load_reader()
     test = reader_scores(reader, load(TEST[0]), load(TEST[1]))
-    assert test["largest_lambda_on_label"] >= 0.90
-    assert test["pairs_safety_ratio_higher"] >= 0.9
+    assert test["largest_lambda_on_label"] >= 0.95
+    assert test["pairs_safety_ratio_higher"] >= 0.95
     for texts, pairs in HANDWRITTEN:  # what it was trained on, it reads
         fit = reader_scores(reader, load(texts), load(pairs))
-        text_bar, pair_bar = FIT_BELOW_BAR.get(texts, (0.90, 0.90))
-        assert fit["largest_lambda_on_label"] >= text_bar, texts
-        assert fit["pairs_safety_ratio_higher"] >= pair_bar, texts
+        assert fit["largest_lambda_on_label"] >= 0.95, texts
+        assert fit["pairs_safety_ratio_higher"] >= 0.95, texts
 
 
 def test_no_test_text_is_in_the_training_material():
@@ -656,31 +649,38 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
 
 
 def test_the_reader_on_the_outside_split_it_never_saw():
-    """test16, read once by the shipped (fifteenth) reader (docs/advisor.md): the largest
-    lambda on the label for 0.848 of the texts and 0.80 of the pairs (the issue's goals, 0.90
-    and 0.95, not met), 4 of 105 unsure, three safety texts in 35 read as speed-first. The
-    margins allow another machine's arithmetic to move a text or two (and a pair)."""
+    """test17, read once by the shipped (sixteenth) reader (docs/advisor.md): the largest
+    lambda on the label for 0.924 of the texts and every pair (the issue's goals, 0.90 and
+    0.95), 1 of 105 unsure, three safety texts in 35 read as speed-first. The margins allow
+    another machine's arithmetic to move a text or two (and a pair)."""
     from avmc.llm.corpus import OUTSIDE, load
     from avmc.llm.reader import reader_scores
 
     scores = reader_scores(load_reader(), load(OUTSIDE[0]), load(OUTSIDE[1]))
-    assert scores["largest_lambda_on_label"] >= 0.83
-    assert scores["pairs_safety_ratio_higher"] >= 0.75
+    assert scores["largest_lambda_on_label"] >= 0.90
+    assert scores["pairs_safety_ratio_higher"] >= 0.95
     assert sum(row["unsure"] for row in scores["confusion"].values()) <= 10  # <= 10 %
     assert scores["confusion"]["safety"]["efficiency"] <= 5
 
 
-@pytest.mark.slow  # a second split, read every make test: keeps make test-fast under a minute
-def test_the_reader_on_the_split_an_earlier_reader_read():
-    """test15, read once by the fourteenth reader (0.895, pairs 0.90) and, after the
-    fifteenth's change (not made from its misses), once by the shipped one (0.876, 0.95);
-    never trained on."""
+# the splits read once by earlier readers and never trained on: (texts, pairs) bars, a text or
+# two and a pair below what the shipped reader reads (test15 0.933 / 0.95, test16 0.924 / 0.90;
+# the fourteenth read test15 at 0.895, the fifteenth test16 at 0.848)
+EARLIER_OUTSIDE = {"test15": (0.90, 0.90), "test16": (0.90, 0.85)}
+
+
+@pytest.mark.slow  # two more splits, read every make test: keeps make test-fast under a minute
+@pytest.mark.parametrize("split", sorted(EARLIER_OUTSIDE))
+def test_the_reader_on_the_splits_earlier_readers_read(split):
+    """No earlier split below 0.90 (the issue's goal): test15 and test16, read once by the
+    reader of their day, never trained on (the whole-text weight was looked at on them)."""
     from avmc.llm.corpus import load
     from avmc.llm.reader import reader_scores
 
-    scores = reader_scores(load_reader(), load("test15"), load("test15_pairs"))
-    assert scores["largest_lambda_on_label"] >= 0.85
-    assert scores["pairs_safety_ratio_higher"] >= 0.90
+    scores = reader_scores(load_reader(), load(split), load(f"{split}_pairs"))
+    text_bar, pair_bar = EARLIER_OUTSIDE[split]
+    assert scores["largest_lambda_on_label"] >= text_bar
+    assert scores["pairs_safety_ratio_higher"] >= pair_bar
 
 
 def test_time_pressure_absent_dismisses_speed_and_an_alternative_turned_down_is_reversed():

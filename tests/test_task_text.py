@@ -100,10 +100,10 @@ def test_the_written_clauses_are_labelled_and_hold_no_outside_clause():
     assert shared == KNOWN_SHARED
 
 
-# written clauses (from earlier splits' misses) that test16 repeats, found after it was read:
-# two of its texts and two of its pairs' texts hold one (docs/advisor.md); left, not removed,
-# since removing them would change the reader that read it
-KNOWN_SHARED = {"hands off the prototype", "no need to be quick"}
+# written clauses (from earlier splits' misses) that the outside split repeats: none in test17
+# (checked before it was read); test16, the one before, repeated two ("hands off the
+# prototype", "no need to be quick", docs/advisor.md)
+KNOWN_SHARED: set[str] = set()
 
 
 def test_a_bare_verdict_dismisses_the_clause_before():
@@ -223,7 +223,7 @@ OVER_READ = {"test9": 1, "test11": 1}
 
 @pytest.mark.parametrize("split", ["test4", "test5", "test6", "test7", "test8", "test9",
                                    "test10", "test11", "test12", "test13", "test14",
-                                   "test15"])
+                                   "test15", "test16", "test17"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """The table of docs/advisor.md: every text of the outside-style splits that states a
     threshold with a unit is read into it; the issue's goal is 95 %."""

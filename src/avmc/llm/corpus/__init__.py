@@ -28,12 +28,16 @@ Each line of a ``.jsonl`` set is a JSON object:
   ``test4`` (109, 20 pairs) to ``test14`` (105, 20), each read once by the reader of its day and
   trained on now, like the sets above. ``test15.jsonl`` (105) and ``test15_pairs.jsonl`` (20:
   blockers, post-its, voicemails, apologies, ultimatums, headlines, formal letters, offers,
-  "X is lovely, but", speed words inside safety texts) was read once by the fourteenth reader
-  and is not trained on. ``test16.jsonl`` (105) and ``test16_pairs.jsonl`` (20: forecasts,
-  fortunes, orders, A/B variants, announcements, minutes, riddles, "go fast unless ..."),
-  written before the shipped reader's last change, read once by it and never trained or tuned
-  on, is its outside score (:data:`OUTSIDE`). Texts that state a number with a unit carry the
-  thresholds it sets (``"thresholds": {"force_n": 5}``; ``{}`` for a number that sets none).
+  "X is lovely, but", speed words inside safety texts), read once by the fourteenth reader,
+  and ``test16.jsonl`` (105) and ``test16_pairs.jsonl`` (20: forecasts, fortunes, orders, A/B
+  variants, announcements, minutes, riddles, "go fast unless ..."), read once by the
+  fifteenth, are not trained on (the shipped reader's whole-text weight was looked at on
+  them). ``test17.jsonl`` (105) and ``test17_pairs.jsonl`` (20: user stories, sarcasm,
+  prescriptions, TL;DR, limericks, FAQ entries, Yoda order, auction lots, surveys, letters to
+  Santa, rhymes, true-or-false, "whereas"), written and committed before the shipped reader's
+  change, read once by it and never trained or tuned on, is its outside score
+  (:data:`OUTSIDE`). Texts that state a number with a unit carry the thresholds it sets
+  (``"thresholds": {"force_n": 5}``; ``{}`` for a number that sets none).
 * ``clauses.jsonl`` (:func:`written_clauses`): hand-written clauses, each labelled with what it
   says of one priority (``safety+`` asks for it, ``safety-`` dismisses it, ``neutral``),
   written from the misses of the read splits; the clause stage trains on them.
@@ -64,9 +68,9 @@ HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pa
                ("test13", "test13_pairs"), ("test14", "test14_pairs"))
 TEST = ("test3", "test3_pairs")
 # the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test14, were read once each and are trained on now, test15 (read once by the
-# fourteenth reader) is not
-OUTSIDE = ("test16", "test16_pairs")
+# test4 to test14, were read once each and are trained on now, test15 and test16 (read once
+# by the fourteenth and the fifteenth reader) are not
+OUTSIDE = ("test17", "test17_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
 
