@@ -270,6 +270,13 @@ def test_the_adapter_trains_through_the_numpy_encoders_forward_pass():
                                     layers=1, rank=4, epochs=20, batch=4)
     assert set(factors) == {f"adapter/encoder.layer.5.{m}.{ab}" for m in adapter.ADAPTED
                             for ab in "ab"}
+    # the whole-text model's: its own prefix, and the head kept
+    other, head_w, head_b = adapter.train_classifier(enc, fast + smooth, [0] * 4 + [1] * 4, 2,
+                                                     layers=1, rank=4, epochs=1, batch=4,
+                                                     prefix="text_adapter/")
+    assert {k.removeprefix("text_adapter/") for k in other} == {
+        k.removeprefix("adapter/") for k in factors}
+    assert head_w.shape == (2, 384) and head_b.shape == (2,)
     params = {k.removeprefix("adapter/"): torch.from_numpy(v) for k, v in factors.items()}
     with torch.no_grad():
         want = adapter.torch_embed(enc, base, params, texts).numpy()
@@ -294,6 +301,39 @@ def test_the_shipped_reader_carries_its_adapter():
     assert len(factors) == 2 * len(ADAPTED) * ADAPTER_LAYERS
     text = ["The motion should be snappy."]
     assert np.abs(reader.embed(text) - embed(text)).max() > 1e-3  # the adapted encoder reads it
+
+
+def test_the_reading_is_the_product_of_the_clause_and_the_whole_text_readings(capsys):
+    """The sixteenth reader (docs/advisor.md): a second adapter and a 4-class head read the
+    whole text; the reading's probabilities are the normalised product of theirs and the
+    discourse reading's, and --explain prints all three. A reader without the whole-text
+    model (an older reader.npz) reads by the clauses alone."""
+    from avmc.cli.advice import explanation_lines
+    from avmc.llm.adapter import ADAPTED, factors_in
+    from avmc.llm.corpus import CLASSES
+    from avmc.llm.reader import ADAPTER_LAYERS, WHOLE_TEXT_PREFIX, TaskReader
+
+    reader = load_reader()
+    assert len(factors_in(reader.w, WHOLE_TEXT_PREFIX)) == 2 * len(ADAPTED) * ADAPTER_LAYERS
+    assert reader.w["text_model_w"].shape == (len(CLASSES), 384)
+    texts = ["Speed would be nice, but the main thing is the vase.",
+             "Hurry, the cushion can take a knock.", "Land softly, no bounce."]
+    readings = reader.read_many(texts)
+    for reading in readings:
+        both = np.array([reading.discourse_probabilities[c] * reading.whole_text_probabilities[c]
+                         for c in CLASSES])
+        assert np.allclose([reading.probabilities[c] for c in CLASSES], both / both.sum())
+    assert [r.label for r in readings] == ["safety", "efficiency", "compliance"]
+    older = TaskReader({k: v for k, v in reader.w.items()
+                        if not k.startswith(WHOLE_TEXT_PREFIX) and not k.startswith("text_model")})
+    alone = older.read(texts[0])
+    assert alone.whole_text_probabilities == {}
+    assert alone.probabilities == pytest.approx(alone.discourse_probabilities)
+    assert main(["advise", "--task", texts[0], "--json", "--explain"]) == 0
+    lines = explanation_lines(json.loads(capsys.readouterr().out)["explanation"])
+    assert any(line.strip().startswith("read as a whole:") for line in lines)
+    assert any(line.strip().startswith("their product:") and "safety first" in line
+               for line in lines)
 
 
 def test_encoder_orders_priorities_sensibly():
