@@ -230,6 +230,7 @@ def test_schema_export_names_the_fields():
 
 
 # ----------------------------------------------------------------------------- offline advisor
+@pytest.mark.slow  # loads sentence-transformers and torch, 4 s: keeps make test-fast under a minute
 def test_numpy_encoder_is_the_sentence_transformers_model():
     """Eq. 10's encoder, written in NumPy, gives sentence-transformers' embeddings (float32
     rounding apart) on short, long (truncated at 256 tokens) and odd texts."""

@@ -45,6 +45,7 @@ def test_episode_penalty_is_what_the_shaped_reward_subtracts(configuration):
         assert trace.reward.sum() - penalty == pytest.approx(total, abs=1e-3)
 
 
+@pytest.mark.slow  # two CMA-ES searches, 5 s: keeps make test-fast under a minute
 def test_a_safety_and_a_speed_guidance_start_stage_one_apart():
     """The shaped optimum moves from eq. 9's best-fixed the way each Guidance asks."""
     config = TrainConfig(env=EnvConfig(configuration="E"))
