@@ -45,7 +45,7 @@ import numpy as np
 
 from avmc.errors import InputError
 from avmc.llm import discourse
-from avmc.llm.adapter import EPOCHS, HEAD_SCALE, RANK
+from avmc.llm.adapter import EPOCHS, HEAD_SCALE, PREFIX, RANK
 from avmc.llm.corpus import CLASSES, PRIORITIES
 from avmc.llm.quantities import stated_thresholds
 
@@ -157,29 +157,27 @@ class TaskReader:
 
     def __init__(self, weights: dict[str, np.ndarray]) -> None:
         self.w = {k: np.asarray(v) for k, v in weights.items()}
-        self._encoder = None
-        self._text_encoder = None
+        self._encoders: dict[str, object] = {}  # adapted encoders, by their factors' prefix
 
-    def embed(self, texts: list[str]) -> np.ndarray:
-        """The clauses' embeddings by the encoder with this reader's adapter merged in."""
-        if self._encoder is None:
+    def _encoder(self, prefix: str):
+        """The encoder with the factors stored under ``prefix`` merged in (built once)."""
+        if prefix not in self._encoders:
             from avmc.llm.adapter import factors_in
             from avmc.llm.encoder import load_encoder
 
-            self._encoder = load_encoder().adapted(factors_in(self.w))
-        return self._encoder.encode(list(texts))
+            self._encoders[prefix] = load_encoder().adapted(factors_in(self.w, prefix))
+        return self._encoders[prefix]
+
+    def embed(self, texts: list[str]) -> np.ndarray:
+        """The clauses' embeddings by the encoder with this reader's adapter merged in."""
+        return self._encoder(PREFIX).encode(list(texts))
 
     def whole_text_probabilities(self, texts: list[str]) -> np.ndarray | None:
         """(n, 4) over CLASSES by the whole-text model (the encoder with its own adapter and
         head); None for a reader without one."""
         if "text_model_w" not in self.w:
             return None
-        if self._text_encoder is None:
-            from avmc.llm.adapter import factors_in
-            from avmc.llm.encoder import load_encoder
-
-            self._text_encoder = load_encoder().adapted(factors_in(self.w, WHOLE_TEXT_PREFIX))
-        z = self._text_encoder.encode(list(texts))
+        z = self._encoder(WHOLE_TEXT_PREFIX).encode(list(texts))
         return _softmax(HEAD_SCALE * z @ self.w["text_model_w"].T + self.w["text_model_b"])
 
     def _clause_probabilities(self, embeddings: np.ndarray, texts: list[str]) -> np.ndarray:
