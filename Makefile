@@ -41,6 +41,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/train_speed.py
+	$(BIN)/python benchmarks/learner_probe.py
 
 # The numbers in the docs, from runs (after `make run`, and `make run SCALE=full` if you have it)
 docs: $(STAMP)

@@ -168,3 +168,13 @@ def test_log_gain_scale_maps_action_steps_onto_gain_ratios():
         GainBox(config, damping_range_n_s_per_m=(0.0, 10.0), gain_scale="log")
     with pytest.raises(ValueError, match="gain_scale"):
         GainBox(config, gain_scale="cubic")
+
+
+def test_a_batch_of_actions_maps_as_each_action_does():
+    for name in ("E", "4-6-E"):
+        box = GainBox(NodeConfiguration.parse(name), gain_scale="log")
+        actions = np.random.default_rng(0).uniform(-1.3, 1.3, (50, box.action_dim))
+        expected = np.empty_like(actions)
+        for i, action in enumerate(actions):
+            box.fill(action, expected[i])
+        np.testing.assert_allclose(box.fill_many(actions), expected, rtol=1e-12)

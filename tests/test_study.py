@@ -148,3 +148,17 @@ def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     assert text.startswith("# Our page") and text.count("prose") == 2 and "old" not in text
     assert "avmc reproduce --scale smoke" in text and text.count("| ") > len(claims)
     assert main(["docs", "study", "--study", f"smoke={tmp_path}", "--out", str(page)]) == 2
+
+
+def test_job_costs_sum_each_kinds_own_wall_time(tmp_path):
+    from avmc.evaluation.records import write_json
+    from avmc.experiments.report import job_costs
+
+    for i, (kind, wall) in enumerate([("train", 60.0), ("train", 120.0), ("eval", 30.0)]):
+        folder = tmp_path / "jobs" / f"job-{i}"
+        folder.mkdir(parents=True)
+        write_json(folder / "job.json", {"id": f"job-{i}", "kind": kind})
+        write_json(folder / "result.json", {"wall_s": wall})
+    (tmp_path / "jobs" / "unfinished").mkdir()
+    write_json(tmp_path / "jobs" / "unfinished" / "job.json", {"id": "u", "kind": "eval"})
+    assert job_costs(tmp_path) == [("train", 2, 3.0), ("eval", 1, 0.5)]

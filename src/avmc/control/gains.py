@@ -144,6 +144,13 @@ class GainBox:
         return map_from_unit_box(action, self._unit_low, self._half_span, self._log_scale,
                                  values_out)
 
+    def fill_many(self, actions: np.ndarray) -> np.ndarray:
+        """:meth:`fill` for a batch (n, action_dim) at once (a non-finite entry maps as 0)."""
+        a = np.clip(np.nan_to_num(np.asarray(actions, dtype=float), nan=0.0, posinf=0.0,
+                                  neginf=0.0), -1.0, 1.0)
+        unit = self._unit_low + self._half_span * (a + 1.0)
+        return np.where(self._log_scale, np.exp(unit), unit)
+
     def to_gains(self, action: np.ndarray) -> VMCGains:
         """Map an action (clipped to [-1, 1]) onto gains; ValueError if it is not finite."""
         values = np.empty(self.action_dim)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from avmc.envs.config import EnvConfig
 from avmc.envs.readings import DEFAULT_READING, reading_settings
+from avmc.errors import InputError
 from avmc.evaluation.records import read_json, write_json, write_text
 from avmc.experiments.claims import Claim, claims, fmt, trained_mechanism
 from avmc.experiments.headroom import family_headroom
@@ -232,10 +233,38 @@ def differences_section(study: Study) -> list[str]:
             "(the paper: 5 × 300 000)."]
 
 
+def job_costs(root: Path) -> list[tuple[str, int, float]]:
+    """(job kind, count, job-minutes) over the finished jobs under ``root``, dearest first:
+    each job's own wall time (result.json), whichever invocation ran it."""
+    totals: dict[str, list[float]] = {}
+    for result in sorted(Path(root).glob("**/result.json")):
+        spec = result.with_name("job.json")
+        if not spec.exists():
+            continue
+        try:
+            kind = read_json(spec, "job")["kind"]
+            wall = float(read_json(result, "job result").get("wall_s", 0.0))
+        except (InputError, KeyError, TypeError, ValueError):
+            continue  # a damaged record: the Jobs list says which jobs reran
+        totals.setdefault(kind, []).append(wall)
+    rows = [(kind, len(walls), sum(walls) / 60.0) for kind, walls in totals.items()]
+    return sorted(rows, key=lambda row: -row[2])
+
+
 def jobs_section(root: Path, summary: RunSummary) -> list[str]:
     lines = ["## Jobs", "",
              f"{len(summary.done)} run now, {len(summary.skipped)} already finished, "
              f"{len(summary.failed)} failed, {len(summary.blocked)} blocked by a failure."]
+    costs = job_costs(root)
+    if costs:
+        total = sum(minutes for _, _, minutes in costs) or 1.0
+        lines += ["", "What each kind of job cost (its own wall time, summed over jobs; the "
+                  "study runs two at a time):", "",
+                  "| job kind | count | job-minutes | share |", "|---|---|---|---|"]
+        lines += [f"| {kind} | {count} | {minutes:.1f} | {minutes / total:.0%} |"
+                  for kind, count, minutes in costs]
+        lines.append(f"| all | {sum(c for _, c, _ in costs)} | {total:.1f} | |")
+        lines.append("")
     lines += [f"* rerun `{job_id}` (its earlier result was stale or not valid)"
               for job_id in summary.rerun]
     for job_id in summary.failed:

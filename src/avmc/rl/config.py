@@ -59,6 +59,9 @@ class TrainConfig(BaseModel):
     # [-1, 1] in the action layout
     initial_action: Literal["best-fixed", "zero"] | tuple[float, ...] = "best-fixed"
     # engineering
+    # "fused": SB3's PPO with its update compiled as one JAX program and a NumPy rollout
+    # (rl/fused.py, ~3x faster); "sb3": SB3's own loops (the same algorithm, for comparison)
+    learner: Literal["fused", "sb3"] = "fused"
     n_envs: int = Field(8, ge=1)
     normalize_observations: bool = True
     normalize_rewards: bool = True

@@ -41,6 +41,15 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from torch import nn
 
 from avmc.envs.observation import ObservationLayout
+from avmc.rl.fused import (
+    FusedLearner,
+    adam_state,
+    critic_update_async,
+    finish,
+    numpy_policy,
+    set_adam_state,
+    torch_parameters,
+)
 
 __all__ = ["combine_advantages", "descent_violation", "dual_ascent", "energy_descent",
            "goal_observation",
@@ -202,7 +211,7 @@ class LyapunovCritic(nn.Module):
 
 
 # ----------------------------------------------------------------------------- the algorithm
-class LyapunovPPO(PPO):
+class LyapunovPPO(FusedLearner, PPO):
     """PPO whose advantage carries a Lagrangian penalty on Lyapunov descent violations."""
 
     def __init__(
@@ -249,6 +258,7 @@ class LyapunovPPO(PPO):
 
     def lyapunov_values(self, obs: np.ndarray) -> np.ndarray:
         """L_phi of (policy-space) observations (..., obs_dim), as numpy."""
+        self._sync_critic()
         with th.no_grad():
             tensor = th.as_tensor(obs, dtype=th.float32, device=self.device)
             return self.lyapunov_critic(tensor).cpu().numpy()
@@ -286,6 +296,7 @@ class LyapunovPPO(PPO):
         self._last_energies = energies[-1].copy()
         injected = np.maximum(delta, 0.0)
         obs, last_obs = buffer.observations, np.asarray(self._last_obs)
+        self._critic_obs = obs.reshape(-1, obs.shape[-1])  # step-major, as the targets
         values, last_values = self.lyapunov_values(obs), self.lyapunov_values(last_obs)
         last_starts = np.asarray(self._last_episode_starts, dtype=np.float32)
         self._lyapunov_targets = lambda_returns(injected, values, last_values, starts,
@@ -308,6 +319,7 @@ class LyapunovPPO(PPO):
 
     def _apply_constraint(self, buffer: RolloutBuffer) -> None:
         obs = buffer.observations  # (n, e, obs_dim), policy space
+        self._critic_obs = obs.reshape(-1, obs.shape[-1])  # step-major, as the targets
         last_obs = np.asarray(self._last_obs)
         raw = self.raw_observations(obs)
         costs = task_cost(raw, self.n_nodes, self.lyapunov)
@@ -344,10 +356,11 @@ class LyapunovPPO(PPO):
                 and self.env_config is not None and not self.energy_candidate:
             found = self.falsify(settings.falsify_states)
             self.logger.record("lyapunov/falsifier_violation_rate", found)
-        loss = self.train_lyapunov_critic()
+        loss = self.train_lyapunov_critic()  # None: dispatched, logged when it lands
         for key, value in self.last_lyapunov_stats.items():
             self.logger.record(f"lyapunov/{key}", value)
-        self.logger.record("lyapunov/critic_loss", loss)
+        if loss is not None:
+            self.logger.record("lyapunov/critic_loss", loss)
         self.logger.record("lyapunov/counterexamples", len(self.counterexamples))
 
     def falsify(self, n_states: int, rng: np.random.Generator | None = None,
@@ -371,17 +384,17 @@ class LyapunovPPO(PPO):
             scenario = scenarios[int(rng.integers(len(scenarios)))]
             q, qd = sample_workspace_state(rng, np.asarray(scenario.start_q_rad))
             starts.append((scenario, q, qd))
-        raw_now = []
-        for scenario, q, qd in starts:
-            env.reset(options={"scenario": scenario})
-            raw_now.append(env.set_state(q, qd).copy())
-        raw_now = np.array(raw_now, dtype=float)
-        actions, _ = self.policy.predict(self.policy_observations(raw_now), deterministic=True)
+        # one reset per state: its deterministic action from its own observation, then the step
+        low, high = self.action_space.low, self.action_space.high
+        mean_action = numpy_policy(torch_parameters(self.policy))
+        raw_now = np.empty((n_states, self._obs_dim))
         raw_next = np.empty_like(raw_now)
-        for i, ((scenario, q, qd), action) in enumerate(zip(starts, actions, strict=True)):
+        for i, (scenario, q, qd) in enumerate(starts):
             env.reset(options={"scenario": scenario})
-            env.set_state(q, qd)
-            raw_next[i] = env.step(np.asarray(action, dtype=np.float32))[0]
+            raw_now[i] = env.set_state(q, qd)
+            obs = self.policy_observations(raw_now[i]).astype(np.float32)[None]
+            action = np.clip(mean_action(obs)[0][0], low, high)
+            raw_next[i] = env.step(action.astype(np.float32))[0]
         cost = task_cost(raw_now, self.n_nodes, self.lyapunov)
         delta = descent_violation(self.lyapunov_values(self.policy_observations(raw_now)),
                                   self.lyapunov_values(self.policy_observations(raw_next)),
@@ -395,44 +408,105 @@ class LyapunovPPO(PPO):
         self.counterexamples = kept[-self.lyapunov.counterexample_buffer:]
         return float(bad.mean())
 
-    def train_lyapunov_critic(self) -> float:
+    def train_lyapunov_critic(self) -> float | None:
         """Fit L to its targets (TD(lambda); the cost-to-go, ``critic_gamma``, or with the
         energy candidate the injected energy); for the learned candidate also pin L(o*) to 0
         and hinge the descent condition over the rollout's transitions and the
-        counterexamples; returns the last loss."""
-        def tensor(x):
-            return th.as_tensor(np.asarray(x).reshape(-1, self._obs_dim), dtype=th.float32,
-                                device=self.device)
+        counterexamples; returns the last loss (None with the fused learner: the fit is
+        dispatched and its loss logged when the critic is next read).
 
+        The observations are the rollout's in step-major order, the order of the targets
+        (SB3's ``RolloutBuffer.get`` flattens the buffer env-major: before 0.2 the critic was
+        regressed on the targets of other steps, CHANGELOG.md).
+        """
+        self._sync_critic()  # a fit still in flight is the start of this one
         settings = self.lyapunov
-        obs = tensor(self.rollout_buffer.observations)
-        target = th.as_tensor(self._lyapunov_targets.reshape(-1), dtype=th.float32,
-                              device=self.device)
+        obs = np.asarray(self._critic_obs, dtype=np.float32)
+        target = np.asarray(self._lyapunov_targets, dtype=np.float32).reshape(-1)
         learned = not self.energy_candidate  # the energy candidate's critic is a value only
+        goal = now = after = cost = None
         if learned:
-            goal = tensor(self._goal_obs)
+            goal = np.asarray(self._goal_obs, dtype=np.float32).reshape(-1, self._obs_dim)
             now, after, cost = self._transitions
             if len(self.counterexamples):  # raw pairs, normalised with today's statistics
                 extra = self.counterexamples
                 now = np.concatenate([now, self.policy_observations(extra[:, 0])])
                 after = np.concatenate([after, self.policy_observations(extra[:, 1])])
                 cost = np.concatenate([cost, task_cost(extra[:, 0], self.n_nodes, settings)])
-            now, after = tensor(now), tensor(after)
-            cost = th.as_tensor(cost, dtype=th.float32, device=self.device)
-        n, m = obs.shape[0], now.shape[0] if learned else 0
+        n, m = obs.shape[0], len(now) if learned else 0
         generator = th.Generator().manual_seed(int(self.num_timesteps))
-        loss_value = float("nan")
-        hinge = learned and settings.descent_weight > 0 and m > 0
+        orders, pairs = [], []
         for _ in range(settings.critic_epochs):
-            order = th.randperm(n, generator=generator)
+            orders.append(th.randperm(n, generator=generator))
             if learned:
-                pairs = th.randint(0, max(m, 1), (n,), generator=generator)
+                pairs.append(th.randint(0, max(m, 1), (n,), generator=generator))
+        hinge = learned and settings.descent_weight > 0 and m > 0
+        if self._fused_ok():
+            return self._fit_critic_fused(obs, target, goal, now, after, cost, orders, pairs,
+                                          learned, hinge)
+        return self._fit_critic_torch(obs, target, goal, now, after, cost, orders, pairs,
+                                      learned, hinge)
+
+    def _fit_critic_fused(self, obs, target, goal, now, after, cost, orders, pairs, learned,
+                          hinge) -> float:
+        settings, d = self.lyapunov, self._obs_dim
+        n = len(obs)
+        # the pairs padded to a fixed length: one compiled program whatever their number
+        capacity = n + settings.counterexample_buffer
+        padded = [np.zeros((capacity, d), np.float32), np.zeros((capacity, d), np.float32),
+                  np.zeros(capacity, np.float32)]
+        if hinge:
+            m = len(now)
+            for out, x in zip(padded, (now, after, cost), strict=True):
+                out[:m] = x
+        data = (obs, target, goal if learned else obs, *padded)
+        order = th.stack(orders).numpy()
+        pair_index = th.stack(pairs).numpy() if learned else np.zeros_like(order)
+        params, adam = adam_state(self.lyapunov_critic, self.lyapunov_optimizer)
+        # dispatched, not awaited: XLA fits the critic on the second core while the next
+        # rollout steps the envs; the first reader of the critic waits (_sync_critic)
+        self._pending_critic = critic_update_async(
+            params, adam, data, order, pair_index, settings.critic_learning_rate,
+            batch_size=self.batch_size, learned=learned, hinge=hinge,
+            pin_weight=settings.pin_weight, descent_rate=settings.descent_rate,
+            descent_weight=settings.descent_weight)
+        return None
+
+    def _sync_critic(self) -> None:
+        """Write a dispatched critic fit into the torch critic (waiting for it) and log its
+        last loss; every reader of the critic calls this first."""
+        pending = self.__dict__.pop("_pending_critic", None)
+        if pending is None:
+            return
+        params, adam, losses = finish(pending)
+        set_adam_state(self.lyapunov_critic, self.lyapunov_optimizer, params, adam)
+        self.last_critic_loss = float(losses[-1])
+        if getattr(self, "_logger", None) is not None:
+            self.logger.record("lyapunov/critic_loss", self.last_critic_loss)
+
+    def save(self, *args: Any, **kwargs: Any) -> None:
+        self._sync_critic()
+        super().save(*args, **kwargs)
+
+    def _fit_critic_torch(self, obs, target, goal, now, after, cost, orders, pairs, learned,
+                          hinge) -> float:
+        settings = self.lyapunov
+
+        def tensor(x):
+            return th.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+        obs, target = tensor(obs), tensor(target)
+        if learned:
+            goal, now, after, cost = tensor(goal), tensor(now), tensor(after), tensor(cost)
+        n = obs.shape[0]
+        loss_value = float("nan")
+        for epoch, order in enumerate(orders):
             for start in range(0, n, self.batch_size):
                 idx = order[start : start + self.batch_size]
                 # one forward pass over every input of the minibatch (o, o*, and the pairs)
                 parts = [obs[idx]]
                 if learned:
-                    j = pairs[start : start + self.batch_size]
+                    j = pairs[epoch][start : start + self.batch_size]
                     parts += [goal[idx], *((after[j], now[j]) if hinge else ())]
                 values = th.split(self.lyapunov_critic(th.cat(parts)), [len(x) for x in parts])
                 loss = th.mean((values[0] - target[idx]) ** 2)
@@ -453,4 +527,6 @@ class LyapunovPPO(PPO):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs",
-                "_transitions", "_falsifier_env", "_falsifier_scenarios", "_step_energies"]
+                "_critic_obs", "_pending_critic", "_transitions", "_falsifier_env",
+                "_falsifier_scenarios",
+                "_step_energies"]

@@ -15,7 +15,8 @@ __all__ = ["algorithm_class", "load_model", "load_policy", "policy_from_model",
 
 
 def set_torch_threads(n: int) -> None:
-    """Torch's intra-op threads for this process (process-wide, as torch has it)."""
+    """Torch's intra-op threads for this process (process-wide, as torch has it); the fused
+    learner's XLA runs on one thread whatever this says (rl/fused.py)."""
     import torch
 
     torch.set_num_threads(n)

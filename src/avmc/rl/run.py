@@ -157,6 +157,10 @@ def algorithm_class(algo: str) -> type:
         from avmc.rl.lyapunov import LyapunovPPO
 
         return LyapunovPPO
+    if algo == "ppo":  # SB3's PPO with the fused learner (a PPO subclass, rl/fused.py)
+        from avmc.rl.fused import FusedPPO
+
+        return FusedPPO
     import importlib
 
     for package in ("stable_baselines3", "sb3_contrib"):

@@ -59,6 +59,7 @@ from avmc.evaluation.records import (
 )
 from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig, initial_action
+from avmc.rl.fused import FusedPPO
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE
@@ -146,7 +147,8 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
         model = LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov,
                             env_config=config.env.model_dump(mode="json"))
     else:
-        model = PPO(**kwargs)
+        model = FusedPPO(**kwargs)
+    model.fused = config.learner == "fused"
     start = initial_action(config)
     if start is not None:  # SB3 starts the action net's weights at gain 0.01: the bias decides
         with th.no_grad():
@@ -234,10 +236,7 @@ class ActionLog(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         buffer = self.model.rollout_buffer
-        actions = np.clip(buffer.actions.reshape(-1, buffer.actions.shape[-1]), -1.0, 1.0)
-        values = np.empty_like(actions, dtype=float)
-        for i, action in enumerate(actions):
-            self.box.fill(action, values[i])
+        values = self.box.fill_many(buffer.actions.reshape(-1, buffer.actions.shape[-1]))
         row = {"timesteps": self.num_timesteps}
         for j, name in enumerate(self.box.action_names()):
             row[f"{name}_mean"], row[f"{name}_std"] = values[:, j].mean(), values[:, j].std()
@@ -508,6 +507,7 @@ class _Run:
         model = algorithm_class(self.config.algo).load(folder / f"model_{checkpoint}.zip",
                                                        env=self.venv, device="cpu",
                                                        force_reset=False)
+        model.fused = self.config.learner == "fused"
         state_path = folder / f"state_{checkpoint}.pkl"
         if not state_path.exists():  # a checkpoint of an older avmc: fresh episodes
             model.set_random_seed(self.config.seed + 7919 * checkpoint)
@@ -648,6 +648,7 @@ def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
     model = algorithm_class(run.config.algo).load(source / MODEL_FILE, env=run.venv,
                                                   device="cpu")
     model.tensorboard_log = str(run_dir / "tb")
+    model.fused = run.config.learner == "fused"
     model.set_random_seed(run.config.seed)
     return model
 
