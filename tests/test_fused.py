@@ -108,6 +108,7 @@ def test_numpy_and_jax_forwards_agree():
                                torch_mean, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("candidate", ["learned", "energy"])
 def test_fused_critic_fit_equals_the_torch_loop(tmp_path, candidate):
     """The compiled Lyapunov critic fit (every epoch, the pin and the hinge) ends where the
@@ -144,6 +145,7 @@ def test_the_critic_is_regressed_on_the_targets_of_its_own_observations(tmp_path
     assert model._lyapunov_targets.shape == rollout_obs.shape[:2]
 
 
+@pytest.mark.slow
 def test_a_dispatched_critic_fit_lands_before_the_critic_is_read_or_saved(tmp_path):
     config = build_config({**FAST, "algo": "lyapunov-ppo", "total_steps": 1024})
     model = build_model(config, make_vec_env(config, 0), tmp_path)
@@ -158,6 +160,7 @@ def test_a_dispatched_critic_fit_lands_before_the_critic_is_read_or_saved(tmp_pa
         assert th.equal(loaded.lyapunov_critic.state_dict()[key], value)
 
 
+@pytest.mark.slow
 def test_sb3_learner_is_kept_and_both_save_models_plain_ppo_loads(tmp_path):
     """``learner: sb3`` trains with SB3's loops; both learners' zips load with PPO.load."""
     for learner in ("sb3", "fused"):
@@ -173,6 +176,7 @@ def test_sb3_learner_is_kept_and_both_save_models_plain_ppo_loads(tmp_path):
                                    model.predict(obs, deterministic=True)[0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gsde_falls_back_to_sb3s_loops(tmp_path):
     config = build_config({**FAST, "use_sde": True, "total_steps": 512})
     model = build_model(config, make_vec_env(config, 0), tmp_path)
