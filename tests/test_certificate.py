@@ -181,4 +181,6 @@ def test_counterexample_guided_training_lowers_the_violation(tmp_path):
             model.train_lyapunov_critic()
         # the same fresh states for both: the share that violates eq. 7
         rates[guided] = model.falsify(512, rng=np.random.default_rng(123), keep=False)
-    assert rates[True] < rates[False] - 0.04  # measured here: 0.90 against 0.99
+    # measured here: 0.19 against 0.97 (0.90 against 0.99 while the critic was fitted to other
+    # steps' targets, before the fix in CHANGELOG.md)
+    assert rates[True] < 0.6 * rates[False]

@@ -135,7 +135,7 @@ def test_fused_critic_fit_equals_the_torch_loop(tmp_path, candidate):
 
 def test_the_critic_is_regressed_on_the_targets_of_its_own_observations(tmp_path):
     """SB3's update flattens the rollout buffer env-major; the critic's observations stay in
-    the step-major order of its targets (a mismatch before 0.2)."""
+    the step-major order of its targets (they were mismatched until a fix, CHANGELOG.md)."""
     model = _model_after_one_rollout({"algo": "lyapunov-ppo", "learner": "sb3"}, tmp_path)
     rollout_obs = model.rollout_buffer.observations.copy()  # (n, e, d)
     PPO.train(model)  # flattens the buffer, as LyapunovPPO.train does before the critic fit

@@ -416,8 +416,8 @@ class LyapunovPPO(FusedLearner, PPO):
         dispatched and its loss logged when the critic is next read).
 
         The observations are the rollout's in step-major order, the order of the targets
-        (SB3's ``RolloutBuffer.get`` flattens the buffer env-major: before 0.2 the critic was
-        regressed on the targets of other steps, CHANGELOG.md).
+        (SB3's ``RolloutBuffer.get`` flattens the buffer env-major during PPO's update; until
+        a fix, CHANGELOG.md, the critic was regressed on the targets of other steps).
         """
         self._sync_critic()  # a fit still in flight is the start of this one
         settings = self.lyapunov
