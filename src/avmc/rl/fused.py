@@ -3,7 +3,7 @@
 Stable-Baselines3 spends five to six times the simulator's time on its own work here: each of
 PPO's 80 minibatch steps per update (10 epochs x 8 minibatches of 256) is ~150 dispatches of
 tiny tensors, and each rollout step builds a distribution object and five tensors for 8 rows
-(docs/training.md, "The learner's speed"). This module keeps SB3's model, policy, rollout
+(docs/training.md, "The learner"). This module keeps SB3's model, policy, rollout
 buffer, callbacks, save and load, and replaces the two hot loops:
 
 * :func:`ppo_update` -- the whole update (every epoch and minibatch, the clipped surrogate, the
@@ -13,14 +13,16 @@ buffer, callbacks, save and load, and replaces the two hot loops:
   exactly. The minibatch order is drawn by ``np.random.permutation``, as SB3's RolloutBuffer
   draws it, so from one state the fused update and SB3's ``train()`` take the same steps.
 * :class:`FusedLearner` -- a mixin for a :class:`~stable_baselines3.PPO` subclass whose
-  ``collect_rollouts`` evaluates the policy with NumPy (a few microseconds for 8 rows) and
+  ``collect_rollouts`` evaluates the policy with NumPy (~40 us for 8 rows) and
   whose ``train`` calls :func:`ppo_update`. Callbacks see the same ``locals`` they use
   (``infos``, ``dones``, ``new_obs``), so the learning curve, the action log, checkpoints and
   evaluations are the same code as on SB3's path.
 
 The algorithm is SB3's PPO unchanged (per-minibatch advantage normalisation, no value
 clipping, ``target_kl`` unused, Adam eps 1e-5); ``learner: sb3`` in a training config runs
-SB3's own loops instead. gSDE is SB3's only (its noise matrix is not ported).
+SB3's own loops instead. gSDE is SB3's only (its noise matrix is not ported). The Lyapunov
+critic's fit (``critic_update``) is compiled the same way; LyapunovPPO dispatches it without
+waiting (``critic_update_async``, ``finish``).
 """
 
 from __future__ import annotations
@@ -36,9 +38,8 @@ import torch as th
 from stable_baselines3 import PPO
 
 __all__ = ["FusedLearner", "FusedPPO", "adam_state", "critic_forward", "critic_update",
-           "critic_update_async", "finish",
-           "mlp_forward", "numpy_policy", "ppo_update", "set_adam_state",
-           "torch_parameters"]
+           "critic_update_async", "finish", "mlp_forward", "numpy_policy", "ppo_update",
+           "set_adam_state", "torch_parameters"]
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -137,6 +138,23 @@ def gaussian_log_prob(actions, mean, log_std, xp=np):
 
 
 # ----------------------------------------------------------------------------- the update
+def _adam_step(params, m, v, t, grads, lr, eps):
+    """One step of th.optim.Adam (betas 0.9, 0.999) on parameter trees, as torch computes it:
+    p -= lr / (1 - 0.9^t) * m / (sqrt(v) / sqrt(1 - 0.999^t) + eps)."""
+    import jax
+    import jax.numpy as jnp
+
+    tree_map = jax.tree_util.tree_map
+    t = t + 1.0
+    m = tree_map(lambda m_, g: 0.9 * m_ + 0.1 * g, m, grads)
+    v = tree_map(lambda v_, g: 0.999 * v_ + 0.001 * g * g, v, grads)
+    step_size = lr / (1.0 - 0.9 ** t)
+    root_bc2 = jnp.sqrt(1.0 - 0.999 ** t)
+    params = tree_map(lambda p, m_, v_: p - step_size * m_ / (jnp.sqrt(v_) / root_bc2 + eps),
+                      params, m, v)
+    return params, m, v, t
+
+
 @cache
 def _compiled_update(batch_size: int, clip_range: float, ent_coef: float, vf_coef: float,
                      max_grad_norm: float, normalize_advantage: bool):
@@ -172,16 +190,7 @@ def _compiled_update(batch_size: int, clip_range: float, ent_coef: float, vf_coe
         norm = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree_util.tree_leaves(grads)))
         scale = jnp.minimum(max_grad_norm / (norm + 1e-6), 1.0)
         grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
-        # th.optim.Adam(eps=1e-5), betas (0.9, 0.999)
-        t = t + 1.0
-        m = jax.tree_util.tree_map(lambda m_, g: 0.9 * m_ + 0.1 * g, m, grads)
-        v = jax.tree_util.tree_map(lambda v_, g: 0.999 * v_ + 0.001 * g * g, v, grads)
-        step_size = lr / (1.0 - 0.9 ** t)
-        root_bc2 = jnp.sqrt(1.0 - 0.999 ** t)
-        params = jax.tree_util.tree_map(
-            lambda p, m_, v_: p - step_size * m_ / (jnp.sqrt(v_) / root_bc2 + 1e-5),
-            params, m, v)
-        return (params, m, v, t), stats
+        return _adam_step(params, m, v, t, grads, lr, 1e-5), stats  # SB3's Adam eps
 
     @jax.jit
     def update(params, m, v, t, data, order, lr):
@@ -251,15 +260,7 @@ def _compiled_critic_update(batch_size: int, learned: bool, hinge: bool, pin_wei
         i, j = idx
         obs, target, goal, now, after, cost = data
         loss, grads = grad_fn(params, obs[i], target[i], goal[i], now[j], after[j], cost[j])
-        t = t + 1.0  # th.optim.Adam, eps 1e-8, no clipping
-        m = jax.tree_util.tree_map(lambda m_, g: 0.9 * m_ + 0.1 * g, m, grads)
-        v = jax.tree_util.tree_map(lambda v_, g: 0.999 * v_ + 0.001 * g * g, v, grads)
-        step_size = lr / (1.0 - 0.9 ** t)
-        root_bc2 = jnp.sqrt(1.0 - 0.999 ** t)
-        params = jax.tree_util.tree_map(
-            lambda p, m_, v_: p - step_size * m_ / (jnp.sqrt(v_) / root_bc2 + 1e-8),
-            params, m, v)
-        return (params, m, v, t), loss
+        return _adam_step(params, m, v, t, grads, lr, 1e-8), loss  # torch's default eps
 
     @jax.jit
     def update(params, m, v, t, data, order, pairs, lr):
