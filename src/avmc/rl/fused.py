@@ -46,9 +46,9 @@ LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 def _jax():
     """JAX on one CPU thread, with XLA's persistent compilation cache on: a process that
-    compiles a program another has compiled (the study's workers, the CLI) loads it, ~4 s
-    less. The cache is ``$AVMC_XLA_CACHE`` (empty: off), else ``$XDG_CACHE_HOME/avmc/xla``
-    or ``~/.cache/avmc/xla``."""
+    compiles a program another has compiled (the study's workers, the CLI) loads it (a first
+    update of ~3 s instead of 4-7 s). The cache is ``$AVMC_XLA_CACHE`` (empty: off), else
+    ``$XDG_CACHE_HOME/avmc/xla`` or ``~/.cache/avmc/xla``."""
     if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
         # one XLA thread, whatever torch has: the update does not run faster on two (the
         # matmuls are 256 rows), and a sum's order must not depend on the thread count, or a
