@@ -199,3 +199,35 @@ def test_starting_jax_leaves_numpys_global_stream_alone():
                          check=True).stdout.split()
     np.random.seed(0)  # noqa: NPY002
     assert out == ["True", str(np.random.random())]  # noqa: NPY002
+
+
+def test_the_numpy_evaluation_policy_is_sb3s_predict(tmp_path):
+    """policy_from_model's NumPy path gives SB3's deterministic actions (clipped to the box)
+    for both learners' policies after an update; a policy it does not cover (ReLU, SAC) gets
+    SB3's predict."""
+    from stable_baselines3 import SAC
+
+    from avmc.rl.fused import deterministic_numpy_policy
+    from avmc.rl.run import policy_from_model
+
+    rng = np.random.default_rng(1)
+    for algo in ("ppo", "lyapunov-ppo"):
+        model = _model_after_one_rollout({"algo": algo}, tmp_path / algo)
+        model.train()
+        with th.no_grad():  # push some means past the box, so that the clip is exercised
+            model.policy.action_net.bias.add_(th.linspace(-2.0, 2.0, model.action_space.shape[0]))
+        vec_normalize = model.get_vec_normalize_env()
+        act = policy_from_model(model, vec_normalize)
+        obs = rng.normal(size=(64, model.observation_space.shape[0])) * 3
+        ours = np.stack([act(o) for o in obs])
+        sb3 = np.stack([model.predict(vec_normalize.normalize_obs(o), deterministic=True)[0]
+                        for o in obs])
+        assert np.abs(ours - sb3).max() < 1e-5, algo
+        assert (np.abs(sb3) == 1.0).any()  # the clip was reached
+        assert np.abs(act(obs) - sb3).max() < 1e-5  # a batch too
+    env = model.env
+    relu = PPO("MlpPolicy", env, policy_kwargs={"activation_fn": th.nn.ReLU}, device="cpu")
+    assert deterministic_numpy_policy(relu.policy) is None
+    sac = SAC("MlpPolicy", env, buffer_size=100, device="cpu")
+    assert deterministic_numpy_policy(sac.policy) is None
+    assert policy_from_model(sac, None)(obs[0]).shape == env.action_space.shape

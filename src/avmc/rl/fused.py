@@ -38,8 +38,8 @@ import torch as th
 from stable_baselines3 import PPO
 
 __all__ = ["FusedLearner", "FusedPPO", "adam_state", "critic_forward", "critic_update",
-           "critic_update_async", "finish", "mlp_forward", "numpy_policy", "ppo_update",
-           "set_adam_state", "torch_parameters"]
+           "critic_update_async", "deterministic_numpy_policy", "finish", "mlp_forward",
+           "numpy_policy", "ppo_update", "set_adam_state", "torch_parameters"]
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -129,6 +129,42 @@ def numpy_policy(params: dict):
         return h @ action_w + action_b, (g @ value_w + value_b)[..., 0]
 
     return forward
+
+
+def deterministic_numpy_policy(policy: Any):
+    """``policy.predict(obs, deterministic=True)`` in NumPy (the mean action, clipped to the
+    action space; ~20 us a step instead of SB3's ~1 ms) for the policies PPO trains here: an
+    ActorCriticPolicy on flat Box observations with Tanh MLPs and a diagonal Gaussian. None for
+    any other policy (SB3's predict then serves it). The weights are copied: a later update
+    of ``policy`` needs a new call."""
+    from gymnasium import spaces
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
+
+    extractor = getattr(policy, "mlp_extractor", None)
+    if not (type(policy).predict is ActorCriticPolicy.predict
+            and isinstance(policy, ActorCriticPolicy)
+            and isinstance(policy.features_extractor, FlattenExtractor)
+            and isinstance(policy.action_dist, DiagGaussianDistribution)
+            and not policy.squash_output
+            and isinstance(policy.observation_space, spaces.Box)
+            and len(policy.observation_space.shape) == 1
+            and isinstance(policy.action_space, spaces.Box)
+            and type(extractor) is MlpExtractor
+            and all(type(m) in (th.nn.Linear, th.nn.Tanh, th.nn.Sequential, MlpExtractor)
+                    for m in extractor.modules())
+            and any(type(m) is th.nn.Linear for m in extractor.policy_net.modules())
+            and any(type(m) is th.nn.Linear for m in extractor.value_net.modules())):
+        return None
+    forward = numpy_policy(torch_parameters(policy))
+    low = policy.action_space.low.astype(np.float32)
+    high = policy.action_space.high.astype(np.float32)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return np.clip(forward(np.asarray(obs, dtype=np.float32))[0], low, high)
+
+    return act
 
 
 def gaussian_log_prob(actions, mean, log_std, xp=np):

@@ -176,11 +176,17 @@ def algorithm_class(algo: str) -> type:
 
 def policy_from_model(model, vec_normalize) -> Policy:
     """Deterministic actions of an SB3 ``model`` on raw observations (normalised as in
-    training when ``vec_normalize`` is given)."""
+    training when ``vec_normalize`` is given): in NumPy for the policies PPO trains here, SB3's
+    ``predict`` for any other (rl/fused.py, :func:`deterministic_numpy_policy`)."""
+    from avmc.rl.fused import deterministic_numpy_policy
+
+    fast = deterministic_numpy_policy(model.policy)
 
     def act(obs):
         if vec_normalize is not None:
             obs = vec_normalize.normalize_obs(obs)
+        if fast is not None:
+            return fast(obs)
         action, _ = model.predict(obs, deterministic=True)
         return action
 
