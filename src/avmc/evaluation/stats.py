@@ -118,8 +118,9 @@ def bootstrap_iqm(
         return math.nan, math.nan, math.nan
     point = iqm(np.concatenate(strata))
     rng = np.random.default_rng(seed)
-    replicates = np.empty(reps)
-    for r in range(reps):
-        replicates[r] = iqm(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))
+    samples = np.empty((reps, sum(s.size for s in strata)))
+    for r in range(reps):  # the draws of one replicate after another, as they always were
+        samples[r] = np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata])
+    replicates = stats.trim_mean(samples, 0.25, axis=1)  # every replicate's IQM in one call
     low, high = np.percentile(replicates, [50 * (1 - CONFIDENCE), 50 * (1 + CONFIDENCE)])
     return point, float(low), float(high)
