@@ -79,6 +79,9 @@ def scene_xml(n_obstacles: int = 1, torque_limit: str = "paper") -> str:
     visual = ET.SubElement(root, "visual")
     ET.SubElement(visual, "global", offwidth="1280", offheight="960")
     ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.5 0.5 0.5")
+    # a 1024 shadow map (MuJoCo's default is 4096): the same picture, and a software-rendered
+    # 640x480 frame (EGL without a GPU) 1.6-2.1x faster (benchmarks/render_speed.py)
+    ET.SubElement(visual, "quality", shadowsize="1024")
     world = root.find("worldbody")
     ET.SubElement(world, "light", pos="0.5 -1 2.5", dir="-0.2 0.4 -1", diffuse="0.6 0.6 0.6")
     ET.SubElement(world, "geom", name="floor", type="plane", size="2 2 0.05", material="floor",
