@@ -14,11 +14,15 @@ export MUJOCO_GL ?= egl
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
+	# uv installs the packages (in parallel, without compiling bytecode): ~40 s here, where
+	# pip took ~3.5 min; pip installs uv, then PyTorch (pip's own configuration applies)
+	$(BIN)/pip install --quiet uv
 	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build); elsewhere
 	# than this machine: make install TORCH_INDEX=https://download.pytorch.org/whl/cpu
-	$(BIN)/pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(BIN)/pip install --quiet -e ".[all,dev]"
+	$(BIN)/pip install --quiet --no-compile torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	# uv reads no pip configuration: where it cannot reach the package index, pip does the same
+	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[all,dev]" \
+	  || $(BIN)/pip install --quiet -e ".[all,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -28,20 +32,23 @@ SCALE ?= quick
 run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
-# The full suite, what CI runs (a few minutes on 2 cores).
+# The full suite, what CI runs (a few minutes on 2 cores), on TEST_WORKERS processes
+# (pytest-xdist; default: the cores, at most 4; 0 runs it in this process).
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 # The development loop: everything but the tests marked slow (under a minute).
 test-fast: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/train_speed.py
 	$(BIN)/python benchmarks/learner_probe.py
+	$(BIN)/python benchmarks/render_speed.py
 
 # The numbers in the docs, from runs (after `make run`, and `make run SCALE=full` if you have it)
 docs: $(STAMP)

@@ -157,7 +157,7 @@ def test_counterexample_search_finds_the_planted_violation():
     assert report.n_workspace_states == 300 and 0.0 <= report.decrease_rate_workspace <= 1.0
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=18)
 def test_counterexample_guided_training_lowers_the_violation(tmp_path):
     """A Lyapunov PPO critic trained on its falsifier's counterexamples violates eq. 7 on
     fewer fresh workspace states than the same critic trained on the rollout alone."""

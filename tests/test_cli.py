@@ -63,7 +63,7 @@ def test_hand_written_gains_file(tmp_path):
     assert a["return"] == b["return"]  # the same gains as the hand-tuned baseline
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=24)
 def test_render_gif(tmp_path):
     out = tmp_path / "clip.gif"
     assert main(["render", "--controller", "hand-tuned", "--config", "E", "--seed", "2",

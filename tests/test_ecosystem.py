@@ -211,7 +211,7 @@ def test_without_the_extras_every_command_names_the_one_it_needs(tmp_path, argv)
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=45)
 def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
     """`ray start --head` as a user starts it (its workers do not inherit the driver's
     MUJOCO_GL), then a study's video job through its address; the head is stopped by its own
@@ -269,7 +269,7 @@ def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
         shutil.rmtree(sessions, ignore_errors=True)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=100)
 def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
     """A real virtualenv with the base package only (no extras, no torch): every command
     either works or is one line naming its extra, exit 2; reproduce stops at once."""
@@ -279,8 +279,10 @@ def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
     root = Path(__file__).resolve().parents[1]
     venv = tmp_path / "base"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    subprocess.run([str(venv / "bin" / "pip"), "install", "--quiet", "-e", str(root)],
-                   check=True, capture_output=True, timeout=600)
+    uv = Path(sys.executable).parent / "uv"  # what `make install` installs with; else pip
+    install = ([str(uv), "pip", "install", "--quiet", "--python", str(venv / "bin" / "python")]
+               if uv.exists() else [str(venv / "bin" / "pip"), "install", "--quiet"])
+    subprocess.run([*install, "-e", str(root)], check=True, capture_output=True, timeout=600)
     avmc_bin = str(venv / "bin" / "avmc")
     env = {**os.environ, "MUJOCO_GL": "egl"}
     out = tmp_path / "out"

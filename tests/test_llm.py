@@ -551,7 +551,7 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 
 # ----------------------------------------------------------------------------- the task reader
-@pytest.mark.slow  # reads every hand-written set: 11 s
+@pytest.mark.slow(weight=50)  # reads every hand-written set: 11 s
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     """On test3, written before an earlier reader was trained and never trained on, the shipped
     reader's largest lambda falls on the label for every text and the safety text of a pair

@@ -135,7 +135,7 @@ def _kill_at_checkpoint(command: list[str], status_path: Path, checkpoint: int) 
     process.wait()
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=35)
 def test_killed_and_resumed_twice_the_curve_equals_an_uninterrupted_run(tmp_path):
     """Episodes (600 steps on 4 envs = 2400 env steps) outlast the checkpoint interval (1024):
     resuming must continue the episodes in flight, or the curve would lose every one."""

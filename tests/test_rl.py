@@ -216,7 +216,7 @@ def _write_fast_config(path: Path, steps: int) -> Path:
     return path
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=17)
 def test_kill_and_resume_continue_without_gaps_or_duplicates(tmp_path):
     steps = 8192
     config_file = _write_fast_config(tmp_path / "fast.yaml", steps)
@@ -292,7 +292,7 @@ def test_run_folder_contents_and_policy_evaluation(tmp_path):
     assert (tmp_path / "curves.png").stat().st_size > 10_000
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=24)
 def test_short_training_moves_a_bad_stiffness_toward_better_gains(tmp_path):
     """From a deliberately bad start (a stiff, undamped hand: Kp_E 1209 N/m, Kd_E 2.5 N s/m,
     which rings and presses), 32k steps of PPO on E must soften the hand: the deterministic

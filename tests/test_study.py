@@ -36,7 +36,7 @@ def tiny_jobs():
     ]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=27)
 def test_ray_and_local_executors_agree_and_survive_a_failing_job(tmp_path):
     pytest.importorskip("ray")
     outcomes = {}
@@ -82,7 +82,7 @@ def test_identities_cover_scale_task_advisor_and_reading():
     assert unchanged == {i for i in smoke if i.startswith("sweep/")}  # they cover every reading
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=240)
 def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     """Ctrl-C stops the whole study at once; a rerun resumes, then skips everything."""
     import os

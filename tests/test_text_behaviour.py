@@ -45,7 +45,7 @@ def test_episode_penalty_is_what_the_shaped_reward_subtracts(configuration):
         assert trace.reward.sum() - penalty == pytest.approx(total, abs=1e-3)
 
 
-@pytest.mark.slow  # two CMA-ES searches, 5 s: keeps make test-fast under a minute
+@pytest.mark.slow(weight=16)  # two CMA-ES searches, 5 s: keeps make test-fast under a minute
 def test_a_safety_and_a_speed_guidance_start_stage_one_apart():
     """The shaped optimum moves from eq. 9's best-fixed the way each Guidance asks."""
     config = TrainConfig(env=EnvConfig(configuration="E"))
@@ -119,7 +119,7 @@ def test_shaped_optimum_command_writes_both_optima(tmp_path, capsys):
     assert "shaped-optimum" in capsys.readouterr().out
 
 
-@pytest.mark.slow
+@pytest.mark.slow(weight=95)
 def test_opposite_texts_refine_into_opposite_behaviour(tmp_path):
     """`avmc refine` under a safety-first and a speed-first text of one scene: the safety
     text's policy presses less, the speed text's reaches sooner (held-out episodes)."""
