@@ -77,6 +77,30 @@ def test_a_second_process_cannot_take_a_held_folder(tmp_path):
         pass
 
 
+def test_a_lock_that_is_a_link_or_a_fifo_is_refused_and_its_target_kept(tmp_path, capsys):
+    """A planted ``.lock`` symlink would have the lock truncate and overwrite its target."""
+    import os
+
+    from avmc.cli import main
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    for name in ("run", "study"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / ".lock").symlink_to(victim)
+    with pytest.raises(InputError, match="symbolic link"), folder_lock(tmp_path / "run"):
+        pass
+    assert main(["reproduce", "--scale", "smoke", "--out", str(tmp_path / "study")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "symbolic link" in err[0], err
+    assert victim.read_text() == "precious"
+    assert not (tmp_path / "study" / "jobs").exists()
+    (tmp_path / "fifo").mkdir()
+    os.mkfifo(tmp_path / "fifo" / ".lock")
+    with pytest.raises(InputError, match="not a regular file"), folder_lock(tmp_path / "fifo"):
+        pass
+
+
 def test_differences_name_nested_keys():
     assert differences({"a": 1, "env": {"x": 1}}, {"a": 1, "env": {"x": 2}}) == ["env.x 1 -> 2"]
 

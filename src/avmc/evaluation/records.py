@@ -18,6 +18,7 @@ import io
 import json
 import math
 import os
+import stat
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -40,6 +41,7 @@ __all__ = [
     "read_learning_curve",
     "redact",
     "to_json",
+    "write_atomically",
     "write_csv_rows",
     "write_json",
     "write_text",
@@ -111,6 +113,21 @@ def write_text(path: Path, text: str) -> Path:
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_atomically(path: Path, write: Callable[[Path], Any]) -> Path:
+    """``write(tmp)`` to a temporary file beside ``path`` (same suffix: SB3 appends ``.zip`` to
+    a path without one), then rename it over ``path``: a write that fails (a full disk, a file
+    size limit, a kill) leaves the file that was there whole."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
         raise
     return path
 
@@ -274,7 +291,16 @@ def folder_lock(folder: Path, what: str = "folder", create: bool = True) -> Iter
         yield
         return
     folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    lock = folder / ".lock"
+    try:  # never through a symbolic link: the lock would truncate and write its target
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except OSError as err:
+        if err.errno != errno.ELOOP:
+            raise
+        raise InputError(f"{lock} is a symbolic link, not {what} lock: remove it") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise InputError(f"{lock} is not a regular file, not {what} lock: remove it")
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
