@@ -120,6 +120,39 @@ def test_a_finished_run_refuses_other_settings_and_extends_to_more_steps(tmp_pat
     assert "already trained" in _one_line(capsys)
 
 
+@pytest.mark.slow
+def test_an_extension_that_cannot_write_leaves_the_finished_policy_whole(tmp_path, capsys):
+    """A file size limit (or a full disk) during `train --resume --steps MORE`: the run fails,
+    and its finished model, normalisation and status stay as they were, and load."""
+    import resource
+
+    from stable_baselines3 import PPO
+
+    out = tmp_path / "run"
+    # no checkpoint on the way: the first write to fail is the final model's, over model.zip
+    config = _config_file(tmp_path, total_steps=2048, checkpoint_every=10**9)
+    assert main(["train", "--config-file", str(config), "--out", str(out)]) == 0
+    run = out / "seed-0"
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    limit = len(before["model.zip"]) // 2  # no model or checkpoint fits
+
+    def small_files() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = subprocess.run([sys.executable, "-m", "avmc.cli", "train", "--resume", str(out),
+                           "--steps", "4096"], preexec_fn=small_files, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode != 0
+    for name in ("model.zip", "vecnormalize.pkl", "status.json"):
+        assert (run / name).read_bytes() == before[name], name
+    assert json.loads((run / "status.json").read_text())["num_timesteps"] == 2048
+    assert not [p for p in run.rglob(".*tmp*")]  # no temporary file left behind
+    PPO.load(run / "model.zip", device="cpu")
+    # config.json holds the budget asked for: a resume without the limit reaches it
+    assert main(["train", "--resume", str(out)]) == 0
+    assert json.loads((run / "status.json").read_text())["num_timesteps"] >= 4096
+
+
 def _kill_at_checkpoint(command: list[str], status_path: Path, checkpoint: int) -> None:
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120

@@ -54,6 +54,7 @@ from avmc.evaluation.records import (
     folder_lock,
     read_csv_rows,
     read_json,
+    write_atomically,
     write_csv_rows,
     write_json,
 )
@@ -476,10 +477,12 @@ class _Run:
         folder = self.run_dir / "checkpoints"
         folder.mkdir(exist_ok=True)
         steps = int(model.num_timesteps)
-        model.save(folder / f"model_{steps}.zip")
+        # every file temp-then-rename: a write that fails leaves the last good one whole
+        write_atomically(folder / f"model_{steps}.zip", model.save)
         normalize, dummy = _env_stack(self.venv)
         if normalize is not None:
-            normalize.save(str(folder / f"vecnormalize_{steps}.pkl"))
+            write_atomically(folder / f"vecnormalize_{steps}.pkl",
+                             lambda tmp: normalize.save(str(tmp)))
         snapshot = {
             "envs": [{"reach": env.unwrapped.snapshot(),
                       "monitor_rewards": list(_monitor(env).rewards)} for env in dummy.envs],
@@ -488,8 +491,8 @@ class _Run:
                     "python": random.getstate()},
             "curve": self.curve.state() if self.curve is not None else None,
         }
-        with (folder / f"state_{steps}.pkl").open("wb") as f:
-            pickle.dump(snapshot, f)
+        write_atomically(folder / f"state_{steps}.pkl",
+                         lambda tmp: tmp.write_bytes(pickle.dumps(snapshot)))
         write_json(self.run_dir / "status.json", {
             "state": state, "num_timesteps": steps, "checkpoint": steps,
             "wall_time_s": self.wall_s})
@@ -624,10 +627,10 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         warm_start=warm, segments=segments))
     model.learn(total_timesteps=max(config.total_steps - start_steps, 1), callback=callbacks,
                 reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
-    model.save(run_dir / MODEL_FILE)
+    write_atomically(run_dir / MODEL_FILE, model.save)
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
-        vec_normalize.save(str(run_dir / "vecnormalize.pkl"))
+        write_atomically(run_dir / "vecnormalize.pkl", lambda tmp: vec_normalize.save(str(tmp)))
     steps = run.checkpoint(model, state="finished")  # a finished run can be extended later
     segments[-1].update(to_steps=steps, wall_s=time.perf_counter() - run.start)
     write_json(run_dir / "manifest.json", manifest(
