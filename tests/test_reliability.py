@@ -153,6 +153,30 @@ def test_an_extension_that_cannot_write_leaves_the_finished_policy_whole(tmp_pat
     assert json.loads((run / "status.json").read_text())["num_timesteps"] >= 4096
 
 
+def test_every_budget_is_whole_rollouts_and_said_before_training(tmp_path, capsys):
+    """One rule for train, refine and config files: N steps train ceil(N / rollout) rollouts
+    (at least one a stage), config.json and status.json say so, and a note says it first."""
+    from avmc.cli.training import _say_the_budget
+    from avmc.experiments.refine import stage_budgets
+    from avmc.rl.config import build_config, whole_rollouts
+
+    assert whole_rollouts(100, 2048) == [2048] and whole_rollouts(4096, 2048) == [4096]
+    assert stage_budgets(3072, 3, 2048) == [2048] * 3  # was refused: less than a rollout each
+    assert stage_budgets(5000, 2, 1024) == [2048, 3072]  # 5 rollouts, the later stage one more
+    assert stage_budgets(184_320, 3, 2048) == [61_440] * 3  # the quick study's, unchanged
+    assert build_config({"total_steps": 5000}).total_steps == 6144
+    _say_the_budget(3072, stage_budgets(3072, 3, 2048), 2048)
+    assert "3072 steps trains 6144 (3 stages: 2048 + 2048 + 2048)" in capsys.readouterr().err
+    out = tmp_path / "run"
+    assert main(["train", "--config-file", str(_config_file(tmp_path)), "--steps", "100",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "a budget of 100 steps trains 512: PPO learns from whole rollouts of 512" in err
+    assert json.loads((out / "seed-0" / "config.json").read_text())["total_steps"] == 512
+    assert json.loads((out / "seed-0" / "status.json").read_text())["num_timesteps"] == 512
+    assert "/100 steps" not in err
+
+
 def _kill_at_checkpoint(command: list[str], status_path: Path, checkpoint: int) -> None:
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120

@@ -433,8 +433,8 @@ def test_a_run_is_not_trained_inside_a_run(tmp_path, capsys):
 
 def test_a_refused_refine_leaves_no_folder(tmp_path, capsys):
     fresh = tmp_path / "fresh"
-    assert main(["refine", "--steps", "2048", "--out", str(fresh)]) == 2
-    assert "less than one rollout" in capsys.readouterr().err and not fresh.exists()
+    assert main(["refine", "--stages", "0", "--out", str(fresh)]) == 2
+    assert "--stages" in capsys.readouterr().err and not fresh.exists()
     out = tmp_path / "refine"
     (out / "stage-1").mkdir(parents=True)  # an unrecorded refinement's: refused, kept
     assert main(["refine", "--steps", "6144", "--out", str(out)]) == 2

@@ -65,6 +65,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         root = out_dir(args.out, "run folder")
         folders = [seed_folder(root, s) for s in chosen]
     resume = args.resume is not None
+    _say_the_budget(overrides.get("total_steps"), [configs[0].total_steps],
+                    configs[0].rollout_steps)
     for folder, config in zip(folders, configs, strict=True):
         print(f"{folder}: {plan_run(folder, config, resume)}")  # refuses before any run starts
         episode = -(-config.env.episode_steps // config.env.control_every)  # env steps
@@ -109,8 +111,19 @@ def _job_error(job) -> str:
     return read_json(path, "job error")["error"] if path.exists() else "did not finish"
 
 
+def _say_the_budget(asked: int | None, trained: list[int], rollout_steps: int) -> None:
+    """One line before training where the steps asked for are not what is trained: PPO
+    learns from whole rollouts (rl/config.py, ``whole_rollouts``; the same rule everywhere)."""
+    if asked is None or asked == sum(trained):
+        return
+    stages = (f" ({len(trained)} stages: {' + '.join(map(str, trained))})"
+              if len(trained) > 1 else "")
+    print(f"note: a budget of {asked} steps trains {sum(trained)}{stages}: PPO learns from "
+          f"whole rollouts of {rollout_steps} steps", file=sys.stderr)
+
+
 def cmd_refine(args: argparse.Namespace) -> int:
-    from avmc.experiments.refine import StageStart, refine
+    from avmc.experiments.refine import StageStart, refine, stage_budgets
     from avmc.rl.config import build_config
 
     require_extras("rl", "llm", *(("tune",) if args.start == "shaped-optimum" else ()))
@@ -119,6 +132,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if not args.task.strip():
         raise UsageError("--task must describe the task")
     advisor = make_advisor(args, config.env)  # fails here, before any work, without a key
+    _say_the_budget(overrides.get("total_steps"),
+                    stage_budgets(config.total_steps, args.stages, config.rollout_steps),
+                    config.rollout_steps)
     existed = Path(args.out).exists()
     out = out_dir(args.out, "refinement folder")
     start = StageStart(args.start, args.start_trials, args.start_episodes)

@@ -55,14 +55,11 @@ class StageResult:
 
 
 def stage_budgets(total_steps: int, stages: int, rollout_steps: int) -> list[int]:
-    """Steps per stage: whole rollouts, the last stage takes the remainder."""
-    if stages < 1:
-        raise InputError(f"stages must be >= 1, got {stages}")
-    per = (total_steps // stages // rollout_steps) * rollout_steps
-    if per == 0:
-        raise InputError(f"--steps {total_steps} is less than one rollout "
-                         f"({rollout_steps} steps) per stage")
-    return [per] * (stages - 1) + [total_steps - per * (stages - 1)]
+    """Steps per stage: whole rollouts, at least one a stage (rl/config.py's rule for every
+    budget, :func:`~avmc.rl.config.whole_rollouts`)."""
+    from avmc.rl.config import whole_rollouts
+
+    return whole_rollouts(total_steps, rollout_steps, stages)
 
 
 def _advise(advisor: Advisor, record: Path, task: str, feedback: Feedback | None,

@@ -15,7 +15,8 @@ from avmc.errors import InputError, validation_message
 from avmc.llm.guidance import Guidance
 from avmc.rl.lyapunov import LyapunovSettings
 
-__all__ = ["Algorithm", "TrainConfig", "build_config", "initial_action", "read_overrides"]
+__all__ = ["Algorithm", "TrainConfig", "build_config", "initial_action", "read_overrides",
+           "whole_rollouts"]
 
 Algorithm = Literal["ppo", "lyapunov-ppo"]
 
@@ -150,10 +151,27 @@ def initial_action(config: TrainConfig) -> np.ndarray | None:
     return np.asarray(config.initial_action, dtype=float)
 
 
+def whole_rollouts(total_steps: int, rollout_steps: int, parts: int = 1) -> list[int]:
+    """The steps a budget of ``total_steps`` trains, in ``parts`` (refinement stages): PPO
+    learns from whole rollouts, so it is ceil(total_steps / rollout_steps) rollouts, at least
+    one a part, dealt as evenly as they go (the later parts take one more)."""
+    if parts < 1:
+        raise InputError(f"stages must be >= 1, got {parts}")
+    rollouts = max(-(-total_steps // rollout_steps), parts)
+    return [(rollouts // parts + (k >= parts - rollouts % parts)) * rollout_steps
+            for k in range(parts)]
+
+
 def build_config(overrides: dict[str, Any], source: str | None = None) -> TrainConfig:
-    """Validate overrides; errors name the offending key (and ``source``, the file)."""
+    """Validate overrides; errors name the offending key (and ``source``, the file). The step
+    budget becomes whole rollouts (:func:`whole_rollouts`), what SB3 would train anyway, so
+    that config.json, status.json and the progress line say what is trained."""
     try:
-        return TrainConfig(**overrides)
+        config = TrainConfig(**overrides)
+        whole = whole_rollouts(config.total_steps, config.rollout_steps)[0]
+        if whole != config.total_steps:
+            config = TrainConfig(**{**overrides, "total_steps": whole})
+        return config
     except ValidationError as err:
         what = "training config" + (f" in {source}" if source else "")
         raise InputError(validation_message(err, what)) from None
