@@ -12,15 +12,15 @@ export MUJOCO_GL ?= egl
 
 .PHONY: run test test-fast install bench lint docs clean
 
+# pip installs uv, then PyTorch's CPU build (pip's own configuration applies: this machine's
+# local wheel; elsewhere: make install TORCH_INDEX=https://download.pytorch.org/whl/cpu; an
+# unpinned torch pulls a multi-GB CUDA build); uv installs the package and its extras in
+# parallel, without compiling bytecode (~40 s here; pip took ~3.5 min). uv reads no pip
+# configuration: where it cannot reach the package index, pip installs them instead.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	# uv installs the packages (in parallel, without compiling bytecode): ~40 s here, where
-	# pip took ~3.5 min; pip installs uv, then PyTorch (pip's own configuration applies)
 	$(BIN)/pip install --quiet uv
-	# CPU build of PyTorch first (an unpinned torch pulls a multi-GB CUDA build); elsewhere
-	# than this machine: make install TORCH_INDEX=https://download.pytorch.org/whl/cpu
 	$(BIN)/pip install --quiet --no-compile torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	# uv reads no pip configuration: where it cannot reach the package index, pip does the same
 	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[all,dev]" \
 	  || $(BIN)/pip install --quiet -e ".[all,dev]"
 	touch $(STAMP)

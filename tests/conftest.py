@@ -5,18 +5,38 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # the advisor's answer cache of the suite is its own (never the user's ~/.cache/avmc/llm); a
 # test that needs a cache of its own still sets AVMC_CACHE_DIR itself
 os.environ.setdefault("AVMC_CACHE_DIR", tempfile.mkdtemp(prefix="avmc-test-cache-"))
-if os.environ.get("PYTEST_XDIST_WORKER"):  # one BLAS thread a worker: the cores are the workers'
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))  # set in pytest-xdist's workers
+if WORKERS > 1:  # one BLAS thread a worker: the cores are the workers'
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, "1")
 
 
+def _weight(item) -> float:
+    """About a test's seconds on 2 cores: ``@pytest.mark.slow(weight=N)``, 0 for the rest."""
+    mark = item.get_closest_marker("slow")
+    return 0.0 if mark is None else float(mark.kwargs.get("weight", 0.0))
+
+
 def pytest_collection_modifyitems(items):
-    """The slow tests first, the slowest of them (a weight in ``@pytest.mark.slow(weight=N)``,
-    about its seconds on 2 cores) first of all: with several workers (pytest-xdist) a long test
-    that started last would be the suite's tail."""
-
-    def weight(item) -> float:
-        mark = item.get_closest_marker("slow")
-        return -1.0 if mark is None else float(mark.kwargs.get("weight", 0.0))
-
-    items.sort(key=weight, reverse=True)  # stable: file order within one weight
+    """The slowest tests first, dealt so that each of pytest-xdist's workers starts with its
+    share of them: its worksteal schedule hands worker k the k-th contiguous run of the items
+    (equal counts) and lets an idle worker take the end of another's queue, so the weighted
+    tests go to the lightest run (longest first), each run starting with its own, and the rest
+    fill the runs to equal counts."""
+    items.sort(key=_weight, reverse=True)  # stable: file order within one weight
+    if WORKERS < 2:
+        return
+    heavy = [i for i in items if _weight(i) > 0]
+    light = [i for i in items if _weight(i) == 0]
+    runs: list[list] = [[] for _ in range(WORKERS)]
+    load = [0.0] * WORKERS
+    for item in heavy:
+        k = load.index(min(load))
+        runs[k].append(item)
+        load[k] += _weight(item)
+    size = [len(items) // WORKERS + (k >= WORKERS - len(items) % WORKERS)
+            for k in range(WORKERS)]  # worksteal's split: len(pending) // nodes remaining
+    for run, n in zip(runs, size, strict=True):
+        while len(run) < n and light:
+            run.append(light.pop(0))
+    items[:] = [item for run in runs for item in run] + light
