@@ -310,3 +310,16 @@ def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
         assert "pip install 'avmc[" in lines[0], (argv, lines)
         assert time.monotonic() - start < 60
     assert not (out / "study").exists()
+    # the API's lazy names say the extra too
+    done = subprocess.run([str(venv / "bin" / "python"), "-c", "import avmc; avmc.TrainConfig"],
+                          capture_output=True, text=True, env=env, timeout=120)
+    last = done.stderr.strip().splitlines()[-1]
+    assert done.returncode == 1 and "ModuleNotFoundError" in last, done.stderr
+    assert "avmc.TrainConfig needs the 'rl' extra" in last and "pip install 'avmc[rl]'" in last
+
+
+def test_python_dash_m_avmc_and_dir_list_the_whole_api():
+    done = subprocess.run([sys.executable, "-m", "avmc", "--version"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.startswith("avmc ")
+    assert {"TrainConfig", "LyapunovPPO", "load_policy", "ReachEnv"} <= set(dir(avmc))

@@ -59,8 +59,22 @@ __all__ = [
 
 def __getattr__(name: str):
     if name in _LAZY:
-        return getattr(import_module(_LAZY[name]), name)
+        try:
+            module = import_module(_LAZY[name])
+        except ImportError as err:  # an install without the extra: say which one
+            from avmc.errors import missing_extra
+
+            extra = missing_extra(err)
+            if extra is None:
+                raise
+            raise ModuleNotFoundError(f"avmc.{name} {extra.removeprefix('this ')}",
+                                      name=err.name) from None
+        return getattr(module, name)
     raise AttributeError(f"module 'avmc' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
 
 
 if ENV_ID not in registry:
