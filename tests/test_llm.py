@@ -13,6 +13,7 @@ import pytest
 
 from avmc.cli import main
 from avmc.envs.reach import ReachEnv
+from avmc.evaluation.records import write_json
 from avmc.llm.advisors import OfflineAdvisor, OpenAIAdvisor, make_advisor
 from avmc.llm.guidance import (
     LABELS,
@@ -221,6 +222,34 @@ def test_missing_key_fails_before_any_training(monkeypatch, tmp_path, capsys):
     code = main(["refine", "--llm", "openai", "--steps", "2048", "--out", str(tmp_path / "r")])
     assert code == 2 and "OPENAI_API_KEY" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("key, why", [("true", "JSON literal"), ("Null", "JSON literal"),
+                                      ("00000", "all digits"), ("sk-abcdef ", "space"),
+                                      (" sk-abcdef", "space")])
+def test_a_key_that_cannot_be_sent_or_redacted_is_refused_in_one_line(monkeypatch, tmp_path,
+                                                                      capsys, key, why):
+    monkeypatch.setenv("OPENAI_API_KEY", key)
+    assert main(["advise", "--llm", "openai", "--task", "Reach it."]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "OPENAI_API_KEY" in err[0] and why in err[0], err
+
+
+@pytest.mark.parametrize("key", ["true", "null", "0000", "12.5"])
+def test_a_short_word_like_key_leaves_every_json_file_valid(monkeypatch, tmp_path, key):
+    """Redaction touches strings only: set, offline, a key like ``true`` once replaced the
+    literal in ``"success": true`` and left metrics.json invalid."""
+    monkeypatch.setenv("OPENAI_API_KEY", key)
+    out = tmp_path / "eval"
+    assert main(["eval", "--controller", "hand-tuned", "--nodes", "E", "--episodes", "2",
+                 "--out", str(out)]) == 0
+    for path in out.rglob("*.json"):
+        json.loads(path.read_text())  # raises on a broken file
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "[redacted]" not in json.dumps(metrics)
+    write_json(tmp_path / "s.json", {"note": f"the key {key} in a string", key: 1})
+    assert json.loads((tmp_path / "s.json").read_text()) == {
+        "note": "the key [redacted] in a string", "[redacted]": 1}
 
 
 def test_schema_export_names_the_fields():

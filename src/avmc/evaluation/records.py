@@ -96,20 +96,26 @@ def _plain(value: Any, text: Callable[[str], str] = str) -> Any:
 
 
 def to_json(record: Any, indent: int | None = 2) -> str:
-    """Strict JSON text of ``record`` (non-finite numbers as null), secrets redacted."""
+    """Strict JSON text of ``record`` (non-finite numbers as null), secrets redacted from its
+    strings and keys (never from the encoded text: a short key such as ``true`` or ``0000``
+    would replace a literal or a number and leave invalid JSON)."""
     record = _plain(record, redact if _secrets() else str)
-    return redact(json.dumps(record, indent=indent, allow_nan=False))
+    return json.dumps(record, indent=indent, allow_nan=False)
 
 
 def write_text(path: Path, text: str) -> Path:
     """Write ``text`` atomically (temporary file, then rename), secrets redacted."""
+    return _replace_file(path, redact(text))
+
+
+def _replace_file(path: Path, text: str) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # what open() would give, not mkstemp's 0600
         with os.fdopen(fd, "w") as f:
-            f.write(redact(text))
+            f.write(text)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -139,8 +145,8 @@ def _umask() -> int:
 
 
 def write_json(path: Path, record: Any) -> Path:
-    """Write ``record`` as strict JSON, atomically, secrets redacted."""
-    return write_text(path, to_json(record) + "\n")
+    """Write ``record`` as strict JSON, atomically, secrets redacted (:func:`to_json`)."""
+    return _replace_file(path, to_json(record) + "\n")
 
 
 def read_json(path: Path, what: str = "file") -> Any:

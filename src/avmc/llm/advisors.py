@@ -329,7 +329,8 @@ def default_cache_dir() -> Path:
 def require_api_key() -> None:
     """Fail before any work if the openai backend has no key it can send and we can redact:
     set, at least 4 characters (a shorter one could not be told apart from ordinary text in
-    what is written), printable ASCII (an HTTP header)."""
+    what is written), printable ASCII without a leading or trailing space (an HTTP header), not
+    a JSON literal nor all digits (it would match numbers in what is written)."""
     key = os.environ.get("OPENAI_API_KEY", "")
     if not key:
         raise InputError("--llm openai needs an API key: set OPENAI_API_KEY (for a local "
@@ -341,6 +342,13 @@ def require_api_key() -> None:
     if not (key.isascii() and key.isprintable()):
         raise InputError("OPENAI_API_KEY holds characters an HTTP header cannot carry "
                          "(non-ASCII or control characters)")
+    if key != key.strip():
+        raise InputError("OPENAI_API_KEY begins or ends with a space, which an HTTP header "
+                         "cannot carry: remove it")
+    if key.lower() in ("true", "false", "null") or key.isdigit():
+        raise InputError("OPENAI_API_KEY is a JSON literal or all digits: it could not be told "
+                         "apart from the numbers and literals in the files written; use "
+                         "another (a local server that ignores keys takes any)")
 
 
 STRUCTURED_MODES = ("json_schema", "json_object", "none")
