@@ -293,6 +293,29 @@ def test_a_damaged_cache_entry_is_asked_again(monkeypatch, tmp_path, entry):
     assert isinstance(read_json(tmp_path / "cache" / "servers.json"), dict)
 
 
+def test_a_password_in_the_base_url_reaches_no_record(monkeypatch, tmp_path):
+    """``--llm-base-url http://user:pass@host/v1``: the request still goes there, and neither
+    the cache (servers.json, the answer) nor the advisor's identity holds the password."""
+    from avmc.llm.advisors import OpenAIAdvisor, public_url
+    from tests.test_llm import LIMITS
+
+    assert public_url("http://u:s3cret-pw@h:8/v1") == "http://[redacted]@h:8/v1"
+    assert public_url("http://h:8/v1") == "http://h:8/v1" and public_url(None) is None
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
+    server = ChatServer([(200, json.dumps(GOOD))])
+    try:
+        url = server.url.replace("http://", "http://reader:s3cret-pw@")
+        advisor = OpenAIAdvisor(LIMITS, model="scripted", base_url=url,
+                                cache_dir=tmp_path / "cache", log=lambda _: None)
+        call = advisor.advise(TASK, None, 1)
+    finally:
+        server.close()
+    assert not call.fallback and len(server.requests) == 1
+    written = [p.read_text() for p in (tmp_path / "cache").rglob("*") if p.is_file()]
+    assert written and not any("s3cret-pw" in text for text in written)
+    assert "s3cret-pw" not in json.dumps(advisor.describe())
+
+
 @pytest.mark.parametrize("name, content, message", [
     ("b.toml", b"\xff\xfe\x00binary", "not text"),
     ("e.toml", b'env = "E"\n', "env must be a table"),

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Protocol
 
 from avmc.errors import InputError
-from avmc.evaluation.records import read_json, write_json
+from avmc.evaluation.records import REDACTED, read_json, write_json
 from avmc.llm.feedback import Feedback
 from avmc.llm.guidance import (
     LABELS,
@@ -326,6 +326,23 @@ def default_cache_dir() -> Path:
     return Path(root) / "llm"
 
 
+def public_url(url: str | None) -> str | None:
+    """``url`` without the credentials it may carry (``http://user:pass@host/v1`` ->
+    ``http://[redacted]@host/v1``): what records, caches and identities hold of a base URL."""
+    if not url:
+        return url
+    from urllib.parse import urlsplit, urlunsplit
+
+    try:
+        parts = urlsplit(url)
+    except ValueError:
+        return url
+    if "@" not in parts.netloc:
+        return url
+    host = parts.netloc.rsplit("@", 1)[1]
+    return urlunsplit(parts._replace(netloc=f"{REDACTED}@{host}"))
+
+
 def require_api_key() -> None:
     """Fail before any work if the openai backend has no key it can send and we can redact:
     set, at least 4 characters (a shorter one could not be told apart from ordinary text in
@@ -398,7 +415,8 @@ class OpenAIAdvisor:
 
     def settings(self) -> dict:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens,
-                "base_url": self.base_url, "structured_output": self.structured_output,
+                "base_url": public_url(self.base_url),
+                "structured_output": self.structured_output,
                 "prompt": PROTOCOLS[self.protocol], "protocol": self.protocol}
 
     def describe(self) -> dict:
@@ -416,7 +434,7 @@ class OpenAIAdvisor:
 
     @property
     def _server(self) -> str:
-        return f"{self.base_url or 'https://api.openai.com/v1'}|{self.model}"
+        return f"{public_url(self.base_url) or 'https://api.openai.com/v1'}|{self.model}"
 
     def _known_servers(self) -> dict:
         """What the cache remembers of each server's response format ({} for a missing,
