@@ -252,6 +252,20 @@ def test_a_short_word_like_key_leaves_every_json_file_valid(monkeypatch, tmp_pat
         "note": "the key [redacted] in a string", "[redacted]": 1}
 
 
+def test_a_tasks_file_line_over_the_cap_is_refused_at_once(tmp_path, capsys):
+    """--task's 10 000-character cap holds for every line of --tasks-file (a 95 000-character
+    line kept the reader busy for minutes)."""
+    import time
+
+    tasks = tmp_path / "tasks.txt"
+    tasks.write_text("Reach the target.\n" + "never press " * 8000 + "\n")
+    start = time.monotonic()
+    assert main(["advise", "--tasks-file", str(tasks), "--json"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "task 2 has 95999 characters" in err[0], err
+    assert time.monotonic() - start < 30
+
+
 def test_schema_export_names_the_fields():
     schema = guidance_json_schema()
     assert set(schema["properties"]) == {"labels", "weights", "thresholds", "gain_priors",

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from avmc.cli.options import (
+    MAX_TASK_CHARS,
     inference_threads,
     llm_options,
     make_advisor,
@@ -98,6 +99,10 @@ def _advise_batch(args: argparse.Namespace, advisor, feedback, stage: int) -> in
         raise InputError(f"--tasks-file {path} cannot be read: {err}") from None
     if not tasks:
         raise InputError(f"--tasks-file {path} holds no task (one per line)")
+    for number, text in enumerate(tasks, 1):  # the cap --task has, per line
+        if len(text) > MAX_TASK_CHARS:
+            raise InputError(f"--tasks-file {path}: task {number} has {len(text)} characters, "
+                             f"more than {MAX_TASK_CHARS}")
     many = getattr(advisor, "advise_many", None)
     calls = many(tasks, feedback, stage) if many else [advisor.advise(t, feedback, stage)
                                                        for t in tasks]
