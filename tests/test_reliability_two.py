@@ -1,6 +1,7 @@
 """Reliability II: no secret on stdout or disk in any form, bad answers and files named in one
 line, damaged inputs refused (issue: Reliability II)."""
 
+import contextlib
 import json
 
 import pytest
@@ -422,6 +423,37 @@ def test_an_unreachable_ray_address_fails_in_seconds(tmp_path, capsys):
                  "127.0.0.1:1", "--out", str(tmp_path / "s")]) == 2
     assert time.perf_counter() - start < 15
     assert "no Ray cluster answers" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("reply", [None, b"HTTP/1.1 400 Bad Request\r\n\r\n"])
+def test_an_open_port_that_is_not_ray_fails_in_seconds(tmp_path, capsys, reply):
+    """A port that accepts but is no Ray head (silent, or another protocol): ray.init retried
+    for minutes; the address is refused in one line in seconds, and no folder is made."""
+    import socket
+    import threading
+    import time
+
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = server.accept()
+                if reply:
+                    conn.recv(64)
+                    conn.sendall(reply)
+
+    threading.Thread(target=serve, daemon=True).start()
+    start = time.perf_counter()
+    try:
+        assert main(["reproduce", "--scale", "smoke", "--executor", "ray", "--ray-address",
+                     f"127.0.0.1:{server.getsockname()[1]}", "--out", str(tmp_path / "s")]) == 2
+    finally:
+        server.close()
+    assert time.perf_counter() - start < 15
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a Ray head" in err[0], err
     assert not (tmp_path / "s").exists()
 
 

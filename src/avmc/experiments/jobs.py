@@ -416,11 +416,25 @@ def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
         raise InputError(f"--ray-address must be HOST:PORT (or auto), got {address!r}")
+    # a Ray head's GCS is a gRPC server: to HTTP/2's connection preface it answers with a
+    # SETTINGS frame (type 4) at once; anything else on the port would have ray.init retry
+    # for minutes
+    preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+    head = b""
     try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+        with socket.create_connection((host, int(port)), timeout=timeout_s) as conn:
+            conn.sendall(preface)
+            while len(head) < 9 and (chunk := conn.recv(9 - len(head))):
+                head += chunk
     except OSError as err:
-        raise InputError(f"no Ray cluster answers at {address} ({err.strerror or err}); start "
-                         f"one with `ray start --head` or leave out --ray-address") from None
+        if not head and not isinstance(err, TimeoutError):
+            raise InputError(f"no Ray cluster answers at {address} ({err.strerror or err}); "
+                             f"start one with `ray start --head` or leave out --ray-address"
+                             ) from None
+    if len(head) < 9 or head[3] != 4:
+        raise InputError(f"{address} is open but is not a Ray head (no gRPC answer within "
+                         f"{timeout_s:g} s); give the address `ray start --head` printed, "
+                         f"or leave out --ray-address")
 
 
 class _RayBackend:
@@ -437,7 +451,10 @@ class _RayBackend:
         if not ray.is_initialized():
             if address:
                 check_ray_address(address)
-                ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+                try:
+                    ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+                except ConnectionError as err:  # "auto" with no cluster running, for one
+                    raise InputError(f"--ray-address {address}: {err}") from None
             else:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
                          runtime_env=runtime_env)
