@@ -157,6 +157,23 @@ def test_faulty_answers_are_retried(chat, bad):
     assert call.parsed() == Guidance(**GOOD)
 
 
+@pytest.mark.parametrize("bad", [
+    '{"labels":' * 9000 + "1" + "}" * 9000,  # nested past the parser's recursion limit
+    '{"labels":' * 100_000,  # and too long
+    '{"labels": ' + "7" * 5000 + "}",  # an integer of more digits than Python converts
+    "{" * 1_200_000,  # took minutes to search for an object
+])
+def test_a_pathological_answer_is_a_fault_bounded_in_time(chat, bad):
+    import time
+
+    server, advisor = chat((200, bad), (200, json.dumps(GOOD)))
+    start = time.monotonic()
+    call = advisor.advise(TASK, None, 1)
+    assert time.monotonic() - start < 10
+    assert call.attempts == 2 and not call.fallback and len(call.errors) == 1
+    assert call.parsed() == Guidance(**GOOD)
+
+
 @pytest.mark.slow
 def test_persistent_faults_fall_back_to_the_offline_advisor(chat):
     server, advisor = chat(*[(200, "{broken")] * 3)

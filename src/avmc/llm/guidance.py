@@ -131,15 +131,28 @@ def clamp_guidance(
     return clamped, notes
 
 
+# an answer is a Guidance of a few hundred characters and a rationale: more is not one, and is
+# not parsed (1.2 M characters of "{" took minutes to search)
+MAX_ANSWER_CHARS = 100_000
+MAX_JSON_STARTS = 1_000  # the "{" an object is looked for at
+
+
 def extract_json(text: str) -> Any:
-    """The first JSON object in ``text`` (plain, fenced in ``` or surrounded by prose)."""
+    """The first JSON object in ``text`` (plain, fenced in ``` or surrounded by prose);
+    GuidanceError for an answer too long, too deeply nested, or holding none."""
     if text is None or not text.strip():
         raise GuidanceError("empty answer")
+    if len(text) > MAX_ANSWER_CHARS:
+        raise GuidanceError(f"an answer of {len(text)} characters, more than "
+                            f"{MAX_ANSWER_CHARS}: not a Guidance")
     decoder = json.JSONDecoder()
-    for start in [i for i, ch in enumerate(text) if ch == "{"]:
+    starts = (i for i, ch in enumerate(text) if ch == "{")
+    for _, start in zip(range(MAX_JSON_STARTS), starts, strict=False):
         try:
-            value, _ = decoder.raw_decode(text[start:])
-        except json.JSONDecodeError:
+            value, _ = decoder.raw_decode(text, start)
+        except RecursionError:
+            raise GuidanceError("the answer's JSON is nested too deeply") from None
+        except ValueError:  # not JSON here, or an integer of more than 4300 digits
             continue
         if isinstance(value, dict):
             return value
