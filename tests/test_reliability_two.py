@@ -273,7 +273,9 @@ def test_the_deadline_bounds_a_server_that_drips_its_answer(monkeypatch, tmp_pat
     assert any("deadline" in e for e in call.errors)
 
 
-@pytest.mark.parametrize("entry", [{}, {"raw_answer": "not json at all"}, [1, 2]])
+@pytest.mark.parametrize("entry", [{}, {"raw_answer": "not json at all"}, [1, 2], 5, ["x"],
+                                   {"raw_answer": 5}, {"raw_answer": ["x"]},
+                                   {"raw_answer": '{"labels":' * 5000 + "1" + "}" * 5000}])
 def test_a_damaged_cache_entry_is_asked_again(monkeypatch, tmp_path, entry):
     from avmc.llm.advisors import OpenAIAdvisor, build_messages
     from tests.test_llm import LIMITS

@@ -462,8 +462,11 @@ class OpenAIAdvisor:
         """The cached call of these messages, or None (a damaged entry is discarded)."""
         try:
             entry = read_json(path, "advisor cache entry")
+            if not isinstance(entry, dict) or not isinstance(entry.get("raw_answer"), str):
+                raise GuidanceError("no answer text in it")  # 5, ["x"], {"raw_answer": 5}
             guidance, notes = self._parse(entry["raw_answer"], task, feedback)
-        except (InputError, KeyError, TypeError, GuidanceError) as err:
+        except (InputError, KeyError, TypeError, ValueError, RecursionError,
+                GuidanceError) as err:
             (self.log or _stderr)(f"advisor: cache entry {path.name} is not usable "
                                   f"({str(err).splitlines()[0][:100]}): asked again")
             path.unlink(missing_ok=True)
