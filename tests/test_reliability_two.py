@@ -7,6 +7,7 @@ import json
 import pytest
 
 from avmc.cli import main
+from avmc.errors import InputError
 from avmc.evaluation.records import read_csv_rows, read_json, redact, to_json, write_json
 from tests.test_llm import GOOD, TASK, ChatServer
 
@@ -323,7 +324,9 @@ def test_a_password_in_the_base_url_reaches_no_record(monkeypatch, tmp_path):
     ("b.toml", b"\xff\xfe\x00binary", "not text"),
     ("e.toml", b'env = "E"\n', "env must be a table"),
     ("d.yaml", b"seed: 1\nseed: 2\n", "twice"),
-    ("n.yaml", b"[" * 5000 + b"]" * 5000, "not valid")])
+    ("n.yaml", b"[" * 5000 + b"]" * 5000, "not valid"),
+    ("i.toml", b"seed = " + b"9" * 5000 + b"\n", "4300 digits"),
+    ("i.yaml", b"seed: " + b"9" * 5000 + b"\n", "4300 digits")])
 def test_a_bad_config_file_is_one_line(tmp_path, capsys, name, content, message):
     path = tmp_path / name
     path.write_bytes(content)
@@ -334,6 +337,21 @@ def test_a_bad_config_file_is_one_line(tmp_path, capsys, name, content, message)
     assert main(["train", "--config-file", str(tmp_path), "--steps", "10",
                  "--out", str(tmp_path / "r")]) == 2
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_a_huge_integer_in_a_gain_file_or_a_result_is_one_line(tmp_path, capsys):
+    """More than 4300 digits: Python refuses to convert it (ValueError); the file is named in
+    one line (read_json's InputError, on which a study discards a result.json and reruns)."""
+    gains = tmp_path / "gains.json"
+    gains.write_text('{"configuration": "E", "stiffness_n_per_m": [' + "9" * 5000 + "]}")
+    assert main(["eval", "--controller", str(gains), "--nodes", "E", "--episodes", "1",
+                 "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(gains) in err[0] and "4300 digits" in err[0], err
+    result = tmp_path / "result.json"
+    result.write_text('{"wall_s": ' + "1" * 5000 + "}")
+    with pytest.raises(InputError, match="not valid JSON"):
+        read_json(result, "job result")
 
 
 def _a_run(folder):

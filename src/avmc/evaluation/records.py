@@ -160,8 +160,9 @@ def read_json(path: Path, what: str = "file") -> Any:
         raise InputError(f"{what} {path} cannot be read: {err}") from None
     try:
         return json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{what} {path} is not valid JSON: {err}") from None
+    except ValueError as err:  # JSONDecodeError, or an integer of more than 4300 digits
+        reason = str(err).split(";")[0]
+        raise InputError(f"{what} {path} is not valid JSON: {reason}") from None
     except RecursionError:
         raise InputError(f"{what} {path} is nested too deeply to be a record") from None
 

@@ -111,8 +111,9 @@ def read_overrides(path: Path) -> dict[str, Any]:
             data = yaml.load(text, Loader=_UniqueKeyLoader) or {}
     except UnicodeDecodeError:
         raise InputError(f"config file {path} is not text (UTF-8)") from None
-    except (tomllib.TOMLDecodeError, yaml.YAMLError, RecursionError) as err:
-        reason = " ".join(str(err).split())[:200] or type(err).__name__
+    except (ValueError, yaml.YAMLError, RecursionError) as err:  # ValueError: TOML's
+        # decode errors, and an integer of more than 4300 digits (TOML and YAML alike)
+        reason = " ".join(str(err).split(";")[0].split())[:200] or type(err).__name__
         raise InputError(f"config file {path} is not valid: {reason}") from None
     if not isinstance(data, dict):
         raise InputError(f"config file {path} must hold a table of settings")
