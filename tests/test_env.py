@@ -312,3 +312,10 @@ def test_the_reward_is_eq_9_of_its_terms():
     weighted, _ = reach_reward(0.1, (4.0, 1.0), 3.0, [1.0, 2.0], np.array([4.0, 1.0]), 1e-2,
                                1e-3, True)
     assert weighted == pytest.approx(-0.01 - 4e-2 - 1e-3 * (2.0 * 1.0 + 1.0 * 2.0) ** 2)
+
+
+def test_render_without_a_render_mode_warns_and_returns_none():
+    env = ReachEnv(configuration="E")
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="without a render mode"):
+        assert env.render() is None

@@ -237,6 +237,9 @@ class ReachEnv(gym.Env):
         return obs, {"error_m": self.error_m}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply ``action`` (gains and coordination weights in [-1, 1], the action layout of
+        :attr:`gain_box`) for ``control_every`` physics steps: (observation, eq. 9's reward,
+        terminated, truncated, info). A non-finite action ends the episode (info "abort")."""
         if self.scenario is None:
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action)
@@ -423,7 +426,11 @@ class ReachEnv(gym.Env):
                                   velocities)
 
     def render(self) -> np.ndarray | None:
+        """The scene from the default camera as a 480 x 640 RGB array (``render_mode=
+        "rgb_array"``; None, with Gymnasium's warning, without a render mode)."""
         if self.render_mode != "rgb_array":
+            gym.logger.warn("render() was called without a render mode: make the env with "
+                            'render_mode="rgb_array"')
             return None
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.scene.model, 480, 640)
@@ -431,6 +438,7 @@ class ReachEnv(gym.Env):
         return self._renderer.render()
 
     def close(self) -> None:
+        """Release the offscreen renderer, if one was made."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
