@@ -16,8 +16,8 @@ BOTTOM = ("_headless",)  # no avmc imports: below every layer
 
 def _layer(module: str) -> int:
     parts = module.split(".")
-    if parts == ["avmc"]:
-        return len(LAYERS)  # the package's public API sits on top
+    if parts == ["avmc"] or parts[1] == "__main__":
+        return len(LAYERS)  # the package's public API and `python -m avmc` sit on top
     if parts[1] in BOTTOM:
         return -1
     return LAYERS.index(parts[1])
@@ -55,6 +55,7 @@ def test_imports_point_down_the_layers(path):
 
 def test_the_cli_is_imported_by_nothing():
     users = [p for p in SOURCES if "cli" not in p.relative_to(PACKAGE).parts
+             and p != PACKAGE / "__main__.py"  # `python -m avmc`: the command itself
              and any(t.startswith("avmc.cli") for _, t in _imports(p))]
     assert not users
 
