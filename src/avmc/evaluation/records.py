@@ -109,27 +109,22 @@ def write_text(path: Path, text: str) -> Path:
 
 
 def _replace_file(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())  # what open() would give, not mkstemp's 0600
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomically(path, lambda tmp: tmp.write_text(text))
 
 
 def write_atomically(path: Path, write: Callable[[Path], Any]) -> Path:
     """``write(tmp)`` to a temporary file beside ``path`` (same suffix: SB3 appends ``.zip`` to
-    a path without one), then rename it over ``path``: a write that fails (a full disk, a file
-    size limit, a kill) leaves the file that was there whole."""
+    a path without one; the mode open() would give), then rename it over ``path``: a write
+    that fails (a full disk, a file size limit, a kill) leaves the file that was there whole.
+    Every file avmc rewrites goes through here."""
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
+                                suffix=f".tmp{path.suffix}")
+    tmp = Path(name)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # what open() would give, not mkstemp's 0600
+        os.close(fd)
         write(tmp)
         os.replace(tmp, path)
     except BaseException:
@@ -196,13 +191,14 @@ def read_csv_rows(path: Path) -> list[dict[str, str]]:
 
 def write_csv_rows(path: Path, fields, rows: list[dict]) -> None:
     """Rewrite a CSV file atomically."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+
+    write_atomically(path, write)
 
 
 class CsvLog:
