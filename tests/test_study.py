@@ -4,6 +4,7 @@ import json
 import re
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from avmc.experiments.jobs import job_dir, read_result, run_jobs
@@ -80,6 +81,36 @@ def test_identities_cover_scale_task_advisor_and_reading():
     literal = identities(Study(SCALES["smoke"], StudySettings(reading="literal")))
     unchanged = {i for i in smoke if smoke[i] == literal[i]}
     assert unchanged == {i for i in smoke if i.startswith("sweep/")}  # they cover every reading
+
+
+def test_refinements_that_share_a_text_and_a_scene_search_their_start_once():
+    """Every refined training of the paper's scene starts at its text's OptimumJob (searched
+    once for all seeds and refined methods, from the same best-fixed start refine uses)."""
+    from avmc.envs.config import EnvConfig
+    from avmc.evaluation.fixed_gains import fixed_gain_action, load_fixed_gains
+    from avmc.experiments.spec import METHODS
+    from avmc.experiments.study import SCALES, OptimumJob, Study, TrainJob
+    from avmc.rl.config import build_config, initial_action
+
+    study = Study(SCALES["quick"])
+    jobs = {j.id: j for j in study.jobs()}
+    refined = [j for j in jobs.values() if isinstance(j, TrainJob) and METHODS[j.method][1]]
+    searched = [j for j in refined if j.start_search is not None]
+    assert {j.family for j in refined if j.start_search is None} == {"fragile"}
+    for job in searched:
+        optimum = jobs[job.start_search]
+        assert isinstance(optimum, OptimumJob) and job.start_search in job.needs
+        assert (optimum.task, optimum.configuration) == (job.advisor["task"], job.configuration)
+        assert (optimum.trials, optimum.episodes_per_trial) == job.stage_start[1:]
+        assert optimum.env == job.env and optimum.advisor == job.advisor
+    searches = {j.start_search for j in searched}
+    assert len(searches) <= len(searched) / 2  # each seed and refined method searched its own
+    for configuration in ("E", "4-6-E"):  # the OptimumJob's start is refine's own
+        env = EnvConfig(configuration=configuration)
+        best = fixed_gain_action(load_fixed_gains(None, configuration, env.reading),
+                                 env.gain_box(), "best-fixed")
+        config = build_config({"env": {"configuration": configuration}})
+        assert np.allclose(initial_action(config), best)
 
 
 @pytest.mark.slow(weight=240)

@@ -147,3 +147,25 @@ def test_opposite_texts_refine_into_opposite_behaviour(tmp_path):
     assert safety["peak_force_n"]["mean"] < 0.8 * speed["peak_force_n"]["mean"]
     assert speed["reach_time_s"]["mean"] < 0.9 * safety["reach_time_s"]["mean"]
     assert min(safety["success_rate"]["mean"], speed["success_rate"]["mean"]) >= 0.9
+
+
+def test_a_refinement_starts_at_a_shaped_optimum_searched_under_its_guidance(tmp_path):
+    """A search done elsewhere (the study's OptimumJob) is Stage 1's start only if it was made
+    under Stage 1's Guidance; under another one the refinement searches its own."""
+    from avmc.experiments.refine import _stage_one_config
+
+    config = TrainConfig(env=EnvConfig(configuration="E"))
+    start, said = StageStart(trials=2, episodes=1), []
+    action = [0.123] * config.env.gain_box().action_dim
+    searched = {"action": action, "gains": {"Kp_E": 1.0}, "train_mean_return": -1.0,
+                "trials": 2, "source": "optimum/task/E",
+                "guidance": json.loads(json.dumps(SPEED.model_dump(mode="json")))}
+    taken, record = _stage_one_config(tmp_path / "a", config, SPEED, start, said.append,
+                                      searched)
+    assert taken.initial_action == tuple(action) and record["source"] == "optimum/task/E"
+    assert json.loads((tmp_path / "a" / "start.json").read_text())["action"] == action
+    own, record = _stage_one_config(tmp_path / "b", config, SAFETY, start, said.append,
+                                    searched)
+    assert own.initial_action != tuple(action) and "source" not in record
+    assert record["guidance"] == SAFETY.model_dump(mode="json")
+    assert any("another Guidance" in line for line in said)

@@ -19,7 +19,7 @@ from avmc.llm.guidance import Guidance
 from avmc.llm.shaping import episode_penalty
 
 __all__ = ["OPTIMUM_KEYS", "diagnose_guidance", "mean_stiffness_e", "shaped_returns",
-           "summary_rows"]
+           "stage_one_start", "summary_rows"]
 
 # the per-episode values a diagnosis keeps for each controller
 OPTIMUM_KEYS = ("peak_force_n", "reach_time_s", "final_error_m", "success", "episode_return")
@@ -64,6 +64,14 @@ def diagnose_guidance(guidance: Guidance, env: EnvConfig, trials: int, episodes_
             "shaped_return": shaped_returns(result, guidance, env.n_nodes),
         }
     return record
+
+
+def stage_one_start(record: dict, source: str) -> dict:
+    """The shaped optimum of a :func:`diagnose_guidance` record as a refinement's Stage 1 start
+    (``refine(searched=...)``; ``source``: where it was searched)."""
+    optimum = record["controllers"]["shaped-optimum"]
+    return {"action": optimum["action"], "gains": optimum["gains"], "source": source,
+            "guidance": record["guidance"], **record["search"]}
 
 
 def summary_rows(record: dict) -> list[str]:

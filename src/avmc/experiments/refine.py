@@ -94,8 +94,13 @@ def _check_identity(out: Path, spec: dict) -> None:
 
 def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advisor,
            eval_episodes: int = 30, eval_seed: int = 0, log=print,
-           start: StageStart = DEFAULT_START) -> list[StageResult]:
-    """Run (or continue) a refinement in ``out``; returns each stage's result."""
+           start: StageStart = DEFAULT_START, searched: dict | None = None
+           ) -> list[StageResult]:
+    """Run (or continue) a refinement in ``out``; returns each stage's result.
+
+    ``searched``: a shaped optimum found elsewhere (a :func:`shaped_optimum` record with its
+    ``guidance``; the study's OptimumJob), taken as Stage 1's start instead of a new search when
+    its Guidance is Stage 1's, so refinements that share a text and a scene search once."""
     out = Path(out)
     budgets = stage_budgets(config.total_steps, stages, config.rollout_steps)
     spec = {"task": task, "stages": stages, "advisor": advisor.describe(),
@@ -106,7 +111,7 @@ def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advi
     with folder_lock(out, "refinement folder"):
         _check_identity(out, spec)
         return _refine_locked(out, config, budgets, task, advisor, eval_episodes, eval_seed,
-                              log, start)
+                              log, start, searched)
 
 
 def shaped_optimum(config: TrainConfig, guidance: Guidance, start: StageStart) -> dict:
@@ -118,20 +123,35 @@ def shaped_optimum(config: TrainConfig, guidance: Guidance, start: StageStart) -
     first = initial_action(config)
     if first is None:
         first = np.zeros(config.env.gain_box().action_dim)
-    return tune_fixed_gains(config.env, start.trials, config.seed, start.episodes,
-                            guidance=guidance, start=first)
+    record = tune_fixed_gains(config.env, start.trials, config.seed, start.episodes,
+                              guidance=guidance, start=first)
+    return {**record, "guidance": guidance.model_dump(mode="json")}
+
+
+def _same_guidance(record: dict | None, guidance: Guidance) -> bool:
+    try:
+        return (record is not None and Guidance.model_validate(record["guidance"])
+                .model_dump(mode="json") == guidance.model_dump(mode="json"))
+    except (KeyError, TypeError, ValueError):
+        return False
 
 
 def _stage_one_config(out: Path, config: TrainConfig, guidance: Guidance, start: StageStart,
-                      log) -> tuple[TrainConfig, dict | None]:
-    """Stage 1's config with its start, and the start's record (``start.json``, reused)."""
+                      log, searched: dict | None = None) -> tuple[TrainConfig, dict | None]:
+    """Stage 1's config with its start, and the start's record (``start.json``, reused; else
+    ``searched`` if it was searched under this Guidance; else a new search)."""
     if start.mode == "config":
         return config, None
     path = out / "start.json"
     if path.exists():
         record = read_json(path, "shaped-optimum record")
     else:
-        record = shaped_optimum(config, guidance, start)
+        if _same_guidance(searched, guidance):
+            record = searched
+        else:
+            if searched is not None:
+                log("the given shaped optimum was searched under another Guidance: searching")
+            record = shaped_optimum(config, guidance, start)
         write_json(path, record)
     gains = ", ".join(f"{k} {v:.3g}" for k, v in record["gains"].items())
     log(f"stage 1 starts at the shaped optimum: {gains} (train shaped return "
@@ -141,7 +161,7 @@ def _stage_one_config(out: Path, config: TrainConfig, guidance: Guidance, start:
 
 def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str,
                    advisor: Advisor, eval_episodes: int, eval_seed: int,
-                   log, start: StageStart) -> list[StageResult]:
+                   log, start: StageStart, searched: dict | None = None) -> list[StageResult]:
     stages = len(budgets)
     n_nodes = config.env.n_nodes
     results: list[StageResult] = []
@@ -157,7 +177,7 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
         stage_dir = stage_folder(out, stage)
         base = config
         if stage == 1:
-            base, start_record = _stage_one_config(out, config, guidance, start, log)
+            base, start_record = _stage_one_config(out, config, guidance, start, log, searched)
         stage_config = base.model_copy(update={"total_steps": steps, "guidance": guidance,
                                                "seed": config.seed + stage - 1})
         unfinished = (stage_dir / "status.json").exists()

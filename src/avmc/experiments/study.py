@@ -96,6 +96,9 @@ class TrainJob(Job):
     # a refinement's Stage 1 start: (mode, trials, episodes) of experiments/refine.StageStart
     stage_start: tuple[str, int, int] = ("config", 0, 0)
     text: str | None = None  # a TEXTS name: a "text to behaviour" run of that text
+    # an OptimumJob whose shaped optimum a refinement's Stage 1 starts at, if it was searched
+    # under Stage 1's Guidance (else the refinement searches its own)
+    start_search: str | None = None
 
     @property
     def id(self) -> str:
@@ -107,7 +110,7 @@ class TrainJob(Job):
 
     @property
     def needs(self) -> tuple[str, ...]:
-        return (self.start_from,) if self.start_from else ()
+        return tuple(j for j in (self.start_from, self.start_search) if j)
 
     def run(self, folder: Path, root: Path) -> TrainResult:
         from avmc.rl.config import build_config
@@ -128,13 +131,18 @@ class TrainJob(Job):
         if not refined:
             status = train_run(folder / "run", config, resume=(folder / "run").exists())
             return TrainResult(policy=str(folder / "run"), steps=status["num_timesteps"])
+        from avmc.experiments.optimum import stage_one_start
         from avmc.experiments.refine import StageStart, refine
 
         a = self.advisor or {}
+        searched = None
+        if self.start_search is not None:
+            optimum = read_result(root, OptimumJob.of_id(self.start_search))
+            searched = stage_one_start(optimum.model_dump(), self.start_search)
         results = refine(folder / "refine", config, len(STAGES), a["task"],
                          study_advisor(a, config.env), eval_episodes=self.eval_episodes,
                          eval_seed=1000 + self.seed, log=lambda *_: None,
-                         start=StageStart(*self.stage_start))
+                         start=StageStart(*self.stage_start), searched=searched)
         return TrainResult(
             policy=str(stage_folder(folder / "refine", STAGES[-1])),
             steps=int(sum(r.steps for r in results)),
@@ -420,35 +428,44 @@ class Study:
         runs = [(m, c) for m in ("ppo", "ours") for c in CONFIGURATIONS]
         return runs + [(m, HEATMAP_CONFIGURATION) for m in ("lyapunov", "advisor")]
 
-    def train(self, method: str, configuration: str, seed: int,
-              coordination_override: tuple[float, ...] | None = None) -> TrainJob:
+    def advisor(self, task: str | None = None) -> dict:
+        """The advisor settings of a refined job (``task``: the study's own by default)."""
         from avmc.llm.advisors import PROMPT_VERSION
 
+        s = self.settings
+        return {"llm": s.llm, "task": s.task if task is None else task, "model": s.llm_model,
+                "base_url": s.llm_base_url, "prompt": PROMPT_VERSION}
+
+    def train(self, method: str, configuration: str, seed: int,
+              coordination_override: tuple[float, ...] | None = None) -> TrainJob:
+        """A training job; a refined method's Stage 1 starts at the shaped optimum of its
+        configuration's OptimumJob, searched once for every seed and refined method."""
         s, scale = self.settings, self.scale
-        advisor = ({"llm": s.llm, "task": s.task, "model": s.llm_model,
-                    "base_url": s.llm_base_url, "prompt": PROMPT_VERSION}
-                   if METHODS[method][1] else None)
+        refined = METHODS[method][1]
         stage_start = (("shaped-optimum", scale.start_trials, scale.start_episodes)
-                       if METHODS[method][1] else ("config", 0, 0))
+                       if refined else ("config", 0, 0))
         return TrainJob(method, configuration, seed, scale.steps, scale.rollout_steps,
-                        scale.n_envs, scale.eval_episodes, s.env_config, advisor,
-                        coordination_override, stage_start=stage_start)
+                        scale.n_envs, scale.eval_episodes, s.env_config,
+                        self.advisor() if refined else None, coordination_override,
+                        stage_start=stage_start,
+                        start_search=self.optimum("task", configuration).id if refined else None)
 
     def text_train(self, text: str, seed: int) -> TrainJob:
         """``ours`` refined on TEXT_CONFIGURATION under one of TEXTS instead of the study's."""
         job = self.train("ours", TEXT_CONFIGURATION, seed)
-        return replace(job, advisor={**job.advisor, "task": TEXTS[text]}, text=text)
+        return replace(job, advisor=self.advisor(TEXTS[text]), text=text,
+                       start_search=self.optimum(text).id)
 
-    def optimum(self, text: str) -> OptimumJob:
-        """eq. 9's and the text's shaped best constant gains (the diagnosis of a text); "task":
-        the study's own task, on the configuration of its heatmaps."""
+    def optimum(self, text: str, configuration: str | None = None) -> OptimumJob:
+        """eq. 9's and the text's shaped best constant gains (the diagnosis of a text, and the
+        Stage 1 start of its refinements); "task": the study's own task, on ``configuration``
+        (by default the configuration of its heatmaps)."""
         s, scale = self.settings, self.scale
-        advisor = self.text_train("safety", scale.seeds[0]).advisor
-        task, configuration = ((s.task, HEATMAP_CONFIGURATION) if text == "task"
+        task, configuration = ((s.task, configuration or HEATMAP_CONFIGURATION) if text == "task"
                                else (TEXTS[text], TEXT_CONFIGURATION))
         return OptimumJob(text, task, configuration, scale.start_trials, scale.start_episodes,
                           scale.eval_episodes * len(scale.seeds), s.env_config,
-                          {**advisor, "task": task})
+                          self.advisor(task))
 
     def text_evaluation(self, text: str, seed: int) -> EvalJob:
         """Held-out evaluation of a text's final policy, scored under eq. 9 and its R^LLM."""
@@ -458,7 +475,7 @@ class Study:
 
     def text_jobs(self) -> list[Job]:
         """"From text to behaviour": per text, its optimum job, trainings and evaluations."""
-        jobs: list[Job] = [self.optimum("task")]
+        jobs: list[Job] = [self.optimum("task", c) for c in CONFIGURATIONS]
         for text in TEXTS:
             jobs.append(self.optimum(text))
             for seed in self.scale.seeds:
@@ -552,9 +569,9 @@ class Study:
     def family_train(self, family: str, method: str, seed: int) -> TrainJob:
         """A policy trained in a task family, starting at its tuned constant gains."""
         f = FAMILIES[family]
-        job = self.train(method, f.configuration, seed)
-        return replace(job, env={**job.env, **f.env}, family=family,
-                       start_from=self.schedule(family, "constant").id)
+        job = self.train(method, f.configuration, seed)  # a refinement searches its own start:
+        return replace(job, env={**job.env, **f.env}, family=family,  # another scene and start
+                       start_from=self.schedule(family, "constant").id, start_search=None)
 
     def family_evaluation(self, family: str, method: str, seed: int) -> EvalJob:
         train = self.family_train(family, method, seed)
