@@ -11,15 +11,18 @@
 
 from __future__ import annotations
 
+import base64
 import csv
 import errno
 import fcntl
+import functools
 import io
 import json
 import math
 import os
 import stat
 import tempfile
+import urllib.parse
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -32,6 +35,7 @@ from avmc.errors import InputError
 __all__ = [
     "CURVE_FIELDS",
     "CsvLog",
+    "clip",
     "differences",
     "folder_lock",
     "prepare_output_dir",
@@ -55,24 +59,54 @@ CURVE_FIELDS = ("episode", "timesteps", "return", "final_error_m", "reach_time_s
 
 
 # ----------------------------------------------------------------------------- secrets
+PREFIX_CHARS = 8  # a cut copy of a secret this long or longer is redacted too
+
+
 def _secrets() -> list[str]:
     return [v for name in SECRET_ENV_VARS if len(v := os.environ.get(name, "")) >= 4]
 
 
-def _forms(secret: str) -> list[str]:
-    """A secret as it may appear in text: itself and escaped inside a JSON string (with and
-    without ASCII escapes), longest first."""
-    forms = {secret, json.dumps(secret)[1:-1], json.dumps(secret, ensure_ascii=False)[1:-1]}
-    return sorted(forms, key=len, reverse=True)
+@functools.lru_cache(maxsize=8)
+def _forms(secret: str) -> tuple[str, ...]:
+    """A secret as it may appear in text, longest first: itself, escaped inside a JSON string
+    (with and without ASCII escapes), as Python's repr quotes it, URL-encoded (path and form
+    style) and in base64 (standard and URL-safe, with and without padding)."""
+    raw = secret.encode()
+    b64 = [base64.b64encode(raw).decode(), base64.urlsafe_b64encode(raw).decode()]
+    forms = {secret, json.dumps(secret)[1:-1], json.dumps(secret, ensure_ascii=False)[1:-1],
+             repr(secret)[1:-1], urllib.parse.quote(secret, safe=""),
+             urllib.parse.quote_plus(secret), *b64, *(b.rstrip("=") for b in b64)}
+    return tuple(sorted(forms, key=len, reverse=True))
+
+
+def _redact_form(text: str, form: str) -> str:
+    """``text`` with every copy of ``form``, and every prefix of it of PREFIX_CHARS or more
+    characters (a copy cut short), replaced by ``[redacted]``."""
+    head = form[:PREFIX_CHARS] if len(form) > PREFIX_CHARS else form
+    pieces, at = [], 0
+    while (found := text.find(head, at)) >= 0:
+        end = found + len(head)
+        while end - found < len(form) and end < len(text) and text[end] == form[end - found]:
+            end += 1
+        pieces += [text[at:found], REDACTED]
+        at = end
+    return "".join(pieces) + text[at:] if pieces else text
 
 
 def redact(text: str) -> str:
-    """``text`` with every known secret, in every form it may take, replaced by
-    ``[redacted]``."""
+    """``text`` with every known secret, in every form it may take (:func:`_forms`) and cut
+    to any prefix of PREFIX_CHARS or more characters, replaced by ``[redacted]``. Redact
+    before truncating or quoting: a cut or an escape made first can hide a copy."""
     for secret in _secrets():
         for form in _forms(secret):
-            text = text.replace(form, REDACTED)
+            text = _redact_form(text, form)
     return text
+
+
+def clip(text: str, chars: int) -> str:
+    """At most ``chars`` characters of ``text``, redacted first (what an error or a note may
+    quote of an answer or a server's message)."""
+    return redact(text)[:chars]
 
 
 # ----------------------------------------------------------------------------- JSON

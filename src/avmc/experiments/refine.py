@@ -34,7 +34,7 @@ import numpy as np
 from avmc.envs.reach import EnvConfig
 from avmc.errors import InputError
 from avmc.evaluation.evaluate import Evaluation, evaluate
-from avmc.evaluation.records import differences, folder_lock, read_json, write_json
+from avmc.evaluation.records import clip, differences, folder_lock, read_json, write_json
 from avmc.experiments.start import DEFAULT_START, START_MODES, StageStart
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
@@ -70,8 +70,9 @@ def _advise(advisor: Advisor, record: Path, task: str, feedback: Feedback | None
             recorded.parsed()
             return recorded
         except (InputError, TypeError, ValueError, GuidanceError) as err:
-            print(f"{record} is not a usable advisor record ({str(err).splitlines()[0][:120]}):"
-                  f" the advisor is asked again", file=sys.stderr)
+            why = clip(str(err).splitlines()[0], 120)
+            print(f"{record} is not a usable advisor record ({why}): the advisor is asked again",
+                  file=sys.stderr)
     call = advisor.advise(task, feedback, stage)
     call.save(record)
     return call

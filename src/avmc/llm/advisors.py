@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Protocol
 
 from avmc.errors import InputError
-from avmc.evaluation.records import REDACTED, read_json, write_json
+from avmc.evaluation.records import REDACTED, clip, read_json, write_json
 from avmc.llm.feedback import Feedback
 from avmc.llm.guidance import (
     LABELS,
@@ -153,12 +153,13 @@ def classification_from_answer(text: str) -> tuple[dict[str, float], dict[str, b
     priority = data.get("priority")
     labels = data.get("labels")
     if priority not in (*CUES, "balanced"):
-        raise GuidanceError(f"schema violation at priority: expected one of "
-                            f"{', '.join(CUES)}, balanced; got {priority!r}"[:200])
+        raise GuidanceError(clip(f"schema violation at priority: expected one of "
+                                 f"{', '.join(CUES)}, balanced; got {priority!r}", 200))
     if not isinstance(labels, dict) or set(labels) != set(LABELS) or not all(
             isinstance(v, bool) for v in labels.values()):
-        raise GuidanceError(f"schema violation at labels: name each of {', '.join(LABELS)} "
-                            f"with true or false; got {labels!r}"[:200])
+        raise GuidanceError(clip(f"schema violation at labels: name each of "
+                                 f"{', '.join(LABELS)} with true or false; got {labels!r}",
+                                 200))
     if priority == "balanced":
         priorities = dict.fromkeys(CUES, 1.0 / len(CUES))
     else:
@@ -468,7 +469,7 @@ class OpenAIAdvisor:
         except (InputError, KeyError, TypeError, ValueError, RecursionError,
                 GuidanceError) as err:
             (self.log or _stderr)(f"advisor: cache entry {path.name} is not usable "
-                                  f"({str(err).splitlines()[0][:100]}): asked again")
+                                  f"({clip(str(err).splitlines()[0], 100)}): asked again")
             path.unlink(missing_ok=True)
             return None
         return AdvisorCall("openai", self.model, messages, entry["raw_answer"],
@@ -529,7 +530,7 @@ class OpenAIAdvisor:
                 attempt, retries_left = attempt + 1, self.http_retries
                 continue
             except (APIStatusError, APITimeoutError, APIConnectionError) as err:
-                text = f"attempt {attempt}: {type(err).__name__}: {str(err)[:200]}"
+                text = f"attempt {attempt}: {type(err).__name__}: {clip(str(err), 200)}"
                 status = getattr(err, "status_code", None)
                 if mode != "none" and status is not None and status not in (401, 403, 429):
                     mode = STRUCTURED_MODES[STRUCTURED_MODES.index(mode) + 1]
@@ -603,15 +604,15 @@ class OpenAIAdvisor:
                 model=self.model, messages=messages, temperature=self.temperature,
                 max_tokens=self.max_tokens, **kwargs)
         except ValueError as err:  # a 200 whose body is not JSON (an HTML page, a proxy's)
-            raise GuidanceError(f"the server's answer is not JSON: {str(err)[:100]}") from None
+            raise GuidanceError(f"the server's answer is not JSON: {clip(str(err), 100)}") from None
         if not hasattr(response, "choices"):  # a JSON array, a string, another API's object
             raise GuidanceError(f"the server's answer is not a chat completion "
-                                f"({type(response).__name__}: {str(response)[:80]!r})")
+                                f"({type(response).__name__}: {clip(str(response), 80)!r})")
         if not response.choices:
             raise GuidanceError("no choices in the answer")
         message = response.choices[0].message
         if getattr(message, "refusal", None):
-            raise GuidanceError(f"refused: {message.refusal[:100]}")
+            raise GuidanceError(f"refused: {clip(message.refusal, 100)}")
         if not message.content:
             raise GuidanceError("empty answer")
         usage = response.usage

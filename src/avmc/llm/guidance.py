@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from avmc.evaluation.records import clip
+
 __all__ = ["clamp_guidance", "extract_json", "GAIN_PRIOR_NAMES", "GainPriors", "Guidance",
            "guidance_from_answer", "guidance_json_schema", "GuidanceError", "LABELS",
            "RATIONALE_MAX_CHARS", "THRESHOLD_BOUNDS", "Thresholds", "WEIGHT_BOUNDS"]
@@ -156,7 +158,7 @@ def extract_json(text: str) -> Any:
             continue
         if isinstance(value, dict):
             return value
-    raise GuidanceError(f"no JSON object in the answer: {text[:80]!r}")
+    raise GuidanceError(f"no JSON object in the answer: {clip(text, 80)!r}")
 
 
 # An answer must state these itself: "{}" or a refusal with an empty object is not an
@@ -174,8 +176,8 @@ def guidance_from_answer(
     if missing:
         raise GuidanceError(f"schema violation: the answer gives no {', '.join(missing)}")
     if not isinstance(data["labels"], dict) or set(data["labels"]) != set(LABELS):
-        raise GuidanceError(f"schema violation at labels: name each of {', '.join(LABELS)}, "
-                            f"got {data['labels']!r}"[:200])
+        raise GuidanceError(clip(f"schema violation at labels: name each of "
+                                 f"{', '.join(LABELS)}, got {data['labels']!r}", 200))
     try:
         guidance = Guidance.model_validate(data)
     except ValidationError as err:
