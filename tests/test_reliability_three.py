@@ -64,3 +64,21 @@ def test_a_key_cut_or_reencoded_by_the_server_reaches_no_stream_or_file(monkeypa
     assert "[redacted]" in out.out  # the echoed rationale got through, redacted
     for stream in (out.out, out.err, _everything_written(tmp_path)):
         assert not _leaks(stream, LONG_KEY)
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "--controller", "hand-tuned", "--nodes", "E", "--episodes", "1"],
+    ["sweep", "--reading", "literal", "--episodes", "1"],
+])
+def test_two_commands_writing_one_folder_at_once_are_refused(tmp_path, capsys, argv):
+    """While another avmc command holds the output folder, a second one is refused in one
+    line and writes nothing there."""
+    from avmc.evaluation.records import folder_lock
+
+    out = tmp_path / "out"
+    with folder_lock(out, "evaluation folder"):
+        assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "in use by avmc process" in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]
+    assert main([*argv, "--out", str(out)]) == 0  # once it is free, the command runs

@@ -15,8 +15,8 @@ from avmc.cli.options import (
     inference_threads,
     items,
     llm_options,
+    locked_out_dir,
     make_advisor,
-    out_dir,
     positive_int,
     run_options,
 )
@@ -34,18 +34,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from avmc.evaluation.evaluate import evaluate, merge_evaluations
     from avmc.evaluation.manifest import manifest
 
-    if (Path(args.out) / "metrics.json").exists() and not args.overwrite:
-        raise UsageError(f"--out {args.out} holds an evaluation (metrics.json); choose another "
-                         f"folder or pass --overwrite")
+    def refuse_a_finished_folder() -> None:
+        if (Path(args.out) / "metrics.json").exists() and not args.overwrite:
+            raise UsageError(f"--out {args.out} holds an evaluation (metrics.json); choose "
+                             f"another folder or pass --overwrite")
+
+    refuse_a_finished_folder()
     chosen = controller(args.controller, args)
-    out = out_dir(args.out)
-    start = time.perf_counter()
-    result = merge_evaluations([evaluate(factory, chosen.env, args.episodes, args.seed,
-                                         policy_needs_env=True) for factory in chosen.factories])
-    wall = time.perf_counter() - start
-    described = {"controllers": chosen.described, "policies": len(chosen.factories)}
-    path = result.save(out, {**described,
-                             "manifest": manifest(args.seed, wall, episodes=args.episodes)})
+    with locked_out_dir(args.out, "evaluation folder") as out:
+        refuse_a_finished_folder()  # again: another eval may have finished while we loaded
+        start = time.perf_counter()
+        result = merge_evaluations([evaluate(factory, chosen.env, args.episodes, args.seed,
+                                             policy_needs_env=True)
+                                    for factory in chosen.factories])
+        wall = time.perf_counter() - start
+        described = {"controllers": chosen.described, "policies": len(chosen.factories)}
+        path = result.save(out, {**described,
+                                 "manifest": manifest(args.seed, wall, episodes=args.episodes)})
     s = result.summary
     print(f"{args.controller} on {chosen.env.configuration}: final error "
           f"{s.final_error_m.mean:.4f} m, reach time {s.reach_time_s.mean:.3f} s, success "
@@ -62,14 +67,14 @@ def cmd_tune_baseline(args: argparse.Namespace) -> int:
 
     require_extras("tune")
     env = env_choice(args).apply()
-    out = out_dir(args.out)
-    record = tune_fixed_gains(env, args.trials, args.seed, args.episodes_per_trial, log=print)
-    record["manifest"] = manifest(args.seed, record["wall_time_s"])
-    path = write_json(out / "best_fixed.json", record)
-    gains = ", ".join(f"{k}={v:.3g}" for k, v in record["gains"].items())
-    print(f"best fixed gains for {env.configuration}: {gains} (train return "
-          f"{record['train_mean_return']:.1f}, {args.trials} trials) -> {path}")
-    return 0
+    with locked_out_dir(args.out) as out:
+        record = tune_fixed_gains(env, args.trials, args.seed, args.episodes_per_trial, log=print)
+        record["manifest"] = manifest(args.seed, record["wall_time_s"])
+        path = write_json(out / "best_fixed.json", record)
+        gains = ", ".join(f"{k}={v:.3g}" for k, v in record["gains"].items())
+        print(f"best fixed gains for {env.configuration}: {gains} (train return "
+              f"{record['train_mean_return']:.1f}, {args.trials} trials) -> {path}")
+        return 0
 
 
 def cmd_shaped_optimum(args: argparse.Namespace) -> int:
@@ -81,17 +86,17 @@ def cmd_shaped_optimum(args: argparse.Namespace) -> int:
     if not args.task.strip():
         raise UsageError("--task must describe the task")
     call = make_advisor(args, env).advise(args.task, None, 1)
-    out = out_dir(args.out)
-    record = diagnose_guidance(call.parsed(), env, args.trials, args.episodes_per_trial,
-                               args.episodes, search_seed=args.seed + 1, eval_seed=args.seed,
-                               log=print)
-    record["task"] = args.task
-    path = write_json(out / "optimum.json", record)
-    print(f"{env.configuration}, {args.episodes} held-out episodes; R^LLM under Stage 1's "
-          f"Guidance of the task")
-    print("\n".join(summary_rows(record)))
-    print(f"-> {path}")
-    return 0
+    with locked_out_dir(args.out) as out:
+        record = diagnose_guidance(call.parsed(), env, args.trials, args.episodes_per_trial,
+                                   args.episodes, search_seed=args.seed + 1, eval_seed=args.seed,
+                                   log=print)
+        record["task"] = args.task
+        path = write_json(out / "optimum.json", record)
+        print(f"{env.configuration}, {args.episodes} held-out episodes; R^LLM under Stage 1's "
+              f"Guidance of the task")
+        print("\n".join(summary_rows(record)))
+        print(f"-> {path}")
+        return 0
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -113,18 +118,18 @@ def cmd_certify(args: argparse.Namespace) -> int:
 
     require_extras("rl", "plot")
     inference_threads()
-    out = out_dir(args.out)
-    report, saved, path = certify_run(Path(args.controller), out, args.episodes, args.states,
-                                      args.seed, env_choice(args, configuration=False))
-    for name, c in report.candidates.items():
-        print(f"{path} [{name}: {c.condition}]: holds on {c.rollout_rate:.3f} of the rollout "
-              f"transitions and {c.workspace_rate:.3f} of the workspace states in the region "
-              f"({report.rollout_region_share:.2f} and {report.workspace_region_share:.2f} of "
-              f"them); {len(c.counterexamples)} counterexamples")
-        if c.rollout_rate_along == c.rollout_rate_along:  # energy candidates
-            print(f"  along the rollouts, gain changes charged: {c.rollout_rate_along:.3f}")
-    print(f"-> {saved}, {plot_certificate(report, out / 'certificate.png')}")
-    return 0
+    with locked_out_dir(args.out) as out:
+        report, saved, path = certify_run(Path(args.controller), out, args.episodes, args.states,
+                                          args.seed, env_choice(args, configuration=False))
+        for name, c in report.candidates.items():
+            print(f"{path} [{name}: {c.condition}]: holds on {c.rollout_rate:.3f} of the rollout "
+                  f"transitions and {c.workspace_rate:.3f} of the workspace states in the region "
+                  f"({report.rollout_region_share:.2f} and {report.workspace_region_share:.2f} of "
+                  f"them); {len(c.counterexamples)} counterexamples")
+            if c.rollout_rate_along == c.rollout_rate_along:  # energy candidates
+                print(f"  along the rollouts, gain changes charged: {c.rollout_rate_along:.3f}")
+        print(f"-> {saved}, {plot_certificate(report, out / 'certificate.png')}")
+        return 0
 
 
 def cmd_robustness(args: argparse.Namespace) -> int:
@@ -136,20 +141,20 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     filters = tuple(items(args.filters))
     if not filters or not set(filters) <= {"none", "tank"}:
         raise UsageError(f"--filters must list none and/or tank, got {' '.join(args.filters)!r}")
-    out = out_dir(args.out)
-    controllers = []
-    for name in items(args.controller) or ["hand-tuned", "best-fixed"]:
-        chosen = controller(name, args)
-        args.nodes = args.nodes or chosen.env.configuration  # the others on the same nodes
-        controllers.append(chosen)
-    start = time.perf_counter()
-    rows = robustness(controllers, args.episodes, args.seed, filters)
-    csv_path = write_rows(rows, out)
-    write_text(out / "robustness.md", markdown_table(rows))
-    figure = plot_robustness(rows, out / "robustness.png")
-    print(f"{len(rows)} rows in {time.perf_counter() - start:.0f} s -> {csv_path}, "
-          f"{out / 'robustness.md'}, {figure}")
-    return 0
+    with locked_out_dir(args.out) as out:
+        controllers = []
+        for name in items(args.controller) or ["hand-tuned", "best-fixed"]:
+            chosen = controller(name, args)
+            args.nodes = args.nodes or chosen.env.configuration  # the others on the same nodes
+            controllers.append(chosen)
+        start = time.perf_counter()
+        rows = robustness(controllers, args.episodes, args.seed, filters)
+        csv_path = write_rows(rows, out)
+        write_text(out / "robustness.md", markdown_table(rows))
+        figure = plot_robustness(rows, out / "robustness.png")
+        print(f"{len(rows)} rows in {time.perf_counter() - start:.0f} s -> {csv_path}, "
+              f"{out / 'robustness.md'}, {figure}")
+        return 0
 
 
 def cmd_schedule(args: argparse.Namespace) -> int:
@@ -162,12 +167,12 @@ def cmd_schedule(args: argparse.Namespace) -> int:
         raise UsageError(f"--law: unknown gain law {unknown[0]!r}; allowed: {', '.join(LAWS)}")
     require_extras("tune")
     env = env_choice(args).apply()
-    out = out_dir(args.out)
-    rows = headroom(env, laws, args.trials, args.episodes, args.seed,
-                    episodes_per_trial=args.episodes_per_trial)
-    path = write_json(out / "headroom.json", rows)
-    print(f"{len(rows)} gain laws -> {path}")
-    return 0
+    with locked_out_dir(args.out) as out:
+        rows = headroom(env, laws, args.trials, args.episodes, args.seed,
+                        episodes_per_trial=args.episodes_per_trial)
+        path = write_json(out / "headroom.json", rows)
+        print(f"{len(rows)} gain laws -> {path}")
+        return 0
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -179,17 +184,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if unknown or not names:
         raise UsageError(f"--reading: unknown reading {unknown[0] if unknown else ''!r}; "
                          f"allowed: all, {', '.join(READINGS)}")
-    out = out_dir(args.out)
-    start = time.perf_counter()
-    sweeps = {}
-    for name in names:
-        sweeps[name] = fixed_gain_sweep(name, args.episodes)
-        write_json(out / f"sweep-{name}.json", sweeps[name].model_dump())
-        print(f"{name}: swept ({time.perf_counter() - start:.0f} s)")
-    path = write_text(out / "mechanism.md", "\n".join(sweep_table(sweeps)) + "\n")
-    print(f"{len(names)} readings x {args.episodes} episodes per cell in "
-          f"{time.perf_counter() - start:.0f} s -> {path}")
-    return 0
+    with locked_out_dir(args.out) as out:
+        start = time.perf_counter()
+        sweeps = {}
+        for name in names:
+            sweeps[name] = fixed_gain_sweep(name, args.episodes)
+            write_json(out / f"sweep-{name}.json", sweeps[name].model_dump())
+            print(f"{name}: swept ({time.perf_counter() - start:.0f} s)")
+        path = write_text(out / "mechanism.md", "\n".join(sweep_table(sweeps)) + "\n")
+        print(f"{len(names)} readings x {args.episodes} episodes per cell in "
+              f"{time.perf_counter() - start:.0f} s -> {path}")
+        return 0
 
 
 def add_commands(sub) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from avmc.control.configuration import CONFIGURATIONS, DEFAULT_CONFIGURATION, NodeConfiguration
@@ -252,6 +254,17 @@ def out_dir(path: str, what: str = "output folder") -> Path:
     from avmc.evaluation.records import prepare_output_dir
 
     return prepare_output_dir(Path(path), what)
+
+
+@contextmanager
+def locked_out_dir(path: str, what: str = "output folder") -> Iterator[Path]:
+    """:func:`out_dir`, held (``.lock``) while the block runs: a second command writing the
+    same folder at the same time is refused in one line, as a run folder's is."""
+    from avmc.evaluation.records import folder_lock
+
+    out = out_dir(path, what)
+    with folder_lock(out, what):
+        yield out
 
 
 def inference_threads() -> None:
