@@ -82,3 +82,78 @@ def test_two_commands_writing_one_folder_at_once_are_refused(tmp_path, capsys, a
     assert "in use by avmc process" in err and len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in out.iterdir()) == [".lock"]
     assert main([*argv, "--out", str(out)]) == 0  # once it is free, the command runs
+
+
+def _run_with_logs(folder):
+    """A tiny run folder (tests/test_reliability_two.py's) with a status and both logs."""
+    from avmc.evaluation.records import CURVE_FIELDS, write_csv_rows, write_json
+    from tests.test_reliability_two import _a_run
+
+    run = _a_run(folder)
+    write_json(run / "status.json", {"state": "finished", "num_timesteps": 2048,
+                                     "checkpoint": 2048})
+    write_csv_rows(run / "curve.csv", CURVE_FIELDS,
+                   [dict.fromkeys(CURVE_FIELDS, 1.0) | {"timesteps": t} for t in (600, 1200)])
+    write_csv_rows(run / "updates.csv", ("timesteps", "Kp_E_mean", "policy_std"),
+                   [{"timesteps": 2048, "Kp_E_mean": 200.0, "policy_std": 0.1}])
+    return run
+
+
+@pytest.mark.parametrize("file, content, command, message", [
+    ("config.json", "[]", "eval", "config.json is not a record: it holds an array"),
+    ("config.json", '{"env": 5}', "eval", "'env' must be an object, got 5"),
+    ("config.json", '{"env": {"configuration": "E", "episode_steps": "x"}}', "eval",
+     "config.json"),
+    ("config.json", "[]", "actions", "config.json is not a record"),
+    ("config.json", '{"algo": "ppo", "env": {}}', "actions", "names no node configuration"),
+    ("status.json", "{}", "resume", "status.json has no 'state'"),
+    ("status.json", "[]", "resume", "status.json is not a record"),
+    ("status.json", '{"state": "finished", "num_timesteps": "abc"}', "resume",
+     "'num_timesteps' must be an integer, got 'abc'"),
+    ("status.json", '{"state": "finished", "num_timesteps": true}', "resume",
+     "'num_timesteps' must be an integer, got True"),
+    ("curve.csv", "a,b,c\n1,2,3\n", "curves", "curve.csv is not an avmc log"),
+])
+def test_a_damaged_run_file_is_one_line_naming_it(tmp_path, capsys, file, content, command,
+                                                  message):
+    run = _run_with_logs(tmp_path / "run")
+    (run / file).write_text(content)
+    argv = {"eval": ["eval", "--controller", str(run), "--episodes", "1",
+                     "--out", str(tmp_path / "e")],
+            "resume": ["train", "--resume", str(run), "--steps", "4096"],
+            "curves": ["plot", "curves", str(run), "--out", str(tmp_path / "c.png")],
+            "actions": ["plot", "actions", str(run), "--out", str(tmp_path / "a.png")]}[command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_damaged_log_rows_are_left_out(tmp_path, capsys):
+    """A junk row of the right width in updates.csv and a row with an infinite step count in
+    curve.csv are left out, without a warning."""
+    import warnings
+
+    from avmc.evaluation.records import read_learning_curve
+
+    run = _run_with_logs(tmp_path / "run")
+    with (run / "updates.csv").open("a") as f:
+        f.write("junk,row,x\n")
+    with (run / "curve.csv").open("a") as f:
+        f.write("3," + "1e400," * 7 + "1\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert list(read_learning_curve(run)["timesteps"]) == [600.0, 1200.0]
+        assert main(["plot", "actions", str(run), "--out", str(tmp_path / "a.png")]) == 0
+
+
+def test_a_damaged_manifest_or_refinement_record_names_its_file(tmp_path):
+    from avmc.errors import InputError
+    from avmc.experiments.refine import _check_identity
+    from avmc.rl.train import _read_manifest
+
+    (tmp_path / "manifest.json").write_text("[]")
+    with pytest.raises(InputError, match="manifest.json is not a record"):
+        _read_manifest(tmp_path)
+    (tmp_path / "refinement.json").write_text("[]")
+    with pytest.raises(InputError, match="refinement.json is not a record"):
+        _check_identity(tmp_path, {"task": "t"})

@@ -43,6 +43,8 @@ __all__ = [
     "read_csv_rows",
     "read_json",
     "read_learning_curve",
+    "read_numeric_csv",
+    "read_record",
     "redact",
     "to_json",
     "write_atomically",
@@ -196,6 +198,35 @@ def read_json(path: Path, what: str = "file") -> Any:
         raise InputError(f"{what} {path} is nested too deeply to be a record") from None
 
 
+_JSON_TYPES = {dict: "an object", list: "an array", str: "a string", bool: "true or false",
+               int: "an integer", float: "a number", type(None): "null"}
+
+
+def _json_type(value: Any) -> str:
+    return _JSON_TYPES.get(type(value), type(value).__name__)
+
+
+def read_record(path: Path, what: str = "file", required: dict[str, type] | None = None,
+                typed: dict[str, type] | None = None) -> dict:
+    """:func:`read_json` of a file that must hold a JSON object: each field of ``required``
+    present with its type, each of ``typed`` of its type or null where present (an ``int``
+    field is no ``true`` and no ``1.5``); InputError naming the file and the field otherwise."""
+    record = read_json(path, what)
+    if not isinstance(record, dict):
+        raise InputError(f"{what} {path} is not a record: it holds {_json_type(record)}, not "
+                         f"an object")
+    for name, kind in {**(typed or {}), **(required or {})}.items():
+        if name not in record or (record[name] is None and name not in (required or {})):
+            if name in (required or {}):
+                raise InputError(f"{what} {path} has no {name!r}")
+            continue
+        value, kinds = record[name], (int, float) if kind is float else kind  # JSON numbers
+        if not isinstance(value, kinds) or (isinstance(value, bool) and kind is not bool):
+            raise InputError(f"{what} {path}: {name!r} must be {_JSON_TYPES.get(kind, kind)}, "
+                             f"got {clip(repr(value), 60)}")
+    return record
+
+
 def differences(old: dict, new: dict, prefix: str = "") -> list[str]:
     """``key old -> new`` for every (nested, dotted) key whose value differs."""
     out = []
@@ -209,10 +240,11 @@ def differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 
 # ----------------------------------------------------------------------------- CSV
-def read_csv_rows(path: Path) -> list[dict[str, str]]:
+def read_csv_rows(path: Path, fields: tuple[str, ...] | None = None) -> list[dict[str, str]]:
     """The complete rows of a CSV file with a header; [] if it does not exist. A last line
     without its newline (a process killed while writing it) and rows with too few or too many
-    fields are left out."""
+    fields are left out. ``fields``: the header it must start with (InputError naming the file
+    otherwise)."""
     path = Path(path)
     if not path.exists():
         return []
@@ -220,7 +252,30 @@ def read_csv_rows(path: Path) -> list[dict[str, str]]:
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     rows = csv.DictReader(io.StringIO(text, newline=""))
+    if fields is not None and text and tuple(rows.fieldnames or ())[:len(fields)] != fields:
+        raise InputError(f"{path} is not an avmc log: its header is "
+                         f"{clip(','.join(rows.fieldnames or ()), 80)!r}, expected "
+                         f"{','.join(fields[:3])},...")
     return [r for r in rows if None not in r and all(v is not None for v in r.values())]
+
+
+def read_numeric_csv(path: Path, fields: tuple[str, ...] | None = None
+                     ) -> dict[str, np.ndarray] | None:
+    """The columns of a CSV log as float arrays (an empty field is NaN); None if it has no
+    row. A row that is not all finite numbers (a torn or foreign line) is left out."""
+    columns: dict[str, list[float]] = {}
+    for row in read_csv_rows(path, fields):
+        try:
+            values = {k: float(v) if v != "" else math.nan for k, v in row.items()}
+        except (TypeError, ValueError):
+            continue
+        if any(math.isinf(v) for v in values.values()):
+            continue
+        for k, v in values.items():
+            columns.setdefault(k, []).append(v)
+    if not columns:
+        return None
+    return {k: np.array(v) for k, v in columns.items()}
 
 
 def write_csv_rows(path: Path, fields, rows: list[dict]) -> None:
@@ -260,21 +315,7 @@ class CsvLog:
 
 def read_learning_curve(folder: Path) -> dict[str, np.ndarray] | None:
     """The columns of ``folder/curve.csv`` as float arrays; None if it has no row yet."""
-    rows = read_csv_rows(Path(folder) / "curve.csv")
-    columns: dict[str, list[float]] = {}
-    for row in rows:  # a row that is not all numbers (a torn or foreign line) is left out
-        try:
-            values = {k: float(v) if v not in ("", None) else math.nan for k, v in row.items()
-                      if k is not None}
-        except (TypeError, ValueError):
-            continue
-        if None in row or any(v is None for v in row.values()):  # too many or too few fields
-            continue
-        for k, v in values.items():
-            columns.setdefault(k, []).append(v)
-    if not columns:
-        return None
-    return {k: np.array(v) for k, v in columns.items()}
+    return read_numeric_csv(Path(folder) / "curve.csv", CURVE_FIELDS[:2])
 
 
 # ----------------------------------------------------------------------------- outputs

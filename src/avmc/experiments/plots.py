@@ -16,7 +16,7 @@ import numpy as np
 
 from avmc.envs.readings import reading_settings
 from avmc.errors import InputError
-from avmc.evaluation.records import read_json, read_learning_curve
+from avmc.evaluation.records import read_learning_curve, read_record
 from avmc.evaluation.stats import Summary, column_mean_ci
 from avmc.experiments.spec import CONFIGURATIONS, HEATMAP_CONFIGURATION, STAGES
 from avmc.rl.run import run_folders
@@ -76,8 +76,11 @@ def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarr
 
 
 def _label(folder: Path) -> str:
-    config = read_json(folder / "config.json", "run config")
-    return f"{config['algo']} {config['env']['configuration']}"
+    path = folder / "config.json"
+    config = read_record(path, "run config", required={"algo": str, "env": dict})
+    if not isinstance(configuration := config["env"].get("configuration"), str):
+        raise InputError(f"run config {path} names no node configuration (env.configuration)")
+    return f"{config['algo']} {configuration}"
 
 
 def _curve(folder: Path) -> dict[str, np.ndarray]:
@@ -120,14 +123,13 @@ def plot_learning_curves(runs: list[Path], out: Path, n_bins: int = 30) -> Path:
 
 
 def _updates(folder: Path) -> dict[str, np.ndarray]:
-    from avmc.evaluation.records import read_csv_rows
+    from avmc.evaluation.records import read_numeric_csv
 
-    rows = read_csv_rows(Path(folder) / "updates.csv")
-    if not rows:
+    columns = read_numeric_csv(Path(folder) / "updates.csv", ("timesteps",))
+    if columns is None:
         raise InputError(f"{Path(folder) / 'updates.csv'} has no update yet (a run made before "
                          f"avmc logged its actions?)")
-    return {k: np.array([float(r[k]) if r[k] not in ("", None) else np.nan for r in rows])
-            for k in rows[0]}
+    return columns
 
 
 def plot_actions(runs: list[Path], out: Path) -> Path:

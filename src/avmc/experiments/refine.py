@@ -34,7 +34,14 @@ import numpy as np
 from avmc.envs.reach import EnvConfig
 from avmc.errors import InputError
 from avmc.evaluation.evaluate import Evaluation, evaluate
-from avmc.evaluation.records import clip, differences, folder_lock, read_json, write_json
+from avmc.evaluation.records import (
+    clip,
+    differences,
+    folder_lock,
+    read_json,
+    read_record,
+    write_json,
+)
 from avmc.experiments.start import DEFAULT_START, START_MODES, StageStart
 from avmc.llm.advisors import Advisor, AdvisorCall
 from avmc.llm.feedback import Feedback, curve_checkpoints, evaluation_feedback
@@ -82,7 +89,7 @@ def _check_identity(out: Path, spec: dict) -> None:
     """Refuse a folder that holds a refinement made with other settings; record ours."""
     path = out / "refinement.json"
     if path.exists():
-        changed = differences(read_json(path, "refinement record"), spec)
+        changed = differences(read_record(path, "refinement record"), spec)
         if changed:
             raise InputError(f"{out} holds a refinement made with other settings "
                              f"({'; '.join(changed[:4])}); refine into another --out")
@@ -145,7 +152,9 @@ def _stage_one_config(out: Path, config: TrainConfig, guidance: Guidance, start:
         return config, None
     path = out / "start.json"
     if path.exists():
-        record = read_json(path, "shaped-optimum record")
+        record = read_record(path, "shaped-optimum record",
+                             required={"action": list, "gains": dict, "train_mean_return": float,
+                                       "trials": int})
     else:
         if _same_guidance(searched, guidance):
             record = searched

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avmc.evaluation.records import read_json, read_learning_curve
+from avmc.evaluation.records import read_learning_curve
 from avmc.experiments.jobs import job_dir
 from avmc.experiments.spec import METHODS, STAGES, EvalResult
 from avmc.rl.run import stage_folder
@@ -98,7 +98,9 @@ class Results:
                 part["timesteps"] = part["timesteps"] + offset
                 parts.append(part)
             if (folder / "status.json").exists():
-                offset += read_json(folder / "status.json", "run status")["num_timesteps"]
+                from avmc.rl.train import read_status
+
+                offset += read_status(folder / "status.json")["num_timesteps"]
         if not parts:
             return None
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

@@ -25,11 +25,13 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from avmc.control.configuration import CONFIGURATIONS
 from avmc.envs.config import EnvConfig
-from avmc.errors import InputError
+from avmc.errors import InputError, validation_message
 from avmc.evaluation.episode import Policy
-from avmc.evaluation.records import read_json
+from avmc.evaluation.records import read_record
 
 __all__ = ["MODEL_FILE", "TrainedRun", "algorithm_class", "policy_from_model", "run_folder",
            "run_folders", "seed_folder", "seed_folders", "stage_folder", "stage_folders",
@@ -226,7 +228,8 @@ class TrainedRun:
     def record(self) -> dict[str, Any]:
         """The training config as stored (JSON); empty for a bare zip."""
         path = self.config_path
-        return read_json(path, "run config") if path is not None else {}
+        return read_record(path, "run config", typed={"env": dict, "algo": str,
+                                                      "guidance": dict}) if path else {}
 
     @property
     def algo(self) -> str:
@@ -242,7 +245,11 @@ class TrainedRun:
         """The env settings the policy was trained in; for a bare zip, the defaults on the node
         configuration its action size implies."""
         if self.recorded:
-            return EnvConfig(**self.record.get("env", {}))
+            try:
+                return EnvConfig(**self.record.get("env", {}))
+            except ValidationError as err:
+                where = f"run config {self.config_path}"
+                raise InputError(validation_message(err, where)) from None
         shape = _saved_shape(self.model_path, "action_space")
         by_size = {EnvConfig(configuration=c).gain_box().action_dim: c for c in CONFIGURATIONS}
         configuration = by_size.get(shape[0]) if shape is not None and len(shape) == 1 else None
@@ -280,7 +287,13 @@ class TrainedRun:
         from avmc.llm.guidance import Guidance
 
         record = self.record.get("guidance")
-        return Guidance(**record) if record is not None else None
+        if record is None:
+            return None
+        try:
+            return Guidance(**record)
+        except ValidationError as err:
+            raise InputError(validation_message(err, f"run config {self.config_path}: guidance"))\
+                from None
 
     @property
     def stage(self) -> int:

@@ -37,13 +37,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch as th
+from pydantic import ValidationError
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from avmc.envs.reach import ReachEnv
-from avmc.errors import InputError
+from avmc.errors import InputError, validation_message
 from avmc.evaluation.evaluate import evaluate
 from avmc.evaluation.manifest import manifest
 from avmc.evaluation.metrics import SUCCESS_RADIUS_M
@@ -53,7 +54,7 @@ from avmc.evaluation.records import (
     differences,
     folder_lock,
     read_csv_rows,
-    read_json,
+    read_record,
     write_atomically,
     write_csv_rows,
     write_json,
@@ -65,7 +66,8 @@ from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE
 
-__all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "train_run"]
+__all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "read_status",
+           "train_run"]
 
 EVAL_FIELDS = ("timesteps", "return", "final_error_m", "success_rate", "peak_force_n",
                "decrease_rate")
@@ -384,14 +386,24 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
 # ----------------------------------------------------------------------------- run folders
 def _read_status(run_dir: Path) -> dict | None:
     path = run_dir / "status.json"
-    return read_json(path, "run status") if path.exists() else None
+    return read_status(path) if path.exists() else None
+
+
+def read_status(path: Path) -> dict:
+    """A run's status.json: its state and the steps it has trained (InputError naming the
+    file if it is no such record)."""
+    return read_record(path, "run status", required={"state": str, "num_timesteps": int},
+                       typed={"checkpoint": int})
 
 
 def load_run_config(run_dir: Path) -> TrainConfig:
     path = Path(run_dir) / "config.json"
     if not path.exists():
         raise InputError(f"{run_dir} is not a training run (no config.json)")
-    return TrainConfig(**read_json(path, "run config"))
+    try:
+        return TrainConfig(**read_record(path, "run config"))
+    except ValidationError as err:
+        raise InputError(validation_message(err, f"run config {path}")) from None
 
 
 def resume_configs(root: Path, overrides: dict, source: str | None
@@ -658,4 +670,4 @@ def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
 
 def _read_manifest(run_dir: Path) -> dict:
     path = run_dir / "manifest.json"
-    return read_json(path, "run manifest") if path.exists() else {}
+    return read_record(path, "run manifest") if path.exists() else {}
