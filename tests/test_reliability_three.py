@@ -157,3 +157,26 @@ def test_a_damaged_manifest_or_refinement_record_names_its_file(tmp_path):
     (tmp_path / "refinement.json").write_text("[]")
     with pytest.raises(InputError, match="refinement.json is not a record"):
         _check_identity(tmp_path, {"task": "t"})
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"1: 2\n", "a setting's name must be a word, got 1"),
+    (b"? [a, b]\n: 3\n", "got a list"),
+    (b"env:\n  1: 2\n", "got 1"),
+    (b"env: {configuration: E}\n? {a: 1}\n: 1\n", "got a table")])
+def test_a_yaml_key_that_is_no_name_is_one_line(tmp_path, capsys, content, message):
+    path = tmp_path / "c.yaml"
+    path.write_bytes(content)
+    assert main(["train", "--config-file", str(path), "--steps", "10",
+                 "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "c.yaml" in err and len(err.strip().splitlines()) == 1
+
+
+def test_an_empty_yaml_table_is_an_empty_table(tmp_path):
+    from avmc.rl.config import build_config, read_overrides
+
+    path = tmp_path / "c.yaml"
+    path.write_text("env:\nlyapunov:\nseed: 3\n")
+    assert read_overrides(path) == {"seed": 3}
+    assert build_config(read_overrides(path)).env == build_config({}).env

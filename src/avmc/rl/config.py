@@ -118,19 +118,27 @@ def read_overrides(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise InputError(f"config file {path} must hold a table of settings")
     for table in ("env", "lyapunov", "guidance"):
-        if table in data and data[table] is not None and not isinstance(data[table], dict):
+        if table in data and data[table] is None:  # YAML's `env:` with nothing under it
+            data = {k: v for k, v in data.items() if k != table}
+        if table in data and not isinstance(data[table], dict):
             raise InputError(f"config file {path}: {table} must be a table of settings "
                              f"(e.g. [{table}] in TOML), got {data[table]!r}")
     return data
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """YAML's safe loader, refusing a key given twice in one mapping (as TOML does)."""
+    """YAML's safe loader, refusing a key given twice in one mapping (as TOML does) and a key
+    that is not a name (``1: 2``, ``? [a, b]``: TOML's keys are always strings)."""
 
     def construct_mapping(self, node, deep=False):
         seen = set()
         for key_node, _ in node.value:
             key = self.construct_object(key_node, deep=deep)
+            if not isinstance(key, str):
+                got = {yaml.SequenceNode: "a list", yaml.MappingNode: "a table"}.get(
+                    type(key_node), repr(key)[:60])
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"a setting's name must be a word, got {got}", key_node.start_mark)
             if key in seen:
                 raise yaml.constructor.ConstructorError(
                     "while constructing a mapping", node.start_mark,
