@@ -323,3 +323,46 @@ def test_python_dash_m_avmc_and_dir_list_the_whole_api():
                           text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.startswith("avmc ")
     assert {"TrainConfig", "LyapunovPPO", "load_policy", "ReachEnv"} <= set(dir(avmc))
+
+
+@pytest.mark.slow(weight=12)
+def test_a_recurrent_ppo_is_evaluated_with_its_lstm_state(tmp_path, capsys):
+    """sb3-contrib's RecurrentPPO: the evaluation carries the LSTM state from step to step and
+    starts it afresh each episode, as a rollout of its own predict(obs, state, episode_start)
+    does (stateless calls would give other actions)."""
+    sb3_contrib = pytest.importorskip("sb3_contrib")
+    from avmc.envs.reach import ReachEnv
+    from avmc.evaluation.episode import run_episode
+    from avmc.rl.run import TrainedRun
+    from avmc.robot.scenario import sample_scenarios
+
+    env = ReachEnv(configuration="E", episode_steps=60)
+    model = sb3_contrib.RecurrentPPO("MlpLstmPolicy", env, n_steps=32, batch_size=32,
+                                     policy_kwargs={"lstm_hidden_size": 16}, seed=0,
+                                     device="cpu")
+    model.save(tmp_path / "rppo.zip")
+    policy = TrainedRun.open(tmp_path / "rppo.zip").policy()
+    scenario = sample_scenarios(1, 0, "eval", env.distribution)[0]
+    actions, state, start = [], None, np.ones(1, bool)
+    obs, _ = env.reset(options={"scenario": scenario})
+    stateless = []
+    for _ in range(20):
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        stateless.append(model.predict(obs, deterministic=True)[0])
+        actions.append(action)
+        start = np.zeros(1, bool)
+        obs, *_ = env.step(action)
+    recorded = []
+
+    def recording(obs):
+        recorded.append(policy(obs))
+        return recorded[-1]
+
+    recording.reset = policy.reset
+    for _ in range(2):  # twice: the second episode starts from a fresh state too
+        recorded.clear()
+        run_episode(env, recording, scenario)
+        assert np.allclose(recorded[:20], actions, atol=1e-6)
+    assert not np.allclose(stateless, actions, atol=1e-6)
+    assert main(["eval", "--controller", str(tmp_path / "rppo.zip"), "--nodes", "E",
+                 "--episodes", "1", "--out", str(tmp_path / "eval")]) == 0

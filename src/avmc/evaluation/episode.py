@@ -17,7 +17,9 @@ from avmc.robot.scenario import Scenario
 
 __all__ = ["REWARD_TERMS", "EpisodeTrace", "Policy", "run_episode"]
 
-Policy = Callable[[np.ndarray], np.ndarray]  # observation -> action in [-1, 1]^n
+# observation -> action in [-1, 1]^n. A policy with a memory (sb3-contrib's RecurrentPPO) also
+# has a ``reset()`` method, which :func:`run_episode` calls before each episode.
+Policy = Callable[[np.ndarray], np.ndarray]
 # the terms of eq. 9 an episode records, under both torque readings (envs/reward.py)
 REWARD_TERMS = RECORDED_TERMS
 
@@ -49,6 +51,8 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     must have ``render_mode="rgb_array"``).
     """
     obs, _ = env.reset(options={"scenario": scenario})
+    if (reset := getattr(policy, "reset", None)) is not None:
+        reset()  # a recurrent policy's memory starts afresh with the episode
     steps = -(-env.config.episode_steps // env.config.control_every)  # env steps
     error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
     terms = np.zeros((steps, len(REWARD_TERMS)))

@@ -96,8 +96,15 @@ def prior_action_bounds(guidance: Guidance | None, box: GainBox) -> tuple[np.nda
 
 
 def clip_to_priors(policy, low: np.ndarray, high: np.ndarray):
-    """A policy whose actions are clipped into the prior box."""
-    return lambda obs: np.clip(policy(obs), low, high)
+    """A policy whose actions are clipped into the prior box (and reset with ``policy``, if
+    it has a memory)."""
+
+    def clipped(obs: np.ndarray) -> np.ndarray:
+        return np.clip(policy(obs), low, high)
+
+    if hasattr(policy, "reset"):
+        clipped.reset = policy.reset
+    return clipped
 
 
 class ShapedReward(gym.Wrapper):

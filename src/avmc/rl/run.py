@@ -25,6 +25,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import ValidationError
 
 from avmc.control.configuration import CONFIGURATIONS
@@ -33,9 +34,9 @@ from avmc.errors import InputError, validation_message
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_record
 
-__all__ = ["MODEL_FILE", "TrainedRun", "algorithm_class", "policy_from_model", "run_folder",
-           "run_folders", "seed_folder", "seed_folders", "stage_folder", "stage_folders",
-           "stage_of"]
+__all__ = ["MODEL_FILE", "RecurrentPolicy", "TrainedRun", "algorithm_class", "policy_from_model",
+           "run_folder", "run_folders", "seed_folder", "seed_folders", "stage_folder",
+           "stage_folders", "stage_of"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
@@ -182,6 +183,8 @@ def policy_from_model(model, vec_normalize) -> Policy:
     ``predict`` for any other (rl/fused.py, :func:`deterministic_numpy_policy`)."""
     from avmc.rl.fused import deterministic_numpy_policy
 
+    if hasattr(model.policy, "lstm_actor"):  # sb3-contrib's RecurrentPPO: it has a memory
+        return RecurrentPolicy(model, vec_normalize)
     fast = deterministic_numpy_policy(model.policy)
 
     def act(obs):
@@ -193,6 +196,28 @@ def policy_from_model(model, vec_normalize) -> Policy:
         return action
 
     return act
+
+
+class RecurrentPolicy:
+    """A recurrent SB3 model (sb3-contrib's RecurrentPPO) as a :data:`Policy`: its LSTM state
+    is carried from step to step and started afresh by :meth:`reset` (each episode), as its
+    ``predict(obs, state, episode_start)`` expects."""
+
+    def __init__(self, model, vec_normalize=None) -> None:
+        self.model, self.vec_normalize = model, vec_normalize
+        self.reset()
+
+    def reset(self) -> None:
+        self.state, self.episode_start = None, np.ones(1, dtype=bool)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.vec_normalize is not None:
+            obs = self.vec_normalize.normalize_obs(obs)
+        action, self.state = self.model.predict(obs, state=self.state,
+                                                episode_start=self.episode_start,
+                                                deterministic=True)
+        self.episode_start = np.zeros(1, dtype=bool)
+        return action
 
 
 @dataclass(frozen=True)
