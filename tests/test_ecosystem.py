@@ -1,6 +1,7 @@
 """The env, the evaluator and the CLI as the Gymnasium / SB3 ecosystem expects them."""
 
 import copy
+import json
 import pickle
 import subprocess
 import sys
@@ -133,10 +134,20 @@ def test_a_users_sac_run_evaluates_through_the_cli_and_the_api(tmp_path, capsys)
     assert controller.described[0]["normalisation"].endswith("sac_vecnormalize.pkl")
     result = avmc.evaluate(controller.factories[0], controller.env, 2, 0, policy_needs_env=True)
     assert len(result.episodes) == 2
-    (tmp_path / "sac_vecnormalize.pkl").unlink()  # without it: evaluated, and said so
-    assert main(["eval", "--controller", str(tmp_path / "sac.zip"), "--episodes", "1",
-                 "--out", str(tmp_path / "eval2")]) == 0
-    assert "without observation normalisation" in capsys.readouterr().err
+    stats = (tmp_path / "sac_vecnormalize.pkl").rename(tmp_path / "elsewhere.pkl")
+    # without its statistics a bare zip is refused: it may have been trained on normalised
+    # observations, and would then be evaluated wrong without a word
+    eval2 = ["eval", "--controller", str(tmp_path / "sac.zip"), "--episodes", "1",
+             "--out", str(tmp_path / "eval2")]
+    assert main(eval2) == 2
+    err = capsys.readouterr().err
+    assert "--vecnormalize FILE" in err and len(err.strip().splitlines()) == 1
+    assert main([*eval2, "--vecnormalize", str(stats)]) == 0
+    record = json.loads((tmp_path / "eval2" / "metrics.json").read_text())
+    assert record["controllers"][0]["normalisation"] == str(stats)
+    assert main([*eval2, "--vecnormalize", "none", "--overwrite"]) == 0
+    assert main([*eval2, "--vecnormalize", str(tmp_path / "gone.pkl"), "--overwrite"]) == 2
+    assert "no such file" in capsys.readouterr().err
 
 
 def test_a_run_whose_normalisation_is_gone_is_refused(tmp_path, capsys):
@@ -364,5 +375,5 @@ def test_a_recurrent_ppo_is_evaluated_with_its_lstm_state(tmp_path, capsys):
         run_episode(env, recording, scenario)
         assert np.allclose(recorded[:20], actions, atol=1e-6)
     assert not np.allclose(stateless, actions, atol=1e-6)
-    assert main(["eval", "--controller", str(tmp_path / "rppo.zip"), "--nodes", "E",
+    assert main(["eval", "--controller", str(tmp_path / "rppo.zip"), "--vecnormalize", "none",
                  "--episodes", "1", "--out", str(tmp_path / "eval")]) == 0

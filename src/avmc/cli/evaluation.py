@@ -17,6 +17,7 @@ from avmc.cli.options import (
     llm_options,
     locked_out_dir,
     make_advisor,
+    normalisation_option,
     positive_int,
     run_options,
 )
@@ -210,6 +211,7 @@ def _add_evaluations(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a controller on held-out scenarios")
     env_options(p)
     p.add_argument("--controller", default="hand-tuned", help=CONTROLLER_HELP)
+    normalisation_option(p)
     p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an evaluation already in --out")
@@ -240,6 +242,7 @@ def _add_evaluations(sub) -> None:
     p = sub.add_parser("render", help="render one held-out episode to MP4/GIF/PNG")
     env_options(p)
     p.add_argument("--controller", default="hand-tuned", help=CONTROLLER_HELP)
+    normalisation_option(p)
     run_options(p, "FILE.mp4, FILE.gif or FILE.png")
     p.set_defaults(func=cmd_render)
 
@@ -259,6 +262,7 @@ def _add_checks(sub) -> None:
     p.add_argument("--controller", nargs="+", action="extend", default=None,
                    help="one or more: hand-tuned, best-fixed, a gain file or a run folder "
                         "(default: hand-tuned and best-fixed)")
+    normalisation_option(p)
     p.add_argument("--episodes", type=positive_int, default=20, help="held-out episodes")
     p.add_argument("--filters", nargs="+", default=["none", "tank"], help="none and/or tank")
     run_options(p, "output folder")

@@ -214,6 +214,12 @@ def env_choice(args: argparse.Namespace, reading: bool = True,
                      configuration=args.nodes if configuration else None)
 
 
+def normalisation_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vecnormalize", metavar="FILE|none", default=None,
+                   help="a trained policy's VecNormalize statistics (default: the file beside "
+                        "the model); none: it takes raw observations")
+
+
 def llm_options(p: argparse.ArgumentParser) -> None:
     from avmc.experiments.spec import DEFAULT_TASK
 
@@ -281,7 +287,7 @@ def controller(name: str, args: argparse.Namespace):
 
     if is_trained(name):
         inference_threads()
-    resolved = resolve_controller(name, env_choice(args))
+    resolved = resolve_controller(name, env_choice(args), getattr(args, "vecnormalize", None))
     for note in resolved.notes:
         print(f"avmc: note: {note}", file=sys.stderr)
     return resolved

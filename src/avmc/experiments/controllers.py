@@ -57,10 +57,12 @@ def is_trained(name: str) -> bool:
         path.is_dir() or path.suffix == ".zip")
 
 
-def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedController:
+def resolve_controller(name: str, choice: EnvChoice | None = None,
+                       normalisation: str | None = None) -> ResolvedController:
     """The controller called ``name`` in the env ``choice`` makes of the defaults (a baseline)
     or of a trained run's own settings; a trained run's configuration must match the chosen
-    one, if any."""
+    one, if any. ``normalisation``: a trained policy's VecNormalize file, or ``"none"``
+    (raw observations); a bare zip without one beside it is refused without it."""
     choice = choice or EnvChoice()
     if not name.strip():
         raise InputError("no controller named: give hand-tuned, best-fixed, a fixed-gain JSON "
@@ -72,7 +74,7 @@ def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedCo
     from avmc.rl.run import TrainedRun, unfinished_seeds
 
     factories, described, trained_env = [], [], None
-    runs = TrainedRun.open_all(Path(name))
+    runs = TrainedRun.open_all(Path(name), normalisation)
     unfinished = unfinished_seeds(Path(name))
     for run in runs:
         env = run.env
@@ -84,17 +86,18 @@ def resolve_controller(name: str, choice: EnvChoice | None = None) -> ResolvedCo
                              f"environments; evaluate them one by one")
         trained_env = env
         run.check_env(choice.apply(env))
+        statistics = run.normalisation_path
+        if statistics is None and not run.recorded and normalisation is None:
+            raise InputError(
+                f"{run.model_path} has no training config and no vecnormalize.pkl (or "
+                f"{run.model_path.stem}_vecnormalize.pkl) beside it: give --vecnormalize FILE "
+                f"(the statistics it was trained with) or --vecnormalize none (it was trained "
+                f"on raw observations)")
         policy = run.policy()
         factories.append(lambda _, p=policy: p)
-        normalisation = run.normalisation_path
         described.append({"controller": str(run.path), "algo": run.algo,
-                          "normalisation": None if normalisation is None else str(normalisation),
-                          "notes": [] if run.recorded or normalisation is not None else [
-                              f"{run.model_path} has no training config and no "
-                              f"vecnormalize.pkl (or {run.model_path.stem}_vecnormalize.pkl) "
-                              f"beside it: evaluated without observation normalisation, in the "
-                              f"default env of the node configuration its action size "
-                              f"implies ({env.configuration}) changed by the options given"]})
+                          "normalisation": None if statistics is None else str(statistics),
+                          "notes": []})
     if unfinished:
         described[0]["notes"].append(
             f"{name}: pooled {len(runs)} finished seed(s); not yet finished, left out: "

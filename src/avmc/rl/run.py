@@ -226,16 +226,24 @@ class TrainedRun:
 
     path: Path  # as given: the run folder or the model file
     model_path: Path
+    # the VecNormalize file to use instead of the one beside the model, or "none": the model
+    # takes raw observations (``avmc eval --vecnormalize``)
+    normalisation: str | None = None
 
     @classmethod
-    def open(cls, path: Path) -> TrainedRun:
-        """The run at ``path`` (a run folder or a model file); InputError if there is none."""
-        return cls(Path(path), _model_file(Path(path)))
+    def open(cls, path: Path, normalisation: str | None = None) -> TrainedRun:
+        """The run at ``path`` (a run folder or a model file); InputError if there is none.
+        ``normalisation``: a VecNormalize file to use instead of the one beside the model, or
+        ``"none"`` (raw observations)."""
+        if normalisation not in (None, "none") and not Path(normalisation).is_file():
+            raise InputError(f"--vecnormalize {normalisation}: no such file (give the "
+                             f"VecNormalize statistics the model was trained with, or none)")
+        return cls(Path(path), _model_file(Path(path)), normalisation)
 
     @classmethod
-    def open_all(cls, path: Path) -> list[TrainedRun]:
+    def open_all(cls, path: Path, normalisation: str | None = None) -> list[TrainedRun]:
         """``path`` as one run, or its seed-N runs."""
-        return [cls.open(p) for p in run_folders(Path(path))]
+        return [cls.open(p, normalisation) for p in run_folders(Path(path))]
 
     @property
     def folder(self) -> Path:
@@ -298,6 +306,8 @@ class TrainedRun:
     def normalisation_path(self) -> Path | None:
         """The VecNormalize file beside the model: vecnormalize.pkl (a run folder),
         vecnormalize_N.pkl (a checkpoint), or <model>_vecnormalize.pkl (a bare zip)."""
+        if self.normalisation is not None:
+            return None if self.normalisation == "none" else Path(self.normalisation)
         steps = self.model_path.stem.split("_")[-1]
         for candidate in (self.folder / NORMALISATION_FILE,
                           self.folder / f"vecnormalize_{steps}.pkl",
@@ -338,7 +348,8 @@ class TrainedRun:
                              f"({type(err).__name__}: {str(err)[:120]})") from None
         path = self.normalisation_path
         if path is None:
-            if self.recorded and self.record.get("normalize_observations", True):
+            if (self.normalisation is None and self.recorded
+                    and self.record.get("normalize_observations", True)):
                 raise InputError(f"{self.folder} was trained on normalised observations but "
                                  f"{NORMALISATION_FILE} is missing: its policy cannot be "
                                  f"evaluated without it")
