@@ -66,10 +66,14 @@ def test_gymnasiums_checker_passes_without_a_warning(configuration):
                 obs, _ = env.reset()
 
 
-def test_the_spec_and_the_metadata_say_the_horizon_and_the_frame_rate():
-    env = gym.make(avmc.ENV_ID)
-    assert env.spec.max_episode_steps == 600 == env.unwrapped.config.episode_steps
-    assert env.metadata["render_fps"] == 240
+@pytest.mark.parametrize("settings, horizon, fps", [({}, 600, 240),
+                                                    ({"control_every": 4}, 150, 60),
+                                                    ({"episode_steps": 900}, 900, 240)])
+def test_the_env_says_its_horizon_and_frame_rate_and_ends_there(settings, horizon, fps):
+    env = gym.make(avmc.ENV_ID, **settings)
+    assert env.spec.max_episode_steps is None  # no TimeLimit that could end it elsewhere
+    assert env.unwrapped.max_episode_steps == horizon
+    assert env.metadata["render_fps"] == fps
     env.reset(seed=0)
     steps = 0
     while True:
@@ -77,7 +81,7 @@ def test_the_spec_and_the_metadata_say_the_horizon_and_the_frame_rate():
         _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape, np.float32))
         if terminated or truncated:
             break
-    assert steps == 600 and truncated
+    assert steps == horizon and truncated
     held = gym.make(avmc.ENV_ID, control_every=4)
     assert held.metadata["render_fps"] == 60  # one frame per 1/60 s step
 
@@ -377,3 +381,18 @@ def test_a_recurrent_ppo_is_evaluated_with_its_lstm_state(tmp_path, capsys):
     assert not np.allclose(stateless, actions, atol=1e-6)
     assert main(["eval", "--controller", str(tmp_path / "rppo.zip"), "--vecnormalize", "none",
                  "--episodes", "1", "--out", str(tmp_path / "eval")]) == 0
+
+
+def test_the_command_lines_family_and_reading_are_keywords_of_gym_make():
+    from avmc.envs.config import EnvChoice
+
+    env = gym.make(avmc.ENV_ID, family="fragile", reading="literal", configuration="E",
+                   torque_limit="franka")
+    expected = EnvChoice(family="fragile", reading="literal", configuration="E",
+                         settings={"torque_limit": "franka"}).apply()
+    assert env.unwrapped.config == expected != ReachEnv().config
+    assert copy.deepcopy(env.unwrapped).config == expected
+    assert gym.make(avmc.ENV_ID, reading="literal").unwrapped.config == EnvChoice(
+        reading="literal").apply()
+    with pytest.raises(avmc.InputError, match="unknown task family"):
+        gym.make(avmc.ENV_ID, family="sturdy")

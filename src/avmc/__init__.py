@@ -78,8 +78,8 @@ def __dir__() -> list[str]:
 
 
 if ENV_ID not in registry:
-    # max_episode_steps: the default episode (600 steps of 1/240 s); gym.make's TimeLimit then
-    # ends it where the env does; with a longer episode_steps pass max_episode_steps too. The
-    # env itself refuses step() before reset(), so the order-enforcing wrapper is redundant.
-    register(id=ENV_ID, entry_point="avmc.envs.reach:ReachEnv", max_episode_steps=600,
-             order_enforce=False)
+    # No max_episode_steps: the env truncates its own episodes where its settings say
+    # (ReachEnv.max_episode_steps: episode_steps / control_every env steps), which a fixed
+    # TimeLimit would contradict for any other episode_steps or control_every. The env itself
+    # refuses step() before reset(), so the order-enforcing wrapper is redundant.
+    register(id=ENV_ID, entry_point="avmc.envs.reach:ReachEnv", order_enforce=False)

@@ -74,7 +74,7 @@ from avmc.control.gains import VMCGains
 from avmc.control.passivity import EnergyTank
 from avmc.control.references import NodeReferences
 from avmc.control.vmc import NodeKinematics, VirtualModelController, closed_loop_energy
-from avmc.envs.config import Disturbances, EnvConfig
+from avmc.envs.config import Disturbances, EnvChoice, EnvConfig
 from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
 from avmc.envs.reward import HELD_SUMS, ZERO_TERMS, reach_reward
 from avmc.errors import InputError, validation_message
@@ -134,10 +134,17 @@ class ReachEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, config: EnvConfig | None = None,
                  **settings: Any) -> None:
-        """An env with ``config``, or with the settings given by name (``gymnasium.make``)."""
+        """An env with ``config``, or with the settings given by name (``gymnasium.make``):
+        any EnvConfig field, and the command line's ``family`` and ``reading`` (applied first,
+        the other settings over them, as envs/config.py's EnvChoice does)."""
         if config is not None and settings:
             raise TypeError("pass an EnvConfig or settings by name, not both")
         try:
+            if config is None and ("family" in settings or "reading" in settings):
+                settings = dict(settings)
+                config = EnvChoice(family=settings.pop("family", None),
+                                   reading=settings.pop("reading", None), settings=settings,
+                                   configuration=settings.pop("configuration", None)).apply()
             self.config = config if config is not None else EnvConfig(**settings)
         except ValidationError as err:
             raise InputError(validation_message(err, "env settings")) from None
@@ -453,6 +460,12 @@ class ReachEnv(gym.Env):
     def elapsed_steps(self) -> int:
         """Physics steps since the reset."""
         return self._steps
+
+    @property
+    def max_episode_steps(self) -> int:
+        """The env steps of a whole episode: ``episode_steps`` physics steps held
+        ``control_every`` at a time (the env truncates there itself)."""
+        return -(-self.config.episode_steps // self.config.control_every)
 
     @property
     def step_s(self) -> float:

@@ -53,7 +53,7 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     obs, _ = env.reset(options={"scenario": scenario})
     if (reset := getattr(policy, "reset", None)) is not None:
         reset()  # a recurrent policy's memory starts afresh with the episode
-    steps = -(-env.config.episode_steps // env.config.control_every)  # env steps
+    steps = env.max_episode_steps
     error, force, reward = np.full(steps, np.nan), np.zeros(steps), np.zeros(steps)
     terms = np.zeros((steps, len(REWARD_TERMS)))
     gains = np.full((steps, env.gain_box.action_dim), np.nan)
