@@ -49,6 +49,11 @@ def test_tune_baseline_then_eval_its_file(tmp_path):
     # gains tuned for E do not fit 4-6-E
     assert main(["eval", "--controller", str(tmp_path / "best_fixed.json"), "--config", "4-6-E",
                  "--episodes", "1", "--out", str(tmp_path / "ev2")]) == 2
+    # without --nodes the file's own configuration is taken, as a bare zip's is
+    assert main(["eval", "--controller", str(tmp_path / "best_fixed.json"), "--episodes", "1",
+                 "--out", str(tmp_path / "ev3")]) == 0
+    assert json.loads((tmp_path / "ev3" / "metrics.json").read_text())["env_config"][
+        "configuration"] == "E"
 
 
 def test_hand_written_gains_file(tmp_path):

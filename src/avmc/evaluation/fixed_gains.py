@@ -38,6 +38,7 @@ __all__ = [
     "constant_policy",
     "fixed_gain_action",
     "fixed_gain_factory",
+    "gain_file_configuration",
     "hand_tuned_action",
     "load_fixed_gains",
     "shipped_best_fixed_digest",
@@ -105,6 +106,14 @@ def load_fixed_gains(path: Path | None, configuration: str, reading: str = DEFAU
         raise InputError(f"{path} holds gains for {record['configuration']!r}, "
                          f"not for {configuration!r}")
     return record
+
+
+def gain_file_configuration(path: Path) -> str | None:
+    """The node configuration a gain file says it holds gains for (None if it names none: it
+    is then refused, naming what it lacks, when it is loaded)."""
+    record = read_json(Path(path), "gain file")
+    configuration = record.get("configuration") if isinstance(record, dict) else None
+    return configuration if isinstance(configuration, str) else None
 
 
 def fixed_gain_action(record: dict, box: GainBox, name: str = "gain file") -> np.ndarray:

@@ -10,14 +10,18 @@ those, in the order envs/config.py writes down.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from avmc.envs.config import EnvChoice, EnvConfig
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
 from avmc.evaluation.episode import Policy
-from avmc.evaluation.fixed_gains import FIXED_CONTROLLERS, fixed_gain_factory
+from avmc.evaluation.fixed_gains import (
+    FIXED_CONTROLLERS,
+    fixed_gain_factory,
+    gain_file_configuration,
+)
 
 __all__ = ["ResolvedController", "is_trained", "resolve_controller"]
 
@@ -68,6 +72,8 @@ def resolve_controller(name: str, choice: EnvChoice | None = None,
         raise InputError("no controller named: give hand-tuned, best-fixed, a fixed-gain JSON "
                          "file or a training run folder / model .zip")
     if not is_trained(name):
+        if choice.configuration is None and name not in FIXED_CONTROLLERS and Path(name).is_file():
+            choice = replace(choice, configuration=gain_file_configuration(Path(name)))
         env = choice.apply()
         factory, described = fixed_gain_factory(name, env)
         return ResolvedController(name, [factory], [described], env)
