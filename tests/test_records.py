@@ -117,3 +117,17 @@ def test_welch_needs_two_values_each():
     assert np.isnan(welch([1.0], [1.0, 2.0])[1])
     t, p = welch([1.0, 1.1, 0.9, 1.0], [2.0, 2.1, 1.9, 2.0])
     assert t < 0 and p < 1e-3
+
+
+def test_the_manifest_records_every_learner_library_installed():
+    from importlib import metadata
+
+    from avmc.evaluation.manifest import manifest
+
+    versions = manifest(0, 1.0)["versions"]
+    for name in ("stable-baselines3", "sb3-contrib", "jax", "optax", "torch"):
+        try:
+            installed = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+        assert versions[name] == installed

@@ -11,8 +11,11 @@ from pathlib import Path
 
 __all__ = ["git_commit", "manifest", "package_versions", "PACKAGES"]
 
+# every package a result can depend on: the simulator, the learners (SB3 and sb3-contrib's
+# algorithms, the fused learner's JAX), the searches, the advisor's client and encoder
 PACKAGES = ("avmc", "mujoco", "numpy", "numba", "gymnasium", "scipy", "optuna",
-            "stable-baselines3", "torch")
+            "stable-baselines3", "sb3-contrib", "torch", "jax", "jaxlib", "optax", "openai",
+            "sentence-transformers")
 
 
 def package_versions() -> dict[str, str]:
