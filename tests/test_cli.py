@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from avmc.cli import main
+from avmc.envs.config import EnvConfig
+from avmc.envs.families import family_settings
 
 KEYS = ("final_error_m", "reach_time_s", "success_rate", "peak_force_n", "mean_force_n",
         "contact_fraction", "return", "torque_rms_nm")
@@ -113,3 +115,19 @@ def test_bad_controller_files(tmp_path, capsys, content, message):
     assert main(["eval", "--controller", str(path), "--config", config, "--episodes", "1",
                  "--out", str(tmp_path / "o")]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_sweep_takes_the_env_options_it_does_not_sweep(tmp_path, monkeypatch):
+    import avmc.experiments.sweeps as sweeps
+
+    seen = []
+    real = sweeps.fixed_gain_sweep
+    monkeypatch.setattr(sweeps, "fixed_gain_sweep",
+                        lambda reading, episodes, env=None: seen.append(env) or real(
+                            reading, episodes, env))
+    assert main(["sweep", "--reading", "literal", "--episodes", "1", "--torque-limit", "franka",
+                 "--safety-filter", "tank", "--family", "fragile", "--out", str(tmp_path)]) == 0
+    env = seen[0]
+    assert (env.torque_limit, env.safety_filter, env.obstacle_cost_range) == (
+        "franka", "tank", EnvConfig(**family_settings("fragile")).obstacle_cost_range)
+    assert main(["sweep", "--nodes", "E", "--out", str(tmp_path)]) == 2  # it sweeps them

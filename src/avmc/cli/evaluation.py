@@ -185,11 +185,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if unknown or not names:
         raise UsageError(f"--reading: unknown reading {unknown[0] if unknown else ''!r}; "
                          f"allowed: all, {', '.join(READINGS)}")
-    with locked_out_dir(args.out) as out:
+    env = env_choice(args, reading=False, configuration=False).apply()  # each cell's reading
+    with locked_out_dir(args.out) as out:                              # and nodes over it
         start = time.perf_counter()
         sweeps = {}
         for name in names:
-            sweeps[name] = fixed_gain_sweep(name, args.episodes)
+            sweeps[name] = fixed_gain_sweep(name, args.episodes, env)
             write_json(out / f"sweep-{name}.json", sweeps[name].model_dump())
             print(f"{name}: swept ({time.perf_counter() - start:.0f} s)")
         path = write_text(out / "mechanism.md", "\n".join(sweep_table(sweeps)) + "\n")
@@ -286,6 +287,7 @@ def _add_checks(sub) -> None:
                                      "reading")
     p.add_argument("--reading", nargs="+", default=["all"],
                    help=f"one or more of {', '.join(READINGS)}, or all (default)")
+    env_options(p, swept=True)
     p.add_argument("--episodes", type=positive_int, default=10, help="held-out episodes per cell")
     run_options(p, "output folder (sweep-<reading>.json, mechanism.md)", with_seed=False)
     p.set_defaults(func=cmd_sweep)

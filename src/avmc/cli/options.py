@@ -173,19 +173,23 @@ def nodes_option(p: argparse.ArgumentParser, default: str | None = None) -> None
                    help=argparse.SUPPRESS)
 
 
-def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None) -> None:
-    """The environment: node configuration, readings, torque limit, passivity filter."""
+def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None,
+                swept: bool = False) -> None:
+    """The environment: node configuration, readings, torque limit, passivity filter.
+    ``swept``: a command that sweeps the configurations and readings itself (``avmc sweep``)
+    takes the rest only."""
     default = {name: field.default for name, field in EnvConfig.model_fields.items()}
-    nodes_option(p, nodes_default)
-    p.add_argument("--reading", choices=tuple(READINGS), default=None,
-                   help=f"the reading of the paper's text (docs/design-choices.md; default: a "
-                        f"trained run's own, else {DEFAULT_READING}): where links 4 and 6 are "
-                        f"pulled and which torque eq. 9 charges")
-    p.add_argument("--node-reference", choices=NODE_REFERENCES, default=None,
-                   help="where links 4 and 6 are pulled (overrides the reading's)")
-    p.add_argument("--torque-term", choices=("total", "task"), default=None,
-                   help="the torque eq. 9 charges: total (with gravity) or task (overrides "
-                        "the reading's)")
+    if not swept:
+        nodes_option(p, nodes_default)
+        p.add_argument("--reading", choices=tuple(READINGS), default=None,
+                       help=f"the reading of the paper's text (docs/design-choices.md; default: "
+                            f"a trained run's own, else {DEFAULT_READING}): where links 4 and 6 "
+                            f"are pulled and which torque eq. 9 charges")
+        p.add_argument("--node-reference", choices=NODE_REFERENCES, default=None,
+                       help="where links 4 and 6 are pulled (overrides the reading's)")
+        p.add_argument("--torque-term", choices=("total", "task"), default=None,
+                       help="the torque eq. 9 charges: total (with gravity) or task (overrides "
+                            "the reading's)")
     p.add_argument("--torque-limit", choices=("paper", "franka"), default=None,
                    help=f"torque limits (default: a trained run's own, else "
                         f"{default['torque_limit']})")
