@@ -3,6 +3,7 @@
 import copy
 import json
 import pickle
+import re
 import subprocess
 import sys
 import warnings
@@ -322,7 +323,9 @@ def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
                               timeout=120)
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1, (argv, done.stderr)
-        assert "pip install 'avmc[" in lines[0], (argv, lines)
+        assert re.fullmatch(r"avmc: error: this needs (the '\w+' extra|the extras '\w+'(, '\w+')+)"
+                            r" \(no module named '\w+'(, '\w+')*\): pip install 'avmc\[[\w,]+\]'",
+                            lines[0]), (argv, lines)  # one wording, whichever command
         assert time.monotonic() - start < 60
     assert not (out / "study").exists()
     # the API's lazy names say the extra too

@@ -37,15 +37,31 @@ def validation_message(err: ValidationError, what: str) -> str:
     return f"invalid {what}: " + "; ".join(problems)
 
 
+def extra_line(extras: dict[str, str]) -> str:
+    """The one wording of a missing extra: ``extras`` maps each extra to a module of it that
+    is not installed."""
+    names = list(extras)
+    which = (f"the '{names[0]}' extra" if len(names) == 1
+             else "the extras " + ", ".join(f"'{n}'" for n in names))
+    modules = ", ".join(repr(m) for m in extras.values())
+    return f"this needs {which} (no module named {modules}): pip install 'avmc[{','.join(names)}]'"
+
+
 def missing_extra(err: ImportError) -> str | None:
     """One line naming the extra that brings the module an ImportError misses, or None if the
     module is none of the extras'."""
     name = (getattr(err, "name", None) or "").split(".")[0]
     for extra, modules in EXTRAS.items():
         if name in modules:
-            return (f"this needs the '{extra}' extra (no module named {name!r}): "
-                    f"pip install 'avmc[{extra}]'")
+            return extra_line({extra: name})
     return None
+
+
+def needs_extra(err: ImportError) -> Exception:
+    """The InputError naming the extra that brings the module ``err`` misses (``err`` itself
+    if it is none of the extras')."""
+    message = missing_extra(err)
+    return InputError(message) if message else err
 
 
 def require_extras(*extras: str) -> None:
@@ -53,12 +69,10 @@ def require_extras(*extras: str) -> None:
     work starts."""
     from importlib.util import find_spec
 
-    missing = []
+    missing = {}
     for extra in extras:
         absent = [m for m in EXTRAS[extra] if m != "moviepy" and find_spec(m) is None]
         if absent:
-            missing.append(f"'{extra}' (no module named {absent[0]!r})")
+            missing[extra] = absent[0]
     if missing:
-        names = ",".join(e.split("'")[1] for e in missing)
-        what = "the extra" if len(missing) == 1 else "the extras"
-        raise InputError(f"this needs {what} {', '.join(missing)}: pip install 'avmc[{names}]'")
+        raise InputError(extra_line(missing))

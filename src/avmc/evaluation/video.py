@@ -11,7 +11,7 @@ import numpy as np
 
 from avmc.envs.config import EnvConfig
 from avmc.envs.reach import ReachEnv
-from avmc.errors import InputError
+from avmc.errors import InputError, needs_extra
 from avmc.evaluation.episode import Policy, run_episode
 from avmc.robot.scenario import Scenario, sample_scenarios
 
@@ -47,9 +47,8 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = VIDEO_FPS) -> P
     """Write frames as MP4 (ffmpeg) or GIF, or the last frame as PNG, by the file suffix."""
     try:
         import imageio.v2 as imageio
-    except ImportError:  # pragma: no cover - an install without the extra
-        raise InputError("writing videos needs the 'video' extra: pip install 'avmc[video]'") \
-            from None
+    except ImportError as err:  # pragma: no cover - an install without the extra
+        raise needs_extra(err) from None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".gif":

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from avmc.envs.readings import reading_settings
-from avmc.errors import InputError
+from avmc.errors import InputError, needs_extra
 from avmc.evaluation.records import read_learning_curve, read_record
 from avmc.evaluation.stats import Summary, column_mean_ci
 from avmc.experiments.spec import CONFIGURATIONS, HEATMAP_CONFIGURATION, STAGES
@@ -42,8 +42,8 @@ def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.5, 4.0), **kwargs):
     """(Figure, axes array of shape (nrows, ncols)) without pyplot."""
     try:
         from matplotlib.figure import Figure
-    except ImportError:  # pragma: no cover - an install without the extra
-        raise InputError("figures need the 'plot' extra: pip install 'avmc[plot]'") from None
+    except ImportError as err:  # pragma: no cover - an install without the extra
+        raise needs_extra(err) from None
     fig = Figure(figsize=figsize)
     axes = fig.subplots(nrows, ncols, squeeze=False, **kwargs)
     return fig, axes

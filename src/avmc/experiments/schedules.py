@@ -37,7 +37,7 @@ import numpy as np
 from avmc.envs.config import EnvConfig
 from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
-from avmc.errors import InputError
+from avmc.errors import InputError, needs_extra
 from avmc.evaluation.fixed_gains import hand_tuned_action
 from avmc.experiments.tuning import mean_return, progress
 from avmc.robot.scenario import sample_scenarios
@@ -120,8 +120,8 @@ def tune_gain_law(law: str, env: EnvConfig, trials: int, seed: int = 0,
     simpler one ended and can only do better on the training scenarios."""
     try:
         import optuna
-    except ImportError:  # pragma: no cover - an install without the extra
-        raise InputError("tuning needs the 'tune' extra: pip install 'avmc[tune]'") from None
+    except ImportError as err:  # pragma: no cover - an install without the extra
+        raise needs_extra(err) from None
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     settings = law_env(law, env)

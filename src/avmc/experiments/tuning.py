@@ -16,7 +16,7 @@ import numpy as np
 
 from avmc.envs.config import EnvConfig
 from avmc.envs.reach import ReachEnv
-from avmc.errors import InputError
+from avmc.errors import needs_extra
 from avmc.evaluation.episode import Policy, run_episode
 from avmc.evaluation.fixed_gains import constant_policy, hand_tuned_action
 from avmc.llm.guidance import Guidance
@@ -66,8 +66,8 @@ def tune_fixed_gains(
     the search's history."""
     try:
         import optuna
-    except ImportError:  # pragma: no cover - an install without the extra
-        raise InputError("tuning needs the 'tune' extra: pip install 'avmc[tune]'") from None
+    except ImportError as err:  # pragma: no cover - an install without the extra
+        raise needs_extra(err) from None
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     config = env.configuration
