@@ -96,13 +96,15 @@ def test_refinements_that_share_a_text_and_a_scene_search_their_start_once():
     jobs = {j.id: j for j in study.jobs()}
     refined = [j for j in jobs.values() if isinstance(j, TrainJob) and METHODS[j.method][1]]
     searched = [j for j in refined if j.start_search is not None]
-    assert {j.family for j in refined if j.start_search is None} == {"fragile"}
+    assert searched == refined
     for job in searched:
         optimum = jobs[job.start_search]
         assert isinstance(optimum, OptimumJob) and job.start_search in job.needs
         assert (optimum.task, optimum.configuration) == (job.advisor["task"], job.configuration)
         assert (optimum.trials, optimum.episodes_per_trial) == job.stage_start[1:]
         assert optimum.env == job.env and optimum.advisor == job.advisor
+        assert (optimum.family, optimum.start_from) == (job.family, job.start_from)
+        assert OptimumJob.of_id(optimum.id).id == optimum.id
     searches = {j.start_search for j in searched}
     assert len(searches) <= len(searched) / 2  # each seed and refined method searched its own
     for configuration in ("E", "4-6-E"):  # the OptimumJob's start is refine's own

@@ -37,15 +37,17 @@ def mean_stiffness_e(evaluation: Evaluation, n_nodes: int) -> list[float]:
 
 
 def diagnose_guidance(guidance: Guidance, env: EnvConfig, trials: int, episodes_per_trial: int,
-                      episodes: int, search_seed: int = 1, eval_seed: int = 0, log=None) -> dict:
-    """eq. 9's best-fixed gains and the shaped optimum of ``guidance``, each evaluated on
-    ``episodes`` held-out scenarios: gains, per-episode metrics and returns under both rewards
-    (``log``: the search's progress)."""
+                      episodes: int, search_seed: int = 1, eval_seed: int = 0, log=None,
+                      best_fixed: np.ndarray | None = None) -> dict:
+    """eq. 9's best-fixed gains and the shaped optimum of ``guidance``, searched from them,
+    each evaluated on ``episodes`` held-out scenarios: gains, per-episode metrics and returns
+    under both rewards (``log``: the search's progress). ``best_fixed``: eq. 9's best constant
+    action where the shipped one is not (another task family's, tuned)."""
     from avmc.experiments.tuning import tune_fixed_gains
 
     box = env.gain_box()
-    best = fixed_gain_action(load_fixed_gains(None, env.configuration,
-                                              env.reading), box, "best-fixed")
+    best = best_fixed if best_fixed is not None else fixed_gain_action(
+        load_fixed_gains(None, env.configuration, env.reading), box, "best-fixed")
     search = tune_fixed_gains(env, trials, search_seed, episodes_per_trial, guidance=guidance,
                               start=best, log=log)
     record: dict = {"guidance": guidance.model_dump(mode="json"), "search": {

@@ -176,25 +176,37 @@ class OptimumJob(Job):
     episodes: int  # held-out
     env: EnvJSON = field(default_factory=dict)
     advisor: dict | None = None
+    family: str = "paper"  # the task family (FAMILIES); its env settings are in ``env``
+    start_from: str | None = None  # a ScheduleJob: the family's best constant gains (eq. 9)
 
     @property
     def id(self) -> str:
-        return f"optimum/{self.name}/{self.configuration}"
+        family = "" if self.family == "paper" else f"{self.family}/"
+        return f"optimum/{family}{self.name}/{self.configuration}"
 
     @classmethod
     def of_id(cls, job_id: str) -> OptimumJob:
         """A stand-in with the id only, to read a finished job's result by its id."""
-        _, name, configuration = job_id.split("/")
-        return cls(name, "", configuration, 0, 0, 0)
+        *family, name, configuration = job_id.split("/")[1:]
+        return cls(name, "", configuration, 0, 0, 0, family=family[0] if family else "paper")
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.start_from,) if self.start_from else ()
 
     def run(self, folder: Path, root: Path) -> OptimumResult:
         from avmc.experiments.optimum import diagnose_guidance
 
         env = EnvConfig(**{**self.env, "configuration": self.configuration})
+        best_fixed = None
+        if self.start_from is not None:
+            tuned = read_result(root, ScheduleJob.of_id(self.start_from))
+            best_fixed = np.array([c[0] for c in tuned.coefficients])
         call = study_advisor(self.advisor or {}, env).advise(self.task, None, 1)
         call.save(folder / "advisor.json")
         record = diagnose_guidance(call.parsed(), env, self.trials, self.episodes_per_trial,
-                                   self.episodes, search_seed=EVAL_SEED + 1, eval_seed=EVAL_SEED)
+                                   self.episodes, search_seed=EVAL_SEED + 1, eval_seed=EVAL_SEED,
+                                   best_fixed=best_fixed)
         return OptimumResult(**record)
 
 
@@ -545,6 +557,8 @@ class Study:
         jobs += self.sweeps()
         jobs += self.schedules()
         for family in FAMILIES:
+            if FAMILIES[family].train and any(METHODS[m][1] for m in FAMILY_METHODS):
+                jobs.append(self.family_optimum(family))
             for method in FAMILY_METHODS:
                 for seed in self.scale.seeds:
                     if FAMILIES[family].train:
@@ -569,9 +583,18 @@ class Study:
     def family_train(self, family: str, method: str, seed: int) -> TrainJob:
         """A policy trained in a task family, starting at its tuned constant gains."""
         f = FAMILIES[family]
-        job = self.train(method, f.configuration, seed)  # a refinement searches its own start:
-        return replace(job, env={**job.env, **f.env}, family=family,  # another scene and start
-                       start_from=self.schedule(family, "constant").id, start_search=None)
+        job = self.train(method, f.configuration, seed)
+        return replace(job, env={**job.env, **f.env}, family=family,
+                       start_from=self.schedule(family, "constant").id,
+                       start_search=(self.family_optimum(family).id if job.start_search
+                                     else None))
+
+    def family_optimum(self, family: str) -> OptimumJob:
+        """The study task's shaped optimum in a task family, searched from the family's tuned
+        constant gains (the Stage 1 start of its refined trainings)."""
+        f, job = FAMILIES[family], self.optimum("task", FAMILIES[family].configuration)
+        return replace(job, env={**job.env, **f.env}, family=family,
+                       start_from=self.schedule(family, "constant").id)
 
     def family_evaluation(self, family: str, method: str, seed: int) -> EvalJob:
         train = self.family_train(family, method, seed)
