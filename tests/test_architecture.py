@@ -192,3 +192,13 @@ def test_a_trained_runs_layout_is_spelled_in_rl_run_only():
              if p != PACKAGE / "rl" / "run.py" for m in pattern.finditer(p.read_text())]
     # the advisor's record of a stage (llm/stage-N.json) is not a run folder
     assert found == ['experiments/refine.py: f"stage-{']
+
+
+def test_the_docs_say_what_the_code_does_now():
+    """History goes to CHANGELOG.md: docs/advisor.md stays a reference of the shipped reader
+    (at most 350 lines, its score on the split no model was trained on), not the story of
+    the rounds before it."""
+    doc = (ROOT / "docs" / "advisor.md").read_text()
+    assert len(doc.splitlines()) <= 350
+    assert "**`test17`**" in doc and "### History" not in doc
+    assert "Before this changelog" in (ROOT / "CHANGELOG.md").read_text()

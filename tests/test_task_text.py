@@ -225,8 +225,8 @@ OVER_READ = {"test9": 1, "test11": 1}
                                    "test10", "test11", "test12", "test13", "test14",
                                    "test15", "test16", "test17"])
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
-    """The table of docs/advisor.md: every text of the outside-style splits that states a
-    threshold with a unit is read into it; the issue's goal is 95 %."""
+    """docs/advisor.md's numbers (each split's first read: CHANGELOG.md): every text of the
+    outside-style splits that states a threshold with a unit is read into it; the goal is 95 %."""
     from avmc.llm.corpus import load
 
     scores = threshold_scores(load(split))
