@@ -202,3 +202,16 @@ def test_the_docs_say_what_the_code_does_now():
     assert len(doc.splitlines()) <= 350
     assert "**`test17`**" in doc and "### History" not in doc
     assert "Before this changelog" in (ROOT / "CHANGELOG.md").read_text()
+
+
+def test_the_package_ships_what_it_reads_and_no_evaluation_split():
+    from importlib import resources
+
+    from avmc.llm.corpus import HANDWRITTEN, OUTSIDE, TEST
+
+    shipped = resources.files("avmc.llm.corpus")
+    for name in [n for pair in (*HANDWRITTEN, TEST) for n in pair] + ["clauses"]:
+        assert shipped.joinpath(f"{name}.jsonl").is_file(), name  # avmc train-reader reads it
+    for name in (*OUTSIDE, "test15", "test15_pairs", "test16", "test16_pairs"):
+        assert not shipped.joinpath(f"{name}.jsonl").is_file(), name
+        assert (ROOT / "tests" / "data" / "reader" / f"{name}.jsonl").is_file(), name

@@ -26,6 +26,7 @@ from avmc.llm.guidance import (
 from avmc.llm.reader import load_reader
 from avmc.llm.shaping import ShapedReward, gain_limits, predicates
 from avmc.robot.scenario import sample_scenarios
+from tests.reader_splits import load_split
 
 LIMITS = {"stiffness_n_per_m": (20.0, 1500.0), "damping_n_s_per_m": (2.0, 120.0)}
 KEY = "sk-test-7f3a9c-DO-NOT-WRITE"
@@ -735,11 +736,10 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
         PRIORITIES,
         clause_corpus,
         handwritten_training,
-        load,
         training_corpus,
     )
 
-    texts, pairs = load(OUTSIDE[0]), load(OUTSIDE[1])
+    texts, pairs = load_split(OUTSIDE[0]), load_split(OUTSIDE[1])
     assert len(texts) >= 100 and len(pairs) >= 20
     assert {t["label"] for t in texts} == set(PRIORITIES)
     assert len({t["text"] for t in texts}) == len(texts)
@@ -754,10 +754,10 @@ def test_the_reader_on_the_outside_split_it_never_saw():
     lambda on the label for 0.924 of the texts and every pair (the issue's goals, 0.90 and
     0.95), 1 of 105 unsure, three safety texts in 35 read as speed-first. The margins allow
     another machine's arithmetic to move a text or two (and a pair)."""
-    from avmc.llm.corpus import OUTSIDE, load
+    from avmc.llm.corpus import OUTSIDE
     from avmc.llm.reader import reader_scores
 
-    scores = reader_scores(load_reader(), load(OUTSIDE[0]), load(OUTSIDE[1]))
+    scores = reader_scores(load_reader(), load_split(OUTSIDE[0]), load_split(OUTSIDE[1]))
     assert scores["largest_lambda_on_label"] >= 0.90
     assert scores["pairs_safety_ratio_higher"] >= 0.95
     assert sum(row["unsure"] for row in scores["confusion"].values()) <= 10  # <= 10 %
@@ -775,10 +775,9 @@ EARLIER_OUTSIDE = {"test15": (0.90, 0.90), "test16": (0.90, 0.85)}
 def test_the_reader_on_the_splits_earlier_readers_read(split):
     """No earlier split below 0.90 (the issue's goal): test15 and test16, read once by the
     reader of their day, never trained on (the whole-text weight was looked at on them)."""
-    from avmc.llm.corpus import load
     from avmc.llm.reader import reader_scores
 
-    scores = reader_scores(load_reader(), load(split), load(f"{split}_pairs"))
+    scores = reader_scores(load_reader(), load_split(split), load_split(f"{split}_pairs"))
     text_bar, pair_bar = EARLIER_OUTSIDE[split]
     assert scores["largest_lambda_on_label"] >= text_bar
     assert scores["pairs_safety_ratio_higher"] >= pair_bar

@@ -11,6 +11,7 @@ from avmc.llm.advisors import OfflineAdvisor, build_messages
 from avmc.llm.discourse import WEIGHTS, clauses, weigh
 from avmc.llm.quantities import stated_thresholds, strictest, threshold_scores
 from avmc.llm.reader import load_reader
+from tests.reader_splits import load_split
 
 LIMITS = {"stiffness_n_per_m": (20.0, 1500.0), "damping_n_s_per_m": (2.0, 120.0)}
 
@@ -88,14 +89,14 @@ def test_the_written_clauses_are_labelled_and_hold_no_outside_clause():
     """corpus/clauses.jsonl trains the clause stage; it shares no clause of four words or more
     with the outside split (those written after the split, and paraphrases, were removed,
     docs/advisor.md)."""
-    from avmc.llm.corpus import OUTSIDE, load, written_clauses
+    from avmc.llm.corpus import OUTSIDE, written_clauses
     from avmc.llm.reader import CLAUSE_CLASSES
 
     written = written_clauses()
     assert len(written) >= 300 and {c["label"] for c in written} == set(CLAUSE_CLASSES)
     assert len({c["text"] for c in written}) == len(written)
-    outside = {c.text.lower() for t in load(OUTSIDE[0]) + [
-        {"text": p[k]} for p in load(OUTSIDE[1]) for k in p] for c in clauses(t["text"])}
+    outside = {c.text.lower() for t in load_split(OUTSIDE[0]) + [
+        {"text": p[k]} for p in load_split(OUTSIDE[1]) for k in p] for c in clauses(t["text"])}
     shared = {c["text"].lower() for c in written if len(c["text"].split()) >= 4} & outside
     assert shared == KNOWN_SHARED
 
@@ -227,9 +228,7 @@ OVER_READ = {"test9": 1, "test11": 1}
 def test_the_outside_splits_numbers_are_read_into_the_right_threshold(split):
     """docs/advisor.md's numbers (each split's first read: CHANGELOG.md): every text of the
     outside-style splits that states a threshold with a unit is read into it; the goal is 95 %."""
-    from avmc.llm.corpus import load
-
-    scores = threshold_scores(load(split))
+    scores = threshold_scores(load_split(split))
     assert scores["n_stating"] >= 7
     assert scores["share_right"] >= 0.95 and len(scores["wrong"]) == OVER_READ.get(split, 0)
 

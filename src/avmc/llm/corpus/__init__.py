@@ -26,7 +26,8 @@ Each line of a ``.jsonl`` set is a JSON object:
   lines, "You are a robot arm ...", trades, need / don't need; bug reports, checkboxes, star
   reviews, haiku, recipes, commentary, diaries, stage directions, imperial units):
   ``test4`` (109, 20 pairs) to ``test14`` (105, 20), each read once by the reader of its day and
-  trained on now, like the sets above. ``test15.jsonl`` (105) and ``test15_pairs.jsonl`` (20:
+  trained on now, like the sets above. Beside the tests, not in the wheel (the tests alone read
+  them: ``tests/data/reader``): ``test15.jsonl`` (105) and ``test15_pairs.jsonl`` (20:
   blockers, post-its, voicemails, apologies, ultimatums, headlines, formal letters, offers,
   "X is lovely, but", speed words inside safety texts), read once by the fourteenth reader,
   and ``test16.jsonl`` (105) and ``test16_pairs.jsonl`` (20: forecasts, fortunes, orders, A/B
@@ -67,9 +68,9 @@ HANDWRITTEN = (("heldout", "pairs"), ("test", "test_pairs"), ("test2", "test2_pa
                ("test10", "test10_pairs"), ("test11", "test11_pairs"), ("test12", "test12_pairs"),
                ("test13", "test13_pairs"), ("test14", "test14_pairs"))
 TEST = ("test3", "test3_pairs")
-# the outside-style split the shipped reader is scored on (docs/advisor.md); the earlier ones,
-# test4 to test14, were read once each and are trained on now, test15 and test16 (read once
-# by the fourteenth and the fifteenth reader) are not
+# the outside-style split the shipped reader is scored on (docs/advisor.md; in tests/data/reader
+# with test15 and test16, which no reader is trained on: the package needs none of them); the
+# earlier ones, test4 to test14, were read once each and are trained on now
 OUTSIDE = ("test17", "test17_pairs")
 # hand-written clauses, each labelled with what it says of one priority (``clause_corpus``)
 WRITTEN_CLAUSES = "clauses"
@@ -328,7 +329,8 @@ def training_corpus(n: int = 3000, seed: int = 0) -> list[dict]:
 
 
 def load(name: str) -> list[dict]:
-    """A shipped set (``HANDWRITTEN`` and ``TEST`` name them)."""
+    """A shipped set (``HANDWRITTEN``, ``TEST`` and ``clauses``: what ``avmc train-reader``
+    trains and scores on)."""
     text = resources.files("avmc.llm.corpus").joinpath(f"{name}.jsonl").read_text(encoding="utf-8")
     return [json.loads(line) for line in text.splitlines() if line.strip()]
 
