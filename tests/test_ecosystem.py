@@ -97,6 +97,34 @@ def test_make_vec_runs_in_both_modes(mode):
     envs.close()
 
 
+@pytest.mark.slow(weight=20)
+def test_async_rendering_after_the_parent_rendered_spawns_or_says_so(tmp_path):
+    """MuJoCo's EGL context does not survive fork: a forked worker's renderer would hang, so
+    it says so in one error naming spawn; spawned workers render (a fresh interpreter, so that
+    the parent's render happens here and not in another test)."""
+    script = tmp_path / "vec.py"
+    script.write_text('''
+import sys, gymnasium as gym, avmc
+def main(context):
+    env = gym.make(avmc.ENV_ID, render_mode="rgb_array"); env.reset(seed=0); env.render()
+    vec = gym.make_vec(avmc.ENV_ID, num_envs=2, vectorization_mode="async",
+                       render_mode="rgb_array", vector_kwargs={"context": context})
+    vec.reset(seed=0)
+    try:
+        print("frames", [f.shape for f in vec.render()])
+    except RuntimeError as err:
+        print("refused", "spawn" in str(err))
+    vec.close()
+if __name__ == "__main__":
+    main(sys.argv[1])
+''')
+    env = {**__import__("os").environ, "MUJOCO_GL": "egl"}
+    for context, said in (("fork", "refused True"), ("spawn", "frames [(480, 640, 3)")):
+        done = subprocess.run([sys.executable, str(script), context], capture_output=True,
+                              text=True, timeout=120, env=env)
+        assert said in done.stdout, (context, done.stdout, done.stderr[-2000:])
+
+
 def test_record_video_writes_a_file_with_the_video_extra(tmp_path):
     pytest.importorskip("moviepy")
     from gymnasium.wrappers import RecordVideo

@@ -61,6 +61,7 @@ Version history:
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -123,6 +124,26 @@ def observe(
 # checks: well below the largest that decreases on every checked state (docs/stability.md)
 CROSS_TIME_S = 0.02
 
+
+
+# the processes that made a MuJoCo renderer: an EGL context does not survive fork, and a forked
+# child's first renderer then hangs for good (Gymnasium's async vector env forks by default)
+_RENDERING_PIDS: set[int] = set()
+
+
+def new_renderer(model: mujoco.MjModel) -> mujoco.Renderer:
+    """A 480 x 640 offscreen renderer; RuntimeError, not a hang, in a process forked from one
+    that rendered with EGL."""
+    pid = os.getpid()
+    if (_RENDERING_PIDS and pid not in _RENDERING_PIDS
+            and os.environ.get("MUJOCO_GL", "").lower() == "egl"):
+        raise RuntimeError("this process was forked from one that rendered with MuJoCo's EGL, "
+                           "whose context does not survive fork: start workers with spawn, "
+                           "e.g. gymnasium.make_vec(..., vectorization_mode=\"async\", "
+                           "vector_kwargs={\"context\": \"spawn\"})")
+    renderer = mujoco.Renderer(model, 480, 640)
+    _RENDERING_PIDS.add(pid)
+    return renderer
 
 
 class ReachEnv(gym.Env):
@@ -440,7 +461,7 @@ class ReachEnv(gym.Env):
                             'render_mode="rgb_array"')
             return None
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.scene.model, 480, 640)
+            self._renderer = new_renderer(self.scene.model)
         self._renderer.update_scene(self.scene.data, default_camera())
         return self._renderer.render()
 
