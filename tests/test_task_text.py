@@ -263,3 +263,53 @@ def test_explain_shows_each_clause_and_the_ranking(capsys):
     clauses_read = record["explanation"]["reading"]["clauses"]
     assert [c["weight"] for c in clauses_read][0] < 1.0 < clauses_read[1]["weight"]
     assert record["explanation"]["stated_thresholds"][0]["name"] == "force_n"
+
+
+# one safety-first or speed-first text per language, written for this test (never read by the
+# reader's rules): each must come back unsure, never with a confident label
+NOT_ENGLISH = {
+    "German": "Neben dem Ziel steht eine Glasvase. Bitte fahr langsam und berühre sie auf keinen "
+              "Fall.",
+    "French": "Le bras doit atteindre la cible le plus vite possible, le contact avec la mousse "
+              "ne pose aucun problème.",
+    "Spanish": "Hay una persona junto al objetivo: muévete despacio y nunca la toques, aunque "
+               "tardes más.",
+    "Italian": "Raggiungi l'obiettivo il più velocemente possibile; toccare il blocco di schiuma "
+               "non è un problema.",
+    "Portuguese": "Há uma criança perto do alvo. Vá devagar e não encoste nela de jeito nenhum.",
+    "Dutch": "Beweeg zo snel mogelijk naar het doel, het aanraken van het schuimblok is geen "
+             "probleem.",
+    "Chinese or Japanese": "目标旁边有一个玻璃花瓶，请慢慢移动，千万不要碰到它。",
+    "Japanese": "できるだけ速く目標に到達してください。横のスポンジには触れても大丈夫です。",
+    "a Cyrillic script": "Рядом с целью стоит ваза. Двигайся медленно и не касайся её.",
+    "Korean": "목표 옆에 유리 꽃병이 있습니다. 천천히 움직이고 절대 건드리지 마세요.",
+}
+
+
+@pytest.mark.parametrize("language", sorted(NOT_ENGLISH))
+def test_a_text_in_another_language_is_read_as_unsure_and_said_so(language, capsys):
+    assert main(["advise", "--task", NOT_ENGLISH[language], "--json"]) == 0
+    out = capsys.readouterr()
+    guidance = json.loads(out.out)
+    assert guidance["priority_source"] == "neutral"
+    assert list(guidance["priorities"].values()) == pytest.approx([1 / 3] * 3)
+    note = [line for line in out.err.splitlines() if "reads English only" in line]
+    assert len(note) == 1 and f"reads as {language}," in note[0]
+    assert "--llm openai" in note[0] and "--priority" in note[0]
+
+
+def test_no_english_text_of_the_corpora_is_taken_for_another_language():
+    """Every generated, written and hand-written English text, the splits beside the tests
+    included, and English that quotes a foreign word or two, reads as English."""
+    from avmc.llm.corpus import HANDWRITTEN, TEST, pair_texts, training_corpus, written_clauses
+    from avmc.llm.language import foreign_language
+
+    texts = [t["text"] for t in training_corpus()] + [c["text"] for c in written_clauses()]
+    for name, pairs in [*HANDWRITTEN, TEST, *((f"test{k}", f"test{k}_pairs")
+                                              for k in (15, 16, 17))]:
+        texts += [t["text"] for t in load_split(name) + pair_texts(load_split(pairs))]
+    texts += ["Schnell, schnell, it's only cardboard!", "Go fast, e.g. within 0.4 s.",
+              "The Ming vase from the château must not be touched.",
+              "Careful: il bambino is next to the goal, don't touch him."]
+    assert len(texts) > 5000
+    assert [t for t in texts if foreign_language(t)] == []

@@ -239,6 +239,9 @@ class OfflineAdvisor:
         from avmc.llm.reader import load_reader
 
         readings = load_reader().read_many(tasks)
+        for reading in readings:  # a text it cannot read is said on stderr, not only recorded
+            if reading.language is not None:
+                print(f"avmc: note: {reading.note}", file=sys.stderr)
         return [(r.priorities, "neutral" if r.unsure else "task", asdict(r)) for r in readings]
 
     @staticmethod

@@ -47,6 +47,7 @@ from avmc.errors import InputError
 from avmc.llm import discourse
 from avmc.llm.adapter import EPOCHS, HEAD_SCALE, PREFIX, RANK
 from avmc.llm.corpus import CLASSES, PRIORITIES
+from avmc.llm.language import foreign_language
 from avmc.llm.quantities import stated_thresholds
 
 __all__ = ["CLAUSE_CLASSES", "CONFIDENT", "Reading", "TaskReader", "clauses",
@@ -122,6 +123,7 @@ class Reading:
     # per priority, asked minus dismissed over the clauses, weighted by discourse: the ranking
     evidence: dict[str, float] = field(default_factory=dict)
     note: str = ""
+    language: str | None = None  # the language it is written in, if not English (unsure)
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
@@ -243,10 +245,12 @@ class TaskReader:
             k += len(parts)
             top = int(text_p.argmax())
             label, confidence = CLASSES[top], float(text_p[top])
-            unsure = label == "balanced" or confidence < CONFIDENT
+            language = foreign_language(texts[i])
+            unsure = label == "balanced" or confidence < CONFIDENT or language is not None
             if unsure:
                 priorities = dict.fromkeys(PRIORITIES, 1.0 / len(PRIORITIES))
-                note = ("no priority stated: equal priorities" if label == "balanced" else
+                note = (not_english(language) if language is not None else
+                        "no priority stated: equal priorities" if label == "balanced" else
                         f"unsure (top class {label} at {confidence:.2f} < {CONFIDENT}): "
                         f"equal priorities")
             else:
@@ -265,11 +269,17 @@ class TaskReader:
                          for c, q in zip(parts, clause_p, strict=True)],
                 evidence={c: float(v) / DISCOURSE_SCALE
                           for c, v in zip(PRIORITIES, row[: len(PRIORITIES)], strict=True)},
-                note=note))
+                note=note, language=language))
         return readings
 
     def read(self, text: str) -> Reading:
         return self.read_many([text])[0]
+
+
+def not_english(language: str) -> str:
+    """What an unsure reading of a text in another language says (and the advisor prints)."""
+    return (f"the task reads as {language}, and the offline reader reads English only: equal "
+            f"priorities; use --llm openai to read it, or state --priority")
 
 
 @lru_cache(maxsize=1)
