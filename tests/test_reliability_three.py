@@ -90,6 +90,8 @@ def _run_with_logs(folder):
     from tests.test_reliability_two import _a_run
 
     run = _a_run(folder)
+    config = json.loads((run / "config.json").read_text())
+    write_json(run / "config.json", {**config, "total_steps": 2048})  # what the status says
     write_json(run / "status.json", {"state": "finished", "num_timesteps": 2048,
                                      "checkpoint": 2048})
     write_csv_rows(run / "curve.csv", CURVE_FIELDS,
@@ -180,3 +182,33 @@ def test_an_empty_yaml_table_is_an_empty_table(tmp_path):
     path.write_text("env:\nlyapunov:\nseed: 3\n")
     assert read_overrides(path) == {"seed": 3}
     assert build_config(read_overrides(path)).env == build_config({}).env
+
+
+def test_eval_says_when_a_run_or_a_refinement_is_evaluated_short_of_its_folder(tmp_path,
+                                                                               capsys):
+    """A run whose extension was killed (config 16 384 steps, status finished at 2 048) and a
+    refinement whose stage 2 is unfinished are evaluated as they are, and each says so."""
+    from avmc.evaluation.records import write_json
+
+    run = _run_with_logs(tmp_path / "runs" / "seed-0")
+    config = json.loads((run / "config.json").read_text())
+    write_json(run / "config.json", {**config, "total_steps": 16384})
+    assert main(["eval", "--controller", str(tmp_path / "runs"), "--episodes", "1",
+                 "--out", str(tmp_path / "e")]) == 0
+    err = capsys.readouterr().err
+    assert "trained 2048 of the 16384 steps" in err
+    refinement = tmp_path / "refine"
+    _run_with_logs(refinement / "stage-1")
+    (refinement / "stage-2").mkdir()
+    write_json(refinement / "stage-2" / "status.json", {"state": "running",
+                                                        "num_timesteps": 0})
+    assert main(["eval", "--controller", str(refinement), "--episodes", "1",
+                 "--out", str(tmp_path / "e2")]) == 0
+    err = capsys.readouterr().err
+    assert "stage-2 not finished: evaluated stage-1" in err
+    notes = json.loads((tmp_path / "e2" / "metrics.json").read_text())["controllers"][0]["notes"]
+    assert any("stage-2 not finished" in n for n in notes)
+    (refinement / "stage-2").rename(tmp_path / "gone")  # complete as it stands: nothing to say
+    assert main(["eval", "--controller", str(refinement), "--episodes", "1",
+                 "--out", str(tmp_path / "e3")]) == 0
+    assert "note" not in capsys.readouterr().err

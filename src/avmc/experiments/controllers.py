@@ -103,7 +103,7 @@ def resolve_controller(name: str, choice: EnvChoice | None = None,
         factories.append(lambda _, p=policy: p)
         described.append({"controller": str(run.path), "algo": run.algo,
                           "normalisation": None if statistics is None else str(statistics),
-                          "notes": []})
+                          "notes": run.shortfall()})
     if unfinished:
         described[0]["notes"].append(
             f"{name}: pooled {len(runs)} finished seed(s); not yet finished, left out: "

@@ -334,6 +334,27 @@ class TrainedRun:
     def stage(self) -> int:
         return stage_of(self.folder)
 
+    def shortfall(self) -> list[str]:
+        """What is evaluated short of what the folder asks: a run extended to more steps than
+        it finished (its config's budget against its status), a refinement stage after which
+        a later stage is unfinished."""
+        notes = []
+        status = self.folder / "status.json"
+        if self.recorded and status.exists() and self.model_path.name == MODEL_FILE:
+            done = read_record(status, "run status", required={"num_timesteps": int})
+            asked = self.record.get("total_steps")
+            if isinstance(asked, int) and done["num_timesteps"] < asked:
+                notes.append(f"{self.folder} trained {done['num_timesteps']} of the {asked} steps "
+                             f"its config asks for (an extension that did not finish): "
+                             f"evaluated at {done['num_timesteps']}")
+        if self.folder.name.startswith("stage-"):
+            later = [p.name for p in stage_folders(self.folder.parent)
+                     if stage_of(p) > self.stage and not (p / MODEL_FILE).exists()]
+            if later:
+                notes.append(f"{self.folder.parent}: {', '.join(later)} not finished: evaluated "
+                             f"{self.folder.name}, the last finished stage")
+        return notes
+
     def load_model(self) -> tuple[Any, Any]:
         """(SB3 model, its VecNormalize or None), on the CPU, normalisation frozen; InputError
         if the run was trained on normalised observations and their statistics are gone."""
