@@ -212,3 +212,24 @@ def test_eval_says_when_a_run_or_a_refinement_is_evaluated_short_of_its_folder(t
     assert main(["eval", "--controller", str(refinement), "--episodes", "1",
                  "--out", str(tmp_path / "e3")]) == 0
     assert "note" not in capsys.readouterr().err
+
+
+def test_a_full_disk_names_the_file_it_could_not_write(tmp_path, capsys, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    real = Path.write_text
+
+    def full(self, *args, **kwargs):
+        if ".metrics.json." in self.name:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    out = tmp_path / "e"
+    assert main(["eval", "--controller", "hand-tuned", "--nodes", "E", "--episodes", "1",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write {out / 'metrics.json'}: no space left on the device" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not [p for p in out.iterdir() if "tmp" in p.name]  # no temporary file left

@@ -152,21 +152,36 @@ def write_atomically(path: Path, write: Callable[[Path], Any]) -> Path:
     """``write(tmp)`` to a temporary file beside ``path`` (same suffix: SB3 appends ``.zip`` to
     a path without one; the mode open() would give), then rename it over ``path``: a write
     that fails (a full disk, a file size limit, a kill) leaves the file that was there whole.
-    Every file avmc rewrites goes through here."""
+    Every file avmc rewrites goes through here; a write the system refuses (a full disk, a
+    file size limit, no permission) is an InputError naming ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
-                                suffix=f".tmp{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
+                                    suffix=f".tmp{path.suffix}")
+    except OSError as err:
+        raise InputError(f"cannot write {path}: {_reason(err)}") from None
     tmp = Path(name)
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # what open() would give, not mkstemp's 0600
         os.close(fd)
         write(tmp)
         os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write {path}: {_reason(err)}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def _reason(err: OSError) -> str:
+    if err.errno == errno.ENOSPC:
+        return "no space left on the device"
+    if err.errno == errno.EFBIG:
+        return "the file size limit is reached"
+    return err.strerror or type(err).__name__
 
 
 def _umask() -> int:
@@ -325,8 +340,7 @@ def _check_writable(folder: Path, what: str) -> None:
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        reason = "no space left on the device" if err.errno == errno.ENOSPC else err.strerror
-        raise InputError(f"{what} {folder} is not writable: {reason}") from None
+        raise InputError(f"{what} {folder} is not writable: {_reason(err)}") from None
 
 
 def prepare_output_dir(path: Path, what: str = "output folder") -> Path:
