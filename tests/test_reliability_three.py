@@ -233,3 +233,23 @@ def test_a_full_disk_names_the_file_it_could_not_write(tmp_path, capsys, monkeyp
     assert f"cannot write {out / 'metrics.json'}: no space left on the device" in err
     assert len(err.strip().splitlines()) == 1
     assert not [p for p in out.iterdir() if "tmp" in p.name]  # no temporary file left
+
+
+def test_a_finished_training_whose_model_is_gone_runs_again(tmp_path):
+    """A study's training job whose model.zip was deleted is not finished: its folder is
+    cleared and it trains again (its evaluations failed on every rerun before)."""
+    from avmc.evaluation.records import write_json
+    from avmc.experiments.jobs import _check_finished
+    from avmc.experiments.study import SCALES, Study
+
+    job = Study(SCALES["smoke"]).train("ppo", "E", 0)
+    folder = job.folder(tmp_path)
+    (folder / "run").mkdir(parents=True)
+    write_json(folder / "job.json", {"id": job.id, "identity": "x", "spec": job.spec()})
+    write_json(folder / "result.json", {"policy": str(folder / "run"), "steps": 3072})
+    said = []
+    (folder / "run" / "model.zip").write_bytes(b"a model")
+    assert _check_finished(tmp_path, job, "x", said.append) is True
+    (folder / "run" / "model.zip").unlink()
+    assert _check_finished(tmp_path, job, "x", said.append) is None
+    assert not folder.exists() and "run/model.zip is gone: cleared, it runs again" in said[-1]

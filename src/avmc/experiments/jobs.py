@@ -79,6 +79,10 @@ class Job:
         """Where the job writes (``<root>/jobs/<id>`` unless a kind says otherwise)."""
         return job_dir(root, self.id)
 
+    def missing(self, root: Path) -> str | None:
+        """What a finished job's folder lacks that the jobs after it read (None: nothing)."""
+        return None
+
     def spec(self) -> dict:
         """The fields that decide the result, as JSON-able data."""
         return json.loads(to_json({f.name: getattr(self, f.name) for f in fields(self)}))
@@ -216,6 +220,10 @@ def _check_finished(root: Path, job: Job, identity: str, log) -> bool | None:
             shutil.rmtree(folder)
             return None
         read_result(root, job)
+        if (lacking := job.missing(root)) is not None:
+            log(f"jobs/{job.id} finished but {lacking}: cleared, it runs again")
+            shutil.rmtree(folder)
+            return None
     except (InputError, ValidationError, TypeError, AttributeError) as err:
         reason = str(err).splitlines()[0][:160]
         log(f"jobs/{job.id}/result.json is not a valid result ({reason}): discarded, the job "

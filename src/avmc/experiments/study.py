@@ -112,6 +112,10 @@ class TrainJob(Job):
     def needs(self) -> tuple[str, ...]:
         return tuple(j for j in (self.start_from, self.start_search) if j)
 
+    def missing(self, root: Path) -> str | None:
+        model = policy_folder(root, self.id, None) / "model.zip"
+        return None if model.exists() else f"{model.relative_to(root)} is gone"
+
     def run(self, folder: Path, root: Path) -> TrainResult:
         from avmc.rl.config import build_config
         from avmc.rl.train import train_run
