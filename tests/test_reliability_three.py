@@ -253,3 +253,24 @@ def test_a_finished_training_whose_model_is_gone_runs_again(tmp_path):
     (folder / "run" / "model.zip").unlink()
     assert _check_finished(tmp_path, job, "x", said.append) is None
     assert not folder.exists() and "run/model.zip is gone: cleared, it runs again" in said[-1]
+
+
+def test_a_study_refused_before_any_job_leaves_no_empty_folder(tmp_path, monkeypatch):
+    """ray.init(address="auto") with no cluster fails inside the study's lock: the folder it
+    made is removed again (one the user made stays)."""
+    import avmc.experiments.reproduce as reproduce_module
+    from avmc.errors import InputError
+    from avmc.experiments.study import SCALES, Study
+
+    def no_cluster(*args, **kwargs):
+        raise InputError("--ray-address auto: Could not find any running Ray instance")
+
+    monkeypatch.setattr(reproduce_module, "run_jobs", no_cluster)
+    for existed in (False, True):
+        out = tmp_path / f"study-{existed}"
+        if existed:
+            out.mkdir()
+        with pytest.raises(InputError, match="running Ray instance"):
+            reproduce_module.reproduce(out, Study(SCALES["smoke"]), "ray", 1, "auto",
+                                       log=lambda *_: None)
+        assert out.exists() == existed

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
-from avmc.errors import require_extras
+from avmc.errors import InputError, require_extras
 from avmc.evaluation.manifest import manifest
 from avmc.evaluation.records import folder_lock, prepare_output_dir, write_json
 from avmc.experiments.jobs import check_ray_address, run_jobs
@@ -36,7 +37,18 @@ def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2
         from avmc.llm.advisors import require_api_key
 
         require_api_key()  # before any job starts
+    created = not Path(out).exists()
     out = prepare_output_dir(Path(out), "study folder")
+    try:
+        return _reproduce_locked(out, study, executor, workers, ray_address, log)
+    except InputError:  # refused before any job ran (a Ray "auto" with no cluster, ...)
+        if created and {p.name for p in out.iterdir()} <= {".lock"}:
+            shutil.rmtree(out)  # leaves no empty study folder behind
+        raise
+
+
+def _reproduce_locked(out: Path, study: Study, executor: str, workers: int,
+                      ray_address: str | None, log) -> Path:
     with folder_lock(out, "study folder"):  # one study at a time in a folder
         earlier_s = _earlier_wall_time_s(out / "study.json")
         start = time.perf_counter()
