@@ -78,6 +78,11 @@ def test_render_gif(tmp_path):
     frames = imageio.mimread(out)
     assert len(frames) > 50 and frames[0].shape[:2] == (480, 640)
     assert np.std(frames[0]) > 5  # not a blank image
+    # a PNG is the episode's last frame, rendered once (not 76 frames of which one is kept)
+    assert main(["render", "--controller", "hand-tuned", "--config", "E", "--seed", "2",
+                 "--out", str(tmp_path / "last.png")]) == 0
+    last = imageio.imread(tmp_path / "last.png")
+    assert np.abs(last[..., :3].astype(int) - frames[-1][..., :3].astype(int)).mean() < 2
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -37,7 +37,11 @@ def render_held_out(factory, env: EnvConfig, seed: int, out: Path) -> tuple[Path
     reach = ReachEnv(render_mode="rgb_array", config=env)
     try:
         scenario = sample_scenarios(1, seed, "eval", reach.distribution)[0]
-        frames, error = render_episode(reach, factory(reach), scenario)
+        if Path(out).suffix == ".png":  # the last frame only: rendered once, at the end
+            error = float(run_episode(reach, factory(reach), scenario).error_m[-1])
+            frames = [reach.render()]
+        else:
+            frames, error = render_episode(reach, factory(reach), scenario)
     finally:
         reach.close()
     return write_video(frames, out), len(frames), error
