@@ -313,3 +313,16 @@ def test_no_english_text_of_the_corpora_is_taken_for_another_language():
               "Careful: il bambino is next to the goal, don't touch him."]
     assert len(texts) > 5000
     assert [t for t in texts if foreign_language(t)] == []
+
+
+@pytest.mark.slow(weight=15)  # torch and the encoder's weights in torch: 17 s
+def test_training_the_reader_says_how_far_it_is():
+    """`avmc train-reader` printed nothing for minutes: each epoch now says where it is."""
+    pytest.importorskip("torch")
+    from avmc.llm.adapter import train_classifier
+    from avmc.llm.encoder import load_encoder
+
+    lines = []
+    train_classifier(load_encoder(), ["go fast", "never touch it"], [0, 1], 2, epochs=2,
+                     layers=1, log=lines.append)
+    assert len(lines) == 2 and lines[1].startswith("epoch 2/2 on 2 texts: loss ")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from avmc.cli.options import (
@@ -130,7 +131,14 @@ def cmd_train_reader(args: argparse.Namespace) -> int:
                   f"{row['mean'][0]:>8.3f} / {row['mean'][1]:.2f}")
         return 0
     out = prepare_output_file(Path(args.out), (".npz",), "--out")
-    weights, record = scored_reader(args.seed, args.texts, args.handwritten_weight)
+    from avmc.llm.adapter import EPOCHS
+    from avmc.llm.reader import WHOLE_TEXT_EPOCHS
+
+    print(f"training the task reader: the clause adapter ({EPOCHS} epochs), the text stage, "
+          f"the whole-text model ({WHOLE_TEXT_EPOCHS} epochs); about 6 min on 2 cores",
+          file=sys.stderr, flush=True)
+    weights, record = scored_reader(args.seed, args.texts, args.handwritten_weight,
+                                    log=lambda line: print(line, file=sys.stderr, flush=True))
     save_weights(weights, out)
     report = write_json(out.with_suffix(".json"), record)
     for split in [f"train_{texts}" for texts, _ in HANDWRITTEN] + ["test"]:

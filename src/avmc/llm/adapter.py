@@ -15,6 +15,7 @@ made by left-one-set-out cross-validation (docs/advisor.md).
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -49,20 +50,21 @@ def merge(w: dict[str, np.ndarray], factors: dict[str, np.ndarray]) -> dict[str,
 
 def train_adapter(enc, texts: list[str], labels: list[int], n_classes: int, seed: int = 0,
                   layers: int = LAYERS, rank: int = RANK, epochs: int = EPOCHS,
-                  lr: float = 1e-3, batch: int = 32) -> dict[str, np.ndarray]:
+                  lr: float = 1e-3, batch: int = 32, log=None) -> dict[str, np.ndarray]:
     """The adapter's factors (under ``PREFIX``) of :func:`train_classifier`, its head dropped."""
     return train_classifier(enc, texts, labels, n_classes, seed, layers, rank, epochs, lr,
-                            batch)[0]
+                            batch, log=log)[0]
 
 
 def train_classifier(enc, texts: list[str], labels: list[int], n_classes: int, seed: int = 0,
                      layers: int = LAYERS, rank: int = RANK, epochs: int = EPOCHS,
-                     lr: float = 1e-3, batch: int = 32, prefix: str = PREFIX
+                     lr: float = 1e-3, batch: int = 32, prefix: str = PREFIX, log=None
                      ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """(factors named ``prefix + tensor``, head W (classes, 384), head b) for the encoder
     ``enc`` (an ``encoder.MiniLM``), trained with a linear head on (text, class) pairs: a torch
     forward pass identical to the NumPy one (a test compares the two), AdamW, the head at a
-    learning rate of 1e-2 on the embedding scaled by ``HEAD_SCALE`` (a cosine classifier)."""
+    learning rate of 1e-2 on the embedding scaled by ``HEAD_SCALE`` (a cosine classifier).
+    ``log``: a line after each epoch (its loss and the time so far)."""
     import torch
 
     torch.manual_seed(seed)
@@ -79,8 +81,9 @@ def train_classifier(enc, texts: list[str], labels: list[int], n_classes: int, s
                                     "weight_decay": 0.0},
                                    {"params": head.parameters(), "lr": 1e-2}])
     y = torch.tensor(labels)
-    for _ in range(epochs):
-        order = torch.randperm(len(texts))
+    started = time.perf_counter()
+    for epoch in range(1, epochs + 1):
+        order, total = torch.randperm(len(texts)), 0.0
         for start in range(0, len(texts), batch):
             idx = order[start : start + batch]
             z = torch_embed(enc, base, params, [texts[i] for i in idx])
@@ -88,6 +91,10 @@ def train_classifier(enc, texts: list[str], labels: list[int], n_classes: int, s
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
+            total += float(loss) * len(idx)
+        if log is not None:
+            log(f"epoch {epoch}/{epochs} on {len(texts)} texts: loss {total / len(texts):.3f} "
+                f"({time.perf_counter() - started:.0f} s)")
     factors = {f"{prefix}{k}": v.detach().numpy().astype(np.float32) for k, v in params.items()}
     return (factors, head.weight.detach().numpy().astype(np.float32),
             head.bias.detach().numpy().astype(np.float32))

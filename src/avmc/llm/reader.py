@@ -296,7 +296,7 @@ def load_reader() -> TaskReader:
 PEOPLE_COPIES = 4
 
 
-def _clause_stage(seed: int, clause_l2: float, adapter_layers: int = ADAPTER_LAYERS
+def _clause_stage(seed: int, clause_l2: float, adapter_layers: int = ADAPTER_LAYERS, log=None
                   ) -> tuple[TaskReader, float, int]:
     """The reader with its clause stage trained (text stage empty), its training accuracy and
     the number of clauses: the encoder's adapter on the clause corpus and the one-clause
@@ -315,7 +315,7 @@ def _clause_stage(seed: int, clause_l2: float, adapter_layers: int = ADAPTER_LAY
     adapter = {} if adapter_layers == 0 else train_adapter(
         load_encoder(), [i["text"] for i in adapted_on],
         [CLAUSE_CLASSES.index(i["label"]) for i in adapted_on], len(CLAUSE_CLASSES), seed,
-        layers=adapter_layers)
+        layers=adapter_layers, log=None if log is None else lambda m: log(f"clause adapter: {m}"))
     clause_items = generated + people
     texts = [i["text"] for i in clause_items]
     vectors = TaskReader(adapter).embed(texts)
@@ -365,21 +365,24 @@ CLAUSE_L2 = 1e-5
 
 def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
                  text_l2: float = 1e-4, handwritten_weight: int = 30,
-                 safety_bias: float = SAFETY_BIAS) -> tuple[dict[str, np.ndarray], dict]:
+                 safety_bias: float = SAFETY_BIAS, log=None
+                 ) -> tuple[dict[str, np.ndarray], dict]:
     """Train the clause stage on the generated clauses and the text stage on the generated
     texts plus the hand-written training sets, each of those repeated ``handwritten_weight``
     times (0: generated only; 30 and text_l2 1e-4 won :func:`cross_validate_reader`,
     docs/advisor.md), ``safety_bias`` added to the safety log-odds; (weights, a record with
-    the corpus sizes and the training accuracy)."""
+    the corpus sizes and the training accuracy). ``log``: progress, a line an epoch."""
     from avmc.llm.corpus import handwritten_training, training_corpus
 
-    reader, clause_accuracy, n_clauses = _clause_stage(seed, clause_l2)
+    reader, clause_accuracy, n_clauses = _clause_stage(seed, clause_l2, log=log)
     generated, written = training_corpus(texts, seed), handwritten_training()
     x, _, _ = reader.features([d["text"] for d in generated + written])
     text_w, text_b, train_accuracy = _fit_text_stage(
         x[: len(generated)], _labels(generated), x[len(generated):], _labels(written),
         handwritten_weight, text_l2, safety_bias)
-    whole = _whole_text_model(seed, generated, written)
+    if log is not None:
+        log(f"text stage fitted on {len(generated)} generated and {len(written)} written texts")
+    whole = _whole_text_model(seed, generated, written, log)
     weights = {**reader.w, "text_w": text_w, "text_b": text_b, **whole}
     return weights, {"seed": seed, "texts": len(generated), "handwritten_texts": len(written),
                      "handwritten_weight": handwritten_weight, "clauses": n_clauses,
@@ -393,7 +396,7 @@ def train_reader(seed: int = 0, texts: int = 3000, clause_l2: float = CLAUSE_L2,
                                           "weight": WHOLE_TEXT_WEIGHT}}
 
 
-def _whole_text_model(seed: int, generated: list[dict], written: list[dict]
+def _whole_text_model(seed: int, generated: list[dict], written: list[dict], log=None
                       ) -> dict[str, np.ndarray]:
     """The whole-text model's weights: a second adapter of the encoder (under
     ``WHOLE_TEXT_PREFIX``) and its 4-class head, trained on whole texts (the generated ones and
@@ -404,7 +407,8 @@ def _whole_text_model(seed: int, generated: list[dict], written: list[dict]
     items = generated + written * WHOLE_TEXT_COPIES
     factors, head_w, head_b = train_classifier(
         load_encoder(), [d["text"] for d in items], _labels(items).tolist(), len(CLASSES), seed,
-        layers=ADAPTER_LAYERS, epochs=WHOLE_TEXT_EPOCHS, prefix=WHOLE_TEXT_PREFIX)
+        layers=ADAPTER_LAYERS, epochs=WHOLE_TEXT_EPOCHS, prefix=WHOLE_TEXT_PREFIX,
+        log=None if log is None else lambda m: log(f"whole-text model: {m}"))
     return {**factors, "text_model_w": head_w, "text_model_b": head_b}
 
 
@@ -483,13 +487,13 @@ def reader_scores(reader: TaskReader, items: list[dict], pairs: list[dict] | Non
     return scores
 
 
-def scored_reader(seed: int = 0, texts: int = 3000, handwritten_weight: int = 30
+def scored_reader(seed: int = 0, texts: int = 3000, handwritten_weight: int = 30, log=None
                   ) -> tuple[dict[str, np.ndarray], dict]:
     """(weights, record) of :func:`train_reader`, the record with the trained reader's scores
     on every hand-written training set (a check of the fit) and on the test split (the score)."""
     from avmc.llm.corpus import HANDWRITTEN, TEST, load
 
-    weights, record = train_reader(seed, texts, handwritten_weight=handwritten_weight)
+    weights, record = train_reader(seed, texts, handwritten_weight=handwritten_weight, log=log)
     reader = TaskReader(weights)
     for texts_name, pairs in HANDWRITTEN:
         record[f"train_{texts_name}"] = reader_scores(reader, load(texts_name), load(pairs))
