@@ -56,7 +56,41 @@ CASES = {
         "eval", "--episodes", "1", "--out", str(d / "link")],
     "bad curve rows": lambda d: _with(d / "run" / "curve.csv", "episode,timesteps\nx,y\n", [
         "plot", "curves", str(d / "run"), "--out", str(d / "c.png")]),
+    # Reliability III
+    "yaml key no name": lambda d: _with(d / "c.yaml", "? [a, b]\n: 1\n", [
+        "train", "--config-file", str(d / "c.yaml"), "--out", str(d / "o")]),
+    "run config an array": lambda d: _with(d / "run" / "model.zip", b"PK", []) or _with(
+        d / "run" / "config.json", "[]", ["eval", "--controller", str(d / "run"),
+                                          "--out", str(d / "o")]),
+    "run status of the wrong type": lambda d: _with(d / "run" / "config.json", _config(), []) or
+        _with(d / "run" / "status.json", '{"state": "finished", "num_timesteps": "abc"}', [
+            "train", "--resume", str(d / "run"), "--steps", "4096"]),
+    "long tasks-file line": lambda d: _with(d / "t.txt", "reach " * 3000, [
+        "advise", "--tasks-file", str(d / "t.txt")]),
+    "huge integer gain": lambda d: _with(d / "g.json", '{"configuration": "E", "gains": {"Kp_E": '
+                                                       + "9" * 5000 + ', "Kd_E": 40}}', [
+        "eval", "--controller", str(d / "g.json"), "--out", str(d / "o")]),
+    "curve log of another program": lambda d: _with(d / "run" / "config.json", _config(), []) or
+        _with(d / "run" / "curve.csv", "a,b\n1,2\n", [
+            "plot", "curves", str(d / "run"), "--out", str(d / "c.png")]),
 }
+
+
+def _config() -> str:
+    from avmc.rl.config import build_config
+
+    return json.dumps(build_config({"env": {"configuration": "E"}}).model_dump(mode="json"))
+
+
+def _key_forms(key: str) -> list[str]:
+    """The key as a leak may show it: raw, JSON-escaped, repr, URL-encoded, base64, and any
+    prefix of 8 characters of each (a copy cut short)."""
+    import base64
+    import urllib.parse
+
+    forms = [key, json.dumps(key)[1:-1], repr(key)[1:-1], urllib.parse.quote(key, safe=""),
+             base64.b64encode(key.encode()).decode()]
+    return [f[:8] for f in forms] + ["PROBE4242"]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -69,8 +103,12 @@ def test_bad_input_is_one_line_and_leaves_nothing_behind(case, tmp_path, monkeyp
     lines = out.err.strip().splitlines()
     assert status == 2 and len(lines) == 1 and lines[0].startswith("avmc: error: "), out.err
     assert "Traceback" not in out.err
-    forms = (KEY, json.dumps(KEY)[1:-1], "PROBE4242")
-    written = "\n".join(p.read_text(errors="ignore") for p in _files(tmp_path))
-    for form in forms:
-        assert form not in out.out and form not in out.err and form not in written
-    assert not [p for p in _files(tmp_path) if p.name.endswith((".tmp", ".partial"))]
+    ours = [p for p in _files(tmp_path) if p.parent.name not in ("run",) and p.name not in (
+        "g.json", "c.toml", "c.yaml", "t.txt")]  # what avmc wrote, not the case's input
+    written = "\n".join(p.read_text(errors="ignore") for p in ours)
+    for form in _key_forms(KEY):
+        assert form not in out.out and form not in out.err and form not in written, form
+    for path in ours:
+        if path.suffix == ".json":
+            json.loads(path.read_text())  # every JSON file written still parses
+    assert not [p for p in _files(tmp_path) if ".tmp" in p.name or p.name.endswith(".partial")]
