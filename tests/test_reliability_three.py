@@ -274,3 +274,21 @@ def test_a_study_refused_before_any_job_leaves_no_empty_folder(tmp_path, monkeyp
             reproduce_module.reproduce(out, Study(SCALES["smoke"]), "ray", 1, "auto",
                                        log=lambda *_: None)
         assert out.exists() == existed
+
+
+def test_a_refinements_learning_curve_joins_its_stages(tmp_path, capsys):
+    """`plot curves` of a finished refinement draws its stages end to end (the study's
+    figures do the same); a finished run without a whole episode says to train longer."""
+    from avmc.rl.run import learning_curve
+
+    refinement = tmp_path / "refine"
+    for stage in (1, 2):
+        _run_with_logs(refinement / f"stage-{stage}")
+    curve = learning_curve(refinement / "stage-2")
+    assert list(curve["timesteps"]) == [600, 1200, 2648, 3248]
+    assert list(learning_curve(refinement / "stage-1")["timesteps"]) == [600, 1200]
+    assert main(["plot", "curves", str(refinement), "--out", str(tmp_path / "c.png")]) == 0
+    run = _run_with_logs(tmp_path / "short")
+    (run / "curve.csv").write_text((run / "curve.csv").read_text().splitlines()[0] + "\n")
+    assert main(["plot", "curves", str(run), "--out", str(tmp_path / "d.png")]) == 2
+    assert "the run finished before any env's episode did" in capsys.readouterr().err

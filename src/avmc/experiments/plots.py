@@ -16,7 +16,7 @@ import numpy as np
 
 from avmc.envs.readings import reading_settings
 from avmc.errors import InputError, needs_extra
-from avmc.evaluation.records import read_learning_curve, read_record
+from avmc.evaluation.records import read_record
 from avmc.evaluation.stats import Summary, column_mean_ci
 from avmc.experiments.spec import CONFIGURATIONS, HEATMAP_CONFIGURATION, STAGES
 from avmc.rl.run import run_folders
@@ -84,9 +84,15 @@ def _label(folder: Path) -> str:
 
 
 def _curve(folder: Path) -> dict[str, np.ndarray]:
-    curve = read_learning_curve(folder)
+    """A run's learning curve (a refinement stage's: the stages up to it, joined)."""
+    from avmc.rl.run import learning_curve
+
+    curve = learning_curve(folder)
     if curve is None:
-        raise InputError(f"{folder / 'curve.csv'} has no finished episode yet")
+        finished = (folder / "model.zip").exists()
+        raise InputError(f"{folder / 'curve.csv'} has no finished episode"
+                         + (": the run finished before any env's episode did (train longer)"
+                            if finished else " yet"))
     return curve
 
 

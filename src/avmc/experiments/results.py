@@ -11,10 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from avmc.evaluation.records import read_learning_curve
 from avmc.experiments.jobs import job_dir
 from avmc.experiments.spec import METHODS, STAGES, EvalResult
-from avmc.rl.run import stage_folder
+from avmc.rl.run import learning_curve, stage_folder
 
 __all__ = ["Results", "pooled"]
 
@@ -89,21 +88,8 @@ class Results:
         """A training job's learning curve; a refined job's stages joined, steps continued."""
         base = job_dir(self.root, self.study.train(method, configuration, seed).id)
         if not METHODS[method][1]:
-            return read_learning_curve(base / "run")
-        parts, offset = [], 0
-        for stage in STAGES:
-            folder = stage_folder(base / "refine", stage)
-            part = read_learning_curve(folder)
-            if part is not None:
-                part["timesteps"] = part["timesteps"] + offset
-                parts.append(part)
-            if (folder / "status.json").exists():
-                from avmc.rl.train import read_status
-
-                offset += read_status(folder / "status.json")["num_timesteps"]
-        if not parts:
-            return None
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            return learning_curve(base / "run")
+        return learning_curve(stage_folder(base / "refine", STAGES[-1]))
 
 
 def pooled(results: list) -> EvalResult:

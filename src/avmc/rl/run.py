@@ -32,11 +32,11 @@ from avmc.control.configuration import CONFIGURATIONS
 from avmc.envs.config import EnvConfig
 from avmc.errors import InputError, validation_message
 from avmc.evaluation.episode import Policy
-from avmc.evaluation.records import read_record
+from avmc.evaluation.records import read_learning_curve, read_record
 
-__all__ = ["MODEL_FILE", "RecurrentPolicy", "TrainedRun", "algorithm_class", "policy_from_model",
-           "run_folder", "run_folders", "seed_folder", "seed_folders", "stage_folder",
-           "stage_folders", "stage_of"]
+__all__ = ["MODEL_FILE", "RecurrentPolicy", "TrainedRun", "algorithm_class", "learning_curve",
+           "policy_from_model", "run_folder", "run_folders", "seed_folder", "seed_folders",
+           "stage_folder", "stage_folders", "stage_of"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
@@ -106,6 +106,28 @@ def run_folders(path: Path, holding: str = MODEL_FILE) -> list[Path]:
                 "updates.csv": "record of updates"}.get(holding, holding)
         raise InputError(f"{path} holds no {what} ({holding}) yet")
     return seeds
+
+
+def learning_curve(folder: Path) -> dict[str, np.ndarray] | None:
+    """The learning curve of a run folder (its curve.csv columns); of a refinement stage,
+    the stages up to it joined, their steps continued from one stage to the next."""
+    folder = Path(folder)
+    if not folder.name.startswith("stage-"):
+        return read_learning_curve(folder)
+    parts, offset = [], 0
+    for stage in stage_folders(folder.parent):
+        if stage_of(stage) > stage_of(folder):
+            break
+        part = read_learning_curve(stage)
+        if part is not None:
+            part["timesteps"] = part["timesteps"] + offset
+            parts.append(part)
+        if (stage / "status.json").exists():
+            offset += read_record(stage / "status.json", "run status",
+                                  required={"num_timesteps": int})["num_timesteps"]
+    if not parts:
+        return None
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def _model_file(path: Path) -> Path:
