@@ -18,7 +18,14 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+
+
+def _scipy_stats():
+    """scipy.stats, imported when first needed: it costs ~1 s, and `import avmc`, `avmc
+    advise` or a worker that computes no interval need none of it."""
+    from scipy import stats
+
+    return stats
 
 __all__ = ["Summary", "bootstrap_iqm", "column_mean_ci", "iqm", "paired", "welch"]
 
@@ -45,7 +52,8 @@ class Summary:
             return cls(math.nan, math.nan, 0)
         if x.size == 1:
             return cls(float(x[0]), math.nan, 1)
-        half = stats.t.ppf(0.5 + CONFIDENCE / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+        t = _scipy_stats().t.ppf(0.5 + CONFIDENCE / 2, x.size - 1)
+        half = t * x.std(ddof=1) / math.sqrt(x.size)
         return cls(float(x.mean()), float(half), int(x.size))
 
     def text(self, unit: str = "", digits: int = 3) -> str:
@@ -66,7 +74,7 @@ def column_mean_ci(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         mean = np.nanmean(samples, axis=0)
         std = (np.nanstd(samples, axis=0, ddof=1) if samples.shape[0] > 1
                else np.zeros_like(mean))
-    t = stats.t.ppf(0.5 + CONFIDENCE / 2, np.maximum(n - 1, 1))
+    t = _scipy_stats().t.ppf(0.5 + CONFIDENCE / 2, np.maximum(n - 1, 1))
     half = np.where(n > 1, t * std / np.sqrt(np.maximum(n, 1)), 0.0)
     return mean, half
 
@@ -79,7 +87,7 @@ def welch(a, b) -> tuple[float, float]:
     a, b = a[np.isfinite(a)], b[np.isfinite(b)]
     if a.size < 2 or b.size < 2:
         return math.nan, math.nan
-    t, p = stats.ttest_ind(a, b, equal_var=False)
+    t, p = _scipy_stats().ttest_ind(a, b, equal_var=False)
     return float(t), float(p)
 
 
@@ -93,7 +101,7 @@ def paired(a, b) -> tuple[float, float]:
     d = (a - b)[np.isfinite(a - b)]
     if d.size < 2 or not np.any(d != d[0]):
         return math.nan, math.nan
-    t, p = stats.ttest_1samp(d, 0.0)
+    t, p = _scipy_stats().ttest_1samp(d, 0.0)
     return float(t), float(p)
 
 
@@ -101,7 +109,7 @@ def iqm(values) -> float:
     """Interquartile mean: the mean of the middle 50 % (25 % trimmed from each end)."""
     x = np.asarray(values, dtype=float)
     x = x[np.isfinite(x)]
-    return float(stats.trim_mean(x, 0.25)) if x.size else math.nan
+    return float(_scipy_stats().trim_mean(x, 0.25)) if x.size else math.nan
 
 
 def bootstrap_iqm(
@@ -121,6 +129,7 @@ def bootstrap_iqm(
     samples = np.empty((reps, sum(s.size for s in strata)))
     for r in range(reps):  # the draws of one replicate after another, as they always were
         samples[r] = np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata])
-    replicates = stats.trim_mean(samples, 0.25, axis=1)  # every replicate's IQM in one call
+    # every replicate's IQM in one call
+    replicates = _scipy_stats().trim_mean(samples, 0.25, axis=1)
     low, high = np.percentile(replicates, [50 * (1 - CONFIDENCE), 50 * (1 + CONFIDENCE)])
     return point, float(low), float(high)
