@@ -557,6 +557,8 @@ def test_a_hanging_server_costs_at_most_the_calls_deadline(chat):
     server, advisor = chat(*[(200, {"sleep_s": 5.0})] * 9, timeout_s=1.0, deadline_s=2.5,
                            attempts=3, http_retries=2, backoff_s=0.05)
     advisor.log = messages.append
+    import openai  # noqa: F401 - imported, and the reader's encoder loaded, before the clock:
+    load_reader().read(TASK)  # what is timed is the call's deadline, then the fallback's read
     start = time.perf_counter()
     call = advisor.advise(TASK, None, 1)
     assert time.perf_counter() - start < 4.0  # not 9 x 30 s

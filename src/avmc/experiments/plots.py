@@ -85,11 +85,11 @@ def _label(folder: Path) -> str:
 
 def _curve(folder: Path) -> dict[str, np.ndarray]:
     """A run's learning curve (a refinement stage's: the stages up to it, joined)."""
-    from avmc.rl.run import learning_curve
+    from avmc.rl.run import MODEL_FILE, learning_curve
 
     curve = learning_curve(folder)
     if curve is None:
-        finished = (folder / "model.zip").exists()
+        finished = (folder / MODEL_FILE).exists()
         raise InputError(f"{folder / 'curve.csv'} has no finished episode"
                          + (": the run finished before any env's episode did (train longer)"
                             if finished else " yet"))

@@ -58,7 +58,7 @@ from avmc.experiments.spec import (
     VideoResult,
 )
 from avmc.experiments.sweeps import SweepJob
-from avmc.rl.run import stage_folder
+from avmc.rl.run import MODEL_FILE, stage_folder
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_TASK", "EVAL_SEED", "METHODS", "SCALES", "EvalJob",
            "EvalResult", "HeatmapJob", "HeatmapResult", "OptimumJob", "OptimumResult", "Scale",
@@ -113,7 +113,7 @@ class TrainJob(Job):
         return tuple(j for j in (self.start_from, self.start_search) if j)
 
     def missing(self, root: Path) -> str | None:
-        model = policy_folder(root, self.id, None) / "model.zip"
+        model = policy_folder(root, self.id, None) / MODEL_FILE
         return None if model.exists() else f"{model.relative_to(root)} is gone"
 
     def run(self, folder: Path, root: Path) -> TrainResult:
