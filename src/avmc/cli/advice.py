@@ -15,7 +15,7 @@ from avmc.cli.options import (
     positive_int,
     seed,
 )
-from avmc.errors import InputError
+from avmc.errors import InputError, require_extras
 from avmc.evaluation.records import redact, to_json
 
 __all__ = ["add_commands"]
@@ -119,6 +119,8 @@ def cmd_train_reader(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import prepare_output_file, write_json
     from avmc.llm.corpus import HANDWRITTEN
     from avmc.llm.reader import save_weights, scored_reader
+
+    require_extras("llm", "rl")  # the encoder's tokenizer, and torch to train its adapters
 
     if args.cross_validate:
         from avmc.llm.reader import cross_validate_reader
