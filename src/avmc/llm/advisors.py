@@ -241,7 +241,7 @@ class OfflineAdvisor:
         readings = load_reader().read_many(tasks)
         for reading in readings:  # a text it cannot read is said on stderr, not only recorded
             if reading.language is not None:
-                print(f"avmc: note: {reading.note}", file=sys.stderr)
+                _stderr(f"avmc: note: {reading.note}")
         return [(r.priorities, "neutral" if r.unsure else "task", asdict(r)) for r in readings]
 
     @staticmethod
