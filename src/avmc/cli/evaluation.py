@@ -213,6 +213,7 @@ def _add_evaluations(sub) -> None:
     env_options(p)
     p.add_argument("--controller", default="hand-tuned", help=CONTROLLER_HELP)
     normalisation_option(p)
+    llm_options(p, conditioned=True)
     p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an evaluation already in --out")
@@ -244,6 +245,7 @@ def _add_evaluations(sub) -> None:
     env_options(p)
     p.add_argument("--controller", default="hand-tuned", help=CONTROLLER_HELP)
     normalisation_option(p)
+    llm_options(p, conditioned=True)
     run_options(p, "FILE.mp4, FILE.gif or FILE.png")
     p.set_defaults(func=cmd_render)
 

@@ -14,6 +14,7 @@ from avmc.control.references import NODE_REFERENCES
 from avmc.envs.config import EnvChoice, EnvConfig
 from avmc.envs.families import FAMILY_SETTINGS
 from avmc.envs.readings import DEFAULT_READING, READINGS
+from avmc.errors import InputError
 
 __all__ = ["Parser", "UsageError", "env_choice", "env_options", "items", "llm_options",
            "make_advisor", "out_dir", "positive_int", "run_options", "seed", "seeds",
@@ -224,11 +225,20 @@ def normalisation_option(p: argparse.ArgumentParser) -> None:
                         "the model); none: it takes raw observations")
 
 
-def llm_options(p: argparse.ArgumentParser) -> None:
+def llm_options(p: argparse.ArgumentParser, conditioned: bool = False) -> None:
+    """The advisor's options; ``conditioned``: for a command that holds a conditioned policy
+    at a task (no default task, and ``--guidance FILE.json`` instead of a text)."""
     from avmc.experiments.spec import DEFAULT_TASK
 
-    p.add_argument("--task", type=task, default=DEFAULT_TASK,
-                   help="the task in natural language")
+    if conditioned:
+        p.add_argument("--task", type=task, default=None,
+                       help="the task a conditioned policy (avmc train --conditioned) serves, "
+                            "in natural language, read by the advisor")
+        p.add_argument("--guidance", default=None,
+                       help="or the Guidance it serves, a JSON file (avmc advise writes one)")
+    else:
+        p.add_argument("--task", type=task, default=DEFAULT_TASK,
+                       help="the task in natural language")
     p.add_argument("--llm", choices=("offline", "openai"), default="offline",
                    help="advisor backend (default offline: rules + sentence encoder)")
     p.add_argument("--llm-model", default=None, help="chat model (default gpt-4o)")
@@ -291,10 +301,45 @@ def controller(name: str, args: argparse.Namespace):
 
     if is_trained(name):
         inference_threads()
-    resolved = resolve_controller(name, env_choice(args), getattr(args, "vecnormalize", None))
+    elif getattr(args, "task", None) is not None or getattr(args, "guidance", None) is not None:
+        raise UsageError(f"{name} is a fixed-gain controller: it reads no --task or --guidance "
+                         f"(a policy trained with avmc train --conditioned does)")
+    resolved = resolve_controller(name, env_choice(args), getattr(args, "vecnormalize", None),
+                                  guidance=lambda env: task_guidance(args, env))
     for note in resolved.notes:
         print(f"avmc: note: {note}", file=sys.stderr)
     return resolved
+
+
+def task_guidance(args: argparse.Namespace, env):
+    """The Guidance of ``--guidance FILE`` or of ``--task`` read by the ``--llm`` advisor for the
+    env ``env``, or None if neither is given (its priorities said on stderr)."""
+    from avmc.llm.guidance import GuidanceError, guidance_from_answer
+    from avmc.llm.shaping import gain_limits
+
+    path, text = getattr(args, "guidance", None), getattr(args, "task", None)
+    if path is not None and text is not None:
+        raise UsageError("give --task or --guidance, not both")
+    if path is not None:
+        try:
+            raw = Path(path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise InputError(f"--guidance {path}: cannot read it ({type(err).__name__})") from None
+        try:
+            guidance, notes = guidance_from_answer(raw, gain_limits(env.gain_box()))
+        except GuidanceError as err:
+            raise InputError(f"--guidance {path} is not a Guidance: {err}") from None
+    elif text is not None:
+        call = make_advisor(args, env).advise(text, None, 1)
+        guidance, notes = call.parsed(), call.notes
+    else:
+        return None
+    for note in notes:
+        print(f"avmc: note: {note}", file=sys.stderr)
+    if guidance.priorities:
+        shares = ", ".join(f"{k} {v:.2f}" for k, v in guidance.priorities.items())
+        print(f"avmc: the policy serves priorities {shares}", file=sys.stderr)
+    return guidance
 
 
 def make_advisor(args: argparse.Namespace, env):

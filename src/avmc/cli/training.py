@@ -24,6 +24,9 @@ from avmc.errors import InputError, require_extras
 
 __all__ = ["add_commands"]
 
+# a conditioned run's default budget (docs/conditioned.md: what it needs)
+CONDITIONED_STEPS = 1_000_000
+
 
 def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
     """(settings, the file they came from): --config-file, then the flags on top."""
@@ -41,6 +44,9 @@ def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
         env["configuration"] = args.nodes
     if env:
         overrides["env"] = env
+    if getattr(args, "conditioned", False) and getattr(args, "resume", None) is None:
+        overrides.setdefault("conditioning", {})
+        overrides.setdefault("total_steps", CONDITIONED_STEPS)
     return overrides, args.config_file
 
 
@@ -76,7 +82,13 @@ def cmd_train(args: argparse.Namespace) -> int:
                   file=sys.stderr)
     if args.jobs > 1:
         inference_threads()
-    jobs = [TrainRunJob(str(folder), config.model_dump(mode="json"), resume)
+    start = None
+    if configs[0].conditioning is not None:  # one pool of shaped optima for every seed
+        from avmc.experiments.conditioned import ensure_pool
+
+        start = str(ensure_pool(root if args.resume is None else folders[0].parent, configs[0],
+                                log=lambda line: print(line, flush=True)))
+    jobs = [TrainRunJob(str(folder), config.model_dump(mode="json"), resume, start)
             for folder, config in zip(folders, configs, strict=True)]
     try:
         summary = run_jobs(jobs, root, "local" if args.jobs > 1 else "inline", args.jobs,
@@ -183,6 +195,9 @@ def add_commands(sub, parser_class) -> None:
     p.add_argument("--out", default=None, help="run folder (one seed-N folder per seed)")
     p.add_argument("--resume", default=None,
                    help="continue the runs in this folder (--steps may extend them)")
+    p.add_argument("--conditioned", action="store_true",
+                   help="one policy for every task: it reads the Guidance, drawn per episode "
+                        f"(default {CONDITIONED_STEPS} steps; docs/conditioned.md)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("refine", help="LLM-guided training in stages (Stage 1 -> 2 -> 3)")

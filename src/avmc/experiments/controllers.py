@@ -62,12 +62,15 @@ def is_trained(name: str) -> bool:
 
 
 def resolve_controller(name: str, choice: EnvChoice | None = None,
-                       normalisation: str | None = None) -> ResolvedController:
+                       normalisation: str | None = None, guidance=None) -> ResolvedController:
     """The controller called ``name`` in the env ``choice`` makes of the defaults (a baseline)
     or of a trained run's own settings; a trained run's configuration must match the chosen
     one, if any. ``normalisation``: a trained policy's VecNormalize file, or ``"none"``
-    (raw observations); a bare zip without one beside it is refused without it."""
+    (raw observations); a bare zip without one beside it is refused without it.
+    ``guidance``: the Guidance a conditioned policy serves, or a function of the env giving
+    it (None: none given; only a conditioned policy takes one)."""
     choice = choice or EnvChoice()
+    wanted = guidance if callable(guidance) else (lambda _env: guidance)
     if not name.strip():
         raise InputError("no controller named: give hand-tuned, best-fixed, a fixed-gain JSON "
                          "file or a training run folder / model .zip")
@@ -75,6 +78,9 @@ def resolve_controller(name: str, choice: EnvChoice | None = None,
         if choice.configuration is None and name not in FIXED_CONTROLLERS and Path(name).is_file():
             choice = replace(choice, configuration=gain_file_configuration(Path(name)))
         env = choice.apply()
+        if wanted(env) is not None:
+            raise InputError(f"{name} is a fixed-gain controller: it reads no --task or "
+                             f"--guidance (a policy trained with avmc train --conditioned does)")
         factory, described = fixed_gain_factory(name, env)
         return ResolvedController(name, [factory], [described], env)
     from avmc.rl.run import TrainedRun, unfinished_seeds
@@ -99,11 +105,14 @@ def resolve_controller(name: str, choice: EnvChoice | None = None,
                 f"{run.model_path.stem}_vecnormalize.pkl) beside it: give --vecnormalize FILE "
                 f"(the statistics it was trained with) or --vecnormalize none (it was trained "
                 f"on raw observations)")
-        policy = run.policy()
+        if run is runs[0]:  # one text, read once, for every seed
+            served = wanted(choice.apply(env))
+        policy = run.policy(guidance=served)
         factories.append(lambda _, p=policy: p)
         described.append({"controller": str(run.path), "algo": run.algo,
                           "normalisation": None if statistics is None else str(statistics),
-                          "notes": run.shortfall()})
+                          "notes": run.shortfall(),
+                          **({"guidance": served.model_dump(mode="json")} if served else {})})
     if unfinished:
         described[0]["notes"].append(
             f"{name}: pooled {len(runs)} finished seed(s); not yet finished, left out: "

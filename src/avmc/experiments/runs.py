@@ -27,6 +27,7 @@ class TrainRunJob(Job):
     run_dir: str
     config: dict  # a TrainConfig as JSON
     resume: bool = False
+    start: str | None = None  # a conditioned run's start pool (experiments/conditioned.py)
 
     @property
     def id(self) -> str:
@@ -39,5 +40,11 @@ class TrainRunJob(Job):
         from avmc.rl.config import TrainConfig
         from avmc.rl.train import train_run
 
-        status = train_run(Path(self.run_dir), TrainConfig(**self.config), resume=self.resume)
+        config = TrainConfig(**self.config)
+        prepare = None
+        if self.start is not None:
+            from avmc.experiments.conditioned import conditioned_prepare
+
+            prepare = conditioned_prepare(Path(self.start), config)
+        status = train_run(Path(self.run_dir), config, resume=self.resume, prepare=prepare)
         return TrainRunResult(state=status["state"], num_timesteps=status["num_timesteps"])

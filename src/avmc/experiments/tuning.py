@@ -29,12 +29,15 @@ START_STEP = 0.3  # CMA-ES's initial step (action units) when the search starts 
 
 
 def mean_return(env: ReachEnv, policy: Policy, scenarios,
-                guidance: Guidance | None = None) -> float:
+                guidance: Guidance | None = None, on_episode=None) -> float:
     """Mean return of ``policy`` over ``scenarios``: eq. 9, or eq. 11 under ``guidance`` (the
-    objective of every CMA-ES search here and in experiments/schedules.py)."""
+    objective of every CMA-ES search here and in experiments/schedules.py). ``on_episode``
+    is given each episode's trace (the conditioned start keeps what it needs of them)."""
     returns = []
     for scenario in scenarios:
         trace = run_episode(env, policy, scenario)
+        if on_episode is not None:
+            on_episode(trace)
         penalty = 0.0 if guidance is None else episode_penalty(trace, guidance,
                                                                 env.config.n_nodes)
         returns.append(trace.reward.sum() - penalty)
@@ -60,10 +63,12 @@ def progress(log, trials: int, what: str = "trial"):
 def tune_fixed_gains(
     env: EnvConfig, trials: int, seed: int = 0, episodes_per_trial: int = 8,
     guidance: Guidance | None = None, start: np.ndarray | None = None, log=None,
+    on_episode=None, sampler_seed: int | None = None,
 ) -> dict:
     """Search the action box (within ``guidance``'s gain priors) for the best constant action
     (CMA-ES via optuna) on training scenarios; returns a record with the action, the gains and
-    the search's history."""
+    the search's history. ``on_episode(action, trace)``: called for every episode played;
+    ``sampler_seed``: CMA-ES's own seed, if not ``seed`` (which draws the scenarios)."""
     try:
         import optuna
     except ImportError as err:  # pragma: no cover - an install without the extra
@@ -82,7 +87,7 @@ def tune_fixed_gains(
         warnings.simplefilter("ignore", FutureWarning)
         sampler = optuna.samplers.CmaEsSampler(
             x0=x0 if start is not None else None, sigma0=START_STEP if start is not None else None,
-            seed=seed, warn_independent_sampling=False)
+            seed=seed if sampler_seed is None else sampler_seed, warn_independent_sampling=False)
     study = optuna.create_study(direction="maximize", sampler=sampler)
     study.enqueue_trial(x0)
     started = time.perf_counter()
@@ -90,7 +95,8 @@ def tune_fixed_gains(
     def objective(trial) -> float:
         action = np.array([trial.suggest_float(n, float(lo), float(hi))
                            for n, lo, hi in zip(names, low, high, strict=True)])
-        return mean_return(env, constant_policy(action), scenarios, guidance)
+        keep = None if on_episode is None else (lambda trace: on_episode(action, trace))
+        return mean_return(env, constant_policy(action), scenarios, guidance, keep)
 
     callback = progress(log, trials)
     study.optimize(objective, n_trials=trials, callbacks=[callback] if callback else None)

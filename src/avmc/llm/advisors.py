@@ -41,8 +41,9 @@ from avmc.llm.guidance import (
 from avmc.llm.quantities import stated_thresholds, strictest
 
 __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LABEL",
-           "default_cache_dir", "DEFAULT_MODEL", "HOLD_FRACTION", "load_prompt", "make_advisor",
-           "OfflineAdvisor", "OpenAIAdvisor", "PROMPT_VERSION", "require_api_key"]
+           "default_cache_dir", "DEFAULT_MODEL", "first_stage_terms", "HOLD_FRACTION",
+           "load_prompt", "make_advisor", "OfflineAdvisor", "OpenAIAdvisor", "PROMPT_VERSION",
+           "require_api_key"]
 
 # v2: the Guidance decides Stage 1's start; v3: thresholds the task states with units
 PROMPT_VERSION = "advisor-v3"
@@ -198,6 +199,28 @@ def parse_priority(text: str | None) -> dict[str, float] | None:
     return {c: w / total for c, w in weights.items()}
 
 
+def first_stage_terms(cues: dict[str, float], stated: dict[str, float]
+                      ) -> tuple[Thresholds, dict[str, float]]:
+    """Stage 1's thresholds and weights for the task's priorities ``cues`` (safety, compliance,
+    efficiency) and the thresholds it states (SI values by Thresholds field): the map from a
+    reading to a Guidance, shared by the offline advisor and the conditioned policy's training
+    distribution (``llm/conditioning.py``). Unclamped: :func:`clamp_guidance` bounds them."""
+    n = len(cues)
+
+    def scale(cue: str) -> float:  # a cue at priority 1/3 keeps the default threshold
+        return (n * max(cues[cue], PRIORITY_FLOOR)) ** THRESHOLD_EXPONENT
+
+    # K*, F* and t* shrink as their cue grows (the clamps bound them)
+    thresholds = Thresholds(stiffness_n_per_m=STIFFNESS_AT_EQUAL_N_PER_M / scale("compliance"),
+                            force_n=20.0 / scale("safety"),
+                            time_s=min(0.5 / scale("efficiency"), LATEST_ARRIVAL_S))
+    # a threshold the task states with a unit ("at most 10 N") replaces the cue's
+    thresholds = thresholds.model_copy(update=stated)
+    weights = {label: BASE_WEIGHT * n * cues[CUE_OF_LABEL[label]] for label in LABELS}
+    weights["inefficient"] = max(weights["inefficient"], ARRIVAL_WEIGHT)
+    return thresholds, weights
+
+
 @dataclass
 class OfflineAdvisor:
     """Deterministic rules from metrics to labels and thresholds; the task's priorities (the
@@ -259,20 +282,8 @@ class OfflineAdvisor:
                  source: str = "task", reading: dict | None = None) -> tuple[Guidance, dict]:
         if cues is None:
             cues, source, reading = self.read_tasks([task])[0]
-        n = len(cues)
-
-        def scale(cue: str) -> float:  # a cue at priority 1/3 keeps the default threshold
-            return (n * max(cues[cue], PRIORITY_FLOOR)) ** THRESHOLD_EXPONENT
-
-        # K*, F* and t* shrink as their cue grows (the clamps bound them)
-        thresholds = Thresholds(stiffness_n_per_m=STIFFNESS_AT_EQUAL_N_PER_M / scale("compliance"),
-                                force_n=20.0 / scale("safety"),
-                                time_s=min(0.5 / scale("efficiency"), LATEST_ARRIVAL_S))
-        # a threshold the task states with a unit ("at most 10 N") replaces the cue's
         stated = strictest(stated_thresholds(task))
-        thresholds = thresholds.model_copy(update={n: t.value for n, t in stated.items()})
-        weights = {label: BASE_WEIGHT * n * cues[CUE_OF_LABEL[label]] for label in LABELS}
-        weights["inefficient"] = max(weights["inefficient"], ARRIVAL_WEIGHT)
+        thresholds, weights = first_stage_terms(cues, {n: t.value for n, t in stated.items()})
         rules: dict[str, str] = {}
         if feedback is None:
             labels = {label: True for label in LABELS}

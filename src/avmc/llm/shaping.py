@@ -21,8 +21,9 @@ from avmc.evaluation.episode import EpisodeTrace
 from avmc.evaluation.metrics import SUCCESS_RADIUS_M
 from avmc.llm.guidance import LABELS, Guidance, Thresholds
 
-__all__ = ["clip_to_priors", "episode_penalty", "gain_limits", "predicates", "prior_action_bounds",
-           "ShapedReward", "shaping_penalty"]
+__all__ = ["clip_to_priors", "episode_penalty", "gain_limits", "predicate_counts",
+           "predicate_inputs", "predicates", "prior_action_bounds", "ShapedReward",
+           "shaping_penalty"]
 
 
 def predicates(
@@ -52,24 +53,40 @@ def episode_penalty(trace: EpisodeTrace, guidance: Guidance, n_nodes: int) -> fl
     """Sum over an episode of eq. 11's penalties, from its trace: what :class:`ShapedReward`
     subtracts from the eq. 9 return (a test holds the two equal). With ``control_every`` > 1 the
     wrapper judges once per env step, as here."""
-    steps = len(trace.reward)
-    if trace.unstable:  # the aborted last step is not judged (the wrapper skips it)
-        steps -= 1
-    if steps <= 0:
+    inputs = predicate_inputs(trace, n_nodes)
+    if len(inputs[0]) == 0:
         return 0.0
-    t = guidance.thresholds
+    counts = predicate_counts(*inputs, guidance.thresholds)
+    return float(sum(guidance.weights[label] * counts[label]
+                     for label in LABELS if guidance.labels[label]))
+
+
+def predicate_inputs(trace: EpisodeTrace, n_nodes: int) -> tuple[np.ndarray, ...]:
+    """(Kp_E, |v_E|, error, F_rep, t) of the steps of an episode that the shaping judges: every
+    step but an aborted last one (the wrapper skips it)."""
+    steps = len(trace.reward)
+    if trace.unstable:
+        steps -= 1
+    steps = max(steps, 0)
     layout = ObservationLayout(n_nodes)
     velocity = trace.observations[1 : steps + 1, layout.velocity(layout.end_effector)]
-    speed = np.linalg.norm(velocity, axis=1)
-    error, force = trace.error_m[:steps], trace.force_rep_n[:steps]
+    return (trace.gains[:steps, n_nodes - 1], np.linalg.norm(velocity, axis=1),
+            trace.error_m[:steps], trace.force_rep_n[:steps], trace.time_s[:steps])
+
+
+def predicate_counts(stiffness_e_n_per_m, speed_e_m_s, error_m, force_rep_n, time_s,
+                     thresholds: Thresholds) -> dict[str, np.ndarray]:
+    """How many steps each label's predicate fires on, counted along the last axis of arrays of
+    any leading shape (many episodes at once; a NaN step fires none): :func:`predicates`
+    vectorised, what :func:`episode_penalty` and the conditioned policy's start count."""
+    error = np.asarray(error_m)
     fires = {
-        "rigid": (trace.gains[:steps, n_nodes - 1] >= t.stiffness_n_per_m)
-                 | ((error < SUCCESS_RADIUS_M) & (speed >= t.speed_m_s)),
-        "unsafe": force >= t.force_n,
-        "inefficient": (trace.time_s[:steps] >= t.time_s) & (error >= SUCCESS_RADIUS_M),
+        "rigid": (np.asarray(stiffness_e_n_per_m) >= thresholds.stiffness_n_per_m)
+                 | ((error < SUCCESS_RADIUS_M) & (np.asarray(speed_e_m_s) >= thresholds.speed_m_s)),
+        "unsafe": np.asarray(force_rep_n) >= thresholds.force_n,
+        "inefficient": (np.asarray(time_s) >= thresholds.time_s) & (error >= SUCCESS_RADIUS_M),
     }
-    return float(sum(guidance.weights[label] * np.count_nonzero(fires[label])
-                     for label in LABELS if guidance.labels[label]))
+    return {label: np.count_nonzero(fires[label], axis=-1) for label in LABELS}
 
 
 def gain_limits(box: GainBox) -> dict[str, tuple[float, float]]:

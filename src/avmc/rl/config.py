@@ -12,16 +12,34 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from avmc.envs.reach import EnvConfig
 from avmc.errors import InputError, validation_message
+from avmc.llm.conditioning import GuidanceDistribution
 from avmc.llm.guidance import Guidance
 from avmc.rl.lyapunov import LyapunovSettings
 
-__all__ = ["Algorithm", "TrainConfig", "build_config", "initial_action", "read_overrides",
-           "whole_rollouts"]
+__all__ = ["Algorithm", "ConditioningSettings", "TrainConfig", "build_config", "initial_action",
+           "read_overrides", "whole_rollouts"]
 
 Algorithm = Literal["ppo", "lyapunov-ppo"]
 
 
 MAX_TOTAL_STEPS = 10**9  # days of training on this machine per run: more is a typo
+
+
+class ConditioningSettings(BaseModel):
+    """A conditioned run (``avmc train --conditioned``): the Guidance its episodes draw, and its
+    start (experiments/conditioned.py): the shaped optima of ``start_guidances`` sampled
+    Guidances, picked from one pool of constant gains that CMA-ES searches found for the
+    anchor Guidances (``start_trials`` trials x ``start_episodes`` training scenarios each),
+    distilled into the policy by ``start_fit_steps`` steps of regression."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    distribution: GuidanceDistribution = GuidanceDistribution()
+    start_trials: int = Field(30, ge=1)
+    start_episodes: int = Field(24, ge=1)
+    start_guidances: int = Field(512, ge=1)
+    start_fit_steps: int = Field(2000, ge=0)
+    start_seed: int = Field(1, ge=0)  # the pool's search (one pool for every training seed)
 
 
 class TrainConfig(BaseModel):
@@ -72,6 +90,16 @@ class TrainConfig(BaseModel):
     eval_episodes: int = Field(5, ge=1)
     lyapunov: LyapunovSettings = LyapunovSettings()
     guidance: Guidance | None = None  # the advisor's reward shaping and gain priors (eq. 11)
+    # a conditioned policy (llm/conditioning.py): each episode draws its Guidance from this
+    # distribution, the policy reads it in its observation; None: one Guidance (or none) for all
+    conditioning: ConditioningSettings | None = None
+
+    @model_validator(mode="after")
+    def _one_kind_of_guidance(self) -> TrainConfig:
+        if self.conditioning is not None and self.guidance is not None:
+            raise ValueError("a conditioned run draws its Guidance per episode: give "
+                             "conditioning or guidance, not both")
+        return self
 
     @model_validator(mode="after")
     def _initial_action_fits(self) -> TrainConfig:

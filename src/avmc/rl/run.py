@@ -34,13 +34,20 @@ from avmc.errors import InputError, validation_message
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_learning_curve, read_record
 
-__all__ = ["MODEL_FILE", "RecurrentPolicy", "TrainedRun", "algorithm_class", "learning_curve",
+__all__ = ["MODEL_FILE", "conditioned_policy", "RecurrentPolicy", "TrainedRun", "algorithm_class",
+           "learning_curve", "start_folder",
            "policy_from_model", "run_folder", "run_folders", "seed_folder", "seed_folders",
            "stage_folder", "stage_folders", "stage_of"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
 NORMALISATION_FILE = "vecnormalize.pkl"
+
+
+def start_folder(run_dir: Path) -> Path:
+    """Where a conditioned run keeps its distilled start (``start/model.zip`` and its
+    ``vecnormalize.pkl``): the policy before PPO, a run of its own to evaluate."""
+    return Path(run_dir) / "start"
 
 
 def seed_folder(root: Path, seed: int) -> Path:
@@ -220,6 +227,19 @@ def policy_from_model(model, vec_normalize) -> Policy:
     return act
 
 
+def conditioned_policy(policy: Policy, features: np.ndarray) -> Policy:
+    """A conditioned policy held at one Guidance: ``features`` (``guidance_features``) appended
+    to every observation before ``policy`` (which normalises, if it was trained so) sees it."""
+    features = np.asarray(features)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return policy(np.concatenate([obs, features.astype(obs.dtype)]))
+
+    if hasattr(policy, "reset"):
+        act.reset = policy.reset
+    return act
+
+
 class RecurrentPolicy:
     """A recurrent SB3 model (sb3-contrib's RecurrentPPO) as a :data:`Policy`: its LSTM state
     is carried from step to step and started afresh by :meth:`reset` (each episode), as its
@@ -313,9 +333,12 @@ class TrainedRun:
     def check_env(self, env: EnvConfig) -> None:
         """InputError unless the model's observation and action sizes are the env's."""
         from avmc.envs.reach import ReachEnv
+        from avmc.llm.conditioning import GUIDANCE_FEATURES
 
         reach = ReachEnv(config=env)
-        for space, size in (("observation_space", reach.observation_space.shape[0]),
+        observed = reach.observation_space.shape[0] + (
+            len(GUIDANCE_FEATURES) if self.conditioned else 0)
+        for space, size in (("observation_space", observed),
                             ("action_space", reach.action_space.shape[0])):
             shape = _saved_shape(self.model_path, space)
             if shape is not None and shape != (size,):
@@ -351,6 +374,11 @@ class TrainedRun:
         except ValidationError as err:
             raise InputError(validation_message(err, f"run config {self.config_path}: guidance"))\
                 from None
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether the policy reads a Guidance in its observation (``avmc train --conditioned``)."""
+        return self.record.get("conditioning") is not None
 
     @property
     def stage(self) -> int:
@@ -408,15 +436,29 @@ class TrainedRun:
                              f"{str(err)[:100]})") from None
         return model, vec_normalize
 
-    def policy(self, model: Any = None, vec_normalize: Any = None) -> Policy:
+    def policy(self, model: Any = None, vec_normalize: Any = None, guidance: Any = None
+               ) -> Policy:
         """The deterministic policy (raw observation -> action), inside a refined stage's gain
-        priors; ``model`` and ``vec_normalize`` when already loaded."""
+        priors; ``model`` and ``vec_normalize`` when already loaded. A conditioned run's
+        policy is held at ``guidance`` (a Guidance: the task it serves; required), within its
+        gain priors."""
         from avmc.llm.shaping import clip_to_priors, prior_action_bounds
 
+        if self.conditioned and guidance is None:
+            raise InputError(f"{self.path} is a conditioned policy: give it a task "
+                             f"(--task TEXT or --guidance FILE.json)")
+        if not self.conditioned and guidance is not None:
+            raise InputError(f"{self.path} was trained for one task: it reads no --task or "
+                             f"--guidance (train one with avmc train --conditioned)")
         if model is None:
             model, vec_normalize = self.load_model()
         policy = policy_from_model(model, vec_normalize)
-        guidance = self.guidance
+        if guidance is not None:
+            from avmc.llm.conditioning import guidance_features
+
+            policy = conditioned_policy(policy, guidance_features(guidance))
+        else:
+            guidance = self.guidance
         if guidance is not None:
             policy = clip_to_priors(policy, *prior_action_bounds(guidance, self.env.gain_box()))
         return policy

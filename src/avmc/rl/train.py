@@ -31,6 +31,7 @@ import pickle
 import random
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,12 +60,13 @@ from avmc.evaluation.records import (
     write_csv_rows,
     write_json,
 )
+from avmc.llm.conditioning import ConditionedReward, guidance_features, neutral_guidance
 from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.fused import FusedPPO
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
-from avmc.rl.run import MODEL_FILE
+from avmc.rl.run import MODEL_FILE, conditioned_policy
 
 __all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "read_status",
            "train_run"]
@@ -107,6 +109,8 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
             env: gym.Env = Monitor(ReachEnv(config=settings))  # Monitor: the raw eq. 9 return
             if config.guidance is not None:  # eq. 12: PPO then maximises the return of R^LLM
                 env = ShapedReward(env, config.guidance)
+            elif config.conditioning is not None:  # eq. 12 under a Guidance per episode
+                env = ConditionedReward(env, config.conditioning.distribution)
             env.reset(seed=seed + rank)
             env.action_space.seed(seed + rank)
             return env
@@ -361,14 +365,20 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
     """Deterministic held-out episodes: metrics and, for Lyapunov PPO, the fraction of
     transitions that satisfy the descent condition under the current critic."""
     policy = policy_from_model(model, model.get_vec_normalize_env())
+    features = None
     if config.guidance is not None:
         policy = clip_to_priors(policy, *prior_action_bounds(config.guidance,
                                                              config.env.gain_box()))
+    elif config.conditioning is not None:  # held out at equal priorities
+        features = guidance_features(neutral_guidance())
+        policy = conditioned_policy(policy, features)
     result = evaluate(policy, config.env.model_dump(), episodes, seed)
     satisfied = []
     if isinstance(model, LyapunovPPO):
         for trace in result.traces:
             raw_obs = trace.observations.astype(float)
+            if features is not None:
+                raw_obs = np.hstack([raw_obs, np.tile(features, (len(raw_obs), 1))])
             values = model.lyapunov_values(model.policy_observations(raw_obs))
             cost = task_cost(raw_obs[:-1], model.n_nodes, model.lyapunov)
             delta = descent_violation(values[:-1], values[1:], cost, model.lyapunov.descent_rate)
@@ -471,6 +481,10 @@ def _monitor(env: gym.Env) -> Monitor:
     return env
 
 
+def _conditioned(env: gym.Env) -> ConditionedReward | None:
+    return env if isinstance(env, ConditionedReward) else None
+
+
 class _Run:
     """One training process in a run folder: checkpoints, their restore, timings."""
 
@@ -497,7 +511,9 @@ class _Run:
                              lambda tmp: normalize.save(str(tmp)))
         snapshot = {
             "envs": [{"reach": env.unwrapped.snapshot(),
-                      "monitor_rewards": list(_monitor(env).rewards)} for env in dummy.envs],
+                      "monitor_rewards": list(_monitor(env).rewards),
+                      "conditioning": None if (c := _conditioned(env)) is None else c.state()}
+                     for env in dummy.envs],
             "returns": None if normalize is None else normalize.returns.copy(),
             "rng": {"torch": th.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002 - SB3 seeds it
                     "python": random.getstate()},
@@ -532,6 +548,8 @@ class _Run:
             snapshot = pickle.load(f)
         for env, saved in zip(dummy.envs, snapshot["envs"], strict=True):
             env.unwrapped.restore(saved["reach"])
+            if (conditioned := _conditioned(env)) is not None:
+                conditioned.restore(saved["conditioning"])
             _monitor(env).rewards = list(saved["monitor_rewards"])
             _monitor(env).needs_reset = False
         if normalize is not None and snapshot["returns"] is not None:
@@ -543,12 +561,15 @@ class _Run:
 
 
 def train_run(
-    run_dir: Path, config: TrainConfig, resume: bool = False, warm_start: Path | None = None
+    run_dir: Path, config: TrainConfig, resume: bool = False, warm_start: Path | None = None,
+    prepare: Callable[[PPO, VecEnv, Path], None] | None = None,
 ) -> dict:
     """Train (start, resume or extend) one run in ``run_dir``; returns its final status.
 
     ``warm_start``: a finished run folder whose policy, critics and normalisation statistics
-    this run starts from (its own step count starts at 0).
+    this run starts from (its own step count starts at 0). ``prepare(model, venv, run_dir)``:
+    called once on a fresh run's model before it learns (the conditioned policy's start,
+    ``experiments/conditioned.py``); a resumed run goes on from its checkpoint instead.
     """
     run_dir = Path(run_dir)
     action = plan_run(run_dir, config, resume)
@@ -556,7 +577,7 @@ def train_run(
         return _read_status(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with folder_lock(run_dir, "run folder"):
-        return _train_locked(run_dir, config, action, warm_start)
+        return _train_locked(run_dir, config, action, warm_start, prepare)
 
 
 def _restore_latest_usable(run: _Run, checkpoint: int) -> tuple[int, PPO, dict | None]:
@@ -585,7 +606,7 @@ def _restore_latest_usable(run: _Run, checkpoint: int) -> tuple[int, PPO, dict |
 
 
 def _train_locked(run_dir: Path, config: TrainConfig, action: str,
-                  warm_start: Path | None) -> dict:
+                  warm_start: Path | None, prepare=None) -> dict:
     set_torch_threads(config.torch_threads)
     status = _read_status(run_dir) or {}
     write_json(run_dir / "config.json", config.model_dump(mode="json"))
@@ -613,6 +634,8 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
             model = _warm_start(Path(warm_start), run, run_dir)
         else:
             model = build_model(config, run.venv, run_dir)
+        if prepare is not None:
+            prepare(model, run.venv, run_dir)
         first_episode, last_eval = 0, 0
     previous = _read_manifest(run_dir) if checkpoint is not None else {}
     segments = [*previous.get("segments", []), {"from_steps": start_steps, "action": action}]
