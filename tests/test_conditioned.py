@@ -157,6 +157,15 @@ def test_a_conditioned_run_starts_at_the_distilled_optima_and_extends_exactly(tm
     safe = run.policy(guidance=priority_guidance({"safety": 1.0}))(obs)
     fast = run.policy(guidance=priority_guidance({"efficiency": 1.0}))(obs)
     assert np.abs(safe - fast).max() > 1e-3
+    # served from policy.npz without torch, as from the SB3 model
+    assert run.arrays_path is not None
+    model, vec_normalize = run.load_model()
+    guidance = priority_guidance({"compliance": 1.0}, {"force_n": 4.0})
+    for seed in range(3):
+        obs = ReachEnv(config=run.env).reset(seed=seed)[0]
+        np.testing.assert_allclose(run.policy(guidance=guidance)(obs),  # float32 rounding
+                                   run.policy(model, vec_normalize, guidance=guidance)(obs),
+                                   rtol=1e-5, atol=1e-6)
     with pytest.raises(Exception, match="conditioned policy"):
         run.policy()
     begun = TrainedRun.open(straight / "seed-0" / "start" / "model.zip")
@@ -192,3 +201,18 @@ def test_eval_holds_a_conditioned_policy_at_a_text_or_a_guidance_file(tmp_path, 
     assert main(["eval", "--controller", str(run), "--guidance", str(guidance),
                  "--episodes", "1", "--out", str(tmp_path / "e4")]) == 2
     assert "is not a Guidance" in capsys.readouterr().err
+
+
+@pytest.mark.slow(weight=10)
+def test_lyapunov_ppo_trains_a_conditioned_policy_on_4_6_e(tmp_path):
+    """The falsifier's states read a drawn Guidance too (its observations are the policy's)."""
+    from avmc.rl.run import TrainedRun
+
+    run = tmp_path / "lyap"
+    assert _train(tmp_path, run, 1024, algo="lyapunov-ppo", eval_every=512,
+                  env={"configuration": "4-6-E", "episode_steps": 100}) == 0
+    rows = read_csv_rows(run / "seed-0" / "evaluations.csv")
+    assert rows and all(0.0 <= float(r["decrease_rate"]) <= 1.0 for r in rows)
+    policy = TrainedRun.open(run / "seed-0").policy(guidance=neutral_guidance())
+    obs = ReachEnv(config=EnvConfig(configuration="4-6-E", episode_steps=100)).reset(seed=0)[0]
+    assert policy(obs).shape == (8,)

@@ -63,8 +63,38 @@ def cmd_docs_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report_conditioned(args: argparse.Namespace) -> int:
+    from avmc.evaluation.records import folder_lock, prepare_output_dir, write_json
+    from avmc.experiments.conditioned_report import (
+        conditioned_markdown,
+        evaluate_conditioned,
+        simplex_gains,
+    )
+    from avmc.experiments.plots import plot_simplex_gains
+    from avmc.rl.run import TrainedRun
+
+    out = prepare_output_dir(Path(args.out), "report folder")
+    with folder_lock(out, "report folder"):
+        record = evaluate_conditioned(Path(args.controller), episodes=args.episodes,
+                                      seed=args.seed, optimum_trials=args.optimum_trials,
+                                      optimum_episodes=args.optimum_episodes,
+                                      log=lambda line: print(line, flush=True))
+        first = next(r for r in TrainedRun.open_all(Path(args.controller)) if r.conditioned)
+        simplex = simplex_gains(first, seed=args.seed)
+        record["simplex"] = {"run": str(first.folder), **simplex}
+        write_json(out / "conditioned.json", record)
+        figure = plot_simplex_gains(simplex, out / "simplex_gains.png")
+        text = conditioned_markdown(record) + (
+            f"\n![mean gains of {first.folder.name} over the priority simplex]"
+            f"({figure.name})\n")
+        (out / "REPORT.md").write_text(text, encoding="utf-8")
+    print(f"one policy for every text: {len(record['texts'])} texts, "
+          f"{record['wall_time_s']:.0f} s -> {out / 'REPORT.md'}")
+    return 0
+
+
 def add_commands(sub, parser_class) -> None:
-    """reproduce, docs baselines / study."""
+    """reproduce, report-conditioned, docs baselines / study."""
     from avmc.experiments.spec import SCALES
 
     p = sub.add_parser("reproduce", help="the paper's study end to end, with REPORT.md")
@@ -79,6 +109,19 @@ def add_commands(sub, parser_class) -> None:
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster")
     run_options(p, "study folder", with_seed=False)
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("report-conditioned",
+                       help="a conditioned policy on the study's texts and the report's, beside "
+                            "each text's constant optima (REPORT.md, a figure)")
+    p.add_argument("--controller", required=True,
+                   help="the folder of an avmc train --conditioned run (its seed-N runs)")
+    p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes a text")
+    p.add_argument("--optimum-trials", type=int, default=60,
+                   help="CMA-ES trials of each text's shaped optimum (0: leave it out)")
+    p.add_argument("--optimum-episodes", type=positive_int, default=32,
+                   help="training scenarios per trial")
+    run_options(p, "report folder (REPORT.md, conditioned.json, simplex_gains.png)")
+    p.set_defaults(func=cmd_report_conditioned)
 
     p = sub.add_parser("docs", help="regenerate the numbers in the docs from runs")
     docs = p.add_subparsers(dest="page", required=True, parser_class=parser_class)

@@ -22,6 +22,7 @@ What PPO adds beyond this start is measured in docs/conditioned.md.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -230,15 +231,18 @@ def conditioned_prepare(pool_path: Path, config):
         pool = CandidatePool.load(Path(pool_path))
         record = distil(model, venv, pool, settings.distribution, settings.start_guidances,
                         settings.start_fit_steps, config.seed)
-        write_json(Path(run_dir) / "start.json", {"pool": str(pool_path), **record})
+        write_json(Path(run_dir) / "start.json",
+                   {"pool": os.path.relpath(pool_path, run_dir), **record})
         # the start as a policy of its own (start/model.zip): what PPO adds is measured on it
         from avmc.evaluation.records import write_atomically
         from avmc.rl.run import MODEL_FILE, NORMALISATION_FILE, start_folder
+        from avmc.rl.train import write_policy_arrays
 
         folder = start_folder(run_dir)
         write_atomically(folder / MODEL_FILE, model.save)
         if hasattr(venv, "obs_rms"):
             write_atomically(folder / NORMALISATION_FILE, lambda tmp: venv.save(str(tmp)))
+        write_policy_arrays(folder, model, venv if hasattr(venv, "obs_rms") else None)
 
     return prepare
 

@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ABLATION", "FIGURES", "binned", "colours", "draw_study_figures", "new_figure",
            "plot_actions", "plot_certificate", "plot_learning_curves", "plot_robustness",
-           "save_figure"]
+           "plot_simplex_gains", "save_figure"]
 
 FIGURES = ("fig3_error_vs_time.png", "fig4_baseline_vs_ours.png", "fig5_learning_curves.png",
            "fig6_configurations.png", "fig7_heatmaps.png", "fig8_ablation.png",
@@ -435,3 +435,27 @@ def draw_study_figures(r: Results, text_samples: dict, text_configuration: str,
     fig9(r.sweeps(), paths[6])
     fig10(text_samples, text_configuration, paths[7])
     return paths
+
+
+def plot_simplex_gains(record: dict, out: Path) -> Path:
+    """A conditioned policy's mean gains over the priority simplex (from
+    ``conditioned_report.simplex_gains``): one ternary panel per gain (Kp_E, Kd_E, alpha)."""
+    points = np.asarray(record["points"])  # (n, 3): safety, compliance, efficiency
+    names = [n for n in ("Kp_E", "Kd_E", "alpha") if n in record["gains"][0]]
+    fig, axes = new_figure(1, len(names), figsize=(4.2 * len(names), 3.8))
+    # barycentric -> plane: efficiency at (0, 0), safety at (1, 0), compliance on top
+    x = points[:, 0] + 0.5 * points[:, 1]
+    y = points[:, 1] * math.sqrt(3) / 2
+    for ax, name in zip(axes[0], names, strict=True):
+        values = np.array([g[name] for g in record["gains"]])
+        drawn = ax.tricontourf(x, y, values, levels=12, cmap="viridis")
+        fig.colorbar(drawn, ax=ax, shrink=0.8)
+        ax.plot([0, 1, 0.5, 0], [0, 0, math.sqrt(3) / 2, 0], color="black", lw=0.8)
+        for label, (px, py), ha in (("efficiency", (0, -0.06), "center"),
+                                    ("safety", (1, -0.06), "center"),
+                                    ("compliance", (0.5, 0.9), "center")):
+            ax.text(px, py, label, ha=ha, fontsize=8)
+        ax.set_title(f"mean {name}", pad=16)
+        ax.set_axis_off()
+        ax.set_aspect("equal")
+    return save_figure(fig, out)

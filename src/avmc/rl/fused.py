@@ -37,6 +37,8 @@ import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 
+from avmc.rl.inference import _layers, mlp_forward, numpy_policy
+
 __all__ = ["FusedLearner", "FusedPPO", "adam_state", "critic_forward", "critic_update",
            "critic_update_async", "deterministic_numpy_policy", "finish", "mlp_forward",
            "numpy_policy", "ppo_update", "set_adam_state", "torch_parameters"]
@@ -84,51 +86,6 @@ def _jax():
 def torch_parameters(module: th.nn.Module) -> dict[str, np.ndarray]:
     """The module's parameters as float32 arrays, by their torch names."""
     return {name: p.detach().cpu().numpy().copy() for name, p in module.named_parameters()}
-
-
-def _layers(params: dict, prefix: str) -> list[tuple[Any, Any]]:
-    """(weight, bias) of the Linear layers under ``prefix`` in order (torch's ``N.weight``)."""
-    indices = sorted(int(name[len(prefix):].split(".")[0]) for name in params
-                     if name.startswith(prefix) and name.endswith(".weight"))
-    return [(params[f"{prefix}{i}.weight"], params[f"{prefix}{i}.bias"]) for i in indices]
-
-
-def mlp_forward(params: dict, obs, xp=np) -> tuple[Any, Any]:
-    """(mean action, value) of SB3's ActorCriticPolicy (separate Tanh MLPs for pi and vf,
-    torch's weight layout y = x W^T + b), with NumPy or ``jax.numpy`` as ``xp``."""
-    pi = vf = obs
-    for w, b in _layers(params, "mlp_extractor.policy_net."):
-        pi = xp.tanh(pi @ w.T + b)
-    for w, b in _layers(params, "mlp_extractor.value_net."):
-        vf = xp.tanh(vf @ w.T + b)
-    mean = pi @ params["action_net.weight"].T + params["action_net.bias"]
-    value = (vf @ params["value_net.weight"].T + params["value_net.bias"])[..., 0]
-    return mean, value
-
-
-def numpy_policy(params: dict):
-    """:func:`mlp_forward` compiled for NumPy: weights transposed and contiguous once, the
-    first layers of pi and vf stacked into one matmul (OpenBLAS's fixed cost per call, not
-    arithmetic, is what 8 rows pay)."""
-    pi = [(np.ascontiguousarray(w.T), b) for w, b in _layers(params, "mlp_extractor.policy_net.")]
-    vf = [(np.ascontiguousarray(w.T), b) for w, b in _layers(params, "mlp_extractor.value_net.")]
-    width = pi[0][0].shape[1]
-    first_w = np.concatenate([pi[0][0], vf[0][0]], axis=1)
-    first_b = np.concatenate([pi[0][1], vf[0][1]])
-    action_w = np.ascontiguousarray(params["action_net.weight"].T)
-    value_w = np.ascontiguousarray(params["value_net.weight"].T)
-    action_b, value_b = params["action_net.bias"], params["value_net.bias"]
-
-    def forward(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        both = np.tanh(obs @ first_w + first_b)
-        h, g = both[..., :width], both[..., width:]
-        for w, b in pi[1:]:
-            h = np.tanh(h @ w + b)
-        for w, b in vf[1:]:
-            g = np.tanh(g @ w + b)
-        return h @ action_w + action_b, (g @ value_w + value_b)[..., 0]
-
-    return forward
 
 
 def deterministic_numpy_policy(policy: Any):

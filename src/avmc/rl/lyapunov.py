@@ -220,6 +220,7 @@ class LyapunovPPO(FusedLearner, PPO):
         n_nodes: int | None = None,
         lyapunov: LyapunovSettings | None = None,
         env_config: dict | None = None,
+        guidance_distribution: dict | None = None,
         **kwargs: Any,
     ) -> None:
         self.n_nodes = n_nodes
@@ -228,6 +229,9 @@ class LyapunovPPO(FusedLearner, PPO):
         self.last_lyapunov_stats: dict[str, float] = {}
         # the falsifier's env: the training EnvConfig as JSON (saved in the model's zip)
         self.env_config = env_config
+        # a conditioned run's GuidanceDistribution as JSON: the falsifier's states read a drawn
+        # Guidance, as the training episodes do (llm/conditioning.py)
+        self.guidance_distribution = guidance_distribution
         self.counterexamples = np.zeros((0, 2, 0))  # raw (o, o') pairs that violated eq. 7
         self.lyapunov_updates = 0
         self._step_energies: list[list[float]] = []  # energy candidate: V_eps after each step
@@ -389,12 +393,13 @@ class LyapunovPPO(FusedLearner, PPO):
         mean_action = numpy_policy(torch_parameters(self.policy))
         raw_now = np.empty((n_states, self._obs_dim))
         raw_next = np.empty_like(raw_now)
+        features = self._falsifier_features(rng, n_states)
         for i, (scenario, q, qd) in enumerate(starts):
             env.reset(options={"scenario": scenario})
-            raw_now[i] = env.set_state(q, qd)
+            raw_now[i] = np.concatenate([env.set_state(q, qd), features[i]])
             obs = self.policy_observations(raw_now[i]).astype(np.float32)[None]
             action = np.clip(mean_action(obs)[0][0], low, high)
-            raw_next[i] = env.step(action.astype(np.float32))[0]
+            raw_next[i] = np.concatenate([env.step(action.astype(np.float32))[0], features[i]])
         cost = task_cost(raw_now, self.n_nodes, self.lyapunov)
         delta = descent_violation(self.lyapunov_values(self.policy_observations(raw_now)),
                                   self.lyapunov_values(self.policy_observations(raw_next)),
@@ -407,6 +412,15 @@ class LyapunovPPO(FusedLearner, PPO):
                 else pairs)
         self.counterexamples = kept[-self.lyapunov.counterexample_buffer:]
         return float(bad.mean())
+
+    def _falsifier_features(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """(n, k): the Guidance features each falsifier state reads (k = 0 unconditioned)."""
+        if self.guidance_distribution is None:
+            return np.zeros((n, 0))
+        from avmc.llm.conditioning import GuidanceDistribution, guidance_features
+
+        distribution = GuidanceDistribution(**self.guidance_distribution)
+        return np.stack([guidance_features(distribution.sample(rng)) for _ in range(n)])
 
     def train_lyapunov_critic(self) -> float | None:
         """Fit L to its targets (TD(lambda); the cost-to-go, ``critic_gamma``, or with the

@@ -376,6 +376,17 @@ class TrainedRun:
                 from None
 
     @property
+    def arrays_path(self) -> Path | None:
+        """The NumPy copy of a finished policy beside its model.zip (``policy.npz``, written
+        for conditioned runs), unless another normalisation is asked for."""
+        from avmc.rl.inference import ARRAYS_FILE
+
+        path = self.folder / ARRAYS_FILE
+        if self.normalisation is None and self.model_path.name == MODEL_FILE and path.exists():
+            return path
+        return None
+
+    @property
     def conditioned(self) -> bool:
         """Whether the policy reads a Guidance in its observation (``avmc train --conditioned``)."""
         return self.record.get("conditioning") is not None
@@ -450,9 +461,14 @@ class TrainedRun:
         if not self.conditioned and guidance is not None:
             raise InputError(f"{self.path} was trained for one task: it reads no --task or "
                              f"--guidance (train one with avmc train --conditioned)")
-        if model is None:
-            model, vec_normalize = self.load_model()
-        policy = policy_from_model(model, vec_normalize)
+        if model is None and self.conditioned and self.arrays_path is not None:
+            from avmc.rl.inference import arrays_policy
+
+            policy = arrays_policy(self.arrays_path)  # no torch (rl/inference.py)
+        else:
+            if model is None:
+                model, vec_normalize = self.load_model()
+            policy = policy_from_model(model, vec_normalize)
         if guidance is not None:
             from avmc.llm.conditioning import guidance_features
 

@@ -69,7 +69,7 @@ from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE, conditioned_policy
 
 __all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "read_status",
-           "train_run"]
+           "train_run", "write_policy_arrays"]
 
 EVAL_FIELDS = ("timesteps", "return", "final_error_m", "success_rate", "peak_force_n",
                "decrease_rate")
@@ -152,7 +152,9 @@ def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
     )
     if config.algo == "lyapunov-ppo":
         model = LyapunovPPO(**kwargs, n_nodes=config.env.n_nodes, lyapunov=config.lyapunov,
-                            env_config=config.env.model_dump(mode="json"))
+                            env_config=config.env.model_dump(mode="json"),
+                            guidance_distribution=None if config.conditioning is None else
+                            config.conditioning.distribution.model_dump(mode="json"))
     else:
         model = FusedPPO(**kwargs)
     model.fused = config.learner == "fused"
@@ -666,6 +668,8 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
         write_atomically(run_dir / "vecnormalize.pkl", lambda tmp: vec_normalize.save(str(tmp)))
+    if config.conditioning is not None:  # served without torch (rl/inference.py)
+        write_policy_arrays(run_dir, model, vec_normalize)
     steps = run.checkpoint(model, state="finished")  # a finished run can be extended later
     segments[-1].update(to_steps=steps, wall_s=time.perf_counter() - run.start)
     write_json(run_dir / "manifest.json", manifest(
@@ -674,6 +678,18 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         steps_per_s=(steps - start_steps) / max(time.perf_counter() - run.start, 1e-9)))
     run.venv.close()
     return _read_status(run_dir)
+
+
+def write_policy_arrays(folder: Path, model: PPO, vec_normalize) -> None:
+    """``folder/policy.npz`` of ``model``'s policy (rl/inference.py), if NumPy can serve it."""
+    from avmc.rl.fused import deterministic_numpy_policy, torch_parameters
+    from avmc.rl.inference import ARRAYS_FILE, save_policy_arrays
+
+    if deterministic_numpy_policy(model.policy) is None:
+        return
+    space = model.policy.action_space
+    write_atomically(Path(folder) / ARRAYS_FILE, lambda tmp: save_policy_arrays(
+        tmp, torch_parameters(model.policy), space.low, space.high, vec_normalize))
 
 
 def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
