@@ -1,4 +1,4 @@
-"""From a task text to the conditioned policy's first action, from a cold start, and its cost a step.
+"""A task text to the conditioned policy's first action from a cold start, and its cost a step.
 
 Prints, in one run: the seconds from a fresh Python process to the first action of a conditioned
 policy held at a text the offline advisor reads (imports, the reader's encoder, the model and its
