@@ -46,7 +46,9 @@ __all__ = ["anchor_guidances", "CandidatePool", "conditioned_prepare", "distil",
            "POOL_FILE", "search_pool"]
 
 POOL_FILE = "start-pool.npz"
+STIFFNESS_MARGIN = 0.1  # CandidatePool.best
 POOL_RECORD = "start-pool.json"
+POOL_VERSION = 2  # 2: the visited states from 4 scenarios per anchor, each anchor its own
 
 
 def anchor_guidances() -> list[Guidance]:
@@ -83,8 +85,16 @@ class CandidatePool:
                       if guidance.labels[label])
         return (self.returns - penalty).mean(axis=1)
 
-    def best(self, guidance: Guidance) -> np.ndarray:
-        """The candidate action with the best shaped return under ``guidance``."""
+    def best(self, guidance: Guidance, stiffness_margin: float = STIFFNESS_MARGIN
+             ) -> np.ndarray:
+        """The candidate action with the best shaped return under ``guidance``, judged with its
+        K* lowered by ``stiffness_margin``: Kp_E >= K* fires on every step at once, the one
+        cliff of eq. 11 in the action, and a start fitted to within a few per cent of an
+        optimum right below it fell off it (-270 shaped return against -7)."""
+        if stiffness_margin:
+            t = guidance.thresholds
+            guidance = guidance.model_copy(update={"thresholds": t.model_copy(update={
+                "stiffness_n_per_m": t.stiffness_n_per_m * (1.0 - stiffness_margin)})})
         return self.actions[int(np.argmax(self.shaped_returns(guidance)))]
 
     def save(self, path: Path) -> None:
@@ -160,18 +170,23 @@ def _step_times(env: EnvConfig) -> np.ndarray:
     return reach.step_s * np.arange(1, reach.max_episode_steps + 1)
 
 
-def _visited_states(env: EnvConfig, actions: list[np.ndarray], episodes: int = 2
+def _visited_states(env: EnvConfig, actions: list[np.ndarray], episodes: int = 4
                     ) -> np.ndarray:
-    """Observations of each action's episodes on fresh training scenarios."""
+    """Observations of each action's episodes, each on training scenarios of its own: the
+    states the distillation pairs with Guidances, and the normaliser's first statistics (on
+    two scenarios in all, targets barely varied, and the network read every other target as
+    a state far outside what it was fitted on)."""
     from avmc.envs.reach import ReachEnv
     from avmc.evaluation.episode import run_episode
     from avmc.evaluation.fixed_gains import constant_policy
     from avmc.robot.scenario import sample_scenarios
 
     reach = ReachEnv(config=env)
-    scenarios = sample_scenarios(episodes, 2**20, "train", reach.distribution)
-    return np.concatenate([run_episode(reach, constant_policy(a), s).observations
-                           for a in actions for s in scenarios]).astype(np.float32)
+    return np.concatenate([
+        run_episode(reach, constant_policy(a), s).observations
+        for k, a in enumerate(actions)
+        for s in sample_scenarios(episodes, 2**20 + k, "train", reach.distribution)
+    ]).astype(np.float32)
 
 
 def distil(model, venv, pool: CandidatePool, distribution: GuidanceDistribution,
@@ -254,7 +269,8 @@ def ensure_pool(root: Path, config, log=None) -> Path:
     settings = config.conditioning
     path, record_path = Path(root) / POOL_FILE, Path(root) / POOL_RECORD
     wanted = {"env": config.env.model_dump(mode="json"), "trials": settings.start_trials,
-              "episodes": settings.start_episodes, "seed": settings.start_seed}
+              "episodes": settings.start_episodes, "seed": settings.start_seed,
+              "version": POOL_VERSION}
     if path.exists() and record_path.exists():
         from avmc.evaluation.records import read_record
 

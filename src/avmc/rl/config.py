@@ -38,7 +38,7 @@ class ConditioningSettings(BaseModel):
     start_trials: int = Field(30, ge=1)
     start_episodes: int = Field(24, ge=1)
     start_guidances: int = Field(512, ge=1)
-    start_fit_steps: int = Field(2000, ge=0)
+    start_fit_steps: int = Field(10_000, ge=0)
     start_seed: int = Field(1, ge=0)  # the pool's search (one pool for every training seed)
 
 
