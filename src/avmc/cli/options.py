@@ -77,7 +77,9 @@ def positive_int(text: str) -> int:
 
 
 def steps(text: str) -> int:
-    value = positive_int(text)
+    """A step budget: a positive integer, or 0 (a conditioned run's distilled start alone; the
+    training config refuses 0 for any other run)."""
+    value = 0 if text.strip() == "0" else positive_int(text)
     if value > 10**9:
         raise argparse.ArgumentTypeError(f"expected at most 1000000000 steps, got {text!r}")
     return value

@@ -24,8 +24,15 @@ from avmc.errors import InputError, require_extras
 
 __all__ = ["add_commands"]
 
-# a conditioned run's default budget (docs/conditioned.md: what it needs)
-CONDITIONED_STEPS = 1_000_000
+# a conditioned run's defaults (docs/conditioned.md, "What PPO adds"): the distilled start does
+# the work, so by default it is the policy (0 PPO steps; --steps N fine-tunes). At the paper's
+# 3e-4 PPO walked away from the start within 25 updates (a safety-first text's Kp_E 112 -> 292
+# N/m on one seed of three) and lost shaped return on every seed over 1 M steps; at 3e-5 it
+# stays near it, improves nothing measurable in 512 000 steps, and backs away from K* on a
+# compliance text (Kp_E 113 -> ~80 N/m in 51 200 steps: below its optimum's interval on one
+# seed of three)
+CONDITIONED_STEPS = 0
+CONDITIONED_LEARNING_RATE = 3e-5
 
 
 def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
@@ -47,6 +54,7 @@ def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
     if getattr(args, "conditioned", False) and getattr(args, "resume", None) is None:
         overrides.setdefault("conditioning", {})
         overrides.setdefault("total_steps", CONDITIONED_STEPS)
+        overrides.setdefault("learning_rate", CONDITIONED_LEARNING_RATE)
     return overrides, args.config_file
 
 
@@ -76,7 +84,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     for folder, config in zip(folders, configs, strict=True):
         print(f"{folder}: {plan_run(folder, config, resume)}")  # refuses before any run starts
         episode = -(-config.env.episode_steps // config.env.control_every)  # env steps
-        if config.total_steps // config.n_envs < episode:
+        if 0 < config.total_steps // config.n_envs < episode:
             print(f"{folder}: note: {config.total_steps} steps over {config.n_envs} envs end "
                   f"before any episode does ({episode} steps each): curve.csv will be empty",
                   file=sys.stderr)
@@ -197,7 +205,9 @@ def add_commands(sub, parser_class) -> None:
                    help="continue the runs in this folder (--steps may extend them)")
     p.add_argument("--conditioned", action="store_true",
                    help="one policy for every task: it reads the Guidance, drawn per episode "
-                        f"(default {CONDITIONED_STEPS} steps; docs/conditioned.md)")
+                        "(default: the distilled start alone, --steps 0; --steps N fine-tunes "
+                        f"it with PPO at learning rate {CONDITIONED_LEARNING_RATE:g}; "
+                        "docs/conditioned.md)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("refine", help="LLM-guided training in stages (Stage 1 -> 2 -> 3)")

@@ -47,6 +47,10 @@ __all__ = ["anchor_guidances", "CandidatePool", "conditioned_prepare", "distil",
 
 POOL_FILE = "start-pool.npz"
 STIFFNESS_MARGIN = 0.1  # CandidatePool.best
+# the observations the start's normaliser statistics count for: the network was fitted to
+# inputs normalised so, and a normaliser that moved on to the training's statistics (at the
+# weight of the 4 096 pairs it was computed from) changed what every Guidance's input meant
+NORMALISER_WEIGHT = 1e6
 POOL_RECORD = "start-pool.json"
 POOL_VERSION = 2  # 2: the visited states from 4 scenarios per anchor, each anchor its own
 
@@ -208,7 +212,7 @@ def distil(model, venv, pool: CandidatePool, distribution: GuidanceDistribution,
     normalize = getattr(venv, "obs_rms", None)
     if normalize is not None:
         normalize.mean, normalize.var = sample.mean(axis=0), sample.var(axis=0)
-        normalize.count = float(pairs)
+        normalize.count = NORMALISER_WEIGHT
 
     def inputs(obs: np.ndarray) -> np.ndarray:
         return venv.normalize_obs(obs) if normalize is not None else obs

@@ -60,7 +60,7 @@ def _rows(result: Evaluation, guidance: Guidance, env: EnvConfig) -> dict:
 
 def evaluate_conditioned(root: Path, texts: dict[str, str] | None = None, episodes: int = 30,
                          seed: int = 0, optimum_trials: int = 60, optimum_episodes: int = 32,
-                         log=None) -> dict:
+                         log=None, over_training_episodes: int = 10) -> dict:
     """Every controller of the module docstring on every text, on ``episodes`` held-out
     scenarios (``seed``); ``optimum_trials`` 0 leaves the CMA-ES optima out."""
     from avmc.experiments.tuning import tune_fixed_gains
@@ -84,7 +84,8 @@ def evaluate_conditioned(root: Path, texts: dict[str, str] | None = None, episod
                                    "best-fixed")
     policies = [(r.folder.name, r) for r in runs]
     record: dict = {"env": env.model_dump(mode="json"), "episodes": episodes, "seed": seed,
-                    "seeds": [n for n, _ in policies], "texts": {}}
+                    "seeds": [n for n, _ in policies], "texts": {},
+                    "over_training_episodes": over_training_episodes}
     started = time.perf_counter()
     for name, guidance in guidances.items():
         entry = {"text": texts.get(name, ""), "guidance": guidance.model_dump(mode="json"),
@@ -116,8 +117,42 @@ def evaluate_conditioned(root: Path, texts: dict[str, str] | None = None, episod
         row = _rows(evaluate(constant_policy(action), env, episodes, seed), guidance, env)
         record["texts"][name]["controllers"]["mixture constant"] = {
             **row, "action": [float(a) for a in action]}
+    record["over_training"] = over_training(runs, {n: guidances[n] for n in OVER_TRAINING
+                                                   if n in guidances}, over_training_episodes,
+                                            seed)
     record["wall_time_s"] = time.perf_counter() - started
     return record
+
+
+OVER_TRAINING = ("safety", "compliance", "efficiency", EQ9)
+
+
+def over_training(runs, guidances: dict[str, Guidance], episodes: int, seed: int,
+                  points: int = 5) -> dict:
+    """Per seed: the mean shaped return and Kp_E of the distilled start and of up to
+    ``points`` checkpoints, held at each Guidance (what PPO adds beyond the start, and when)."""
+    from avmc.rl.run import MODEL_FILE, TrainedRun, checkpoint_models, start_folder
+
+    out: dict = {}
+    for run in runs:
+        saved = checkpoint_models(run.folder)
+        picked = [saved[i] for i in sorted(set(np.linspace(0, len(saved) - 1, points)
+                                                .astype(int)))] if saved else []
+        models = [(0, start_folder(run.folder) / MODEL_FILE)] + picked
+        rows = []
+        for steps, path in models:
+            if not path.exists():
+                continue
+            policy_run = TrainedRun.open(path)
+            row = {"steps": steps}
+            for name, guidance in guidances.items():
+                result = evaluate(policy_run.policy(guidance=guidance), run.env, episodes, seed)
+                values = _rows(result, guidance, run.env)
+                row[name] = {"shaped_return": _mean(values["shaped_return"]),
+                             "Kp_E": _mean(values.get("Kp_E", [math.nan]))}
+            rows.append(row)
+        out[run.folder.name] = rows
+    return out
 
 
 def simplex_gains(run, resolution: int = 10, episodes: int = 2, seed: int = 0) -> dict:
@@ -145,63 +180,76 @@ def _seed_means(entry: dict, seeds: list[str], key: str) -> list[float]:
     return [_mean(entry["controllers"][s][key]) for s in seeds]
 
 
-def _goals(record: dict) -> list[str]:
-    seeds, texts = record["seeds"], record["texts"]
-    lines = ["| goal | seeds meeting it | verdict |", "|---|---|---|"]
-
-    def line(goal: str, met: list[bool]) -> None:
-        lines.append(f"| {goal} | {sum(met)} of {len(met)} | "
-                     f"{'met' if all(met) else 'not met'} |")
-
+def _goal_checks(record: dict, labels: list[str]) -> list[tuple[str, list[bool]]]:
+    """(goal, met on each seed) of the issue's goals for the policies ``labels`` (one per
+    seed: the run's, or its distilled start's)."""
+    texts = record["texts"]
+    checks = []
     for name, entry in texts.items():
         reference = "best-fixed" if name == EQ9 else "shaped optimum"
         if reference not in entry["controllers"]:
             reference = "pool optimum"
         ref = Summary.of(entry["controllers"][reference]["shaped_return"])
         floor = ref.mean - (ref.ci95 if math.isfinite(ref.ci95) else 0.0)
-        line(f"{name}: shaped return within {reference}'s 95 % interval or above "
-             f"({ref.text(digits=2)})",
-             [m >= floor for m in _seed_means(entry, seeds, "shaped_return")])
+        checks.append((f"{name}: shaped return within {reference}'s 95 % interval or above "
+                       f"({ref.text(digits=2)})",
+                       [m >= floor for m in _seed_means(entry, labels, "shaped_return")]))
     if "safety" in texts and "efficiency" in texts:
-        safe, fast = texts["safety"], texts["efficiency"]
+        safe, fast = texts["safety"]["controllers"], texts["efficiency"]["controllers"]
         met = []
-        for s in seeds:
-            force = _mean(safe["controllers"][s]["peak_force_n"]) <= 0.6 * _mean(
-                fast["controllers"][s]["peak_force_n"])
-            reach = _mean(fast["controllers"][s]["reach_time_s"]) <= 0.8 * _mean(
-                safe["controllers"][s]["reach_time_s"])
-            success = min(_mean(safe["controllers"][s]["success"]),
-                          _mean(fast["controllers"][s]["success"])) >= 0.9
+        for s in labels:
+            force = _mean(safe[s]["peak_force_n"]) <= 0.6 * _mean(fast[s]["peak_force_n"])
+            reach = _mean(fast[s]["reach_time_s"]) <= 0.8 * _mean(safe[s]["reach_time_s"])
+            success = min(_mean(safe[s]["success"]), _mean(fast[s]["success"])) >= 0.9
             met.append(force and reach and success)
-        line("opposite texts (safety vs efficiency): peak F_rep <= 0.6x, reach <= 0.8x, "
-             "success >= 0.9", met)
-    limits = _stated_limits(record)
+        checks.append(("opposite texts (safety vs efficiency): peak F_rep <= 0.6x, reach <= "
+                       "0.8x, success >= 0.9", met))
+    limits = _stated_limits(record, labels)
     if limits:
-        met = [sum(ok for ok in per_seed.values()) >= 0.8 * len(per_seed)
-               for per_seed in ({t: limits[t][s] for t in limits} for s in seeds)]
-        line(f"stated limits met (1.1x force and time, stiffness at most) on >= 80 % of the "
-             f"{len(limits)} texts that state one", met)
+        checks.append((f"stated limits met (1.1x force and time, stiffness at most) on >= 80 % "
+                       f"of the {len(limits)} texts that state one",
+                       [sum(limits[t][s] for t in limits) >= 0.8 * len(limits)
+                        for s in labels]))
     met = []
-    for s in seeds:
+    for s in labels:
         ours = np.concatenate([e["controllers"][s]["shaped_return"] for n, e in texts.items()
                                if n != EQ9])
         const = np.concatenate([e["controllers"]["mixture constant"]["shaped_return"]
                                 for n, e in texts.items() if n != EQ9])
         t, p = paired(ours, const)
         met.append(bool(t > 0 and p < 0.05))
-    line("beats the best single constant gains on the mixture of texts (paired, p < 0.05)", met)
+    checks.append(("beats the best single constant gains on the mixture of texts (paired, "
+                   "p < 0.05)", met))
+    return checks
+
+
+def _goals(record: dict) -> list[str]:
+    """The goals table: seeds meeting each, for the run's policies and their starts."""
+    seeds = record["seeds"]
+    first = record["texts"][next(iter(record["texts"]))]["controllers"]
+    variants = [("the run's policy", seeds)]
+    if all(f"{s} start" in first for s in seeds):
+        variants.append(("its distilled start", [f"{s} start" for s in seeds]))
+    results = [_goal_checks(record, labels) for _, labels in variants]
+    lines = ["| goal | " + " | ".join(f"{name}: seeds meeting it" for name, _ in variants)
+             + " |", "|---" * (len(variants) + 1) + "|"]
+    for i, (goal, _) in enumerate(results[0]):
+        cells = [f"{sum(r[i][1])} of {len(r[i][1])}" + (" (met)" if all(r[i][1]) else "")
+                 for r in results]
+        lines.append(f"| {goal} | " + " | ".join(cells) + " |")
     return lines
 
 
-def _stated_limits(record: dict) -> dict[str, dict[str, bool]]:
-    """Per text that states a limit, per seed: whether every stated limit is met."""
+def _stated_limits(record: dict, labels: list[str]) -> dict[str, dict[str, bool]]:
+    """Per text that states a limit, per policy of ``labels``: whether every stated limit is
+    met."""
     out = {}
     for name, entry in record["texts"].items():
         stated = {n: t.value for n, t in strictest(stated_thresholds(entry["text"])).items()}
         if not stated:
             continue
         out[name] = {}
-        for s in record["seeds"]:
+        for s in labels:
             row = entry["controllers"][s]
             ok = True
             if "force_n" in stated:
@@ -239,4 +287,22 @@ def conditioned_markdown(record: dict) -> str:
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["### The goals, seed by seed", "", *_goals(record), ""]
+    lines += _over_training_lines(record)
     return "\n".join(lines)
+
+
+def _over_training_lines(record: dict) -> list[str]:
+    history = record.get("over_training") or {}
+    if not history:
+        return []
+    names = [n for n in OVER_TRAINING if n in record["texts"]]
+    lines = ["### Over training: what PPO adds beyond the start", "",
+             f"Mean shaped return (Kp_E in N/m) held at each text, "
+             f"{record.get('over_training_episodes', 10)} held-out episodes a point; steps 0 "
+             "is the distilled start.", "",
+             "| seed | steps | " + " | ".join(names) + " |", "|---" * (len(names) + 2) + "|"]
+    for seed, rows in history.items():
+        for row in rows:
+            cells = [f"{row[n]['shaped_return']:.2f} ({row[n]['Kp_E']:.0f})" for n in names]
+            lines.append(f"| {seed} | {row['steps']} | " + " | ".join(cells) + " |")
+    return [*lines, ""]

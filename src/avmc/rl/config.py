@@ -49,7 +49,8 @@ class TrainConfig(BaseModel):
 
     algo: Algorithm = "ppo"
     env: EnvConfig = EnvConfig()
-    total_steps: int = Field(300_000, ge=1, le=MAX_TOTAL_STEPS)  # 500 episodes x 600 steps
+    # 500 episodes x 600 steps; 0 only for a conditioned run: its distilled start, no PPO
+    total_steps: int = Field(300_000, ge=0, le=MAX_TOTAL_STEPS)
     seed: int = Field(0, ge=0)
     # PPO, the paper's Table 1; "rollout_steps" is per update, whatever the number of envs.
     learning_rate: float = Field(3e-4, gt=0)
@@ -99,6 +100,9 @@ class TrainConfig(BaseModel):
         if self.conditioning is not None and self.guidance is not None:
             raise ValueError("a conditioned run draws its Guidance per episode: give "
                              "conditioning or guidance, not both")
+        if self.total_steps == 0 and self.conditioning is None:
+            raise ValueError("total_steps must be >= 1 (0 is a conditioned run's distilled "
+                             "start alone)")
         return self
 
     @model_validator(mode="after")
@@ -206,7 +210,7 @@ def build_config(overrides: dict[str, Any], source: str | None = None) -> TrainC
     try:
         config = TrainConfig(**overrides)
         whole = whole_rollouts(config.total_steps, config.rollout_steps)[0]
-        if whole != config.total_steps:
+        if whole != config.total_steps and config.total_steps > 0:
             config = TrainConfig(**{**overrides, "total_steps": whole})
         return config
     except ValidationError as err:

@@ -35,7 +35,7 @@ from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_learning_curve, read_record
 
 __all__ = ["MODEL_FILE", "conditioned_policy", "RecurrentPolicy", "TrainedRun", "algorithm_class",
-           "learning_curve", "start_folder",
+           "checkpoint_models", "learning_curve", "start_folder",
            "policy_from_model", "run_folder", "run_folders", "seed_folder", "seed_folders",
            "stage_folder", "stage_folders", "stage_of"]
 
@@ -48,6 +48,13 @@ def start_folder(run_dir: Path) -> Path:
     """Where a conditioned run keeps its distilled start (``start/model.zip`` and its
     ``vecnormalize.pkl``): the policy before PPO, a run of its own to evaluate."""
     return Path(run_dir) / "start"
+
+
+def checkpoint_models(run_dir: Path) -> list[tuple[int, Path]]:
+    """(steps, model file) of a run's checkpoints, oldest first."""
+    found = [(int(p.stem.split("_")[-1]), p) for p in (Path(run_dir) / "checkpoints").glob(
+        "model_*.zip") if p.stem.split("_")[-1].isdigit()]
+    return sorted(found)
 
 
 def seed_folder(root: Path, seed: int) -> Path:

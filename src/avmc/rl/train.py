@@ -197,7 +197,10 @@ class LearningCurve(BaseCallback):
             self.steps[:] = self._restored["steps"]
             self._restored = None
 
-    def state(self) -> dict:
+    def state(self) -> dict | None:
+        """The accumulators of the episodes in flight (None before training has started)."""
+        if not hasattr(self, "peak"):
+            return None
         return {"peak": self.peak.copy(), "reach": self.reach.copy(),
                 "steps": self.steps.copy(), "episode": self.episode}
 
@@ -662,8 +665,10 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
     write_json(run_dir / "manifest.json", manifest(
         config.seed, run.wall_before_s, resumed_from=checkpoint, state="running",
         warm_start=warm, segments=segments))
-    model.learn(total_timesteps=max(config.total_steps - start_steps, 1), callback=callbacks,
-                reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
+    if config.total_steps > 0:  # 0: a conditioned run's distilled start, saved as it is
+        model.learn(total_timesteps=max(config.total_steps - start_steps, 1),
+                    callback=callbacks, reset_num_timesteps=checkpoint is None,
+                    tb_log_name=config.algo)
     write_atomically(run_dir / MODEL_FILE, model.save)
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
