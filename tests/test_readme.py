@@ -23,7 +23,10 @@ ADDED = {"refine": ["--start-trials", "2", "--start-episodes", "1", "--eval-epis
          "schedule": ["--trials", "2", "--episodes-per-trial", "1", "--episodes", "1"],
          "certify": ["--episodes", "1"], "sweep": ["--episodes", "1"],
          "eval": ["--episodes", "1"], "robustness": ["--episodes", "1"],
-         "tune-baseline": ["--episodes-per-trial", "1"]}
+         "tune-baseline": ["--episodes-per-trial", "1"],
+         "train --conditioned": ["--pool-trials", "2", "--pool-episodes", "1"],
+         "report-conditioned": ["--optimum-trials", "1", "--optimum-episodes", "1",
+                                "--simplex-resolution", "2"]}
 
 
 def readme_commands() -> list[str]:
@@ -45,7 +48,8 @@ def as_run(command: str, out: Path, k: int) -> list[str]:
     for i, word in enumerate(argv[:-1]):
         if word in BUDGETS:
             argv[i + 1] = BUDGETS[word]
-    added = ADDED.get(argv[0], [])
+    added = ADDED.get("train --conditioned" if argv[:1] == ["train"] and "--conditioned" in argv
+                      else argv[0], [])
     pairs = [added[j:j + 2] for j in range(0, len(added), 2)]
     return argv + [w for option, value in pairs if option not in argv for w in (option, value)]
 

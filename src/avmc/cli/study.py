@@ -78,9 +78,11 @@ def cmd_report_conditioned(args: argparse.Namespace) -> int:
         record = evaluate_conditioned(Path(args.controller), episodes=args.episodes,
                                       seed=args.seed, optimum_trials=args.optimum_trials,
                                       optimum_episodes=args.optimum_episodes,
-                                      log=lambda line: print(line, flush=True))
+                                      log=lambda line: print(line, flush=True),
+                                      over_training_episodes=min(args.episodes, 10))
         first = next(r for r in TrainedRun.open_all(Path(args.controller)) if r.conditioned)
-        simplex = simplex_gains(first, seed=args.seed)
+        simplex = simplex_gains(first, args.simplex_resolution, min(args.episodes, 2),
+                                args.seed)
         record["simplex"] = {"run": str(first.folder), **simplex}
         write_json(out / "conditioned.json", record)
         figure = plot_simplex_gains(simplex, out / "simplex_gains.png")
@@ -120,6 +122,8 @@ def add_commands(sub, parser_class) -> None:
                    help="CMA-ES trials of each text's shaped optimum (0: leave it out)")
     p.add_argument("--optimum-episodes", type=positive_int, default=32,
                    help="training scenarios per trial")
+    p.add_argument("--simplex-resolution", type=positive_int, default=10,
+                   help="steps a side of the priority grid the figure is drawn on")
     run_options(p, "report folder (REPORT.md, conditioned.json, simplex_gains.png)")
     p.set_defaults(func=cmd_report_conditioned)
 

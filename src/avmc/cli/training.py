@@ -51,8 +51,14 @@ def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
         env["configuration"] = args.nodes
     if env:
         overrides["env"] = env
+    pool = {k: v for k, v in (("start_trials", getattr(args, "pool_trials", None)),
+                              ("start_episodes", getattr(args, "pool_episodes", None)))
+            if v is not None}
+    if pool and not getattr(args, "conditioned", False):
+        raise UsageError("--pool-trials and --pool-episodes are a conditioned run's "
+                         "(add --conditioned)")
     if getattr(args, "conditioned", False) and getattr(args, "resume", None) is None:
-        overrides.setdefault("conditioning", {})
+        overrides["conditioning"] = {**overrides.get("conditioning", {}), **pool}
         overrides.setdefault("total_steps", CONDITIONED_STEPS)
         overrides.setdefault("learning_rate", CONDITIONED_LEARNING_RATE)
     return overrides, args.config_file
@@ -203,6 +209,11 @@ def add_commands(sub, parser_class) -> None:
     p.add_argument("--out", default=None, help="run folder (one seed-N folder per seed)")
     p.add_argument("--resume", default=None,
                    help="continue the runs in this folder (--steps may extend them)")
+    p.add_argument("--pool-trials", type=positive_int, default=None,
+                   help="with --conditioned: CMA-ES trials per anchor of the start's pool "
+                        "(default 30)")
+    p.add_argument("--pool-episodes", type=positive_int, default=None,
+                   help="with --conditioned: training scenarios per trial (default 24)")
     p.add_argument("--conditioned", action="store_true",
                    help="one policy for every task: it reads the Guidance, drawn per episode "
                         "(default: the distilled start alone, --steps 0; --steps N fine-tunes "
