@@ -174,8 +174,18 @@ def test_a_conditioned_run_starts_at_the_distilled_optima_and_extends_exactly(tm
 
 @pytest.mark.slow(weight=15)
 def test_eval_holds_a_conditioned_policy_at_a_text_or_a_guidance_file(tmp_path, capsys):
+    """The default run is the distilled start (0 PPO steps): its model is the start's."""
+    from avmc.rl.run import TrainedRun
+
     run = tmp_path / "run"
-    assert _train(tmp_path, run, 512) == 0
+    assert _train(tmp_path, run, 0) == 0
+    status = json.loads((run / "seed-0" / "status.json").read_text())
+    assert status == {**status, "state": "finished", "num_timesteps": 0}
+    obs = ReachEnv(config=EnvConfig(**TINY_ENV)).reset(seed=0)[0]
+    guidance = priority_guidance({"efficiency": 1.0})
+    np.testing.assert_array_equal(
+        TrainedRun.open(run / "seed-0").policy(guidance=guidance)(obs),
+        TrainedRun.open(run / "seed-0" / "start" / "model.zip").policy(guidance=guidance)(obs))
     capsys.readouterr()
     out = tmp_path / "eval"
     assert main(["eval", "--controller", str(run), "--task",
@@ -187,6 +197,7 @@ def test_eval_holds_a_conditioned_policy_at_a_text_or_a_guidance_file(tmp_path, 
     assert "serves priorities" in capsys.readouterr().err
     guidance = tmp_path / "g.json"
     guidance.write_text(neutral_guidance().model_dump_json())
+    capsys.readouterr()
     assert main(["eval", "--controller", str(run), "--guidance", str(guidance),
                  "--episodes", "1", "--out", str(tmp_path / "eval2")]) == 0
     # without a task, with both, a fixed-gain controller with one, a broken file: one line
@@ -216,3 +227,11 @@ def test_lyapunov_ppo_trains_a_conditioned_policy_on_4_6_e(tmp_path):
     policy = TrainedRun.open(run / "seed-0").policy(guidance=neutral_guidance())
     obs = ReachEnv(config=EnvConfig(configuration="4-6-E", episode_steps=100)).reset(seed=0)[0]
     assert policy(obs).shape == (8,)
+
+
+def test_a_budget_of_zero_and_the_pool_options_are_a_conditioned_runs(tmp_path, capsys):
+    for argv in (["--steps", "0"], ["--pool-trials", "2"]):
+        assert main(["train", *argv, "--out", str(tmp_path / "r")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "conditioned" in err, err
+    assert not (tmp_path / "r").exists()
