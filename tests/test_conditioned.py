@@ -208,6 +208,10 @@ def test_eval_holds_a_conditioned_policy_at_a_text_or_a_guidance_file(tmp_path, 
         assert main(["eval", *argv, "--episodes", "1", "--out", str(tmp_path / "e3")]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err, err
+    frame = tmp_path / "frame.png"
+    assert main(["render", "--controller", str(run / "seed-0"), "--task", "Hurry up.",
+                 "--out", str(frame)]) == 0
+    assert frame.stat().st_size > 1000
     guidance.write_text('{"labels": {}}')
     assert main(["eval", "--controller", str(run), "--guidance", str(guidance),
                  "--episodes", "1", "--out", str(tmp_path / "e4")]) == 2
