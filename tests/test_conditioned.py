@@ -208,6 +208,10 @@ def test_eval_holds_a_conditioned_policy_at_a_text_or_a_guidance_file(tmp_path, 
         assert main(["eval", *argv, "--episodes", "1", "--out", str(tmp_path / "e3")]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err, err
+    for kind in ("actions", "curves"):  # a run of 0 steps has nothing to plot: one line
+        capsys.readouterr()
+        assert main(["plot", kind, str(run), "--out", str(tmp_path / "p.png")]) == 2
+        assert "trained no PPO step" in capsys.readouterr().err
     frame = tmp_path / "frame.png"
     assert main(["render", "--controller", str(run / "seed-0"), "--task", "Hurry up.",
                  "--out", str(frame)]) == 0

@@ -83,12 +83,22 @@ def _label(folder: Path) -> str:
     return f"{config['algo']} {configuration}"
 
 
+def _no_steps(folder: Path) -> None:
+    """InputError for a finished run of 0 PPO steps (a conditioned run's distilled start)."""
+    config = read_record(folder / "config.json", "run config")
+    if config.get("total_steps") == 0:
+        raise InputError(f"{folder} trained no PPO step (a conditioned run's distilled start): "
+                         f"it has no curve or updates to plot; avmc report-conditioned shows "
+                         f"its gains, or train it on with --resume {folder} --steps N")
+
+
 def _curve(folder: Path) -> dict[str, np.ndarray]:
     """A run's learning curve (a refinement stage's: the stages up to it, joined)."""
     from avmc.rl.run import MODEL_FILE, learning_curve
 
     curve = learning_curve(folder)
     if curve is None:
+        _no_steps(folder)
         finished = (folder / MODEL_FILE).exists()
         raise InputError(f"{folder / 'curve.csv'} has no finished episode"
                          + (": the run finished before any env's episode did (train longer)"
@@ -133,6 +143,7 @@ def _updates(folder: Path) -> dict[str, np.ndarray]:
 
     columns = read_numeric_csv(Path(folder) / "updates.csv", ("timesteps",))
     if columns is None:
+        _no_steps(Path(folder))
         raise InputError(f"{Path(folder) / 'updates.csv'} has no update yet (a run made before "
                          f"avmc logged its actions?)")
     return columns
