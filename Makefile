@@ -39,7 +39,7 @@ test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
-# The development loop: everything but the tests marked slow (about 75 s on this 2-core machine).
+# The development loop: everything but the tests marked slow (51-56 s on this 2-core machine).
 test-fast: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not slow"

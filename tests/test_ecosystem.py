@@ -183,6 +183,7 @@ def test_a_users_sac_run_evaluates_through_the_cli_and_the_api(tmp_path, capsys)
     assert "no such file" in capsys.readouterr().err
 
 
+@pytest.mark.slow(weight=5)
 def test_a_run_whose_normalisation_is_gone_is_refused(tmp_path, capsys):
     from stable_baselines3 import PPO
 

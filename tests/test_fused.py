@@ -50,6 +50,7 @@ def _restore(model, state) -> None:
     model.rollout_buffer = buffer
 
 
+@pytest.mark.slow(weight=3)
 def test_fused_update_takes_the_steps_sb3s_update_takes(tmp_path):
     """From one state and one random stream, SB3's train() and the compiled update end at the
     same parameters (float32 rounding apart) and log the same statistics."""
@@ -186,6 +187,7 @@ def test_gsde_falls_back_to_sb3s_loops(tmp_path):
     assert model.num_timesteps == 512
 
 
+@pytest.mark.slow(weight=9)
 def test_starting_jax_leaves_numpys_global_stream_alone():
     """SB3 seeds np.random and the rollout draws from it: a resumed run that first starts
     JAX after its restore must draw what the uninterrupted run drew."""

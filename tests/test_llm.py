@@ -552,6 +552,7 @@ def test_refinement_with_the_openai_backend_writes_no_key(monkeypatch, tmp_path,
             assert KEY.encode() not in path.read_bytes(), path
 
 
+@pytest.mark.slow(weight=4)
 def test_a_hanging_server_costs_at_most_the_calls_deadline(chat):
     messages: list[str] = []
     server, advisor = chat(*[(200, {"sleep_s": 5.0})] * 9, timeout_s=1.0, deadline_s=2.5,
@@ -751,6 +752,7 @@ def test_the_outside_style_split_is_labelled_and_never_trained_on():
                        | {p[k].lower() for p in pairs for k in p})
 
 
+@pytest.mark.slow(weight=3)
 def test_the_reader_on_the_outside_split_it_never_saw():
     """test17, read once by the shipped (sixteenth) reader (docs/advisor.md): the largest
     lambda on the label for 0.924 of the texts and every pair (the issue's goals, 0.90 and
@@ -809,6 +811,7 @@ def test_a_lone_time_dismissal_is_not_read_as_a_speed_request():
         assert reading.unsure or reading.label != "efficiency", text
 
 
+@pytest.mark.slow(weight=3)
 def test_advise_into_a_closed_pipe_stops_quietly():
     """`avmc advise ... | head -c 20`: when the reader of stdout has gone, no traceback, and
     the status a shell gives a tool stopped by a closed pipe (128 + SIGPIPE)."""
@@ -824,6 +827,7 @@ def test_advise_into_a_closed_pipe_stops_quietly():
     assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr
 
 
+@pytest.mark.slow(weight=3)
 def test_advise_json_cold_prints_only_the_guidance_without_torch():
     """A cold `avmc advise --json`: the Guidance alone on stdout, nothing on stderr (no
     progress bar), and neither torch nor transformers imported (the reason it takes ~1 s)."""

@@ -153,6 +153,7 @@ def test_an_extension_that_cannot_write_leaves_the_finished_policy_whole(tmp_pat
     assert json.loads((run / "status.json").read_text())["num_timesteps"] >= 4096
 
 
+@pytest.mark.slow(weight=8)
 def test_every_budget_is_whole_rollouts_and_said_before_training(tmp_path, capsys):
     """One rule for train, refine and config files: N steps train ceil(N / rollout) rollouts
     (at least one a stage), config.json and status.json say so, and a note says it first."""

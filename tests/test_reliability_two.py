@@ -446,6 +446,7 @@ def test_an_unreachable_ray_address_fails_in_seconds(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.slow(weight=6)
 @pytest.mark.parametrize("reply", [None, b"HTTP/1.1 400 Bad Request\r\n\r\n"])
 def test_an_open_port_that_is_not_ray_fails_in_seconds(tmp_path, capsys, reply):
     """A port that accepts but is no Ray head (silent, or another protocol): ray.init retried
@@ -526,6 +527,7 @@ def test_written_records_get_the_usual_file_mode(tmp_path):
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
 
 
+@pytest.mark.slow(weight=4)
 def test_a_study_with_failed_jobs_says_so_in_its_report_and_exit_status(tmp_path, monkeypatch,
                                                                         capsys):
     from avmc.experiments import reproduce as reproduce_module
