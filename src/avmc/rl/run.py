@@ -463,8 +463,9 @@ class TrainedRun:
         from avmc.llm.shaping import clip_to_priors, prior_action_bounds
 
         if self.conditioned and guidance is None:
-            raise InputError(f"{self.path} is a conditioned policy: give it a task "
-                             f"(--task TEXT or --guidance FILE.json)")
+            raise InputError(f"{self.path} is a conditioned policy: it serves the task it is "
+                             f"given (avmc eval or render --task TEXT or --guidance FILE.json; "
+                             f"TrainedRun.policy(guidance=...))")
         if not self.conditioned and guidance is not None:
             raise InputError(f"{self.path} was trained for one task: it reads no --task or "
                              f"--guidance (train one with avmc train --conditioned)")
