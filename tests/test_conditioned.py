@@ -118,6 +118,10 @@ def test_the_pool_scores_a_guidance_as_the_search_objective_does():
     returns = pool.shaped_returns(guidance)
     # the search's scenarios are the first anchor's (seed 1)
     scenarios = sample_scenarios(2, 1, "train", reach.distribution)
+    # the distillation's target: the soft-max of the candidates, the best one as it sharpens
+    np.testing.assert_allclose(pool.target(guidance, temperature=1e-6), pool.best(guidance))
+    soft = pool.target(guidance, temperature=100.0)
+    assert np.all(soft >= pool.actions.min(axis=0)) and np.all(soft <= pool.actions.max(axis=0))
     for k in (0, int(np.argmax(returns))):
         assert returns[k] == pytest.approx(
             mean_return(reach, constant_policy(pool.actions[k]), scenarios, guidance), rel=1e-5)

@@ -12,7 +12,8 @@ Guidances, distilled into its network before PPO:
 2. **The optima** (:meth:`CandidatePool.best`): for a Guidance, the candidate with the best
    mean shaped return over the pool's scenarios, scored by the shaping's own counting
    (``llm/shaping.predicate_counts``) -- no new episode, so thousands of Guidances cost
-   seconds.
+   seconds; what is distilled is :meth:`CandidatePool.target`, the candidates weighted by
+   their shaped return (a soft-max), which moves smoothly with the Guidance.
 3. **The distillation** (:func:`distil`): the policy's mean action regressed on the optima of
    ``start_guidances`` Guidances drawn from the training distribution, paired with observations
    of the anchors' optima; the observation normaliser starts from those inputs' statistics.
@@ -47,6 +48,7 @@ __all__ = ["anchor_guidances", "CandidatePool", "conditioned_prepare", "distil",
 
 POOL_FILE = "start-pool.npz"
 STIFFNESS_MARGIN = 0.1  # CandidatePool.best
+TEMPERATURE = 1.0  # CandidatePool.target: in units of the shaped return (an episode's is -5..-30)
 # the observations the start's normaliser statistics count for: the network was fitted to
 # inputs normalised so, and a normaliser that moved on to the training's statistics (at the
 # weight of the 4 096 pairs it was computed from) changed what every Guidance's input meant
@@ -95,11 +97,27 @@ class CandidatePool:
         K* lowered by ``stiffness_margin``: Kp_E >= K* fires on every step at once, the one
         cliff of eq. 11 in the action, and a start fitted to within a few per cent of an
         optimum right below it fell off it (-270 shaped return against -7)."""
+        return self.actions[int(np.argmax(self._margined_returns(guidance, stiffness_margin)))]
+
+    def target(self, guidance: Guidance, temperature: float = TEMPERATURE,
+               stiffness_margin: float = STIFFNESS_MARGIN) -> np.ndarray:
+        """What the distillation fits for ``guidance``: the candidates' actions weighted by
+        exp((R - R_best) / ``temperature``) of their shaped returns R (K* lowered as in
+        :meth:`best`). The best candidate alone jumps between distant actions as the Guidance
+        moves a little, which a regression cannot follow between the Guidances it was fitted
+        on (the conveyor text's start on 4-6-E at 832 N/m against its optimum's 455); the
+        weighted mean moves smoothly and is as good or better on every text measured
+        (docs/conditioned.md)."""
+        returns = self._margined_returns(guidance, stiffness_margin)
+        weights = np.exp((returns - returns.max()) / temperature)
+        return (weights / weights.sum()) @ self.actions
+
+    def _margined_returns(self, guidance: Guidance, stiffness_margin: float) -> np.ndarray:
         if stiffness_margin:
             t = guidance.thresholds
             guidance = guidance.model_copy(update={"thresholds": t.model_copy(update={
                 "stiffness_n_per_m": t.stiffness_n_per_m * (1.0 - stiffness_margin)})})
-        return self.actions[int(np.argmax(self.shaped_returns(guidance)))]
+        return self.shaped_returns(guidance)
 
     def save(self, path: Path) -> None:
         np.savez_compressed(path, **{k: getattr(self, k) for k in self.__dataclass_fields__})
@@ -203,7 +221,7 @@ def distil(model, venv, pool: CandidatePool, distribution: GuidanceDistribution,
 
     rng = np.random.default_rng([seed, 0x5354])
     drawn = [distribution.sample(rng) for _ in range(guidances)] + anchor_guidances()
-    targets = np.stack([pool.best(g) for g in drawn]).astype(np.float32)
+    targets = np.stack([pool.target(g) for g in drawn]).astype(np.float32)
     features = np.stack([guidance_features(g) for g in drawn])
     states = pool.observations
     pairs = 4096
