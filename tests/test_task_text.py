@@ -326,3 +326,11 @@ def test_training_the_reader_says_how_far_it_is():
     train_classifier(load_encoder(), ["go fast", "never touch it"], [0, 1], 2, epochs=2,
                      layers=1, log=lines.append)
     assert len(lines) == 2 and lines[1].startswith("epoch 2/2 on 2 texts: loss ")
+
+
+def test_a_short_german_limit_is_read_as_german_not_as_a_confident_english_reading():
+    """Found by trying it on a conditioned policy: none of its function words was listed, and
+    the reader read it as safety-first at 1.00."""
+    from avmc.llm.language import foreign_language
+
+    assert foreign_language("Drücke niemals stärker als 5 N gegen die Glasscheibe.") == "German"
