@@ -93,6 +93,17 @@ def test_the_wrapper_shapes_as_shaped_reward_and_appends_the_guidance():
         np.testing.assert_array_equal(a[len(b):], guidance_features(guidance))
 
 
+def test_a_guidance_given_at_reset_brings_its_gain_priors():
+    from avmc.llm.guidance import GainPriors
+
+    env = ConditionedReward(ReachEnv(config=EnvConfig(**TINY_ENV)), GuidanceDistribution())
+    narrow = priority_guidance({"safety": 1.0}).model_copy(
+        update={"gain_priors": GainPriors(stiffness_n_per_m=(50.0, 60.0))})
+    env.reset(seed=0, options={"guidance": narrow})
+    env.step(np.ones(env.action_space.shape))  # the box's stiffest
+    assert env.unwrapped.last_gains.stiffness_n_per_m[-1] == pytest.approx(60.0)
+
+
 def test_the_wrapper_draws_a_new_guidance_each_episode_and_restores_its_stream():
     env = ConditionedReward(ReachEnv(config=EnvConfig(**TINY_ENV)), GuidanceDistribution())
     env.reset(seed=5)

@@ -38,7 +38,7 @@ from avmc.llm.guidance import (
     Guidance,
     clamp_guidance,
 )
-from avmc.llm.shaping import ShapedReward
+from avmc.llm.shaping import ShapedReward, prior_action_bounds
 
 __all__ = ["ConditionedReward", "eq9_guidance", "GUIDANCE_FEATURES", "guidance_features",
            "GuidanceDistribution", "neutral_guidance", "PRIORITIES", "priority_guidance"]
@@ -156,6 +156,7 @@ class ConditionedReward(ShapedReward):
     def _set(self, guidance: Guidance) -> None:
         self.guidance = guidance
         self._features = guidance_features(guidance)
+        self._low, self._high = prior_action_bounds(guidance, self._box)  # its gain priors
 
     def _with_features(self, obs: np.ndarray) -> np.ndarray:
         return np.concatenate([obs, self._features.astype(obs.dtype)])
