@@ -258,3 +258,48 @@ def test_a_budget_of_zero_and_the_pool_options_are_a_conditioned_runs(tmp_path, 
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "conditioned" in err, err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow(weight=15)
+def test_refine_starts_at_a_conditioned_policy_held_at_each_stages_guidance(tmp_path, capsys):
+    """``refine --start RUN``: Stage 1 is the conditioned policy (warm-started, no search),
+    each stage reads its own Guidance; the refined stage serves its text without --task; a
+    run that is not conditioned, or an option that changes the run's settings, is refused."""
+    from avmc.rl.run import TrainedRun
+
+    run = tmp_path / "run"
+    assert _train(tmp_path, run, 0) == 0
+    text = "Never press on the glass with more than 5 N."
+    out = tmp_path / "refined"
+    capsys.readouterr()
+    assert main(["refine", "--start", str(run), "--task", text, "--steps", "1536",
+                 "--eval-episodes", "1", "--out", str(out)]) == 0
+    assert not (out / "start.json").exists()  # no shaped-optimum search
+    refined = json.loads((out / "refine.json").read_text())
+    assert refined["start"] == {"mode": "conditioned", "policy": str(run / "seed-0")}
+    stage = TrainedRun.open(out / "stage-1")
+    assert stage.conditioned and stage.serves_one_guidance
+    assert stage.guidance.thresholds.force_n == 5.0
+    manifest = json.loads((out / "stage-1" / "manifest.json").read_text())
+    assert manifest["warm_start"] == str(run / "seed-0")
+    # the stage starts where the conditioned policy is at this Guidance, and it learnt from there
+    obs = ReachEnv(config=stage.env).reset(seed=0)[0]
+    start = TrainedRun.open(run / "seed-0").policy(guidance=stage.guidance)(obs)
+    assert np.abs(stage.policy()(obs) - start).max() < 0.2
+    assert main(["eval", "--controller", str(out / "stage-3"), "--episodes", "1",
+                 "--out", str(tmp_path / "eval")]) == 0
+    import yaml
+
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(yaml.safe_dump({k: v for k, v in TINY.items() if k != "conditioning"}))
+    assert main(["train", "--config-file", str(plain), "--steps", "512",
+                 "--out", str(tmp_path / "plain")]) == 0
+    for argv in (["--start", str(tmp_path / "nowhere")],
+                 ["--start", str(tmp_path / "plain")],
+                 ["--start", str(run), "--nodes", "4-6-E"],
+                 ["--start", str(run), "--algo", "lyapunov-ppo"]):
+        capsys.readouterr()
+        assert main(["refine", *argv, "--task", text, "--out", str(tmp_path / "r2")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "r2").exists()

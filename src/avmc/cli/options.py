@@ -255,10 +255,13 @@ def llm_options(p: argparse.ArgumentParser, conditioned: bool = False) -> None:
                         "efficiency, or weights like safety=0.6,efficiency=0.4")
 
 
-def training_options(p: argparse.ArgumentParser, algo_default: str | None) -> None:
+def training_options(p: argparse.ArgumentParser, algo_default: str | None,
+                     fallback: str = "ppo") -> None:
+    """--algo (``algo_default``: what it is when not given; None: the config file's, else
+    ``fallback``, applied by the command), --steps, --config-file."""
     p.add_argument("--algo", choices=("ppo", "lyapunov-ppo"), default=algo_default,
                    help="the learner (default: the config file's, else "
-                        f"{algo_default or 'ppo'})")
+                        f"{algo_default or fallback})")
     p.add_argument("--steps", type=steps, default=None,
                    help="environment steps per run (default 300000)")
     p.add_argument("--config-file", default=None, help="TOML or YAML training overrides")

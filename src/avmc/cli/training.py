@@ -21,18 +21,15 @@ from avmc.cli.options import (
 )
 from avmc.control.configuration import DEFAULT_CONFIGURATION
 from avmc.errors import InputError, require_extras
+from avmc.experiments.start import (
+    CONDITIONED_LEARNING_RATE,
+    CONDITIONED_STEPS,
+    REFINE_FROM_CONDITIONED_STEPS,
+)
 
 __all__ = ["add_commands"]
 
-# a conditioned run's defaults (docs/conditioned.md, "What PPO adds"): the distilled start does
-# the work, so by default it is the policy (0 PPO steps; --steps N fine-tunes). At the paper's
-# 3e-4 PPO walked away from the start within 25 updates (a safety-first text's Kp_E 112 -> 292
-# N/m on one seed of three) and lost shaped return on every seed over 1 M steps; at 3e-5 it
-# stays near it, improves nothing measurable in 512 000 steps, and backs away from K* on a
-# compliance text (Kp_E 113 -> ~80 N/m in 51 200 steps: below its optimum's interval on one
-# seed of three)
-CONDITIONED_STEPS = 0
-CONDITIONED_LEARNING_RATE = 3e-5
+REFINE_ALGO = "lyapunov-ppo"  # refine's learner: the paper's method
 
 
 def training_overrides(args: argparse.Namespace) -> tuple[dict, str | None]:
@@ -150,11 +147,18 @@ def _say_the_budget(asked: int | None, trained: list[int], rollout_steps: int) -
 
 def cmd_refine(args: argparse.Namespace) -> int:
     from avmc.experiments.refine import StageStart, refine, stage_budgets
+    from avmc.experiments.start import START_MODES
     from avmc.rl.config import build_config
 
     require_extras("rl", "llm", *(("tune",) if args.start == "shaped-optimum" else ()))
     overrides, source = training_overrides(args)
-    config = build_config({**overrides, "seed": args.seed}, source)
+    if args.start in START_MODES:
+        overrides.setdefault("algo", REFINE_ALGO)
+        overrides.setdefault("env", {}).setdefault("configuration", DEFAULT_CONFIGURATION)
+        config = build_config({**overrides, "seed": args.seed}, source)
+        start = StageStart(args.start, args.start_trials, args.start_episodes)
+    else:
+        config, start = conditioned_start(args, overrides)
     if not args.task.strip():
         raise UsageError("--task must describe the task")
     advisor = make_advisor(args, config.env)  # fails here, before any work, without a key
@@ -163,7 +167,6 @@ def cmd_refine(args: argparse.Namespace) -> int:
                     config.rollout_steps)
     existed = Path(args.out).exists()
     out = out_dir(args.out, "refinement folder")
-    start = StageStart(args.start, args.start_trials, args.start_episodes)
     try:
         results = refine(out, config, args.stages, args.task, advisor,
                          eval_episodes=args.eval_episodes, eval_seed=args.seed, start=start)
@@ -173,6 +176,38 @@ def cmd_refine(args: argparse.Namespace) -> int:
         raise
     print(f"{len(results)} stages -> {out / 'refine.json'}")
     return 0
+
+
+def conditioned_start(args: argparse.Namespace, overrides: dict):
+    """(training config, StageStart) of ``refine --start RUN``: the conditioned run's own
+    config (its env, learner and learning rate) for one text, ``--steps`` and ``--seed`` on
+    top; the run's seed-N folder (N = ``--seed``) where RUN holds several."""
+    from avmc.experiments.start import StageStart
+    from avmc.rl.config import TrainConfig
+    from avmc.rl.run import TrainedRun, seed_folder
+
+    path = Path(args.start)
+    if not path.exists():
+        raise UsageError(f"--start {args.start}: neither shaped-optimum, config nor a run folder")
+    if (seed_folder(path, args.seed) / "config.json").exists():
+        path = seed_folder(path, args.seed)
+    run = TrainedRun.open(path)
+    if not run.recorded or run.record.get("conditioning") is None:
+        raise UsageError(f"--start {path} is not a conditioned run (avmc train --conditioned): "
+                         f"start at shaped-optimum or config instead")
+    asked = {k: v for k, v in overrides.items() if k not in ("total_steps", "conditioning",
+                                                            "learning_rate")}
+    for key, value in asked.items():
+        own = run.record.get(key)
+        if key == "env":
+            own = {k: run.record["env"].get(k) for k in value}
+        if value != own:
+            raise UsageError(f"--start {path} was trained with {key} {own}, not {value}: a "
+                             f"refinement from it keeps its settings (leave the option out)")
+    record = {k: v for k, v in run.record.items() if k in TrainConfig.model_fields}
+    record.update(conditioning=None, seed=args.seed,
+                  total_steps=overrides.get("total_steps", REFINE_FROM_CONDITIONED_STEPS))
+    return TrainConfig(**record), StageStart("conditioned", policy=str(path))
 
 
 def cmd_plot_curves(args: argparse.Namespace) -> int:
@@ -223,14 +258,18 @@ def add_commands(sub, parser_class) -> None:
 
     p = sub.add_parser("refine", help="LLM-guided training in stages (Stage 1 -> 2 -> 3)")
     llm_options(p)
-    env_options(p, nodes_default=DEFAULT_CONFIGURATION)
-    training_options(p, algo_default="lyapunov-ppo")
+    env_options(p)  # --nodes: DEFAULT_CONFIGURATION, or a conditioned --start's own
+    training_options(p, algo_default=None, fallback=REFINE_ALGO)
     p.add_argument("--stages", type=positive_int, default=3, help="refinement stages")
     p.add_argument("--eval-episodes", type=positive_int, default=30,
                    help="held-out episodes evaluated after each stage")
-    p.add_argument("--start", choices=START_MODES, default=StageStart.mode,
-                   help="where Stage 1's policy starts: the best constant gains under its "
-                        "shaped reward (default), or the training config's initial_action")
+    p.add_argument("--start", default=StageStart.mode,
+                   help=f"where Stage 1's policy starts: {START_MODES[0]}, the best constant "
+                        f"gains under its shaped reward (default); {START_MODES[1]}, the "
+                        "training config's initial_action; or a conditioned run's folder "
+                        "(avmc train --conditioned), its policy held at each stage's Guidance "
+                        "and fine-tuned with the run's own settings (default --steps "
+                        f"{REFINE_FROM_CONDITIONED_STEPS})")
     p.add_argument("--start-trials", type=positive_int, default=StageStart.trials,
                    help="CMA-ES trials of the shaped-optimum search")
     p.add_argument("--start-episodes", type=positive_int, default=StageStart.episodes,

@@ -115,7 +115,7 @@ def refine(out: Path, config: TrainConfig, stages: int, task: str, advisor: Advi
             "config": config.model_dump(mode="json"), "eval_episodes": eval_episodes,
             "eval_seed": eval_seed}
     if start != StageStart("config"):  # folders made before the start existed stay valid
-        spec["start"] = asdict(start)
+        spec["start"] = {k: v for k, v in asdict(start).items() if v is not None}
     with folder_lock(out, "refinement folder"):
         _check_identity(out, spec)
         return _refine_locked(out, config, budgets, task, advisor, eval_episodes, eval_seed,
@@ -150,6 +150,9 @@ def _stage_one_config(out: Path, config: TrainConfig, guidance: Guidance, start:
     ``searched`` if it was searched under this Guidance; else a new search)."""
     if start.mode == "config":
         return config, None
+    if start.mode == "conditioned":  # the policy reads each stage's Guidance
+        log(f"stage 1 starts at the conditioned policy {start.policy}, held at its Guidance")
+        return config, {"mode": "conditioned", "policy": start.policy}
     path = out / "start.json"
     if path.exists():
         record = read_record(path, "shaped-optimum record",
@@ -189,7 +192,10 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
         if stage == 1:
             base, start_record = _stage_one_config(out, config, guidance, start, log, searched)
         stage_config = base.model_copy(update={"total_steps": steps, "guidance": guidance,
-                                               "seed": config.seed + stage - 1})
+                                               "seed": config.seed + stage - 1,
+                                               "observe_guidance": start.mode == "conditioned"})
+        if stage == 1 and start.mode == "conditioned":
+            previous_dir = Path(start.policy)
         unfinished = (stage_dir / "status.json").exists()
         train_run(stage_dir, stage_config, resume=unfinished,
                   warm_start=previous_dir if not unfinished else None)
@@ -223,7 +229,9 @@ def _write_summary(out: Path, task: str, results: list[StageResult],
                     "notes": r.call.notes, "errors": r.call.errors},
         "evaluation": {k: r.evaluation.summary.to_dict()[k] for k in keys},
     } for r in results]}
-    if start is not None:
+    if start is not None and start.get("mode") == "conditioned":
+        record["start"] = start
+    elif start is not None:
         record["start"] = {"mode": "shaped-optimum", "action": start["action"],
                            "gains": start["gains"],
                            "train_shaped_return": start["train_mean_return"]}

@@ -138,13 +138,17 @@ class ConditionedReward(ShapedReward):
     """ReachEnv under a Guidance drawn each episode (eq. 11), its features appended to the
     observation (``GUIDANCE_FEATURES``, after eq. 5's and the env's extras).
 
-    ``reset(options={"guidance": g})`` plays ``g`` instead of a draw. :meth:`state` and
-    :meth:`restore` carry the stream and the Guidance in flight through a checkpoint.
+    ``reset(options={"guidance": g})`` plays ``g`` instead of a draw; ``fixed``: every
+    episode plays that Guidance (a conditioned policy fine-tuned for one text, ``avmc refine
+    --start RUN``). :meth:`state` and :meth:`restore` carry the stream and the Guidance in
+    flight through a checkpoint.
     """
 
-    def __init__(self, env: gym.Env, distribution: GuidanceDistribution) -> None:
-        super().__init__(env, neutral_guidance())
+    def __init__(self, env: gym.Env, distribution: GuidanceDistribution,
+                 fixed: Guidance | None = None) -> None:
+        super().__init__(env, neutral_guidance() if fixed is None else fixed)
         self.distribution = distribution
+        self.fixed = fixed
         self.rng = np.random.default_rng(GUIDANCE_STREAM)
         self._set(self.guidance)
         space = env.observation_space
@@ -166,7 +170,9 @@ class ConditionedReward(ShapedReward):
         if seed is not None:
             self.rng = np.random.default_rng([seed, GUIDANCE_STREAM])
         given = options.pop("guidance", None)
-        self._set(given if given is not None else self.distribution.sample(self.rng))
+        if given is None:
+            given = self.fixed if self.fixed is not None else self.distribution.sample(self.rng)
+        self._set(given)
         obs, info = self.env.reset(seed=seed, options=options or None)
         return self._with_features(obs), info
 

@@ -94,12 +94,17 @@ class TrainConfig(BaseModel):
     # a conditioned policy (llm/conditioning.py): each episode draws its Guidance from this
     # distribution, the policy reads it in its observation; None: one Guidance (or none) for all
     conditioning: ConditioningSettings | None = None
+    # the policy reads ``guidance`` in its observation, as a conditioned policy does: a
+    # conditioned policy fine-tuned for one text (``avmc refine --start RUN``)
+    observe_guidance: bool = False
 
     @model_validator(mode="after")
     def _one_kind_of_guidance(self) -> TrainConfig:
         if self.conditioning is not None and self.guidance is not None:
             raise ValueError("a conditioned run draws its Guidance per episode: give "
                              "conditioning or guidance, not both")
+        if self.observe_guidance and self.guidance is None:
+            raise ValueError("observe_guidance needs a guidance to observe")
         if self.total_steps == 0 and self.conditioning is None:
             raise ValueError("total_steps must be >= 1 (0 is a conditioned run's distilled "
                              "start alone)")

@@ -395,8 +395,15 @@ class TrainedRun:
 
     @property
     def conditioned(self) -> bool:
-        """Whether the policy reads a Guidance in its observation (``avmc train --conditioned``)."""
-        return self.record.get("conditioning") is not None
+        """Whether the policy reads a Guidance in its observation (``avmc train --conditioned``,
+        or ``avmc refine --start RUN``: such a policy fine-tuned for its own Guidance)."""
+        return (self.record.get("conditioning") is not None
+                or bool(self.record.get("observe_guidance")))
+
+    @property
+    def serves_one_guidance(self) -> bool:
+        """A conditioned policy fine-tuned for one Guidance (its own, served by default)."""
+        return bool(self.record.get("observe_guidance"))
 
     @property
     def stage(self) -> int:
@@ -462,6 +469,8 @@ class TrainedRun:
         gain priors."""
         from avmc.llm.shaping import clip_to_priors, prior_action_bounds
 
+        if self.serves_one_guidance and guidance is None:
+            guidance = self.guidance  # the text it was fine-tuned for
         if self.conditioned and guidance is None:
             raise InputError(f"{self.path} is a conditioned policy: it serves the task it is "
                              f"given (avmc eval or render --task TEXT or --guidance FILE.json; "
@@ -477,7 +486,7 @@ class TrainedRun:
             if model is None:
                 model, vec_normalize = self.load_model()
             policy = policy_from_model(model, vec_normalize)
-        if guidance is not None:
+        if guidance is not None and self.conditioned:
             from avmc.llm.conditioning import guidance_features
 
             policy = conditioned_policy(policy, guidance_features(guidance))

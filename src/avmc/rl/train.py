@@ -60,7 +60,12 @@ from avmc.evaluation.records import (
     write_csv_rows,
     write_json,
 )
-from avmc.llm.conditioning import ConditionedReward, guidance_features, neutral_guidance
+from avmc.llm.conditioning import (
+    ConditionedReward,
+    GuidanceDistribution,
+    guidance_features,
+    neutral_guidance,
+)
 from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.fused import FusedPPO
@@ -107,7 +112,9 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
     def factory(rank: int):
         def init():
             env: gym.Env = Monitor(ReachEnv(config=settings))  # Monitor: the raw eq. 9 return
-            if config.guidance is not None:  # eq. 12: PPO then maximises the return of R^LLM
+            if config.observe_guidance:  # eq. 12, the policy reading the Guidance it serves
+                env = ConditionedReward(env, GuidanceDistribution(), fixed=config.guidance)
+            elif config.guidance is not None:  # eq. 12: PPO maximises the return of R^LLM
                 env = ShapedReward(env, config.guidance)
             elif config.conditioning is not None:  # eq. 12 under a Guidance per episode
                 env = ConditionedReward(env, config.conditioning.distribution)
@@ -372,6 +379,9 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
     policy = policy_from_model(model, model.get_vec_normalize_env())
     features = None
     if config.guidance is not None:
+        if config.observe_guidance:
+            features = guidance_features(config.guidance)
+            policy = conditioned_policy(policy, features)
         policy = clip_to_priors(policy, *prior_action_bounds(config.guidance,
                                                              config.env.gain_box()))
     elif config.conditioning is not None:  # held out at equal priorities
@@ -673,7 +683,7 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
         write_atomically(run_dir / "vecnormalize.pkl", lambda tmp: vec_normalize.save(str(tmp)))
-    if config.conditioning is not None:  # served without torch (rl/inference.py)
+    if config.conditioning is not None or config.observe_guidance:  # no torch to serve it
         write_policy_arrays(run_dir, model, vec_normalize)
     steps = run.checkpoint(model, state="finished")  # a finished run can be extended later
     segments[-1].update(to_steps=steps, wall_s=time.perf_counter() - run.start)
