@@ -3,6 +3,7 @@ local chat-completions server, records and cache, and a tiny 3-stage refinement.
 
 import contextlib
 import json
+import math
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -309,6 +310,26 @@ def test_numpy_encoder_is_the_sentence_transformers_model():
     assert got.shape == want.shape == (len(texts), 384)
     assert np.abs(got - want).max() < 1e-5
     assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
+
+
+def test_the_encoders_gelu_is_scipys_erf_formula_bit_for_bit(monkeypatch):
+    """The GELU of a text's size (no scipy on the reading path) and of a batch's (scipy's erf)
+    are 0.5 x (1 + erf(x / sqrt 2)) in float32 with scipy's erf, exactly, in the tails, at 0
+    and at the extremes."""
+    from scipy.special import erf
+
+    from avmc.llm import encoder
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(0.0, 3.0, 400_000), [0.0, -0.0, 1e-30, -1e-30, 6.0, -6.0,
+                                                         40.0, -40.0, 3e38, -3e38]])
+    x = x.astype(np.float32).reshape(-1, 10)
+    want = 0.5 * x * (1.0 + erf(x / np.float32(math.sqrt(2.0))))
+    for scipy_from in (encoder.SCIPY_FROM, 1):
+        monkeypatch.setattr(encoder, "SCIPY_FROM", scipy_from)
+        got = encoder._gelu(x)
+        assert got.dtype == np.float32 and got.shape == x.shape
+        np.testing.assert_array_equal(got, want)
 
 
 @pytest.mark.slow
@@ -830,13 +851,15 @@ def test_advise_into_a_closed_pipe_stops_quietly():
 @pytest.mark.slow(weight=3)
 def test_advise_json_cold_prints_only_the_guidance_without_torch():
     """A cold `avmc advise --json`: the Guidance alone on stdout, nothing on stderr (no
-    progress bar), and neither torch nor transformers imported (the reason it takes ~1 s)."""
+    progress bar), and neither torch, transformers nor scipy.special imported (the reason it
+    takes ~1 s)."""
     import subprocess
     import sys
 
     code = ("import sys; from avmc.cli import main; code = main(['advise', '--task', "
             "'keep away from the vase', '--llm', 'offline', '--json']); "
-            "print(sorted(m for m in ('torch', 'transformers', 'sentence_transformers') "
+            "print(sorted(m for m in ('torch', 'transformers', 'sentence_transformers', "
+            "'scipy.special') "
             "if m in sys.modules), file=sys.stderr); sys.exit(code)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)

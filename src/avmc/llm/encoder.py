@@ -17,7 +17,6 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from scipy.special import erf
 
 from avmc.errors import needs_extra
 
@@ -58,9 +57,39 @@ def _layer_norm(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float)
     return (x - mean) / np.sqrt(var + eps) * weight + bias
 
 
+# erfc(z) = t exp(-z^2 + c0 / 2 + ...) for z >= 0, t = 2 / (2 + z): the Chebyshev fit of
+# Numerical Recipes (3rd ed., 6.2.2), 1e-16 off math.erf over [-12, 12]
+_ERFC_CHEBYSHEV = (
+    -1.3026537197817094, 6.4196979235649026e-1, 1.9476473204185836e-2, -9.561514786808631e-3,
+    -9.46595344482036e-4, 3.66839497852761e-4, 4.2523324806907e-5, -2.0278578112534e-5,
+    -1.624290004647e-6, 1.303655835580e-6, 1.5626441722e-8, -8.5238095915e-8,
+    6.529054439e-9, 5.059343495e-9, -9.91364156e-10, -2.27365122e-10, 9.6467911e-11,
+    2.394038e-12, -6.886027e-12, 8.94487e-13, 3.13092e-13, -1.12708e-13, 3.81e-16,
+    7.106e-15, -1.523e-15, -9.4e-17, 1.21e-16, -2.8e-17)
+# above this many elements scipy's erf (imported then, ~0.6 s) is faster than the fit's
+# NumPy loop (~3x slower a value): one text is ~0.3 M values, the corpus a batch of many
+SCIPY_FROM = 2**21
+
+
+def _erf(x: np.ndarray) -> np.ndarray:
+    """erf of float32 ``x`` as scipy's float32 loop gives it (the double result rounded)."""
+    if x.size >= SCIPY_FROM:
+        from scipy.special import erf
+
+        return erf(x)
+    z = np.abs(x.astype(np.float64))
+    t = 2.0 / (2.0 + z)
+    ty = 4.0 * t - 2.0
+    d, dd = np.zeros_like(z), np.zeros_like(z)
+    for c in _ERFC_CHEBYSHEV[:0:-1]:  # Clenshaw's recurrence
+        d, dd = ty * d - dd + c, d
+    erfc = t * np.exp(-z * z + 0.5 * (_ERFC_CHEBYSHEV[0] + ty * d) - dd)
+    return (np.sign(x) * (1.0 - erfc)).astype(np.float32)
+
+
 def _gelu(x: np.ndarray) -> np.ndarray:
-    """BERT's exact GELU, x Phi(x)."""
-    return 0.5 * x * (1.0 + erf(x / np.float32(math.sqrt(2.0))))
+    """BERT's exact GELU, x Phi(x), in float32; a text's without importing scipy."""
+    return 0.5 * x * (1.0 + _erf(x / np.float32(math.sqrt(2.0))))
 
 
 class MiniLM:
