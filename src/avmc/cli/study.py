@@ -65,30 +65,20 @@ def cmd_docs_study(args: argparse.Namespace) -> int:
 
 def cmd_report_conditioned(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import folder_lock, prepare_output_dir, write_json
-    from avmc.experiments.conditioned_report import (
-        conditioned_markdown,
-        evaluate_conditioned,
-        simplex_gains,
-    )
+    from avmc.experiments.conditioned_report import conditioned_markdown, conditioned_record
     from avmc.experiments.plots import plot_simplex_gains
-    from avmc.rl.run import TrainedRun
 
     out = prepare_output_dir(Path(args.out), "report folder")
     with folder_lock(out, "report folder"):
-        record = evaluate_conditioned(Path(args.controller), episodes=args.episodes,
-                                      seed=args.seed, optimum_trials=args.optimum_trials,
-                                      optimum_episodes=args.optimum_episodes,
-                                      log=lambda line: print(line, flush=True),
-                                      over_training_episodes=min(args.episodes, 10))
-        first = next(r for r in TrainedRun.open_all(Path(args.controller)) if r.conditioned)
-        simplex = simplex_gains(first, args.simplex_resolution, min(args.episodes, 2),
-                                args.seed)
-        record["simplex"] = {"run": str(first.folder), **simplex}
+        record = conditioned_record(Path(args.controller), args.episodes, args.seed,
+                                    args.optimum_trials, args.optimum_episodes,
+                                    args.simplex_resolution,
+                                    log=lambda line: print(line, flush=True))
         write_json(out / "conditioned.json", record)
-        figure = plot_simplex_gains(simplex, out / "simplex_gains.png")
+        figure = plot_simplex_gains(record["simplex"], out / "simplex_gains.png")
+        seed = Path(record["simplex"]["run"]).name
         text = conditioned_markdown(record) + (
-            f"\n![mean gains of {first.folder.name} over the priority simplex]"
-            f"({figure.name})\n")
+            f"\n![mean gains of {seed} over the priority simplex]({figure.name})\n")
         (out / "REPORT.md").write_text(text, encoding="utf-8")
     print(f"one policy for every text: {len(record['texts'])} texts, "
           f"{record['wall_time_s']:.0f} s -> {out / 'REPORT.md'}")

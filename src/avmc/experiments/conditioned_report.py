@@ -12,21 +12,26 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict
 
 from avmc.envs.config import EnvConfig
 from avmc.evaluation.evaluate import Evaluation, evaluate
 from avmc.evaluation.fixed_gains import constant_policy, fixed_gain_action, load_fixed_gains
+from avmc.evaluation.records import read_json
 from avmc.evaluation.stats import Summary, paired
 from avmc.experiments.conditioned import POOL_FILE, CandidatePool
-from avmc.experiments.spec import TEXTS
+from avmc.experiments.jobs import Job
+from avmc.experiments.spec import EVAL_SEED, TEXT_CONFIGURATION, TEXTS, EnvJSON
 from avmc.llm.conditioning import PRIORITIES, eq9_guidance, priority_guidance
 from avmc.llm.guidance import Guidance
 from avmc.llm.quantities import stated_thresholds, strictest
 
-__all__ = ["conditioned_markdown", "evaluate_conditioned", "REPORT_TEXTS", "simplex_gains"]
+__all__ = ["ConditionedEvalJob", "ConditionedJob", "conditioned_markdown", "conditioned_record",
+           "conditioned_section", "evaluate_conditioned", "REPORT_TEXTS", "simplex_gains"]
 
 # written for this report (none is in the reader's corpus or its tests): three that state a
 # limit with a unit, and plain ones across the priorities
@@ -60,9 +65,13 @@ def _rows(result: Evaluation, guidance: Guidance, env: EnvConfig) -> dict:
 
 def evaluate_conditioned(root: Path, texts: dict[str, str] | None = None, episodes: int = 30,
                          seed: int = 0, optimum_trials: int = 60, optimum_episodes: int = 32,
-                         log=None, over_training_episodes: int = 10) -> dict:
+                         log=None, over_training_episodes: int = 10,
+                         optima: dict[str, tuple[dict, np.ndarray]] | None = None) -> dict:
     """Every controller of the module docstring on every text, on ``episodes`` held-out
-    scenarios (``seed``); ``optimum_trials`` 0 leaves the CMA-ES optima out."""
+    scenarios (``seed``); ``optimum_trials`` 0 leaves the CMA-ES optima out. ``optima``: text
+    name -> (a Guidance as JSON, its shaped-optimum action) searched elsewhere with the same
+    search (the study's OptimumJobs): that text is held at that Guidance (the study advisor's
+    reading, not read again here) and its optimum is not searched again."""
     from avmc.experiments.tuning import tune_fixed_gains
     from avmc.llm.advisors import OfflineAdvisor
     from avmc.llm.shaping import gain_limits
@@ -78,6 +87,8 @@ def evaluate_conditioned(root: Path, texts: dict[str, str] | None = None, episod
     advisor = OfflineAdvisor(gain_limits(box))
     calls = advisor.advise_many(list(texts.values()), None, 1)
     guidances = {name: call.parsed() for name, call in zip(texts, calls, strict=True)}
+    for name, (given, _) in (optima or {}).items():
+        guidances[name] = Guidance(**given)
     guidances[EQ9] = eq9_guidance()
     pool = CandidatePool.load(Path(root) / POOL_FILE)
     best_fixed = fixed_gain_action(load_fixed_gains(None, env.configuration, env.reading), box,
@@ -99,7 +110,9 @@ def evaluate_conditioned(root: Path, texts: dict[str, str] | None = None, episod
                     TrainedRun.open(start / MODEL_FILE).policy(guidance=guidance), env,
                     episodes, seed), guidance, env)
         constants = {"best-fixed": best_fixed, "pool optimum": pool.best(guidance)}
-        if optimum_trials > 0:
+        if name in (optima or {}):
+            constants["shaped optimum"] = np.asarray(optima[name][1], dtype=float)
+        elif optimum_trials > 0:
             found = tune_fixed_gains(env, optimum_trials, 1, optimum_episodes,
                                      guidance=guidance, start=best_fixed)
             constants["shaped optimum"] = np.array(found["action"])
@@ -138,7 +151,8 @@ def over_training(runs, guidances: dict[str, Guidance], episodes: int, seed: int
         saved = checkpoint_models(run.folder)
         picked = [saved[i] for i in sorted(set(np.linspace(0, len(saved) - 1, points)
                                                 .astype(int)))] if saved else []
-        models = [(0, start_folder(run.folder) / MODEL_FILE)] + picked
+        # the start is steps 0 (a run of 0 PPO steps keeps its start as its checkpoint too)
+        models = [(0, start_folder(run.folder) / MODEL_FILE)] + [m for m in picked if m[0] > 0]
         rows = []
         for steps, path in models:
             if not path.exists():
@@ -174,6 +188,12 @@ def simplex_gains(run, resolution: int = 10, episodes: int = 2, seed: int = 0) -
 # ----------------------------------------------------------------------------- the report
 def _mean(values) -> float:
     return Summary.of(values).mean
+
+
+def _number(values, digits: int) -> str:
+    """The mean of ``values`` to ``digits``, or a dash where there are none."""
+    mean = _mean(values) if values else math.nan
+    return f"{mean:.{digits}f}" if math.isfinite(mean) else "–"
 
 
 def _seed_means(entry: dict, seeds: list[str], key: str) -> list[float]:
@@ -279,8 +299,8 @@ def conditioned_markdown(record: dict) -> str:
         lines += [f"### {name}", "", f"> {entry['text']}" if entry["text"] else
                   "> (every lambda 0: eq. 9's reward)", "", header, "|---" * 8 + "|"]
         for label, row in entry["controllers"].items():
-            cells = [f"{_mean(row.get(k, [])):.0f}" if k == "Kp_E" else
-                     f"{_mean(row.get(k, [])):.1f}" for k in ("Kp_E", "Kd_E", "peak_force_n")]
+            cells = [_number(row.get(k), 0 if k == "Kp_E" else 1)
+                     for k in ("Kp_E", "Kd_E", "peak_force_n")]
             cells += [f"{_mean(row['reach_time_s']):.3f}", f"{_mean(row['final_error_m']):.4f}",
                       f"{_mean(row['success']):.2f}",
                       Summary.of(row["shaped_return"]).text(digits=2)]
@@ -306,3 +326,168 @@ def _over_training_lines(record: dict) -> list[str]:
             cells = [f"{row[n]['shaped_return']:.2f} ({row[n]['Kp_E']:.0f})" for n in names]
             lines.append(f"| {seed} | {row['steps']} | " + " | ".join(cells) + " |")
     return [*lines, ""]
+
+
+def conditioned_record(root: Path, episodes: int, seed: int, optimum_trials: int,
+                       optimum_episodes: int, simplex_resolution: int, log=None,
+                       optima: dict | None = None, texts: dict[str, str] | None = None) -> dict:
+    """:func:`evaluate_conditioned` and the first seed's :func:`simplex_gains` as one record
+    (what ``avmc report-conditioned`` and the study's section are written from)."""
+    from avmc.rl.run import TrainedRun
+
+    record = evaluate_conditioned(root, texts, episodes=episodes, seed=seed,
+                                  optimum_trials=optimum_trials,
+                                  optimum_episodes=optimum_episodes, log=log,
+                                  over_training_episodes=min(episodes, 10), optima=optima)
+    first = next(r for r in TrainedRun.open_all(Path(root)) if r.conditioned)
+    record["simplex"] = {"run": str(first.folder),
+                         **simplex_gains(first, simplex_resolution, min(episodes, 2), seed)}
+    return record
+
+
+# ----------------------------------------------------------------------------- the study's jobs
+class ConditionedResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    policy: str
+    seeds: list[int]
+
+
+class ConditionedEvalResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    record: dict
+    figure: str
+
+
+@dataclass(frozen=True)
+class ConditionedJob(Job):
+    """One policy for every text, in the study: ``avmc train --conditioned`` on one
+    configuration for the study's seeds (one start pool; its distilled start, no PPO step)."""
+
+    kind = "conditioned"
+    Result = ConditionedResult
+
+    configuration: str
+    seeds: tuple[int, ...]
+    pool_trials: int
+    pool_episodes: int
+    guidances: int
+    fit_steps: int
+    env: EnvJSON = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return f"conditioned/train/{self.configuration}"
+
+    def missing(self, root: Path) -> str | None:
+        from avmc.rl.run import MODEL_FILE, seed_folder
+
+        for s in self.seeds:
+            model = seed_folder(self.folder(root), s) / MODEL_FILE
+            if not model.exists():
+                return f"{model.relative_to(root)} is gone"
+        return None
+
+    def run(self, folder: Path, root: Path) -> ConditionedResult:
+        import shutil
+
+        from avmc.experiments.conditioned import conditioned_prepare, ensure_pool
+        from avmc.experiments.start import CONDITIONED_LEARNING_RATE, CONDITIONED_STEPS
+        from avmc.rl.config import build_config
+        from avmc.rl.run import MODEL_FILE, seed_folder
+        from avmc.rl.train import train_run
+
+        configs = [build_config({
+            "total_steps": CONDITIONED_STEPS, "learning_rate": CONDITIONED_LEARNING_RATE,
+            "seed": s, "env": {**self.env, "configuration": self.configuration},
+            "conditioning": {"start_trials": self.pool_trials,
+                             "start_episodes": self.pool_episodes,
+                             "start_guidances": self.guidances,
+                             "start_fit_steps": self.fit_steps}}) for s in self.seeds]
+        pool = ensure_pool(folder, configs[0])
+        for s, config in zip(self.seeds, configs, strict=True):
+            run_dir = seed_folder(folder, s)
+            if (run_dir / MODEL_FILE).exists() and (run_dir / "status.json").exists():
+                continue  # a rerun after a stop keeps the seeds it had finished
+            shutil.rmtree(run_dir, ignore_errors=True)  # a start cut short: distilled again
+            train_run(run_dir, config, prepare=conditioned_prepare(pool, config))
+        return ConditionedResult(policy=str(folder), seeds=list(self.seeds))
+
+
+@dataclass(frozen=True)
+class ConditionedEvalJob(Job):
+    """The conditioned policy of a :class:`ConditionedJob` on the study's texts and the
+    report's (:func:`conditioned_record`); the study's shaped optima (OptimumJobs) of its texts
+    are reused, the report texts' are searched only with ``optimum_trials`` > 0."""
+
+    kind = "conditioned-eval"
+    Result = ConditionedEvalResult
+
+    train: str
+    optima: tuple[str, ...]  # OptimumJob ids of the study's texts, in TEXTS order
+    episodes: int
+    optimum_trials: int
+    optimum_episodes: int
+    simplex_resolution: int
+
+    @property
+    def id(self) -> str:
+        return "conditioned/eval/" + self.train.rsplit("/", 1)[-1]
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        return (self.train, *self.optima)
+
+    def run(self, folder: Path, root: Path) -> ConditionedEvalResult:
+        from avmc.experiments.jobs import job_dir
+        from avmc.experiments.plots import plot_simplex_gains
+        from avmc.experiments.spec import OptimumResult
+
+        optima = {}
+        for name, job_id in zip(TEXTS, self.optima, strict=True):
+            found = OptimumResult(**read_json(job_dir(root, job_id) / "result.json",
+                                              "job result"))
+            optima[name] = (found.guidance, found.controllers["shaped-optimum"]["action"])
+        record = conditioned_record(job_dir(root, self.train), self.episodes, EVAL_SEED,
+                                    self.optimum_trials, self.optimum_episodes,
+                                    self.simplex_resolution, optima=optima)
+        figure = plot_simplex_gains(record["simplex"], folder / "simplex_gains.png")
+        return ConditionedEvalResult(record=record, figure=str(figure.relative_to(root)))
+
+
+def conditioned_section(root: Path, study) -> list[str]:
+    """The study report's "One policy for every text": :func:`conditioned_markdown` of its
+    ConditionedEvalJob, each study text's per-text refinement (``ours`` on TEXT_CONFIGURATION,
+    the study's text jobs) beside it, and the simplex figure."""
+    job = study.conditioned_evaluation()
+    result = None if job is None else study.result(root, job)
+    if result is None:
+        return ["## One policy for every text", "",
+                "missing: the conditioned policy's evaluation did not finish (see Jobs)."]
+    record = result.record
+    for name in TEXTS:
+        entry = record["texts"].get(name)
+        if entry is None:
+            continue
+        for seed in study.scale.seeds:
+            done = study.result(root, study.text_evaluation(name, seed))
+            if done is None:
+                continue
+            row = {m: done.values(m).tolist() for m in METRICS}
+            row["shaped_return"] = done.values("shaped_return").tolist()
+            row["Kp_E"] = done.values("kp_e_mean_n_per_m").tolist()
+            entry["controllers"][f"refined for this text, seed-{seed}"] = row
+    lines = conditioned_markdown(record).splitlines()
+    searched = (f"searched by CMA-ES ({job.optimum_trials} trials x {job.optimum_episodes} "
+                "training scenarios)" if job.optimum_trials > 0 else
+                "not searched at this scale (their reference is the pool's optimum)")
+    lines[2:2] = [f"In the study: `avmc train --conditioned` on {TEXT_CONFIGURATION} for the "
+                  f"study's seeds. The study's three texts are held at their OptimumJobs' "
+                  f"Guidance (the study's advisor's reading) and their shaped optima are "
+                  f"those jobs' (From text to behaviour); the report's texts' are {searched}. "
+                  "*refined for this text*: the study's per-text refinement of that text "
+                  "(`ours`, From text to behaviour; its Kd_E is not recorded).", ""]
+    lines += ["", f"![the conditioned policy's mean gains over the priority simplex]"
+                  f"({result.figure})"]
+    return lines

@@ -97,13 +97,14 @@ def _report_section(report: str, heading: str) -> list[str]:
 
 
 STUDY_SECTIONS = {"readings": "Readings of the paper", "headroom": "Adaptation headroom",
-                  "certificate": "Stability certificate", "text": "From text to behaviour"}
+                  "certificate": "Stability certificate", "text": "From text to behaviour",
+                  "conditioned": "One policy for every text"}
 
 
 def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
     """Replace the marked sections ``<scale> claims`` and, where the page has them,
-    ``<scale> readings|headroom|certificate|text`` of ``path`` with those of each finished study
-    (scale name -> study folder)."""
+    ``<scale> readings|headroom|certificate|text|conditioned`` of ``path`` with those of each
+    finished study (scale name -> study folder)."""
     path = Path(path)
     text = path.read_text()
     for scale, folder in studies.items():

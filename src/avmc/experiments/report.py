@@ -25,6 +25,7 @@ from avmc.envs.readings import DEFAULT_READING, reading_settings
 from avmc.errors import InputError
 from avmc.evaluation.records import read_json, write_json, write_text
 from avmc.experiments.claims import Claim, claims, fmt, trained_mechanism
+from avmc.experiments.conditioned_report import conditioned_section
 from avmc.experiments.headroom import family_headroom
 from avmc.experiments.jobs import RunSummary, job_dir
 from avmc.experiments.plots import FIGURES, draw_study_figures
@@ -43,8 +44,8 @@ from avmc.experiments.text_behaviour import figure_samples, text_section
 __all__ = ["FIGURES", "SECTIONS", "seed_level_rows", "write_report"]
 
 SECTIONS = ("Setup", "Claims", "Readings of the paper", "Adaptation headroom",
-            "Stability certificate", "From text to behaviour", "Figures", "Advisor", "Videos",
-            "Differences from the paper", "Jobs")
+            "Stability certificate", "From text to behaviour", "One policy for every text",
+            "Figures", "Advisor", "Videos", "Differences from the paper", "Jobs")
 
 
 # ----------------------------------------------------------------------------- readings
@@ -293,6 +294,7 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
     lines += [""] + headroom_section(r)
     lines += [""] + certificate_section(r)
     lines += [""] + text_section(root, study, f"figures/{FIGURES[7]}")
+    lines += [""] + conditioned_section(root, study)
     lines += ["", "## Figures", ""] + [f"![{name}](figures/{name})" for name in FIGURES]
     lines += [""] + advisor_section(r)
     lines += [""] + videos_section(r)

@@ -72,13 +72,27 @@ class Scale:
     # the shaped-optimum search a refinement's Stage 1 starts from (experiments/refine.py)
     start_trials: int = DEFAULT_START.trials
     start_episodes: int = DEFAULT_START.episodes
+    # one policy for every text (experiments/conditioned_report.py): its start pool's CMA-ES
+    # trials and scenarios per anchor Guidance, and the report texts' own shaped optima
+    # (trials; 0: not searched, the pool's optimum is their reference)
+    conditioned_pool_trials: int = 30
+    conditioned_pool_episodes: int = 24
+    conditioned_guidances: int = 512  # sampled Guidances distilled, and regression steps
+    conditioned_fit_steps: int = 10_000
+    conditioned_optimum_trials: int = DEFAULT_START.trials
+    simplex_resolution: int = 10
 
 
 SCALES = {
     "smoke": Scale("smoke", (0,), 3 * 1024, 3, (0.0, 0.5, 1.0), 2, False, rollout_steps=1024,
                    n_envs=4, schedule_trials=3, schedule_episodes_per_trial=2,
-                   certify_episodes=1, certify_states=20, start_trials=3, start_episodes=2),
-    "quick": Scale("quick", (0, 1), 184_320, 20, (0.0, 0.25, 0.5, 0.75, 1.0), 10, False),
+                   certify_episodes=1, certify_states=20, start_trials=3, start_episodes=2,
+                   conditioned_pool_trials=2, conditioned_pool_episodes=2,
+                   conditioned_guidances=16, conditioned_fit_steps=200,
+                   conditioned_optimum_trials=0, simplex_resolution=2),
+    "quick": Scale("quick", (0, 1), 184_320, 20, (0.0, 0.25, 0.5, 0.75, 1.0), 10, False,
+                   conditioned_pool_trials=15, conditioned_pool_episodes=12,
+                   conditioned_optimum_trials=0),
     "full": Scale("full", (0, 1, 2, 3, 4), 300_000, 50, (0.0, 0.25, 0.5, 0.75, 1.0), 20, True,
                   schedule_trials=400, schedule_episodes_per_trial=16, certify_episodes=10,
                   certify_states=1000),

@@ -570,7 +570,29 @@ class Study:
                         jobs.append(self.family_evaluation(family, method, seed))
         jobs += self.certifications()
         jobs += self.text_jobs()
+        jobs += [self.conditioned_training(), self.conditioned_evaluation()]
         return jobs
+
+    def conditioned_training(self):
+        """One policy for every text (``avmc train --conditioned``) on TEXT_CONFIGURATION."""
+        from avmc.experiments.conditioned_report import ConditionedJob
+
+        scale = self.scale
+        return ConditionedJob(TEXT_CONFIGURATION, tuple(scale.seeds),
+                              scale.conditioned_pool_trials, scale.conditioned_pool_episodes,
+                              scale.conditioned_guidances, scale.conditioned_fit_steps,
+                              self.settings.env_config)
+
+    def conditioned_evaluation(self):
+        """The conditioned policy on the study's texts and the report's, beside their optima
+        (the study's texts': their OptimumJobs)."""
+        from avmc.experiments.conditioned_report import ConditionedEvalJob
+
+        scale = self.scale
+        return ConditionedEvalJob(self.conditioned_training().id,
+                                  tuple(self.optimum(t).id for t in TEXTS), scale.eval_episodes,
+                                  scale.conditioned_optimum_trials, scale.start_episodes,
+                                  scale.simplex_resolution)
 
     def schedules(self) -> list[ScheduleJob]:
         """Every gain law of every family, tuned and evaluated (the headroom table)."""
