@@ -27,7 +27,7 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job: the paper's study at the quick scale (9-14 min on 2 cores) -> $(RUNS)/quick/REPORT.md
+# The main job: the paper's study at the quick scale (10-20 min on 2 cores, by machine) -> $(RUNS)/quick/REPORT.md
 SCALE ?= quick
 run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)

@@ -548,7 +548,11 @@ class Study:
 
     def jobs(self) -> list[Job]:
         """Every training, evaluation, heatmap and video job."""
-        jobs: list[Job] = []
+        # the long chains first (the first ready job in this order runs first): listed last,
+        # the texts' searches, trainings and the conditioned pair ran at the end with one
+        # worker idle
+        jobs: list[Job] = [self.conditioned_training(), self.conditioned_evaluation()]
+        jobs += self.text_jobs()
         for method, configuration in self.runs:
             for seed in self.scale.seeds:
                 jobs.append(self.train(method, configuration, seed))
@@ -569,8 +573,6 @@ class Study:
                         jobs.append(self.family_train(family, method, seed))
                         jobs.append(self.family_evaluation(family, method, seed))
         jobs += self.certifications()
-        jobs += self.text_jobs()
-        jobs += [self.conditioned_training(), self.conditioned_evaluation()]
         return jobs
 
     def conditioned_training(self):
