@@ -15,14 +15,20 @@ export MUJOCO_GL ?= egl
 # pip installs uv, then PyTorch's CPU build (pip's own configuration applies: this machine's
 # local wheel; elsewhere: make install TORCH_INDEX=https://download.pytorch.org/whl/cpu; an
 # unpinned torch pulls a multi-GB CUDA build); uv installs the package and its extras in
-# parallel, without compiling bytecode (~40 s here; pip took ~3.5 min). uv reads no pip
-# configuration: where it cannot reach the package index, pip installs them instead.
+# parallel (~40 s here; pip took ~3.5 min). uv reads no pip configuration: where it cannot
+# reach the package index, pip installs them instead. Then every module is compiled to
+# bytecode once (~30 s): where PYTHONDONTWRITEBYTECODE is set (as on the machines here), a
+# process that finds no .pyc compiles what it imports from source every time, 0.56 s of
+# the 1 s that numba's first kernel took to load, 1.5 s of a text's 2.6-3.2 s cold start. As
+# pip's own compile step, a file that does not compile is left to fail where it is imported.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet uv
 	$(BIN)/pip install --quiet --no-compile torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[all,dev]" \
 	  || $(BIN)/pip install --quiet -e ".[all,dev]"
+	$(BIN)/python -m compileall -q -j 0 -x '/tests?/' $$($(BIN)/python -c "import sysconfig; print(sysconfig.get_path('purelib'))") src > /dev/null \
+	  || true
 	touch $(STAMP)
 
 install: $(STAMP)

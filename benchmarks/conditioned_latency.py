@@ -1,10 +1,12 @@
 """A task text to the conditioned policy's first action from a cold start, and its cost a step.
 
 Prints, in one run: the seconds from a fresh Python process to the first action of a conditioned
-policy held at a text the offline advisor reads (imports, the reader's encoder, the model and its
-VecNormalize, the first call), each part timed in that process; then the policy's microseconds
-per step held at that text against the same run's policy fed its observation with the features
-already appended (what conditioning adds per step). Usage:
+policy held at a text the offline advisor reads (imports, the reader's encoder, the policy and
+its observation statistics, an env's first observation, the first call), each part timed in
+that process (its exit, the modules' teardown, is not counted), and the same in a process that
+finds no bytecode (as where PYTHONDONTWRITEBYTECODE is set and nothing was compiled at install);
+then the policy's microseconds per step held at that text against the same run's policy fed its
+observation with the features already appended (what conditioning adds per step). Usage:
 
     python benchmarks/conditioned_latency.py RUN/seed-0 [--task "..."] [--steps 2000]
 """
@@ -12,12 +14,15 @@ already appended (what conditioning adds per step). Usage:
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import time
+from tempfile import TemporaryDirectory
 
 COLD = r"""
 import time, sys
+start_epoch = time.time()
 t0 = time.perf_counter()
 import numpy as np
 from avmc.llm.advisors import OfflineAdvisor
@@ -34,7 +39,9 @@ obs = ReachEnv(config=run.env).reset(seed=0)[0]
 t4 = time.perf_counter()
 policy(obs)
 t5 = time.perf_counter()
-print(f"{t1 - t0:.3f} {t2 - t1:.3f} {t3 - t2:.3f} {t4 - t3:.3f} {t5 - t4:.3f}")
+first_action_epoch = time.time()
+print(f"{t1 - t0:.3f} {t2 - t1:.3f} {t3 - t2:.3f} {t4 - t3:.3f} {t5 - t4:.3f} "
+      f"{start_epoch:.6f} {first_action_epoch:.6f}")
 """
 
 
@@ -44,15 +51,22 @@ def main() -> None:
     parser.add_argument("--task", default="Never press the glass with more than 5 N.")
     parser.add_argument("--steps", type=int, default=2000)
     args = parser.parse_args()
-    started = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", COLD, args.run, args.task], check=True,
-                         capture_output=True, text=True).stdout.split()
-    total = time.perf_counter() - started
-    imports, read, load, env, first = map(float, out)
-    print(f"cold start to first action: {total:.2f} s (process start and interpreter "
-          f"{total - sum(map(float, out)):.2f}, imports {imports:.2f}, reading the text "
-          f"{read:.2f}, loading the policy {load:.2f}, an env {env:.2f}, first action "
-          f"{first * 1e3:.1f} ms)")
+    with TemporaryDirectory() as empty:
+        for name, extra in (("cold start to first action", {}),
+                            # Python looks for bytecode in an empty folder and writes none: what
+                            # a process pays where PYTHONDONTWRITEBYTECODE is set and nothing
+                            # was compiled at install (`make install` compiles it)
+                            ("the same, compiling every module from source",
+                             {"PYTHONPYCACHEPREFIX": empty, "PYTHONDONTWRITEBYTECODE": "1"})):
+            launched = time.time()  # the process's exit (its modules' teardown) is not counted
+            out = subprocess.run([sys.executable, "-c", COLD, args.run, args.task], check=True,
+                                 capture_output=True, text=True,
+                                 env={**os.environ, **extra}).stdout.split()
+            imports, read, load, env, first, started, acted = map(float, out)
+            print(f"{name}: {acted - launched:.2f} s (process start and interpreter "
+                  f"{started - launched:.2f}, imports {imports:.2f}, reading the text "
+                  f"{read:.2f}, loading the policy {load:.2f}, an env {env:.2f}, first action "
+                  f"{first * 1e3:.1f} ms)")
 
     import numpy as np
 
