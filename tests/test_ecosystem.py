@@ -256,7 +256,7 @@ def test_without_the_extras_every_command_names_the_one_it_needs(tmp_path, argv)
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
-@pytest.mark.slow(weight=45)
+@pytest.mark.slow(weight=20)
 def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
     """`ray start --head` as a user starts it (its workers do not inherit the driver's
     MUJOCO_GL), then a study's video job through its address; the head is stopped by its own
@@ -314,7 +314,7 @@ def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
         shutil.rmtree(sessions, ignore_errors=True)
 
 
-@pytest.mark.slow(weight=100)
+@pytest.mark.slow(weight=60)
 def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
     """A real virtualenv with the base package only (no extras, no torch): every command
     either works or is one line naming its extra, exit 2; reproduce stops at once."""

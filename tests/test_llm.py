@@ -312,10 +312,10 @@ def test_numpy_encoder_is_the_sentence_transformers_model():
     assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
 
 
-def test_the_encoders_gelu_is_scipys_erf_formula_bit_for_bit(monkeypatch):
-    """The GELU of a text's size (no scipy on the reading path) and of a batch's (scipy's erf)
-    are 0.5 x (1 + erf(x / sqrt 2)) in float32 with scipy's erf, exactly, in the tails, at 0
-    and at the extremes."""
+def test_the_encoders_gelu_is_scipys_erf_formula_bit_for_bit():
+    """The GELU with the fit's erf (a text's read, no scipy on the reading path) and with the
+    dispatching one (scipy's, imported here) is 0.5 x (1 + erf(x / sqrt 2)) in float32 with
+    scipy's erf, exactly, in the tails, at 0 and at the extremes."""
     from scipy.special import erf
 
     from avmc.llm import encoder
@@ -325,9 +325,8 @@ def test_the_encoders_gelu_is_scipys_erf_formula_bit_for_bit(monkeypatch):
                                                          40.0, -40.0, 3e38, -3e38]])
     x = x.astype(np.float32).reshape(-1, 10)
     want = 0.5 * x * (1.0 + erf(x / np.float32(math.sqrt(2.0))))
-    for scipy_from in (encoder.SCIPY_FROM, 1):
-        monkeypatch.setattr(encoder, "SCIPY_FROM", scipy_from)
-        got = encoder._gelu(x)
+    for erf_of in (encoder._erf_fit, encoder._erf):
+        got = encoder._gelu(x, erf_of)
         assert got.dtype == np.float32 and got.shape == x.shape
         np.testing.assert_array_equal(got, want)
 
@@ -636,7 +635,7 @@ def test_refine_into_a_folder_of_another_refinement_is_refused(tmp_path, capsys)
 
 
 # ----------------------------------------------------------------------------- the task reader
-@pytest.mark.slow(weight=50)  # reads every hand-written set: 11 s
+@pytest.mark.slow(weight=37)  # reads every hand-written set
 def test_the_reader_is_accurate_on_text_it_was_not_trained_on():
     """On test3, written before an earlier reader was trained and never trained on, the shipped
     reader's largest lambda falls on the label for every text and the safety text of a pair

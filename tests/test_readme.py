@@ -25,8 +25,8 @@ ADDED = {"refine": ["--start-trials", "2", "--start-episodes", "1", "--eval-epis
          "eval": ["--episodes", "1"], "robustness": ["--episodes", "1"],
          "tune-baseline": ["--episodes-per-trial", "1"],
          "train --conditioned": ["--pool-trials", "2", "--pool-episodes", "1"],
-         "report-conditioned": ["--optimum-trials", "1", "--optimum-episodes", "1",
-                                "--simplex-resolution", "2"]}
+         "report-conditioned": ["--episodes", "2", "--optimum-trials", "1",
+                                "--optimum-episodes", "1", "--simplex-resolution", "2"]}
 
 
 def readme_commands() -> list[str]:
@@ -54,7 +54,7 @@ def as_run(command: str, out: Path, k: int) -> list[str]:
     return argv + [w for option, value in pairs if option not in argv for w in (option, value)]
 
 
-@pytest.mark.slow(weight=75)
+@pytest.mark.slow(weight=60)
 def test_every_avmc_command_of_the_readme_runs_as_written(tmp_path, monkeypatch, capsys):
     """In this process (`avmc.cli.main`, what the `avmc` script calls), in a fresh folder."""
     from avmc.cli import main

@@ -115,7 +115,7 @@ def test_refinements_that_share_a_text_and_a_scene_search_their_start_once():
         assert np.allclose(initial_action(config), best)
 
 
-@pytest.mark.slow(weight=240)
+@pytest.mark.slow(weight=90)
 def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     """Ctrl-C stops the whole study at once; a rerun resumes, then skips everything."""
     import os

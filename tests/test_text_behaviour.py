@@ -119,7 +119,7 @@ def test_shaped_optimum_command_writes_both_optima(tmp_path, capsys):
     assert "shaped-optimum" in capsys.readouterr().out
 
 
-@pytest.mark.slow(weight=95)
+@pytest.mark.slow(weight=45)
 def test_opposite_texts_refine_into_opposite_behaviour(tmp_path):
     """`avmc refine` under a safety-first and a speed-first text of one scene: the safety
     text's policy presses less, the speed text's reaches sooner (held-out episodes)."""

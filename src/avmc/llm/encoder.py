@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import sys
 from functools import lru_cache
 from pathlib import Path
 
@@ -66,17 +67,14 @@ _ERFC_CHEBYSHEV = (
     6.529054439e-9, 5.059343495e-9, -9.91364156e-10, -2.27365122e-10, 9.6467911e-11,
     2.394038e-12, -6.886027e-12, 8.94487e-13, 3.13092e-13, -1.12708e-13, 3.81e-16,
     7.106e-15, -1.523e-15, -9.4e-17, 1.21e-16, -2.8e-17)
-# above this many elements scipy's erf (imported then, ~0.6 s) is faster than the fit's
-# NumPy loop (~3x slower a value): one text is ~0.3 M values, the corpus a batch of many
-SCIPY_FROM = 2**21
+# scipy's erf is used where scipy.special is imported already or from this many elements on
+# (importing it: 0.2-0.26 s): the fit's NumPy loop costs ~110 ns a value against scipy's ~19;
+# one text's call is ~17 000 values (all twelve of a read: ~23 ms), a corpus batch's ~2 M
+SCIPY_FROM = 2**18
 
 
-def _erf(x: np.ndarray) -> np.ndarray:
+def _erf_fit(x: np.ndarray) -> np.ndarray:
     """erf of float32 ``x`` as scipy's float32 loop gives it (the double result rounded)."""
-    if x.size >= SCIPY_FROM:
-        from scipy.special import erf
-
-        return erf(x)
     z = np.abs(x.astype(np.float64))
     t = 2.0 / (2.0 + z)
     ty = 4.0 * t - 2.0
@@ -87,9 +85,18 @@ def _erf(x: np.ndarray) -> np.ndarray:
     return (np.sign(x) * (1.0 - erfc)).astype(np.float32)
 
 
-def _gelu(x: np.ndarray) -> np.ndarray:
+def _erf(x: np.ndarray) -> np.ndarray:
+    """scipy's float32 erf, from the fit where importing scipy would cost more than it saves."""
+    if x.size < SCIPY_FROM and "scipy.special" not in sys.modules:
+        return _erf_fit(x)
+    from scipy.special import erf
+
+    return erf(x)
+
+
+def _gelu(x: np.ndarray, erf=_erf) -> np.ndarray:
     """BERT's exact GELU, x Phi(x), in float32; a text's without importing scipy."""
-    return 0.5 * x * (1.0 + _erf(x / np.float32(math.sqrt(2.0))))
+    return 0.5 * x * (1.0 + erf(x / np.float32(math.sqrt(2.0))))
 
 
 class MiniLM:
