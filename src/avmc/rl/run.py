@@ -238,9 +238,13 @@ def conditioned_policy(policy: Policy, features: np.ndarray) -> Policy:
     """A conditioned policy held at one Guidance: ``features`` (``guidance_features``) appended
     to every observation before ``policy`` (which normalises, if it was trained so) sees it."""
     features = np.asarray(features)
+    as_dtype = {}  # the features cast once per observation dtype, not every step
 
     def act(obs: np.ndarray) -> np.ndarray:
-        return policy(np.concatenate([obs, features.astype(obs.dtype)]))
+        cast = as_dtype.get(obs.dtype)
+        if cast is None:
+            cast = as_dtype[obs.dtype] = features.astype(obs.dtype)
+        return policy(np.concatenate([obs, cast]))
 
     if hasattr(policy, "reset"):
         act.reset = policy.reset
