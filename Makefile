@@ -38,14 +38,14 @@ SCALE ?= quick
 run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
-# The full suite, what CI runs (about 6 min on this 2-core machine), on TEST_WORKERS processes
+# The full suite, what CI runs (5.5 min here, 6.5 with the install), on TEST_WORKERS processes
 # (pytest-xdist; default: the cores, at most 4; 0 runs it in this process).
 TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
-# The development loop: everything but the tests marked slow (51-56 s on this 2-core machine).
+# The development loop: everything but the tests marked slow (44 s on this 2-core machine).
 test-fast: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not slow"
