@@ -314,7 +314,7 @@ def test_a_ray_cluster_started_by_hand_runs_a_video_job(tmp_path):
         shutil.rmtree(sessions, ignore_errors=True)
 
 
-@pytest.mark.slow(weight=60)
+@pytest.mark.slow(weight=30)
 def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
     """A real virtualenv with the base package only (no extras, no torch): every command
     either works or is one line naming its extra, exit 2; reproduce stops at once."""
@@ -329,7 +329,10 @@ def test_a_base_only_install_names_the_extra_of_every_command(tmp_path):
                if uv.exists() else [str(venv / "bin" / "pip"), "install", "--quiet"])
     subprocess.run([*install, "-e", str(root)], check=True, capture_output=True, timeout=600)
     avmc_bin = str(venv / "bin" / "avmc")
-    env = {**os.environ, "MUJOCO_GL": "egl"}
+    # the fresh venv has no bytecode: the first command writes what it compiles to one folder
+    # and the other thirteen read it (where PYTHONDONTWRITEBYTECODE is set, each compiled again)
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"},
+           "MUJOCO_GL": "egl", "PYTHONPYCACHEPREFIX": str(tmp_path / "bytecode")}
     out = tmp_path / "out"
     works = [["eval", "--episodes", "1", "--out", str(out / "eval")], ["--version"],
              ["sweep", "--reading", "literal", "--episodes", "1", "--out", str(out / "sweep")]]
