@@ -3,9 +3,11 @@
 For ``ppo``, ``lyapunov-ppo`` and ``lyapunov-ppo (energy)`` (end-to-end ``learn`` on 4-6-E with
 the default training config; the last with the energy candidate) prints ``NAME [sb3]: N steps/s``
 (SB3's own loops, ``learner: sb3``), ``NAME [fused]: N steps/s`` (rl/fused.py, the default) and
-their ratio; ``env-only: N steps/s`` (the same vectorised envs with random actions) and each
-learner's end-to-end share of it; and ``ceiling [sb3|fused]: N steps/s`` (PPO with the same
-settings on a trivially cheap env of the same shapes: the learner's own limit).
+their ratio; ``env-only: N steps/s`` (the same vectorised envs with random actions, behind the
+fused learner's LeanVecNormalize, and beside it behind SB3's VecNormalize, which ``learner:
+sb3`` keeps) and each learner's end-to-end share of the first; and ``ceiling [sb3|fused]: N
+steps/s`` (PPO with the same settings on a trivially cheap env of the same shapes: the
+learner's own limit).
 
 Every variant is warmed up first (one update: numba's and XLA's compilation are not counted),
 then the variants take turns, ``--rounds`` times ``--steps / --rounds`` steps each, so that a
@@ -24,11 +26,10 @@ from tempfile import TemporaryDirectory
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import VecNormalize
 
 from avmc.rl.config import build_config
 from avmc.rl.policy import set_torch_threads
-from avmc.rl.train import FreshInfoVecEnv, build_model, make_vec_env
+from avmc.rl.train import FreshInfoVecEnv, build_model, make_vec_env, normalizer
 
 VARIANTS = {"ppo": {"algo": "ppo"}, "lyapunov-ppo": {"algo": "lyapunov-ppo"},
             "lyapunov-ppo (energy)": {"algo": "lyapunov-ppo",
@@ -93,12 +94,13 @@ def main() -> None:
                 config = build_config({**VARIANTS[name], "learner": learner})
                 runners[f"{name} [{learner}]"] = learner_runner(
                     build_model(config, make_vec_env(config, 0), Path(tmp)))
-        config = build_config({})
-        runners["env-only"] = env_runner(make_vec_env(config, 0), config.n_envs)
         for learner in LEARNERS:
-            cheap = VecNormalize(FreshInfoVecEnv([CheapEnv for _ in range(config.n_envs)]))
-            runners[f"ceiling [{learner}]"] = learner_runner(
-                build_model(build_config({"learner": learner}), cheap, Path(tmp)))
+            config = build_config({"learner": learner})
+            runners[f"env-only [{learner}]"] = env_runner(make_vec_env(config, 0), config.n_envs)
+        for learner in LEARNERS:
+            config = build_config({"learner": learner})
+            cheap = normalizer(config)(FreshInfoVecEnv([CheapEnv for _ in range(config.n_envs)]))
+            runners[f"ceiling [{learner}]"] = learner_runner(build_model(config, cheap, Path(tmp)))
 
         steps, seconds = dict.fromkeys(runners, 0), dict.fromkeys(runners, 0.0)
         chunk = max(args.steps // args.rounds, config.rollout_steps)
@@ -112,9 +114,11 @@ def main() -> None:
         sb3, fused = rate[f"{name} [sb3]"], rate[f"{name} [fused]"]
         print(f"{name} [sb3]: {sb3:.0f} steps/s")
         print(f"{name} [fused]: {fused:.0f} steps/s ({fused / sb3:.2f}x)")
-    print(f"env-only: {rate['env-only']:.0f} steps/s")
+    sb3_env, env = rate["env-only [sb3]"], rate["env-only [fused]"]
+    print(f"env-only: {env:.0f} steps/s (with SB3's VecNormalize: {sb3_env:.0f}, "
+          f"{env / sb3_env:.2f}x)")
     for name in names:
-        shares = " ".join(f"{learner} {rate[f'{name} [{learner}]'] / rate['env-only']:.2f}"
+        shares = " ".join(f"{learner} {rate[f'{name} [{learner}]'] / env:.2f}"
                           for learner in LEARNERS)
         print(f"  {name}, share of env-only: {shares}")
 

@@ -70,6 +70,7 @@ from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.fused import FusedPPO
 from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
+from avmc.rl.normalization import LeanVecNormalize
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE, conditioned_policy
 
@@ -82,11 +83,17 @@ EVAL_FIELDS = ("timesteps", "return", "final_error_m", "success_rate", "peak_for
 
 # ----------------------------------------------------------------------------- building blocks
 class FreshInfoVecEnv(DummyVecEnv):
-    """DummyVecEnv without its per-step ``deepcopy`` of the infos.
+    """DummyVecEnv without its per-step ``deepcopy`` of the infos, and with a plain copy of
+    a Box observation buffer instead of a ``deepcopy`` of its dict.
 
     ReachEnv (and Monitor, ShapedReward above it) build a new info dict of new values on every
     step, so the copy protects nothing here; it cost about 6 % of a PPO training step.
     """
+
+    def _obs_from_buf(self):
+        if set(self.buf_obs) == {None}:  # a Box space: dict_to_obs returns the one array
+            return self.buf_obs[None].copy()
+        return super()._obs_from_buf()
 
     def step_wait(self):
         for i in range(self.num_envs):
@@ -125,9 +132,15 @@ def make_vec_env(config: TrainConfig, seed: int) -> VecEnv:
 
     venv: VecEnv = FreshInfoVecEnv([factory(i) for i in range(config.n_envs)])
     if config.normalize_observations or config.normalize_rewards:
-        venv = VecNormalize(venv, norm_obs=config.normalize_observations,
-                            norm_reward=config.normalize_rewards, gamma=config.gamma)
+        venv = normalizer(config)(venv, norm_obs=config.normalize_observations,
+                                  norm_reward=config.normalize_rewards, gamma=config.gamma)
     return venv
+
+
+def normalizer(config: TrainConfig) -> type[VecNormalize]:
+    """The fused learner's LeanVecNormalize (rl/normalization.py: SB3's numbers, bit for bit,
+    at a sixth of the cost); SB3's own VecNormalize with ``learner: sb3``."""
+    return LeanVecNormalize if config.learner == "fused" else VecNormalize
 
 
 def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
@@ -546,7 +559,8 @@ class _Run:
         folder = self.run_dir / "checkpoints"
         normalize, dummy = _env_stack(self.venv)
         if normalize is not None and (folder / f"vecnormalize_{checkpoint}.pkl").exists():
-            self.venv = VecNormalize.load(str(folder / f"vecnormalize_{checkpoint}.pkl"), dummy)
+            self.venv = normalizer(self.config).load(
+                str(folder / f"vecnormalize_{checkpoint}.pkl"), dummy)
             normalize = self.venv
         # force_reset=False: the observation the model last saw belongs to the envs restored
         # below (SB3 would otherwise reset them at the first learn() step)
@@ -713,7 +727,7 @@ def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
         raise InputError(f"cannot warm-start from {source}: it holds no finished {MODEL_FILE}")
     normalize, dummy = _env_stack(run.venv)
     if (source / "vecnormalize.pkl").exists() and normalize is not None:
-        run.venv = VecNormalize.load(str(source / "vecnormalize.pkl"), dummy)
+        run.venv = normalizer(run.config).load(str(source / "vecnormalize.pkl"), dummy)
     model = algorithm_class(run.config.algo).load(source / MODEL_FILE, env=run.venv,
                                                   device="cpu")
     model.tensorboard_log = str(run_dir / "tb")
