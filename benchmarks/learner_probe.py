@@ -29,7 +29,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.utils import configure_logger
+from stable_baselines3.common.logger import Logger
 
 from avmc.rl.config import build_config
 from avmc.rl.fused import FusedLearner
@@ -75,8 +75,8 @@ def main() -> None:
         config = build_config({})
         model = build_model(config, make_vec_env(config, 0), Path(tmp))
         model.tensorboard_log = None
+        model.set_logger(Logger(None, []))  # SB3's default makes a folder in the temp dir
         model._setup_learn(config.rollout_steps, None)
-        model.set_logger(configure_logger(0, None, "", False))
         callback = _Nothing()
         callback.init_callback(model)
         model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)

@@ -26,6 +26,7 @@ from tempfile import TemporaryDirectory
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.logger import Logger
 
 from avmc.rl.config import build_config
 from avmc.rl.policy import set_torch_threads
@@ -56,6 +57,7 @@ class CheapEnv(gym.Env):
 def learner_runner(model):
     """A function that trains ``model`` on for n steps (warmed up by one update now)."""
     model.tensorboard_log = None
+    model.set_logger(Logger(None, []))  # SB3's default makes a folder in the temp dir a learn()
     model.learn(total_timesteps=model.n_steps * model.n_envs)
 
     def run(steps: int) -> int:

@@ -1,10 +1,17 @@
+import atexit
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# the advisor's answer cache of the suite is its own (never the user's ~/.cache/avmc/llm); a
-# test that needs a cache of its own still sets AVMC_CACHE_DIR itself
-os.environ.setdefault("AVMC_CACHE_DIR", tempfile.mkdtemp(prefix="avmc-test-cache-"))
+if "AVMC_CACHE_DIR" not in os.environ:  # pytest-xdist's workers inherit the main process's
+    _scratch = tempfile.mkdtemp(prefix="avmc-test-")
+    atexit.register(shutil.rmtree, _scratch, ignore_errors=True)
+    # the advisor's answer cache of the suite is its own (never the user's ~/.cache/avmc/llm);
+    # a test that needs a cache of its own still sets AVMC_CACHE_DIR itself
+    os.environ["AVMC_CACHE_DIR"] = os.path.join(_scratch, "cache")
+    # SB3 makes a folder SB3-<time> in the temp dir for each learn() without a log folder
+    os.environ.setdefault("SB3_LOGDIR", os.path.join(_scratch, "sb3"))
 WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))  # set in pytest-xdist's workers
 if WORKERS > 1:  # one BLAS thread a worker: the cores are the workers'
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):

@@ -35,9 +35,16 @@ class NoisyEnv(gym.Env):
         return self._obs(), reward, bool(end < 0.02), bool(0.02 <= end < 0.05), {}
 
 
-def _stacks(n_envs: int, **settings):
+class NoisyEnv64(NoisyEnv):
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (7,), np.float64)
+
+    def _obs(self):
+        return super()._obs().astype(np.float64) * (1.0 + 1e-9)
+
+
+def _stacks(n_envs: int, env=NoisyEnv, **settings):
     def venv():
-        envs = FreshInfoVecEnv([NoisyEnv for _ in range(n_envs)])
+        envs = FreshInfoVecEnv([env for _ in range(n_envs)])
         envs.seed(7)
         return envs
 
@@ -59,7 +66,7 @@ def _assert_same_state(sb3: VecNormalize, lean: VecNormalize) -> None:
     *[(n, s) for n in (3, 8, 13)
       for s in ({}, {"norm_reward": False}, {"norm_obs": False},
                 {"clip_obs": 0.5, "clip_reward": 0.1, "gamma": 0.9})],
-    (130, {})])
+    (8, {"env": NoisyEnv64}), (130, {})])
 def test_lean_steps_return_sb3s_numbers_bit_for_bit(n_envs, settings):
     sb3, lean = _stacks(n_envs, **settings)
     assert np.array_equal(sb3.reset(), lean.reset())

@@ -1,15 +1,16 @@
 """Observation and reward normalisation: SB3's VecNormalize, its per-step arithmetic lean.
 
-SB3's ``VecNormalize.step_wait`` cost ~190 us per step of 8 envs here, beside ~270 us for
-the eight steps of the simulated arm (``benchmarks/train_speed.py``'s envs, interleaved
-rounds): some sixty small NumPy calls, each slow between the simulator's work (the
-observations' running moments alone ~60 us). :class:`LeanVecNormalize` folds the
-observations' moments and their normalisation into one numba kernel that does SB3's
-arithmetic in SB3's order (``np.mean``/``np.var`` over axis 0 add the rows in turn;
-``RunningMeanStd.update_from_moments``; ``np.clip``), so its numbers are SB3's bit for bit
-(tested); the returns' moments and the reward's scaling are SB3's own code. Its files are
-plain VecNormalize pickles: ``VecNormalize.load`` reads them without avmc, and
-:meth:`LeanVecNormalize.load` reads any VecNormalize file.
+SB3's ``VecNormalize.step_wait`` cost ~190 us per step of 8 envs here, beside ~250 us for
+the eight steps of the simulated arm (docs/training.md, "The learner"): some sixty small NumPy
+calls, each slow between the simulator's work (the observations' running moments alone
+~60 us). :class:`LeanVecNormalize` does the observations' moments and normalisation in one
+numba kernel and the returns' moments and the reward's scaling in another (~30 us together),
+with SB3's arithmetic in SB3's order: ``np.mean`` and ``np.var`` over axis 0 add the rows in
+turn, a 1-D array is summed by NumPy's pairwise sum, then
+``RunningMeanStd.update_from_moments`` and ``np.clip`` operation by operation. Its numbers are
+SB3's bit for bit (tests/test_normalization.py). Its files are plain VecNormalize pickles:
+``VecNormalize.load`` reads them without avmc, and :meth:`LeanVecNormalize.load` reads any
+VecNormalize file.
 """
 
 from __future__ import annotations
@@ -36,15 +37,10 @@ def _normalize_kernel(obs, mean, var, count, update, epsilon, clip, out
             for i in range(1, n):
                 s += obs[i, j]
             batch_mean = obs.dtype.type(s / n)  # np.mean's true_divide into its dtype
-            q = obs.dtype.type(0.0)
-            first = True
+            q = obs.dtype.type(0.0)  # 0 + x*x is x*x: the same sum as NumPy's from its first
             for i in range(n):
                 x = obs[i, j] - batch_mean
-                if first:
-                    q = x * x
-                    first = False
-                else:
-                    q += x * x
+                q += x * x
             batch_var = obs.dtype.type(q / n)
             # RunningMeanStd.update_from_moments, operation by operation
             delta = batch_mean - mean[j]
@@ -161,11 +157,12 @@ def normalize_rewards(normalize: VecNormalize, rewards: np.ndarray, dones: np.nd
 
 class LeanVecNormalize(VecNormalize):
     """:class:`~stable_baselines3.common.vec_env.VecNormalize` with a cheaper ``step_wait``
-    (module docstring) for flat Box observations; any other space takes SB3's own."""
+    (module docstring) for flat float Box observations; any other space takes SB3's own."""
 
     def step_wait(self):
         if self.norm_obs and not (isinstance(self.obs_rms, RunningMeanStd)
-                                  and len(self.observation_space.shape) == 1):
+                                  and len(self.observation_space.shape) == 1
+                                  and np.dtype(self.observation_space.dtype).kind == "f"):
             return super().step_wait()
         obs, rewards, dones, infos = self.venv.step_wait()
         self.old_obs = obs
