@@ -25,7 +25,13 @@ from avmc.llm.guidance import (
     guidance_json_schema,
 )
 from avmc.llm.reader import load_reader
-from avmc.llm.shaping import ShapedReward, gain_limits, predicates
+from avmc.llm.shaping import (
+    ShapedReward,
+    gain_limits,
+    predicates,
+    prior_action_bounds,
+    shaping_penalty,
+)
 from avmc.robot.scenario import sample_scenarios
 from tests.reader_splits import load_split
 
@@ -479,6 +485,40 @@ def test_gain_priors_narrow_what_the_controller_gets():
         assert np.all(kp >= 100.0 - 1e-9) and np.all(kp <= 200.0 + 1e-9)
     assert gain_limits(env.unwrapped.gain_box) == LIMITS
 
+
+@pytest.mark.parametrize("priors", [{}, {"stiffness_n_per_m": (50.0, 900.0)}])
+def test_the_shaped_step_is_predicates_and_shaping_penalty_bit_for_bit(priors):
+    """ShapedReward's step, written for speed, against the two reference functions on a
+    trajectory where every label fires on some steps and not on others (actions beyond the
+    box, with and without gain priors)."""
+    guidance = Guidance(
+        labels={"rigid": True, "unsafe": True, "inefficient": True},
+        weights={"rigid": 0.1, "unsafe": 0.3, "inefficient": 0.2},
+        thresholds=Thresholds(stiffness_n_per_m=300.0, speed_m_s=0.05, force_n=0.5,
+                              time_s=0.2),
+        gain_priors=priors)
+    scenario = sample_scenarios(1, 3, "eval", ReachEnv().distribution)[0]
+    plain, shaped = ReachEnv(), ShapedReward(ReachEnv(), guidance)
+    plain.reset(options={"scenario": scenario})
+    shaped.reset(options={"scenario": scenario})
+    low, high = prior_action_bounds(guidance, plain.gain_box)
+    rng = np.random.default_rng(0)
+    seen = {label: set() for label in LABELS}
+    for _ in range(300):
+        action = rng.uniform(-1.2, 1.2, plain.action_space.shape).astype(np.float32)
+        _, r_plain, *_, info_plain = plain.step(np.clip(action, low, high))
+        _, r_shaped, *_, info = shaped.step(action)
+        fired = predicates(float(plain.last_gains.stiffness_n_per_m[-1]),
+                           float(np.linalg.norm(plain.nodes.velocity_m_s[-1])),
+                           info_plain["error_m"], info_plain["force_rep_n"],
+                           plain.elapsed_steps * plain.scene.timestep_s, guidance.thresholds)
+        penalties = shaping_penalty(fired, guidance)
+        assert r_shaped == r_plain - sum(penalties.values())  # exactly
+        for label in LABELS:
+            assert info[f"shaping_{label}"] is fired[label]
+            assert info[f"penalty_{label}"] == -penalties[label]
+            seen[label].add(fired[label])
+    assert all(v == {True, False} for v in seen.values()), seen
 
 def test_predicates():
     t = Thresholds()

@@ -160,7 +160,7 @@ class ConditionedReward(ShapedReward):
     def _set(self, guidance: Guidance) -> None:
         self.guidance = guidance
         self._features = guidance_features(guidance)
-        self._low, self._high = prior_action_bounds(guidance, self._box)  # its gain priors
+        self.set_action_bounds(*prior_action_bounds(guidance, self._box))  # its priors
 
     def _with_features(self, obs: np.ndarray) -> np.ndarray:
         return np.concatenate([obs, self._features.astype(obs.dtype)])

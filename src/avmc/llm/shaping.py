@@ -10,6 +10,7 @@ step-level predicates whose thresholds the Guidance sets:
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -129,32 +130,63 @@ class ShapedReward(gym.Wrapper):
 
     The policy's action is clipped into the prior box before the controller sees it (PPO keeps
     the raw action). ``info`` gets ``shaping_<label>`` (the indicator) and ``penalty_<label>``.
+    A step is :func:`predicates` and :func:`shaping_penalty` with the Guidance's tables read
+    once (a test holds the two equal, bit for bit): the functions' dicts and NumPy's ``clip``
+    and ``norm`` on 3-vectors cost more than the physics step (54 us a step against 24).
     """
 
     def __init__(self, env: gym.Env, guidance: Guidance) -> None:
         super().__init__(env)
-        self.guidance = guidance
         reach = env.unwrapped
+        self._reach = reach
         self._box = reach.gain_box
-        self._low, self._high = prior_action_bounds(guidance, self._box)
+        self.guidance = guidance
+        self.set_action_bounds(*prior_action_bounds(guidance, self._box))
         self._timestep_s = reach.scene.timestep_s
 
+    def set_action_bounds(self, low: np.ndarray, high: np.ndarray) -> None:
+        """The prior box [low, high] within [-1, 1] the actions are clipped into."""
+        self._low, self._high = low, high
+        self._narrowed = bool(np.any(low > -1.0) or np.any(high < 1.0))
+
+    @property
+    def guidance(self) -> Guidance:
+        return self._guidance
+
+    @guidance.setter
+    def guidance(self, guidance: Guidance) -> None:
+        self._guidance = guidance
+        t = guidance.thresholds
+        self._thresholds = (t.stiffness_n_per_m, t.speed_m_s, t.force_n, t.time_s)
+        # (info key of the indicator, of the penalty, lambda if the label is present else 0)
+        self._labels = [(f"shaping_{label}", f"penalty_{label}",
+                         guidance.weights[label] if guidance.labels[label] else 0.0)
+                        for label in LABELS]
+
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
-        action = np.asarray(action)
-        if np.all(np.isfinite(action)):  # a NaN action is the env's to flag
-            action = np.clip(action, self._low, self._high)
+        if self._narrowed:  # else the env's own clip to [-1, 1] is the whole of it
+            action = np.asarray(action)
+            if np.isfinite(action).all():  # a NaN action is the env's to flag
+                action = np.minimum(np.maximum(action, self._low), self._high)  # np.clip's
         obs, reward, terminated, truncated, info = self.env.step(action)
-        reach = self.env.unwrapped
-        if reach.last_gains is None or info.get("unstable") or info.get("invalid_action"):
+        reach = self._reach
+        gains = reach.last_gains
+        if gains is None or info.get("unstable") or info.get("invalid_action"):
             return obs, reward, terminated, truncated, info
-        indicators = predicates(
-            float(reach.last_gains.stiffness_n_per_m[-1]),
-            float(np.linalg.norm(reach.nodes.velocity_m_s[-1])),
-            info["error_m"], info["force_rep_n"],
-            reach.elapsed_steps * self._timestep_s, self.guidance.thresholds,
-        )
-        penalties = shaping_penalty(indicators, self.guidance)
-        for label in LABELS:
-            info[f"shaping_{label}"] = indicators[label]
-            info[f"penalty_{label}"] = -penalties[label]
-        return obs, reward - sum(penalties.values()), terminated, truncated, info
+        stiffness_max, speed_max, force_max, time_max = self._thresholds
+        error = info["error_m"]
+        # predicates(), in its order; |v_E| (np.linalg.norm's sqrt(v . v)) only where it counts
+        rigid = float(gains.stiffness_n_per_m[-1]) >= stiffness_max
+        if not rigid and error < SUCCESS_RADIUS_M:
+            velocity = reach.nodes.velocity_m_s[-1]
+            rigid = math.sqrt(velocity.dot(velocity)) >= speed_max
+        fired = (bool(rigid), bool(info["force_rep_n"] >= force_max),
+                 bool(reach.elapsed_steps * self._timestep_s >= time_max
+                      and error >= SUCCESS_RADIUS_M))
+        total = 0
+        for (shaping_key, penalty_key, weight), on in zip(self._labels, fired, strict=True):
+            penalty = weight if on else 0.0
+            info[shaping_key] = on
+            info[penalty_key] = -penalty
+            total += penalty
+        return obs, reward - total, terminated, truncated, info
