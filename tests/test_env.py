@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 import avmc
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError
-from avmc.robot import panda
+from avmc.robot import native, panda
 from avmc.robot.scenario import ScenarioDistribution, sample_scenarios
 
 SHAPES = {"E": (12, 2), "6-E": (21, 5), "4-6-E": (30, 8)}
@@ -112,6 +112,48 @@ def test_exploding_gains_end_episode_flagged_without_exception(tmp_path, monkeyp
     obs, _ = env.reset(seed=1)  # reset restores a valid state and clears MuJoCo's warnings
     assert np.all(np.isfinite(obs)) and not env.scene.data.warning.number.any()
 
+
+
+def _trajectory(env: ReachEnv, actions: np.ndarray, **reset) -> tuple[np.ndarray, dict]:
+    env.reset(**reset)
+    rows = []
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(action)
+        scene = env.scene
+        rows.append(np.concatenate([obs, [reward, info["force_rep_n"]], scene.data.qpos,
+                                    scene.data.qvel, scene.data.qfrc_applied,
+                                    scene.geom_force_n.ravel(), scene.obstacle_energy_j]))
+        if terminated or truncated:
+            break
+    return np.array(rows), info
+
+
+@pytest.mark.skipif(not native.AVAILABLE, reason="libmujoco not found beside the bindings")
+def test_the_native_step_is_the_python_step_bit_for_bit(tmp_path, monkeypatch):
+    """Scene.step through one numba kernel that calls MuJoCo (robot/native.py) against the
+    four calls from Python: the same episode, in contact, and the same unstable ending."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo's warning log
+    pair = [ReachEnv(configuration="4-6-E") for _ in range(2)]
+    pair[1].scene.native = False
+    scenario = sample_scenarios(6, 0, "train", pair[0].distribution)[1]
+    actions = np.random.default_rng(0).uniform(-1, 1, (600, 8)).astype(np.float32)
+    (native_rows, _), (python_rows, _) = (_trajectory(e, actions, options={"scenario": scenario})
+                                          for e in pair)
+    assert native_rows.shape == python_rows.shape == (600, native_rows.shape[1])
+    np.testing.assert_array_equal(native_rows, python_rows)
+    assert native_rows[:, pair[0].observation_space.shape[0] + 1].max() > 0.5  # pressed
+    exploding = [ReachEnv(stiffness_range_n_per_m=(1e9, 1e10),
+                          damping_range_n_s_per_m=(1e7, 1e8)) for _ in range(2)]
+    exploding[1].scene.native = False
+    for env in exploding:
+        env.scene.model.jnt_actfrcrange[:] = [-1e12, 1e12]
+        env.vmc.torque_limit_nm[:] = 1e12
+    ones = np.ones((600, 8), dtype=np.float32)
+    (native_rows, native_info), (python_rows, python_info) = (_trajectory(e, ones, seed=0)
+                                                              for e in exploding)
+    assert native_info["unstable"] and len(native_rows) < 600
+    assert native_info["reason"] == python_info["reason"]
+    np.testing.assert_array_equal(native_rows, python_rows)
 
 def test_torque_stays_within_franka_limits():
     env = ReachEnv(torque_limit="franka")

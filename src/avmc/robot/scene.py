@@ -13,9 +13,10 @@ import mujoco
 import numpy as np
 from numba import njit
 
-from avmc.robot import panda
-from avmc.robot.contact import ContactGeoms, ObstacleSet, apply_obstacle_forces
+from avmc.robot import native, panda
+from avmc.robot.contact import ContactGeoms, ObstacleSet, apply_obstacle_forces, obstacle_reaction
 from avmc.robot.kinematics import DataViews
+from avmc.robot.native import mj_step1, mj_step2
 from avmc.robot.scenario import Scenario
 
 __all__ = ["ARM_CONTACT_GEOMS", "default_camera", "max_abs", "Scene", "scene_xml", "StepResult",
@@ -46,6 +47,26 @@ def max_abs(values):  # pragma: no cover - numba
             return np.nan
         largest = max(largest, abs(v))
     return largest
+
+
+@njit(cache=True)
+def _native_step(
+    motor_torque, model_address, data_address, ctrl, qfrc_applied, geom_xpos, geom_xmat,
+    geom_ids, radius, half_length, chain, center, obstacle_radius, stiffness, damping, xaxis,
+    xanchor, qvel, obstacle_force_out, geom_force_out, energy_out, warning_counts,
+):  # pragma: no cover - numba
+    """:meth:`Scene.step` in one call: the same operations in the same order; returns
+    (F_rep, stable)."""
+    ctrl[:] = motor_torque
+    qfrc_applied[:] = 0.0
+    force = obstacle_reaction(geom_xpos, geom_xmat, geom_ids, radius, half_length, chain,
+                              center, obstacle_radius, stiffness, damping, xaxis, xanchor, qvel,
+                              qfrc_applied, obstacle_force_out, geom_force_out, energy_out)
+    mj_step2(model_address, data_address)
+    mj_step1(model_address, data_address)
+    stable = (warning_counts[_BADQPOS] == 0 and warning_counts[_BADQVEL] == 0
+              and warning_counts[_BADQACC] == 0 and max_abs(qvel) < UNSTABLE_SPEED_RAD_S)
+    return force, stable
 
 
 def default_camera() -> mujoco.MjvCamera:
@@ -135,6 +156,20 @@ class Scene:
         self.views = DataViews.of(self.data)
         self._ctrl, self._qfrc_applied = self.data.ctrl, self.data.qfrc_applied
         self._warnings = self.data.warning
+        self._warning_counts = self._warnings.number  # a view into mjData
+        # step through one numba kernel that calls MuJoCo itself (robot/native.py)
+        self.native = native.AVAILABLE
+        self._native_args = (self.obstacles, self._native_arrays())
+
+    def _native_arrays(self) -> tuple:
+        """The arguments of ``_native_step`` after the torque, for the current obstacles."""
+        views, geoms, obstacles = self.views, self.contact_geoms, self.obstacles
+        return (self.model._address, self.data._address, self._ctrl, self._qfrc_applied,
+                views.geom_xpos, views.geom_xmat, geoms.geom_ids, geoms.radius_m,
+                geoms.half_length_m, geoms.chain, obstacles.center_m, obstacles.radius_m,
+                obstacles.stiffness_n_per_m, obstacles.damping_n_s_per_m, views.xaxis,
+                views.xanchor, views.qvel, self.obstacle_force_n, self.geom_force_n,
+                self.obstacle_energy_j, self._warning_counts)
 
     @property
     def timestep_s(self) -> float:
@@ -194,15 +229,21 @@ class Scene:
 
     def step(self, motor_torque_nm: np.ndarray) -> StepResult:
         """Command the motors, add the obstacles' reaction and advance one time step."""
-        model, data = self.model, self.data
-        self._ctrl[:] = motor_torque_nm
-        self._qfrc_applied[:] = 0.0
-        force = apply_obstacle_forces(self.views, self.contact_geoms, self.obstacles,
-                                      self._qfrc_applied, self.obstacle_force_n,
-                                      self.geom_force_n, self.obstacle_energy_j)
-        mujoco.mj_step2(model, data)
-        mujoco.mj_step1(model, data)
-        unstable, reason = self._instability()
+        if self.native:
+            if self._native_args[0] is not self.obstacles:  # a new episode's obstacles
+                self._native_args = (self.obstacles, self._native_arrays())
+            force, stable = _native_step(motor_torque_nm, *self._native_args[1])
+            unstable, reason = (False, "") if stable else self._instability()
+        else:
+            model, data = self.model, self.data
+            self._ctrl[:] = motor_torque_nm
+            self._qfrc_applied[:] = 0.0
+            force = apply_obstacle_forces(self.views, self.contact_geoms, self.obstacles,
+                                          self._qfrc_applied, self.obstacle_force_n,
+                                          self.geom_force_n, self.obstacle_energy_j)
+            mujoco.mj_step2(model, data)
+            mujoco.mj_step1(model, data)
+            unstable, reason = self._instability()
         per_obstacle = np.sqrt((self.obstacle_force_n**2).sum(axis=1)).tolist() if force else \
             list(self._no_force)
         return StepResult(force, unstable, reason, per_obstacle)
