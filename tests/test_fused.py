@@ -11,14 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import configure_logger
 
 from avmc.rl.config import build_config
-from avmc.rl.fused import (
-    FusedLearner,
-    FusedPPO,
-    _stacked_forward,
-    mlp_forward,
-    numpy_policy,
-    torch_parameters,
-)
+from avmc.rl.fused import FusedLearner, FusedPPO, mlp_forward, numpy_policy, torch_parameters
 from avmc.rl.lyapunov import LyapunovPPO
 from avmc.rl.train import build_model, make_vec_env
 
@@ -114,11 +107,6 @@ def test_numpy_and_jax_forwards_agree():
     np.testing.assert_allclose(numpy_policy(params)(obs)[0], torch_mean, atol=1e-5)
     np.testing.assert_allclose(np.asarray(mlp_forward(params, jnp.asarray(obs), jnp)[0]),
                                torch_mean, atol=1e-5)
-    with th.no_grad():  # the update's forward, pi's and vf's first layers stacked
-        torch_value = model.policy.predict_values(th.as_tensor(obs)).numpy()[:, 0]
-    mean, value = _stacked_forward(params, jnp.asarray(obs), jnp)
-    np.testing.assert_allclose(np.asarray(mean), torch_mean, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(value), torch_value, atol=1e-5)
 
 
 @pytest.mark.slow

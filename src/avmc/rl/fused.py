@@ -148,26 +148,6 @@ def _adam_step(params, m, v, t, grads, lr, eps):
     return params, m, v, t
 
 
-def _stacked_forward(params: dict, obs, xp):
-    """:func:`mlp_forward` with the first layers of pi and vf as one matmul (both read the
-    observation): one (256 x obs) @ (obs x 256) instead of two x 128, ~7 % off the update
-    (measured, docs/training.md); float32 rounding apart the same function."""
-    pi_layers = _layers(params, "mlp_extractor.policy_net.")
-    vf_layers = _layers(params, "mlp_extractor.value_net.")
-    if not (pi_layers and vf_layers):
-        return mlp_forward(params, obs, xp)
-    (pi_w, pi_b), (vf_w, vf_b) = pi_layers[0], vf_layers[0]
-    both = xp.tanh(obs @ xp.concatenate([pi_w, vf_w]).T + xp.concatenate([pi_b, vf_b]))
-    pi, vf = both[..., : pi_w.shape[0]], both[..., pi_w.shape[0]:]
-    for w, b in pi_layers[1:]:
-        pi = xp.tanh(pi @ w.T + b)
-    for w, b in vf_layers[1:]:
-        vf = xp.tanh(vf @ w.T + b)
-    mean = pi @ params["action_net.weight"].T + params["action_net.bias"]
-    value = (vf @ params["value_net.weight"].T + params["value_net.bias"])[..., 0]
-    return mean, value
-
-
 @cache
 def _compiled_update(batch_size: int, clip_range: float, ent_coef: float, vf_coef: float,
                      max_grad_norm: float, normalize_advantage: bool):
@@ -175,7 +155,7 @@ def _compiled_update(batch_size: int, clip_range: float, ent_coef: float, vf_coe
     import jax.numpy as jnp
 
     def loss_fn(params, obs, actions, old_log_prob, advantages, returns):
-        mean, values = _stacked_forward(params, obs, jnp)
+        mean, values = mlp_forward(params, obs, jnp)
         log_std = params["log_std"]
         log_prob = gaussian_log_prob(actions, mean, log_std, jnp)
         if normalize_advantage:
