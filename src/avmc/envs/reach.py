@@ -478,6 +478,19 @@ class ReachEnv(gym.Env):
         return self.vmc
 
     @property
+    def last_gain_values(self) -> np.ndarray | None:
+        """The last step's gains in the action's layout (Kp..., Kd..., coordination) in SI
+        units: the env's own buffer (valid until the next step) when ``last_gains`` is a view
+        of it, else a new array; None before the first step of an episode."""
+        gains = self.last_gains
+        if gains is None:
+            return None
+        if gains is self._gains:
+            return self._gain_values
+        return np.concatenate([gains.stiffness_n_per_m, gains.damping_n_s_per_m,
+                               gains.coordination])
+
+    @property
     def elapsed_steps(self) -> int:
         """Physics steps since the reset."""
         return self._steps

@@ -69,11 +69,9 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
         obs, r, terminated, truncated, info = env.step(policy(obs))
         observations[t + 1] = obs
         error[t], force[t], reward[t] = info["error_m"], info["force_rep_n"], r
-        for i, term in enumerate(REWARD_TERMS):
-            terms[t, i] = info[term]
-        if env.last_gains is not None:
-            g = env.last_gains
-            gains[t] = np.concatenate([g.stiffness_n_per_m, g.damping_n_s_per_m, g.coordination])
+        terms[t] = [info[term] for term in REWARD_TERMS]
+        if (values := env.last_gain_values) is not None:
+            gains[t] = values
         torque[t] = env.last_torque_nm
         if filtered and "tank_energy_j" in info:
             tank[t], active[t] = info["tank_energy_j"], info["filter_active"]
