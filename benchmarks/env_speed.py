@@ -4,7 +4,9 @@ Prints, for every reading of the paper (``envs/readings.py``), ``raw mj_step: N 
 ``env.step: N steps/s`` (the env from ``gymnasium.make``, random actions drawn beforehand,
 resets included) and their ``ratio``. Raw ``mj_step`` runs on the same model and data from an
 episode's start state with a zero command: the arm rests, nothing touches, the cheapest physics
-the scene has, so the ratio is a conservative one. Usage:
+the scene has, so the ratio is a conservative one. Then ``native step`` against ``python
+step``: ``Scene.step`` through its one numba kernel (``robot/native.py``) and through four calls
+from Python, on two envs taking turns in 40 rounds (medians), the default reading. Usage:
 
     python benchmarks/env_speed.py [--steps 60000] [--nodes 4-6-E] [--reading NAME]
 """
@@ -19,6 +21,7 @@ import mujoco
 import numpy as np
 
 import avmc
+import avmc.robot.native
 from avmc.envs.readings import READINGS, reading_settings
 
 
@@ -58,6 +61,22 @@ def measure(configuration: str, reading: str, steps: int) -> tuple[float, float]
     return float(np.median(raw)), float(np.median(stepped))
 
 
+def native_against_python(configuration: str, rounds: int = 40, steps: int = 600
+                          ) -> tuple[float, float]:
+    """(native, python) env.step rates [steps/s]: medians of interleaved rounds."""
+    envs = [gym.make(avmc.ENV_ID, configuration=configuration) for _ in range(2)]
+    envs[1].unwrapped.scene.native = False
+    actions = np.random.default_rng(0).uniform(
+        -1, 1, size=(steps, envs[0].action_space.shape[0])).astype(np.float32)
+    for env in envs:
+        env_steps_per_s(env, actions)  # warm-up
+    rates: list[list[float]] = [[], []]
+    for _ in range(rounds):
+        for env, rate in zip(envs, rates, strict=True):
+            rate.append(env_steps_per_s(env, actions))
+    return float(np.median(rates[0])), float(np.median(rates[1]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=60_000)
@@ -69,6 +88,11 @@ def main() -> None:
         print(f"[{reading}] raw mj_step: {raw_rate:.0f} steps/s")
         print(f"[{reading}] env.step: {env_rate:.0f} steps/s")
         print(f"[{reading}] ratio: {env_rate / raw_rate:.3f}")
+    if avmc.robot.native.AVAILABLE:
+        native_rate, python_rate = native_against_python(args.nodes)
+        print(f"native step: {native_rate:.0f} steps/s")
+        print(f"python step: {python_rate:.0f} steps/s")
+        print(f"native / python: {native_rate / python_rate:.2f}x")
 
 
 if __name__ == "__main__":
