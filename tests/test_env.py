@@ -1,6 +1,7 @@
 """ReachEnv: the Gymnasium contract, determinism, reward bookkeeping and graceful failure."""
 
 import dataclasses
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -154,6 +155,19 @@ def test_the_native_step_is_the_python_step_bit_for_bit(tmp_path, monkeypatch):
     assert native_info["unstable"] and len(native_rows) < 600
     assert native_info["reason"] == python_info["reason"]
     np.testing.assert_array_equal(native_rows, python_rows)
+
+
+def test_the_python_step_serves_where_the_native_one_is_switched_off():
+    import subprocess
+    import sys
+
+    code = ("import numpy as np; from avmc.robot import native; from avmc.envs.reach import "
+            "ReachEnv; e = ReachEnv(); e.reset(seed=0); e.step(np.zeros(8, np.float32)); "
+            "print(native.AVAILABLE, e.scene.native)")
+    for flag, expected in (("0", "False False"), ("1", f"{native.AVAILABLE} {native.AVAILABLE}")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env={**os.environ, "AVMC_NATIVE_STEP": flag}, check=True)
+        assert out.stdout.split() == expected.split()
 
 def test_torque_stays_within_franka_limits():
     env = ReachEnv(torque_limit="franka")

@@ -34,13 +34,19 @@ def _load() -> bool:
     path = library_path()
     if path is None:
         return False
+    import ctypes
+
     import llvmlite.binding as llvm
 
     try:
         llvm.load_library_permanently(path)  # the same file: the handle the bindings hold
-    except RuntimeError:
+        library = ctypes.CDLL(path)
+    except (OSError, RuntimeError):
         return False
-    return True
+    # the kernels must call the very functions the bindings call, not another copy's
+    return all(llvm.address_of_symbol(name) == ctypes.cast(getattr(library, name),
+                                                           ctypes.c_void_p).value
+               for name in ("mj_step1", "mj_step2"))
 
 
 AVAILABLE = _load()
