@@ -131,8 +131,9 @@ class ShapedReward(gym.Wrapper):
     The policy's action is clipped into the prior box before the controller sees it (PPO keeps
     the raw action). ``info`` gets ``shaping_<label>`` (the indicator) and ``penalty_<label>``.
     A step is :func:`predicates` and :func:`shaping_penalty` with the Guidance's tables read
-    once (a test holds the two equal, bit for bit): the functions' dicts and NumPy's ``clip``
-    and ``norm`` on 3-vectors cost more than the physics step (54 us a step against 24).
+    once (a test holds the two equal, bit for bit): through the functions' dicts and NumPy's
+    ``clip`` and ``norm`` on small vectors it cost more than the physics step (54 us a step
+    beside the env's 24; ~32 now).
     """
 
     def __init__(self, env: gym.Env, guidance: Guidance) -> None:
@@ -167,21 +168,21 @@ class ShapedReward(gym.Wrapper):
         if self._narrowed:  # else the env's own clip to [-1, 1] is the whole of it
             action = np.asarray(action)
             if np.isfinite(action).all():  # a NaN action is the env's to flag
-                action = np.minimum(np.maximum(action, self._low), self._high)  # np.clip's
+                action = np.minimum(np.maximum(action, self._low), self._high)  # = np.clip
         obs, reward, terminated, truncated, info = self.env.step(action)
         reach = self._reach
         gains = reach.last_gains
         if gains is None or info.get("unstable") or info.get("invalid_action"):
             return obs, reward, terminated, truncated, info
-        stiffness_max, speed_max, force_max, time_max = self._thresholds
+        stiffness_bar, speed_bar, force_bar, time_bar = self._thresholds  # K*, v*, F*, t*
         error = info["error_m"]
         # predicates(), in its order; |v_E| (np.linalg.norm's sqrt(v . v)) only where it counts
-        rigid = float(gains.stiffness_n_per_m[-1]) >= stiffness_max
+        rigid = float(gains.stiffness_n_per_m[-1]) >= stiffness_bar
         if not rigid and error < SUCCESS_RADIUS_M:
             velocity = reach.nodes.velocity_m_s[-1]
-            rigid = math.sqrt(velocity.dot(velocity)) >= speed_max
-        fired = (bool(rigid), bool(info["force_rep_n"] >= force_max),
-                 bool(reach.elapsed_steps * self._timestep_s >= time_max
+            rigid = math.sqrt(velocity.dot(velocity)) >= speed_bar
+        fired = (bool(rigid), bool(info["force_rep_n"] >= force_bar),
+                 bool(reach.elapsed_steps * self._timestep_s >= time_bar
                       and error >= SUCCESS_RADIUS_M))
         total = 0
         for (shaping_key, penalty_key, weight), on in zip(self._labels, fired, strict=True):
