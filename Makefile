@@ -38,7 +38,7 @@ SCALE ?= quick
 run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
-# The full suite, what CI runs (5.5 min here, 6.5 with the install), on TEST_WORKERS processes
+# The full suite, what CI runs (5-6 min here, 6-7 with the install), on TEST_WORKERS processes
 # (pytest-xdist; default: the cores, at most 4; 0 runs it in this process).
 TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
 test: $(STAMP)
