@@ -159,10 +159,11 @@ class Scene:
         self._warning_counts = self._warnings.number  # a view into mjData
         # step through one numba kernel that calls MuJoCo itself (robot/native.py)
         self.native = native.AVAILABLE
-        self._native_args = (self.obstacles, self._native_arrays())
+        self._native_args = self._native_arrays()
 
     def _native_arrays(self) -> tuple:
-        """The arguments of ``_native_step`` after the torque, for the current obstacles."""
+        """The arguments of ``_native_step`` after the torque: the current episode's obstacles
+        (:meth:`reset` builds them anew)."""
         views, geoms, obstacles = self.views, self.contact_geoms, self.obstacles
         return (self.model._address, self.data._address, self._ctrl, self._qfrc_applied,
                 views.geom_xpos, views.geom_xmat, geoms.geom_ids, geoms.radius_m,
@@ -202,6 +203,7 @@ class Scene:
         self.obstacle_energy_j = np.zeros(len(scenario.obstacles))  # their springs' energy
         self.geom_force_n[:] = 0.0
         self._no_force = [0.0] * len(scenario.obstacles)
+        self._native_args = self._native_arrays()
         mujoco.mj_step1(model, data)
 
     def set_state(self, qpos_rad: np.ndarray, qvel_rad_s: np.ndarray) -> None:
@@ -230,9 +232,7 @@ class Scene:
     def step(self, motor_torque_nm: np.ndarray) -> StepResult:
         """Command the motors, add the obstacles' reaction and advance one time step."""
         if self.native:
-            if self._native_args[0] is not self.obstacles:  # a new episode's obstacles
-                self._native_args = (self.obstacles, self._native_arrays())
-            force, stable = _native_step(motor_torque_nm, *self._native_args[1])
+            force, stable = _native_step(motor_torque_nm, *self._native_args)
             unstable, reason = (False, "") if stable else self._instability()
         else:
             model, data = self.model, self.data
