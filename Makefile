@@ -39,16 +39,20 @@ run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
 # The full suite, what CI runs (5-6 min here, 6-7 with the install), on TEST_WORKERS processes
-# (pytest-xdist; default: the cores, at most 4; 0 runs it in this process).
+# (pytest-xdist; default: the cores, at most 4; 0 runs it in this process). pytest may keep
+# its assertion-rewritten test modules (tests/__pycache__) even where PYTHONDONTWRITEBYTECODE
+# is set: each worker otherwise rewrites all of them on every run (~3 s of CPU each here).
 TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
+PYTEST = PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
+	$(PYTEST)
 
-# The development loop: everything but the tests marked slow (44 s on this 2-core machine).
+# The development loop: everything but the tests marked slow (40-44 s on this 2-core machine
+# once pytest has its rewritten modules; ~50 s the first time in a fresh clone).
 test-fast: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not slow"
+	$(PYTEST) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py

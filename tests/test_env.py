@@ -164,10 +164,11 @@ def test_the_python_step_serves_where_the_native_one_is_switched_off():
     code = ("import numpy as np; from avmc.robot import native; from avmc.envs.reach import "
             "ReachEnv; e = ReachEnv(); e.reset(seed=0); e.step(np.zeros(8, np.float32)); "
             "print(native.AVAILABLE, e.scene.native)")
-    for flag, expected in (("0", "False False"), ("1", f"{native.AVAILABLE} {native.AVAILABLE}")):
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                             env={**os.environ, "AVMC_NATIVE_STEP": flag}, check=True)
-        assert out.stdout.split() == expected.split()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "AVMC_NATIVE_STEP": "0"}, check=True)
+    assert out.stdout.split() == ["False", "False"]
+    # without the flag (this process): the native step wherever the library was found
+    assert ReachEnv().scene.native == native.AVAILABLE
 
 def test_torque_stays_within_franka_limits():
     env = ReachEnv(torque_limit="franka")
