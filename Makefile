@@ -48,7 +48,7 @@ test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(PYTEST)
 
-# The development loop: everything but the tests marked slow (40-44 s on this 2-core machine
+# The development loop: everything but the tests marked slow (38-48 s on this 2-core machine
 # once pytest has its rewritten modules; ~50 s the first time in a fresh clone).
 test-fast: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
