@@ -50,6 +50,15 @@ def max_abs(values):  # pragma: no cover - numba
 
 
 @njit(cache=True)
+def stable_state(warning_counts, qvel):  # pragma: no cover - numba
+    """False after a step MuJoCo flagged (a bad position, velocity or acceleration: it reset
+    the state and counted a warning) or with a joint speed not finite or above
+    UNSTABLE_SPEED_RAD_S (a NaN fails the "<" test)."""
+    return (warning_counts[_BADQPOS] == 0 and warning_counts[_BADQVEL] == 0
+            and warning_counts[_BADQACC] == 0 and max_abs(qvel) < UNSTABLE_SPEED_RAD_S)
+
+
+@njit(cache=True)
 def _native_step(
     motor_torque, model_address, data_address, ctrl, qfrc_applied, geom_xpos, geom_xmat,
     geom_ids, radius, half_length, chain, center, obstacle_radius, stiffness, damping, xaxis,
@@ -64,9 +73,7 @@ def _native_step(
                               qfrc_applied, obstacle_force_out, geom_force_out, energy_out)
     mj_step2(model_address, data_address)
     mj_step1(model_address, data_address)
-    stable = (warning_counts[_BADQPOS] == 0 and warning_counts[_BADQVEL] == 0
-              and warning_counts[_BADQACC] == 0 and max_abs(qvel) < UNSTABLE_SPEED_RAD_S)
-    return force, stable
+    return force, stable_state(warning_counts, qvel)
 
 
 def default_camera() -> mujoco.MjvCamera:
@@ -233,7 +240,6 @@ class Scene:
         """Command the motors, add the obstacles' reaction and advance one time step."""
         if self.native:
             force, stable = _native_step(motor_torque_nm, *self._native_args)
-            unstable, reason = (False, "") if stable else self._instability()
         else:
             model, data = self.model, self.data
             self._ctrl[:] = motor_torque_nm
@@ -243,19 +249,16 @@ class Scene:
                                           self.geom_force_n, self.obstacle_energy_j)
             mujoco.mj_step2(model, data)
             mujoco.mj_step1(model, data)
-            unstable, reason = self._instability()
+            stable = stable_state(self._warning_counts, self.views.qvel)
+        unstable, reason = (False, "") if stable else (True, self._instability_reason())
         per_obstacle = np.sqrt((self.obstacle_force_n**2).sum(axis=1)).tolist() if force else \
             list(self._no_force)
         return StepResult(force, unstable, reason, per_obstacle)
 
-    def _instability(self) -> tuple[bool, str]:
-        # MuJoCo resets the state after a bad position, velocity or acceleration and counts a
-        # warning; a NaN speed fails the "<" test.
-        counts = self._warnings.number
-        if counts[_BADQPOS] or counts[_BADQVEL] or counts[_BADQACC]:
-            bad = [mujoco.mjtWarning(w).name for w in _INSTABILITY_WARNINGS
-                   if self._warnings[w].number > 0]
-            return True, f"MuJoCo warning {', '.join(bad)}"
-        if not max_abs(self.views.qvel) < UNSTABLE_SPEED_RAD_S:
-            return True, f"joint speed not finite or above {UNSTABLE_SPEED_RAD_S} rad/s"
-        return False, ""
+    def _instability_reason(self) -> str:
+        """Why :func:`stable_state` failed after the last step."""
+        bad = [mujoco.mjtWarning(w).name for w in _INSTABILITY_WARNINGS
+               if self._warning_counts[w] > 0]
+        if bad:
+            return f"MuJoCo warning {', '.join(bad)}"
+        return f"joint speed not finite or above {UNSTABLE_SPEED_RAD_S} rad/s"
