@@ -13,7 +13,8 @@ reference implementation offers them (docs/design-choices.md says which is the d
   inverse-kinematics solution that starts at the start pose (:func:`avmc.robot.kinematics
   .reach_configuration`); every spring is then relaxed at the same goal configuration.
 
-References are fixed for an episode: :meth:`NodeReferences.at_reset` computes them once.
+References are fixed for an episode: :meth:`NodeReferences.at_reset` computes them once, and
+:meth:`NodeReferences.after_target_change` again where the target jumps within it.
 """
 
 from __future__ import annotations
@@ -64,3 +65,14 @@ class NodeReferences:
             mujoco.mj_kinematics(model, scratch)
             references[:-1] = scratch.site_xpos[self.site_ids[:-1]]
         return references
+
+    def after_target_change(self, model: mujoco.MjModel, data: mujoco.MjData,
+                            target_m: np.ndarray, references: np.ndarray) -> np.ndarray:
+        """r_i once the target has moved to ``target_m`` within an episode: E's is the new
+        target; a posture spring keeps its point; ``shared`` and ``ik`` are computed anew
+        (``ik`` from the arm's state now)."""
+        if self.node_reference == "posture":
+            moved = references.copy()
+            moved[-1] = target_m
+            return moved
+        return self.at_reset(model, data, target_m)

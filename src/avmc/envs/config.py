@@ -36,7 +36,7 @@ from avmc.control.references import NodeReference
 from avmc.envs.families import family_settings
 from avmc.envs.readings import DEFAULT_READING, READINGS, reading_of, reading_settings
 
-__all__ = ["Disturbances", "EnvChoice", "EnvConfig"]
+__all__ = ["Disturbances", "EnvChoice", "EnvConfig", "TaskMotion"]
 
 
 class Disturbances(BaseModel):
@@ -51,7 +51,12 @@ class Disturbances(BaseModel):
       and the sag the payload causes is what a policy can sense);
     * dry friction on every joint (MuJoCo ``frictionloss``);
     * Gaussian noise on the node positions and velocities the controller and the policy measure
-      (the Jacobians stay exact; metrics use the true state).
+      (the Jacobians stay exact; metrics use the true state);
+    * an actuation delay: the task torque computed at a step reaches the motors
+      ``actuation_delay_steps`` physics steps later (a number drawn per episode, uniform in the
+      inclusive range; the sensing-to-torque latency of a real loop, which the policy is not
+      shown). Gravity compensation is not delayed (MuJoCo applies it, as the robot's own
+      controller would).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -62,14 +67,47 @@ class Disturbances(BaseModel):
     joint_friction_nm: float = Field(0.0, ge=0)
     position_noise_m: float = Field(0.0, ge=0)
     velocity_noise_m_s: float = Field(0.0, ge=0)
-
+    actuation_delay_steps: tuple[int, int] = (0, 0)
 
     @model_validator(mode="after")
     def _payload_range(self) -> Disturbances:
         r = self.payload_range_kg
         if r is not None and not 0.0 <= r[0] <= r[1] <= 10.0:
             raise ValueError(f"payload_range_kg must satisfy 0 <= low <= high <= 10, got {r}")
+        d = self.actuation_delay_steps
+        if not 0 <= d[0] <= d[1] <= 24:
+            raise ValueError(f"actuation_delay_steps must satisfy 0 <= low <= high <= 24 (0.1 s), "
+                             f"got {d}")
         return self
+
+
+class TaskMotion(BaseModel):
+    """What moves within an episode (robot/scenario.py; the ``dynamic`` family; all off by
+    default: the paper's task stands still). Ranges are drawn per episode.
+
+    * ``target_jump_s``: the target jumps, at a time in this range [s], to a second target of
+      the target box ``target_jump_distance_m`` from the first (the policy sees the target);
+    * ``obstacle_entry_distance_m``: each obstacle starts this much farther from the straight
+      path than where it comes to rest, and enters at ``obstacle_entry_speed_m_s`` from a time in
+      ``obstacle_entry_start_s`` (moved as a mocap body; its contact damps the relative speed).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    target_jump_s: tuple[float, float] | None = None
+    target_jump_distance_m: tuple[float, float] = (0.10, 0.25)
+    obstacle_entry_distance_m: tuple[float, float] | None = None
+    obstacle_entry_speed_m_s: tuple[float, float] = (0.05, 0.25)
+    obstacle_entry_start_s: tuple[float, float] = (0.0, 1.0)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> TaskMotion:
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if value is not None and not 0.0 <= value[0] <= value[1]:
+                raise ValueError(f"{name} must satisfy 0 <= low <= high, got {value}")
+        return self
+
 
 class EnvConfig(BaseModel):
     """Settings of :class:`ReachEnv`; unknown keys and out-of-range values are rejected."""
@@ -105,6 +143,7 @@ class EnvConfig(BaseModel):
     safety_filter: Literal["none", "tank"] = "none"  # the passivity filter (control/passivity.py)
     tank: TankSettings = TankSettings()
     disturbances: Disturbances = Disturbances()
+    motion: TaskMotion = TaskMotion()  # what moves within an episode (the dynamic family)
     # alpha, beta, ... held at these values whatever the policy asks (the Fig. 7 heatmaps)
     coordination_override: tuple[float, ...] | None = None
     # info["stored_energy_j"] after each step: the strict energy V + eps dU/dt at the step's

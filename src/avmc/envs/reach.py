@@ -85,7 +85,7 @@ from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
 from avmc.robot.scene import Scene, default_camera
 
 __all__ = ["CROSS_TIME_S", "Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv",
-           "write_observation"]
+           "scenario_distribution", "write_observation"]
 
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
@@ -118,6 +118,21 @@ def observe(
     node_kinematics(site_xpos, site_ids, site_chain, xaxis, xanchor, qvel,
                     position_out, velocity_out, jacobian_out)
     return write_observation(position_out, velocity_out, reference, target, obs_out)
+
+
+def scenario_distribution(config: EnvConfig) -> ScenarioDistribution:
+    """The scenarios an env with ``config`` draws (robot/scenario.py)."""
+    motion, delay = config.motion, config.disturbances.actuation_delay_steps
+    return ScenarioDistribution(
+        n_obstacles=config.n_obstacles,
+        payload_range_kg=config.disturbances.payload_range_kg,
+        obstacle_cost_range=config.obstacle_cost_range,
+        target_jump_s=motion.target_jump_s,
+        target_jump_distance_m=motion.target_jump_distance_m,
+        obstacle_entry_distance_m=motion.obstacle_entry_distance_m,
+        obstacle_entry_speed_m_s=motion.obstacle_entry_speed_m_s,
+        obstacle_entry_start_s=motion.obstacle_entry_start_s,
+        delay_steps=delay if delay[1] > 0 else None)
 
 
 # eps [s] of the strict energy V + eps dU/dt (stored_energy_j), the default of the certificate
@@ -173,10 +188,7 @@ class ReachEnv(gym.Env):
             raise ValueError(f"unknown render_mode {render_mode!r}; allowed: rgb_array")
         self.render_mode = render_mode
         self.configuration = NodeConfiguration.parse(self.config.configuration)
-        self.distribution = ScenarioDistribution(
-            n_obstacles=self.config.n_obstacles,
-            payload_range_kg=self.config.disturbances.payload_range_kg,
-            obstacle_cost_range=self.config.obstacle_cost_range)
+        self.distribution = scenario_distribution(self.config)
         self.scene = Scene(self.config.n_obstacles, self.config.torque_limit)
         self.vmc = VirtualModelController.compile(
             self.scene.model, self.configuration, self.scene.torque_limit_nm
@@ -191,6 +203,9 @@ class ReachEnv(gym.Env):
                        or self.disturbances.velocity_noise_m_s > 0)
         self._apply_model_disturbances()
         self._push_step, self._push_force_n = -1, np.zeros(3)
+        self._jump_step = -1  # the physics step after which the target jumps (-1: never)
+        self._delay_line = np.zeros((0, self.scene.model.nv))  # torques on their way
+        self._delay_head = 0
         override = self.config.coordination_override
         self._override = np.array(override, dtype=float) if override is not None else None
         k = self.configuration.n_nodes
@@ -250,6 +265,10 @@ class ReachEnv(gym.Env):
         self.references_m = self.node_references.at_reset(self.scene.model, self.scene.data,
                                                           self.scene.target_m)
         self._steps = 0
+        self._jump_step = (max(1, round(scenario.target_jump_s / self.scene.timestep_s))
+                           if scenario.second_target_m is not None else -1)
+        self._delay_line = np.zeros((scenario.delay_steps, self.scene.model.nv))
+        self._delay_head = 0
         self.last_gains = None
         self.last_torque_nm = np.zeros(self.scene.model.nv)
         if self.tank is not None:
@@ -286,7 +305,7 @@ class ReachEnv(gym.Env):
         """``control_every`` physics steps with the same action: rewards summed, F_rep its
         largest, the rest of the last step's."""
         total, summed = 0.0, dict.fromkeys(HELD_SUMS, 0.0)
-        peak, per_obstacle, refused = 0.0, None, 0.0
+        peak, per_obstacle, refused, jumped = 0.0, None, 0.0, False
         for sub in range(self._hold):
             if sub:  # the passivity filter changed the gains of the step before in place
                 self.gain_box.fill(action, self._gain_values)
@@ -302,9 +321,12 @@ class ReachEnv(gym.Env):
                                                                 zip(per_obstacle, forces,
                                                                     strict=True)]
             refused += info.get("filter_refused_j", 0.0)
+            jumped = jumped or info.get("target_jumped", False)
             if truncated:
                 break
         info.update(summed, force_rep_n=peak, obstacle_force_n=per_obstacle)
+        if jumped:
+            info["target_jumped"] = True
         if self.tank is not None:
             info["filter_refused_j"] = refused
         return obs, total, False, truncated, info
@@ -325,13 +347,20 @@ class ReachEnv(gym.Env):
         pushing = self._steps == self._push_step
         if pushing:
             self.scene.data.xfrc_applied[self._hand, :3] = self._push_force_n
-        result = self.scene.step(out.task_torque_nm)
+        if self.scene.moving_obstacles:
+            self.scene.move_obstacles(self._steps * self.scene.timestep_s)
+        motor_torque = (out.task_torque_nm if not self._delay_line.shape[0]
+                        else self._delayed(out.task_torque_nm))
+        result = self.scene.step(motor_torque)
         if pushing:
             self.scene.data.xfrc_applied[self._hand, :3] = 0.0
         self.last_gains, self.last_torque_nm = gains, out.torque_nm
         if result.unstable:
             return self._abort("unstable", result.reason)
         self._steps += 1
+        jumped = self._steps == self._jump_step
+        if jumped:
+            self._jump_target()
         obs = self._observe()
         error = self.error_m
         reward, terms = reach_reward(
@@ -346,6 +375,8 @@ class ReachEnv(gym.Env):
             "unstable": False,
             "invalid_action": False,
         }
+        if jumped:
+            info["target_jumped"] = True  # the error and reward are to the new target
         if self.tank is not None:
             info["tank_energy_j"] = self.tank.energy_j
             info["filter_active"] = filter_active
@@ -376,6 +407,7 @@ class ReachEnv(gym.Env):
             "nodes": (self.nodes.position_m.copy(), self.nodes.velocity_m_s.copy()),
             "error_m": self.error_m,
             "last_obs": self._last_obs.copy(),
+            "delay": (self._delay_line.copy(), self._delay_head),
         }
 
     def restore(self, snapshot: dict) -> None:
@@ -386,6 +418,13 @@ class ReachEnv(gym.Env):
         self.scene.restore_integration_state(snapshot["physics"])
         self.references_m = snapshot["references_m"].copy()
         self._steps = snapshot["steps"]
+        self._jump_step = (max(1, round(self.scenario.target_jump_s / self.scene.timestep_s))
+                           if self.scenario.second_target_m is not None else -1)
+        if 0 < self._jump_step <= self._steps:
+            self.scene.set_target(np.asarray(self.scenario.second_target_m))
+        line, self._delay_head = snapshot.get(
+            "delay", (np.zeros((0, self.scene.model.nv)), 0))
+        self._delay_line = line.copy()
         if self.tank is not None:
             self.tank.restore(snapshot["tank"])
         self._push_step, force = snapshot["push"]
@@ -544,6 +583,23 @@ class ReachEnv(gym.Env):
             costs = np.ones(self.config.n_obstacles)
             costs[: self.scene.obstacles.cost_scale.size] = self.scene.obstacles.cost_scale
             obs[layout.obstacle_costs] = 0.5 * np.log10(costs)
+
+    def _delayed(self, task_torque_nm: np.ndarray) -> np.ndarray:
+        """The torque computed ``delay_steps`` steps ago (zero before that); this step's joins
+        the line (Disturbances.actuation_delay_steps)."""
+        line, head = self._delay_line, self._delay_head
+        applied = line[head].copy()
+        line[head] = task_torque_nm
+        self._delay_head = (head + 1) % line.shape[0]
+        return applied
+
+    def _jump_target(self) -> None:
+        """The scenario's target jump: the target and the springs' references move (a node
+        sprung to its own posture keeps it)."""
+        scene = self.scene
+        scene.set_target(np.asarray(self.scenario.second_target_m))
+        self.references_m = self.node_references.after_target_change(
+            scene.model, scene.data, scene.target_m, self.references_m)
 
     def _apply_model_disturbances(self) -> None:
         model, d = self.scene.model, self.disturbances

@@ -41,6 +41,8 @@ class EpisodeTrace:
     filter_active: np.ndarray | None = None  # (T,) 1 where the filter changed the gains
     refused_energy_j: np.ndarray | None = None  # (T,)
     frames: list[np.ndarray] = field(default_factory=list)  # rendered images, if asked for
+    # the steps whose error is to a new target (the dynamic family's jumps; empty: none)
+    segment_starts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
 def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
@@ -64,6 +66,7 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     observations[0] = obs
     frames = [env.render()] if frame_every else []
     unstable = False
+    jumps: list[int] = []
     t = 0
     for t in range(steps):
         obs, r, terminated, truncated, info = env.step(policy(obs))
@@ -73,6 +76,8 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
         if (values := env.last_gain_values) is not None:
             gains[t] = values
         torque[t] = env.last_torque_nm
+        if "target_jumped" in info:
+            jumps.append(t)
         if filtered and "tank_energy_j" in info:
             tank[t], active[t] = info["tank_energy_j"], info["filter_active"]
             refused[t] = info["filter_refused_j"]
@@ -86,4 +91,4 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     filter_arrays = (tank[:n], active[:n], refused[:n]) if filtered else (None, None, None)
     return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], terms[:n], gains[:n],
                         torque[:n], unstable, observations[: n + 1], *filter_arrays,
-                        frames=frames)
+                        frames=frames, segment_starts=np.array(jumps, dtype=int))

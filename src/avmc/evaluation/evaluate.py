@@ -26,7 +26,7 @@ PolicyFactory = Callable[[ReachEnv], Policy]  # a policy that needs its env (e.g
 def trace_metrics(trace: EpisodeTrace, timestep_s: float) -> EpisodeMetrics:
     return episode_metrics(trace.error_m, trace.force_rep_n, trace.reward, trace.torque_nm,
                            timestep_s, trace.unstable, trace.filter_active,
-                           trace.refused_energy_j, trace.reward_terms)
+                           trace.refused_energy_j, trace.reward_terms, trace.segment_starts)
 
 
 @dataclass

@@ -97,6 +97,7 @@ def _report_section(report: str, heading: str) -> list[str]:
 
 
 STUDY_SECTIONS = {"readings": "Readings of the paper", "headroom": "Adaptation headroom",
+                  "dynamic": "Stability in the `dynamic` family",
                   "certificate": "Stability certificate", "text": "From text to behaviour",
                   "conditioned": "One policy for every text"}
 

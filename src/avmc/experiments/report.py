@@ -37,6 +37,7 @@ from avmc.experiments.spec import (
     METHODS,
     TEXT_CONFIGURATION,
 )
+from avmc.experiments.stability_family import stability_section
 from avmc.experiments.study import Study
 from avmc.experiments.sweeps import SweepResult, sweep_table
 from avmc.experiments.text_behaviour import figure_samples, text_section
@@ -44,7 +45,8 @@ from avmc.experiments.text_behaviour import figure_samples, text_section
 __all__ = ["FIGURES", "SECTIONS", "seed_level_rows", "write_report"]
 
 SECTIONS = ("Setup", "Claims", "Readings of the paper", "Adaptation headroom",
-            "Stability certificate", "From text to behaviour", "One policy for every text",
+            "Stability in the `dynamic` family", "Stability certificate", "From text to behaviour",
+            "One policy for every text",
             "Figures", "Advisor", "Videos", "Differences from the paper", "Jobs")
 
 
@@ -78,7 +80,8 @@ def headroom_section(r: Results) -> list[str]:
              "family's constant gains. `paper` is the paper's task (its learned rows are the "
              "study's own 4-6-E policies); `fragile` is ours: each obstacle's cost of being "
              "pressed (the λ_F scale) log-uniform in 0.01–100 and shown to the policy, so that "
-             "the best gains differ from episode to episode. Return: mean ± 95 % CI over "
+             "the best gains differ from episode to episode; `dynamic` is ours too (its "
+             "stability is the next section). Return: mean ± 95 % CI over "
              "episodes. Against the family's constant gains: a law paired episode by episode "
              "(the same held-out scenarios), a learned policy by Welch (pooled over seeds). "
              "The share of the headroom a learned policy claims is given only where the best "
@@ -292,6 +295,7 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
     lines += claims_section(r, rows)
     lines += [""] + readings_section(study, sweeps, trained_mechanism(r, heat))
     lines += [""] + headroom_section(r)
+    lines += [""] + stability_section(r)
     lines += [""] + certificate_section(r)
     lines += [""] + text_section(root, study, f"figures/{FIGURES[7]}")
     lines += [""] + conditioned_section(root, study)

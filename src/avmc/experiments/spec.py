@@ -102,22 +102,33 @@ SCALES = {
 @dataclass(frozen=True)
 class Family:
     """A task family for the headroom of adaptation: env settings (on top of the study's), the
-    configuration, the gain laws tried, and whether policies are trained in it (the paper's
-    family reuses the study's own 4-6-E policies)."""
+    configuration, the gain laws tried, the methods trained in it (none: the paper's family
+    reuses the study's own 4-6-E policies) and whether its section reports stability per
+    episode (overshoot, oscillations, settling, the energy along the trajectory)."""
 
     env: EnvJSON
     configuration: str
     laws: tuple[str, ...]
-    train: bool
+    methods: tuple[str, ...] = ()
+    stability: bool = False
+
+    @property
+    def train(self) -> bool:
+        return bool(self.methods)
 
 
 FAMILIES = {  # envs/families.py
     "paper": Family(family_settings("paper"), HEATMAP_CONFIGURATION,
-                    ("constant", "distance", "distance-speed", "time", "contact"), False),
+                    ("constant", "distance", "distance-speed", "time", "contact")),
     "fragile": Family(family_settings("fragile"), "E",
-                      ("constant", "fragility", "distance-fragility"), True),
+                      ("constant", "fragility", "distance-fragility"), ("ppo", "ours")),
+    # where adapting can go wrong: Lyapunov PPO beside PPO, the paper's best-fixed beside the
+    # family's own (the study's "Dynamic family: stability" section)
+    "dynamic": Family(family_settings("dynamic"), HEATMAP_CONFIGURATION,
+                      ("constant", "distance"), ("ppo", "lyapunov", "ours"), stability=True),
 }
-FAMILY_METHODS = ("ppo", "ours")
+# the learned rows of the headroom table, in this order, where a family trains them
+FAMILY_METHODS = ("ppo", "lyapunov", "ours")
 
 
 @dataclass(frozen=True)
@@ -206,4 +217,4 @@ class CertifyResult(BaseModel):
 
 
 EPISODE_KEYS = ("final_error_m", "reach_time_s", "peak_force_n", "episode_return", "success",
-                "oscillation_count")
+                "oscillation_count", "overshoot_m", "unstable", "settling_time_s")

@@ -38,7 +38,6 @@ from avmc.experiments.spec import (
     EPISODE_KEYS,
     EVAL_SEED,
     FAMILIES,
-    FAMILY_METHODS,
     HEATMAP_CONFIGURATION,
     METHODS,
     REFINED,
@@ -230,11 +229,13 @@ class EvalJob(Job):
     stage: int | None = None
     gains_digest: str | None = None  # the shipped best-fixed gains this evaluation used
     shaped_by: str | None = None  # an OptimumJob: also score R^LLM under its Guidance
+    family: str = "paper"  # a baseline's task family (FAMILIES); its settings are in ``env``
 
     @property
     def id(self) -> str:
         if self.baseline is not None:
-            return f"eval/{self.baseline}/{self.configuration}"
+            family = "" if self.family == "paper" else f"{self.family}/"
+            return f"eval/{family}{self.baseline}/{self.configuration}"
         suffix = f"/stage-{self.stage}" if self.stage else ""
         return "eval/" + self.train.removeprefix("train/") + suffix
 
@@ -564,14 +565,16 @@ class Study:
         jobs += self.videos()
         jobs += self.sweeps()
         jobs += self.schedules()
-        for family in FAMILIES:
-            if FAMILIES[family].train and any(METHODS[m][1] for m in FAMILY_METHODS):
-                jobs.append(self.family_optimum(family))
-            for method in FAMILY_METHODS:
+        for name, family in FAMILIES.items():
+            if any(METHODS[m][1] for m in family.methods):
+                jobs.append(self.family_optimum(name))
+            for method in family.methods:
                 for seed in self.scale.seeds:
-                    if FAMILIES[family].train:
-                        jobs.append(self.family_train(family, method, seed))
-                        jobs.append(self.family_evaluation(family, method, seed))
+                    jobs.append(self.family_train(name, method, seed))
+                    jobs.append(self.family_evaluation(name, method, seed))
+            if family.stability:
+                jobs.append(self.family_baseline(name))
+                jobs += self.family_certifications(name)
         jobs += self.certifications()
         return jobs
 
@@ -630,10 +633,31 @@ class Study:
                        stage=STAGES[-1] if METHODS[method][1] else None)
 
     def family_evaluations(self, family: str, method: str) -> list[EvalJob]:
-        """A method's held-out evaluations in a family (the study's own for "paper")."""
+        """A method's held-out evaluations in a family (the study's own for "paper"; none for
+        a method the family does not train)."""
         if not FAMILIES[family].train:
             return self.evaluations(method, FAMILIES[family].configuration)
+        if method not in FAMILIES[family].methods:
+            return []
         return [self.family_evaluation(family, method, s) for s in self.scale.seeds]
+
+    def family_baseline(self, family: str) -> EvalJob:
+        """The paper family's best constant gains (the shipped best-fixed, in SI units) on the
+        family's held-out scenarios: what the family does to the nominal gains."""
+        f, scale = FAMILIES[family], self.scale
+        env = {**self.settings.env_config, **f.env}
+        digest = shipped_best_fixed_digest(self.settings.reading, f.configuration)
+        job = EvalJob(f.configuration, scale.eval_episodes * len(scale.seeds), env,
+                      baseline="best-fixed", gains_digest=digest)
+        return replace(job, family=family)
+
+    def family_certifications(self, family: str) -> list[CertifyJob]:
+        """The certificate checks (and the energy along the trajectory) of every method
+        trained in a family, every seed."""
+        f, scale = FAMILIES[family], self.scale
+        return [CertifyJob(self.family_train(family, m, s).id, scale.certify_episodes,
+                           scale.certify_states, STAGES[-1] if METHODS[m][1] else None)
+                for m in f.methods for s in scale.seeds]
 
     def certifications(self) -> list[CertifyJob]:
         """The certificate checks of ours and of the Lyapunov ablation (4-6-E, first seed)."""

@@ -194,8 +194,10 @@ class _Checker:
         state = (env.scene.data.qpos.copy(), env.scene.data.qvel.copy())
         where = self.region.classify(env, obs)
         tank_before = env.tank.energy_j if env.tank is not None else 0.0
-        next_obs, _, terminated, truncated, _ = env.step(
+        next_obs, _, terminated, truncated, info = env.step(
             np.asarray(self.policy(obs), dtype=np.float32))
+        if "target_jumped" in info:  # the task moved the goal: no decrease is asked of it
+            where = "target jump"
         gains = copy.deepcopy(env.last_gains)  # env reuses its buffer
         # along: the gains of the step before, and with the filter on its tank is part of the
         # stored energy; an episode's first action sets the initial system (and fills the

@@ -7,7 +7,8 @@ the unit normal n (from the sphere centre toward the closest point of the capsul
 
     f = max(0, k delta - b v_n),   F = f n,
 
-with v_n the normal velocity of the arm's contact point (positive = separating), applied to the arm
+with v_n the normal velocity of the arm's contact point relative to the obstacle's (positive =
+separating; an obstacle moves where the dynamic family lets one enter), applied to the arm
 body at the middle of the overlap as the generalised force J^T F. The distance agrees with
 MuJoCo's ``mj_geomDistance`` (tests/test_contact.py).
 
@@ -66,15 +67,18 @@ class ObstacleSet:
     stiffness_n_per_m: np.ndarray  # (K,)
     damping_n_s_per_m: np.ndarray  # (K,)
     cost_scale: np.ndarray  # (K,) what pressing on each costs, relative to lambda_F
+    velocity_m_s: np.ndarray  # (K, 3) each centre's velocity (0 unless it moves)
 
     @classmethod
     def from_spheres(cls, spheres) -> ObstacleSet:
+        centers = np.array([s.center_m for s in spheres], dtype=float).reshape(-1, 3)
         return cls(
-            np.array([s.center_m for s in spheres], dtype=float).reshape(-1, 3),
+            centers,
             np.array([s.radius_m for s in spheres], dtype=float),
             np.array([s.stiffness_n_per_m for s in spheres], dtype=float),
             np.array([s.damping_n_s_per_m for s in spheres], dtype=float),
             np.array([s.cost_scale for s in spheres], dtype=float),
+            np.zeros_like(centers),
         )
 
 
@@ -116,7 +120,7 @@ def _inside_capsule(point, capsule_center, capsule_axis, half_length, radius):
 def obstacle_reaction(
     geom_xpos, geom_xmat, geom_ids, radius, half_length, chain,
     center, obstacle_radius, stiffness, damping, xaxis, xanchor, qvel, qfrc_out,
-    obstacle_force_out, geom_force_out, energy_out,
+    obstacle_force_out, geom_force_out, energy_out, obstacle_velocity,
 ):  # pragma: no cover - numba
     """Add every counted contact's J^T F to qfrc_out, write each obstacle's net force on the arm
     into obstacle_force_out (K, 3), the force on each arm geom into geom_force_out (G, 3) and
@@ -169,6 +173,9 @@ def obstacle_reaction(
             for c in range(3):
                 for j in range(nv):
                     normal_speed += normals[g, c] * jac[c, j] * qvel[j]
+            normal_speed -= (normals[g, 0] * obstacle_velocity[k, 0]
+                             + normals[g, 1] * obstacle_velocity[k, 1]
+                             + normals[g, 2] * obstacle_velocity[k, 2])
             f = stiffness[k] * depth[g] - damping[k] * normal_speed
             if f <= 0.0:
                 continue
@@ -201,5 +208,5 @@ def apply_obstacle_forces(
         views.geom_xpos, views.geom_xmat, geoms.geom_ids, geoms.radius_m, geoms.half_length_m,
         geoms.chain, obstacles.center_m, obstacles.radius_m, obstacles.stiffness_n_per_m,
         obstacles.damping_n_s_per_m, views.xaxis, views.xanchor, views.qvel, qfrc_out,
-        obstacle_force_out, geom_force_out, energy_out,
+        obstacle_force_out, geom_force_out, energy_out, obstacles.velocity_m_s,
     )

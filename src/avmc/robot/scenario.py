@@ -12,20 +12,31 @@ Distribution (docs/design-choices.md, "Scenario distribution"):
   only grazes it (~14 N at Kp = 60 N/m), at the cost of reach time and accuracy;
 * obstacle stiffness log-uniform in 300-5000 N/m, damping ratio 0.5 against a 1 kg reference mass.
 
+What moves within an episode (the ``dynamic`` task family, envs/families.py; off by default, and
+nothing is drawn for it then, so the paper's streams stay as they are):
+
+* a target jump: at a time drawn in ``target_jump_s`` the target moves to a second target of the
+  same box, ``target_jump_distance_m`` from the first and clear of the obstacles;
+* an obstacle entering: each obstacle starts ``obstacle_entry_distance_m`` farther out from the
+  straight path than where it comes to rest (the layout above) and moves there in a straight
+  line at a speed drawn in ``obstacle_entry_speed_m_s``, from a time drawn in
+  ``obstacle_entry_start_s`` (a person's hand entering toward the path);
+* an actuation delay of ``delay_steps`` physics steps, drawn per episode.
+
 Training and held-out evaluation draw from independent streams of one root seed.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from avmc.errors import InputError
 from avmc.robot import panda
 
-__all__ = ["CompliantSphere", "sample_scenario", "sample_scenarios", "sample_workspace_state",
-           "Scenario", "ScenarioDistribution", "split_rng", "SPLITS"]
+__all__ = ["CompliantSphere", "ObstacleEntry", "sample_scenario", "sample_scenarios",
+           "sample_workspace_state", "Scenario", "ScenarioDistribution", "split_rng", "SPLITS"]
 
 SPLITS = ("train", "eval")
 
@@ -44,13 +55,40 @@ class CompliantSphere:
 
 
 @dataclass(frozen=True)
+class ObstacleEntry:
+    """An obstacle's straight entry: from ``start_m`` to its sphere's centre at ``speed_m_s``,
+    from ``start_s`` into the episode on; it rests there after."""
+
+    start_m: tuple[float, float, float]
+    speed_m_s: float
+    start_s: float
+
+    def at(self, time_s: float, rest_m: np.ndarray, center_out: np.ndarray,
+           velocity_out: np.ndarray) -> None:
+        """The centre [m] and velocity [m/s] at ``time_s``, written into the outputs."""
+        start = np.asarray(self.start_m)
+        path = rest_m - start
+        length = float(np.linalg.norm(path))
+        travelled = min(max(time_s - self.start_s, 0.0) * self.speed_m_s, length)
+        moving = self.start_s <= time_s and travelled < length and length > 0.0
+        direction = path / length if length > 0.0 else path
+        center_out[:] = start + travelled * direction
+        velocity_out[:] = self.speed_m_s * direction if moving else 0.0
+
+
+@dataclass(frozen=True)
 class Scenario:
-    """One episode's initial state: joint angles, target position and obstacles."""
+    """One episode's initial state: joint angles, target position and obstacles; and what
+    changes within it (a target jump, obstacles entering, an actuation delay)."""
 
     start_q_rad: tuple[float, ...]
     target_m: tuple[float, float, float]
     obstacles: tuple[CompliantSphere, ...] = ()
     payload_kg: float = 0.0  # an uncompensated mass on the hand (the adaptive task)
+    second_target_m: tuple[float, float, float] | None = None  # where the target jumps to
+    target_jump_s: float | None = None  # when [s]
+    obstacle_entries: tuple[ObstacleEntry, ...] = ()  # one per obstacle, or none
+    delay_steps: int = 0  # physics steps between a torque's computation and its application
 
 
 @dataclass(frozen=True)
@@ -74,6 +112,13 @@ class ScenarioDistribution:
     payload_range_kg: tuple[float, float] | None = None
     # each obstacle's cost scale, log-uniform in this range (None: 1, and no draw)
     obstacle_cost_range: tuple[float, float] | None = None
+    # what moves within an episode (module docstring; None: nothing, and no draw)
+    target_jump_s: tuple[float, float] | None = None
+    target_jump_distance_m: tuple[float, float] = (0.10, 0.25)
+    obstacle_entry_distance_m: tuple[float, float] | None = None
+    obstacle_entry_speed_m_s: tuple[float, float] = (0.05, 0.25)
+    obstacle_entry_start_s: tuple[float, float] = (0.0, 1.0)
+    delay_steps: tuple[int, int] | None = None  # inclusive
 
     def __post_init__(self) -> None:
         if self.n_obstacles < 0:
@@ -83,6 +128,11 @@ class ScenarioDistribution:
             low, high = getattr(self, name)
             if not low <= high:
                 raise InputError(f"{name} must satisfy low <= high, got {(low, high)}")
+        for name in ("target_jump_s", "target_jump_distance_m", "obstacle_entry_distance_m",
+                     "obstacle_entry_speed_m_s", "obstacle_entry_start_s", "delay_steps"):
+            value = getattr(self, name)
+            if value is not None and not 0 <= value[0] <= value[1]:
+                raise InputError(f"{name} must satisfy 0 <= low <= high, got {value}")
         if self.obstacle_radius_m[0] <= 0 or self.stiffness_n_per_m[0] <= 0:
             raise InputError("obstacle radius and stiffness must be positive")
         if np.any(np.asarray(self.target_low_m) > np.asarray(self.target_high_m)):
@@ -117,7 +167,48 @@ def sample_scenario(dist: ScenarioDistribution, rng: np.random.Generator) -> Sce
         if obstacles is not None:
             payload = (float(rng.uniform(*dist.payload_range_kg))
                        if dist.payload_range_kg is not None else 0.0)
-            return Scenario(tuple(q0.tolist()), tuple(target.tolist()), obstacles, payload)
+            scenario = Scenario(tuple(q0.tolist()), tuple(target.tolist()), obstacles, payload)
+            return _sample_motion(dist, rng, scenario, arm_points[-1])
+
+
+def _sample_motion(dist: ScenarioDistribution, rng: np.random.Generator, scenario: Scenario,
+                   start_tcp: np.ndarray) -> Scenario:
+    """The scenario with what moves within it (module docstring), drawn where enabled."""
+    target = np.asarray(scenario.target_m)
+    second, jump_s = None, None
+    if dist.target_jump_s is not None:
+        jump_s = float(rng.uniform(*dist.target_jump_s))
+        for _ in range(1000):
+            candidate = rng.uniform(dist.target_low_m, dist.target_high_m)
+            low, high = dist.target_jump_distance_m
+            clear = all(np.linalg.norm(candidate - np.asarray(o.center_m))
+                        > o.radius_m + dist.start_clearance_m for o in scenario.obstacles)
+            if low <= np.linalg.norm(candidate - target) <= high and clear:
+                second = tuple(candidate.tolist())
+                break
+        else:
+            raise InputError("no second target within target_jump_distance_m of the first: "
+                             "widen the range or the target box")
+    entries = ()
+    if dist.obstacle_entry_distance_m is not None:
+        back = _unit(start_tcp - target)
+        made = []
+        for sphere in scenario.obstacles:
+            center = np.asarray(sphere.center_m)
+            offset = center - target
+            lateral = offset - offset.dot(back) * back  # away from the straight path
+            lateral = _unit(lateral) if np.linalg.norm(lateral) > 1e-9 else \
+                _random_perpendicular(back, rng)
+            start = center + rng.uniform(*dist.obstacle_entry_distance_m) * lateral
+            start[2] = max(start[2], sphere.radius_m + dist.floor_clearance_m)
+            made.append(ObstacleEntry(tuple(start.tolist()),
+                                      float(rng.uniform(*dist.obstacle_entry_speed_m_s)),
+                                      float(rng.uniform(*dist.obstacle_entry_start_s))))
+        entries = tuple(made)
+    delay = (int(rng.integers(dist.delay_steps[0], dist.delay_steps[1] + 1))
+             if dist.delay_steps is not None else 0)
+    return replace(scenario, second_target_m=second, target_jump_s=jump_s,
+                   obstacle_entries=entries, delay_steps=delay)
 
 
 def _sample_obstacles(

@@ -62,7 +62,8 @@ def stable_state(warning_counts, qvel):  # pragma: no cover - numba
 def _native_step(
     motor_torque, model_address, data_address, ctrl, qfrc_applied, geom_xpos, geom_xmat,
     geom_ids, radius, half_length, chain, center, obstacle_radius, stiffness, damping, xaxis,
-    xanchor, qvel, obstacle_force_out, geom_force_out, energy_out, warning_counts,
+    xanchor, qvel, obstacle_force_out, geom_force_out, energy_out, obstacle_velocity,
+    warning_counts,
 ):  # pragma: no cover - numba
     """:meth:`Scene.step` in one call: the same operations in the same order; returns
     (F_rep, stable)."""
@@ -70,7 +71,8 @@ def _native_step(
     qfrc_applied[:] = 0.0
     force = obstacle_reaction(geom_xpos, geom_xmat, geom_ids, radius, half_length, chain,
                               center, obstacle_radius, stiffness, damping, xaxis, xanchor, qvel,
-                              qfrc_applied, obstacle_force_out, geom_force_out, energy_out)
+                              qfrc_applied, obstacle_force_out, geom_force_out, energy_out,
+                              obstacle_velocity)
     mj_step2(model_address, data_address)
     mj_step1(model_address, data_address)
     return force, stable_state(warning_counts, qvel)
@@ -156,6 +158,8 @@ class Scene:
                                 for i in range(n_obstacles)]
         self._obstacle_geom = [self.model.geom(f"obstacle{i}_geom").id for i in range(n_obstacles)]
         self.obstacles = ObstacleSet.from_spheres(())
+        self._entries: tuple = ()
+        self._rest_centers_m = np.zeros((0, 3))
         self.obstacle_force_n = np.zeros((0, 3))
         self.obstacle_energy_j = np.zeros(0)
         self.target_m = np.zeros(3)
@@ -177,7 +181,7 @@ class Scene:
                 geoms.half_length_m, geoms.chain, obstacles.center_m, obstacles.radius_m,
                 obstacles.stiffness_n_per_m, obstacles.damping_n_s_per_m, views.xaxis,
                 views.xanchor, views.qvel, self.obstacle_force_n, self.geom_force_n,
-                self.obstacle_energy_j, self._warning_counts)
+                self.obstacle_energy_j, obstacles.velocity_m_s, self._warning_counts)
 
     @property
     def timestep_s(self) -> float:
@@ -206,12 +210,33 @@ class Scene:
                 data.mocap_pos[mocap] = (0.0, 0.0, -1.0)
                 model.geom_rgba[geom, 3] = 0.0
         self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
+        self._entries = scenario.obstacle_entries
+        self._rest_centers_m = self.obstacles.center_m.copy()
         self.obstacle_force_n = np.zeros((len(scenario.obstacles), 3))  # F_k of the last step
         self.obstacle_energy_j = np.zeros(len(scenario.obstacles))  # their springs' energy
         self.geom_force_n[:] = 0.0
         self._no_force = [0.0] * len(scenario.obstacles)
         self._native_args = self._native_arrays()
+        self.move_obstacles(0.0)
         mujoco.mj_step1(model, data)
+
+    @property
+    def moving_obstacles(self) -> bool:
+        """Whether this episode's obstacles enter (Scenario.obstacle_entries)."""
+        return bool(self._entries)
+
+    def move_obstacles(self, time_s: float) -> None:
+        """Put entering obstacles where they are at ``time_s`` into the episode, with their
+        velocity (the contact's damping is relative to it); the mocap bodies follow."""
+        for k, entry in enumerate(self._entries):
+            entry.at(time_s, self._rest_centers_m[k], self.obstacles.center_m[k],
+                     self.obstacles.velocity_m_s[k])
+            self.data.mocap_pos[self._obstacle_mocap[k]] = self.obstacles.center_m[k]
+
+    def set_target(self, target_m: np.ndarray) -> None:
+        """Move the target (its marker too) within an episode."""
+        self.target_m = np.array(target_m, dtype=float)
+        self.data.mocap_pos[self._target_mocap] = self.target_m
 
     def set_state(self, qpos_rad: np.ndarray, qvel_rad_s: np.ndarray) -> None:
         """Put the arm in a given state (target and obstacles stay); kinematics refreshed."""
