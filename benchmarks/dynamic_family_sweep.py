@@ -5,8 +5,8 @@ For the paper family's best constant gains (shipped best-fixed, mapped by their 
 hand-tuned gains and a grid of end-effector gains on E, it prints per delay the share of
 episodes that went unstable (the simulation's own criterion), that ring (>= RING_COUNT
 reversals of the error rate, experiments/stability_family.py) or that did not settle within
-5 cm of the last target, with the mean overshoot, oscillation count and final error. Every row plays the same held-out scenarios (eval stream,
-seed 0), the delay overridden.
+5 cm of the last target, with the mean overshoot, oscillation count and final error. Every
+row plays the same held-out scenarios (eval stream, seed 0), the delay overridden.
 
     python benchmarks/dynamic_family_sweep.py [--episodes 20] [--delays 0,4,8,12,16]
 """
