@@ -141,9 +141,10 @@ def test_robustness_command_sweeps_every_disturbance(tmp_path, capsys):
     assert main(["robustness", "--controller", "hand-tuned", "--config", "4-6-E",
                  "--episodes", "2", "--filters", "none", "--out", str(out)]) == 0
     rows = list(csv.DictReader((out / "robustness.csv").open()))
-    assert len(rows) == 16 and (out / "robustness.png").exists()
+    assert len(rows) == 20 and (out / "robustness.png").exists()  # 5 disturbances x 4 levels
     payload = {float(r["level"]): float(r["final_error_m"]) for r in rows
                if r["disturbance"] == "payload_kg"}
     assert payload[2.0] > payload[0.0] + 0.02  # an uncompensated 2 kg makes the hand sag
     assert "payload (kg)" in (out / "robustness.md").read_text()
+    assert "actuation delay (physics steps)" in (out / "robustness.md").read_text()
     assert main(["robustness", "--filters", "tank,lol", "--out", str(out)]) == 2

@@ -181,6 +181,24 @@ def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     assert text.startswith("# Our page") and text.count("prose") == 2 and "old" not in text
     assert "avmc reproduce --scale smoke" in text and text.count("| ") > len(claims)
     assert main(["docs", "study", "--study", f"smoke={tmp_path}", "--out", str(page)]) == 2
+    # the dynamic family's stability rows; the paper's constant law is the shipped best-fixed
+    dynamic = report.split("## Stability in the `dynamic` family")[1].split("\n## ")[0]
+    for label in ("paper's best-fixed", "family's constant gains", "`ppo`", "`lyapunov`",
+                  "`ours`"):
+        assert f"| {label} |" in dynamic
+    assert "Lyapunov PPO against PPO, seed by seed" in dynamic
+    from avmc.envs.config import EnvConfig
+    from avmc.evaluation.fixed_gains import fixed_gain_action, load_fixed_gains
+
+    constant = json.loads((out / "jobs/schedule/paper/constant/result.json").read_text())
+    shipped = fixed_gain_action(load_fixed_gains(None, "4-6-E"), EnvConfig().gain_box())
+    assert np.allclose([c[0] for c in constant["coefficients"]], shipped)
+    # one family's jobs alone (all finished here): a report of its sections only
+    assert main(["reproduce", "--scale", "smoke", "--only-family", "dynamic", "--out",
+                 str(out)]) == 0
+    family = (out / "REPORT.md").read_text()
+    assert "the `dynamic` family only" in family and "## Claims" not in family
+    assert "## Stability in the `dynamic` family" in family and "0 run now" in family
 
 
 def test_job_costs_sum_each_kinds_own_wall_time(tmp_path):

@@ -207,7 +207,9 @@ def env_options(p: argparse.ArgumentParser, nodes_default: str | None = None,
                         f"{default['lambda_force']:g})")
     p.add_argument("--family", choices=tuple(FAMILY_SETTINGS), default=None,
                    help="task family (docs/training.md; default: a trained run's own, else "
-                        "paper): fragile draws each obstacle's cost of being pressed")
+                        "paper): fragile draws each obstacle's cost of being pressed; "
+                        "dynamic moves the target and the obstacle within an episode, with an "
+                        "actuation delay, a payload and friction")
 
 
 def env_choice(args: argparse.Namespace, reading: bool = True,

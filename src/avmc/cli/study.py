@@ -30,7 +30,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     settings = StudySettings(args.llm, args.task, args.llm_model, args.llm_base_url,
                              args.reading or DEFAULT_READING, choice.overrides())
     report = reproduce(Path(args.out), Study(SCALES[args.scale], settings), args.executor,
-                       args.jobs, args.ray_address)
+                       args.jobs, args.ray_address, only_family=args.only_family)
     jobs = read_json(report.with_name("study.json"), "study record")["jobs"]
     if jobs["failed"] or jobs["blocked"]:
         print(f"avmc: error: {len(jobs['failed'])} jobs failed and {len(jobs['blocked'])} "
@@ -87,7 +87,7 @@ def cmd_report_conditioned(args: argparse.Namespace) -> int:
 
 def add_commands(sub, parser_class) -> None:
     """reproduce, report-conditioned, docs baselines / study."""
-    from avmc.experiments.spec import SCALES
+    from avmc.experiments.spec import FAMILIES, SCALES
 
     p = sub.add_parser("reproduce", help="the paper's study end to end, with REPORT.md")
     llm_options(p)
@@ -98,6 +98,10 @@ def add_commands(sub, parser_class) -> None:
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local process pool, or Ray (--ray-address)")
     p.add_argument("--jobs", type=positive_int, default=2, help="jobs in parallel")
+    p.add_argument("--only-family", choices=tuple(FAMILIES), default=None,
+                   help="run only the jobs of one task family's sections (its gain laws, "
+                        "trainings, evaluations and, for dynamic, its stability): REPORT.md "
+                        "then holds those sections alone")
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster")
     run_options(p, "study folder", with_seed=False)
     p.set_defaults(func=cmd_reproduce)

@@ -203,6 +203,7 @@ class ReachEnv(gym.Env):
                        or self.disturbances.velocity_noise_m_s > 0)
         self._apply_model_disturbances()
         self._push_step, self._push_force_n = -1, np.zeros(3)
+        self._timestep_s = self.scene.timestep_s
         self._jump_step = -1  # the physics step after which the target jumps (-1: never)
         self._delay_line = np.zeros((0, self.scene.model.nv))  # torques on their way
         self._delay_head = 0
@@ -348,7 +349,7 @@ class ReachEnv(gym.Env):
         if pushing:
             self.scene.data.xfrc_applied[self._hand, :3] = self._push_force_n
         if self.scene.moving_obstacles:
-            self.scene.move_obstacles(self._steps * self.scene.timestep_s)
+            self.scene.move_obstacles(self._steps * self._timestep_s)
         motor_torque = (out.task_torque_nm if not self._delay_line.shape[0]
                         else self._delayed(out.task_torque_nm))
         result = self.scene.step(motor_torque)

@@ -68,8 +68,9 @@ def readings_section(study: Study, sweeps: dict[str, SweepResult], trained: list
 
 
 # ----------------------------------------------------------------------------- headroom
-def headroom_section(r: Results) -> list[str]:
-    """Best constant gains, each gain law, and the learned policies, per task family."""
+def headroom_section(r: Results, only: str | None = None) -> list[str]:
+    """Best constant gains, each gain law, and the learned policies, per task family (or of
+    the family ``only``)."""
     study = r.study
     lines = ["## Adaptation headroom", "",
              "How much can adapting the gains gain at all? Each gain law (experiments/"
@@ -87,7 +88,7 @@ def headroom_section(r: Results) -> list[str]:
              "The share of the headroom a learned policy claims is given only where the best "
              "law's gain is significant.", ""]
     for name, family in FAMILIES.items():
-        table = family_headroom(r, name)
+        table = family_headroom(r, name) if only in (None, name) else None
         if table is None:
             continue
         lines += [f"**{name}** ({family.configuration})", "",
@@ -307,6 +308,23 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
     path = write_text(root / "REPORT.md", "\n".join(lines) + "\n")
     write_json(root / "claims.json", [c.__dict__ for c in rows])
     return path
+
+
+def write_family_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
+                        family: str) -> Path:
+    """REPORT.md of a study run with ``--only-family``: that family's headroom and stability
+    sections, and the jobs."""
+    root = Path(root)
+    r = Results(root, study)
+    lines = [f"# avmc study — scale `{study.scale.name}`, the `{family}` family only", "",
+             f"`avmc reproduce --scale {study.scale.name} --only-family {family}`: "
+             f"{wall_s / 60:.1f} min wall; seeds {', '.join(map(str, study.scale.seeds))}, "
+             f"{study.scale.steps} steps a training, {study.scale.eval_episodes} held-out "
+             "episodes a seed. The rest of the study is not run here.", ""]
+    lines += headroom_section(r, only=family)
+    lines += [""] + stability_section(r)
+    lines += [""] + jobs_section(root, summary)
+    return write_text(root / "REPORT.md", "\n".join(lines) + "\n")
 
 
 def _reading_text(name: str) -> str:

@@ -11,7 +11,7 @@ from avmc.errors import InputError, require_extras
 from avmc.evaluation.manifest import manifest
 from avmc.evaluation.records import folder_lock, prepare_output_dir, write_json
 from avmc.experiments.jobs import check_ray_address, run_jobs
-from avmc.experiments.report import write_report
+from avmc.experiments.report import write_family_report, write_report
 from avmc.experiments.study import Study
 
 __all__ = ["reproduce"]
@@ -28,8 +28,10 @@ def _earlier_wall_time_s(path: Path) -> float:
 
 
 def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2,
-              ray_address: str | None = None, log=print) -> Path:
-    """Run (or continue) the whole study into ``out`` and write its REPORT.md."""
+              ray_address: str | None = None, log=print, only_family: str | None = None
+              ) -> Path:
+    """Run (or continue) the whole study into ``out`` and write its REPORT.md; with
+    ``only_family``, only that task family's jobs, and a REPORT.md of its sections."""
     require_extras("rl", "llm", "tune", "plot", "video", *(("ray",) if executor == "ray" else ()))
     if executor == "ray" and ray_address:
         check_ray_address(ray_address)  # in seconds, before any folder is made
@@ -40,7 +42,7 @@ def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2
     created = not Path(out).exists()
     out = prepare_output_dir(Path(out), "study folder")
     try:
-        return _reproduce_locked(out, study, executor, workers, ray_address, log)
+        return _reproduce_locked(out, study, executor, workers, ray_address, log, only_family)
     except InputError:  # refused before any job ran (a Ray "auto" with no cluster, ...)
         if created and {p.name for p in out.iterdir()} <= {".lock"}:
             shutil.rmtree(out)  # leaves no empty study folder behind
@@ -48,17 +50,20 @@ def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2
 
 
 def _reproduce_locked(out: Path, study: Study, executor: str, workers: int,
-                      ray_address: str | None, log) -> Path:
+                      ray_address: str | None, log, only_family: str | None) -> Path:
     with folder_lock(out, "study folder"):  # one study at a time in a folder
         earlier_s = _earlier_wall_time_s(out / "study.json")
         start = time.perf_counter()
-        summary = run_jobs(study.jobs(), out, executor, workers, ray_address, log=log)
+        jobs = study.jobs() if only_family is None else study.family_jobs(only_family)
+        summary = run_jobs(jobs, out, executor, workers, ray_address, log=log)
         wall = time.perf_counter() - start
         write_json(out / "study.json", {
             "scale": study.scale.__dict__, "settings": study.settings.__dict__,
             "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall),
-            "wall_time_total_s": earlier_s + wall})
-        report = write_report(out, study, summary, wall, earlier_s + wall)
+            "wall_time_total_s": earlier_s + wall, "only_family": only_family})
+        report = (write_report(out, study, summary, wall, earlier_s + wall)
+                  if only_family is None else
+                  write_family_report(out, study, summary, wall, only_family))
     log(f"{len(summary.done)} jobs run, {len(summary.skipped)} skipped, "
         f"{len(summary.failed)} failed in {wall / 60:.1f} min -> {report}")
     return report

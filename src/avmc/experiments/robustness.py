@@ -3,7 +3,9 @@
 Each disturbance of :class:`avmc.envs.reach.Disturbances` is swept alone over ``LEVELS`` (level
 0 is the undisturbed env), for every controller, with and without the passivity filter, on the
 same held-out scenarios. Sensor noise is one knob: position noise sigma [m] with velocity noise
-10 sigma [m/s].
+10 sigma [m/s]; the actuation delay is held at each level [physics steps]. A knob is set on top
+of the controller's own env's disturbances (the ``dynamic`` family's delay, payload and
+friction stay where the knob is another), and level 0 is that env as it is.
 """
 
 from __future__ import annotations
@@ -24,9 +26,11 @@ LEVELS = {
     "payload_kg": (0.0, 0.5, 1.0, 2.0),
     "joint_friction_nm": (0.0, 0.5, 1.0, 2.0),
     "sensor_noise_m": (0.0, 0.002, 0.005, 0.01),
+    "actuation_delay_steps": (0.0, 4.0, 8.0, 12.0),
 }
 UNITS = {"push_impulse_n_s": "push impulse (N s)", "payload_kg": "payload (kg)",
-         "joint_friction_nm": "joint friction (N m)", "sensor_noise_m": "position noise σ (m)"}
+         "joint_friction_nm": "joint friction (N m)", "sensor_noise_m": "position noise σ (m)",
+         "actuation_delay_steps": "actuation delay (physics steps)"}
 ROW_FIELDS = ("controller", "safety_filter", "disturbance", "level", "episodes",
               "final_error_m", "final_error_ci95", "success_rate", "reach_time_s", "peak_force_n",
               "unstable_rate", "filter_active_fraction")
@@ -35,6 +39,8 @@ ROW_FIELDS = ("controller", "safety_filter", "disturbance", "level", "episodes",
 def disturbance_config(name: str, level: float) -> dict:
     if name == "sensor_noise_m":
         return {"position_noise_m": level, "velocity_noise_m_s": 10.0 * level}
+    if name == "actuation_delay_steps":
+        return {name: (int(level), int(level))}
     return {name: level}
 
 
@@ -45,12 +51,14 @@ def robustness(controllers: list[ResolvedController], episodes: int, seed: int,
     rows = []
     for controller in controllers:
         done: dict[str, dict] = {}
-        base = {k: v for k, v in controller.env.model_dump(mode="json").items()
-                if k not in ("safety_filter", "disturbances")}
+        record = controller.env.model_dump(mode="json")
+        base = {k: v for k, v in record.items() if k not in ("safety_filter", "disturbances")}
+        own = record["disturbances"]
         for safety_filter in filters:
             for name, values in levels.items():
                 for level in values:
-                    disturbances = disturbance_config(name, level) if level > 0 else {}
+                    disturbances = {**own, **(disturbance_config(name, level)
+                                              if level > 0 else {})}
                     env_config = {**base, "safety_filter": safety_filter,
                                   "disturbances": disturbances}
                     key = json.dumps(env_config, sort_keys=True)

@@ -41,10 +41,11 @@ HEATMAP_CONFIGURATION = DEFAULT_CONFIGURATION  # the (alpha, beta) heatmaps, the
 DEFAULT_TASK = ("Approach the randomised target while prioritising safety: avoid pressing hard "
                 "on the obstacle of varying stiffness right next to it.")
 # "From text to behaviour": one scene (the paper's: a compliant obstacle beside the target),
-# one text per priority, each refined on TEXT_CONFIGURATION with the study's seeds
+# one text per priority, each refined on TEXT_CONFIGURATION with the study's seeds; the
+# safety text is the paper's own task, so its refinements are the study's own `ours` on E
+# (trained once: a second safety text read to the same Guidance and trained it again)
 TEXTS = {
-    "safety": "A person's hand rests right beside the target: never press on it, even if the "
-              "reach takes longer.",
+    "safety": DEFAULT_TASK,
     "compliance": "Keep the arm soft and compliant: low stiffness, no rigid or jerky motion "
                   "near the target.",
     "efficiency": "Reach the target as fast as possible; bumping the foam block next to it is "

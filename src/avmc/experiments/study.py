@@ -291,6 +291,9 @@ class ScheduleJob(Job):
     episodes_per_trial: int
     episodes: int  # held-out
     env: EnvJSON = field(default_factory=dict)
+    # the constant law of the paper's task in the study's own env *is* the shipped best-fixed
+    # (`avmc tune-baseline`, the same objective and more trials): its digest, and no search
+    gains_digest: str | None = None
 
     @property
     def id(self) -> str:
@@ -314,14 +317,32 @@ class ScheduleJob(Job):
         if self.law != "constant":
             constant = read_result(root, ScheduleJob.of_id(self.needs[0]))
             start = np.array([c[0] for c in constant.coefficients])
-        law, record = tune_gain_law(self.law, settings, self.trials, EVAL_SEED + 1,
-                                    self.episodes_per_trial, start=start)
+        if self.gains_digest is not None and self.law == "constant":
+            law, record = shipped_constant_law(settings)
+        else:
+            law, record = tune_gain_law(self.law, settings, self.trials, EVAL_SEED + 1,
+                                        self.episodes_per_trial, start=start)
         result = evaluate(law, law_env(self.law, settings), self.episodes, EVAL_SEED)
         result.save(folder)
         return ScheduleResult(summary=result.summary.to_dict(),
                               episodes={k: result.values(k) for k in EPISODE_KEYS},
                               law=self.law, coefficients=record["coefficients"],
                               train_mean_return=record["train_mean_return"])
+
+
+def shipped_constant_law(settings: EnvConfig):
+    """The constant gain law at the shipped best-fixed action of ``settings``' reading and
+    configuration, and its record (as ``tune_gain_law`` writes one, without a search)."""
+    from avmc.envs.reach import ReachEnv
+    from avmc.evaluation.fixed_gains import fixed_gain_action, load_fixed_gains
+    from avmc.experiments.schedules import GainLaw, law_env
+
+    env = ReachEnv(config=law_env("constant", settings))
+    shipped = load_fixed_gains(None, settings.configuration, settings.reading)
+    action = fixed_gain_action(shipped, env.gain_box, "shipped best-fixed")
+    law = GainLaw("constant", env.layout, np.asarray(action, dtype=float)[:, None])
+    return law, {"train_mean_return": float(shipped["train_mean_return"]),
+                 "shipped": shipped.get("command"), **law.record()}
 
 
 @dataclass(frozen=True)
@@ -467,9 +488,16 @@ class Study:
                         stage_start=stage_start,
                         start_search=self.optimum("task", configuration).id if refined else None)
 
+    def _is_task(self, text: str) -> bool:
+        """Whether one of TEXTS is the study's own task (its jobs are then the study's)."""
+        return text != "task" and TEXTS[text] == self.settings.task
+
     def text_train(self, text: str, seed: int) -> TrainJob:
-        """``ours`` refined on TEXT_CONFIGURATION under one of TEXTS instead of the study's."""
+        """``ours`` refined on TEXT_CONFIGURATION under one of TEXTS instead of the study's
+        (the study's own training where the text is its task)."""
         job = self.train("ours", TEXT_CONFIGURATION, seed)
+        if self._is_task(text):
+            return job
         return replace(job, advisor=self.advisor(TEXTS[text]), text=text,
                        start_search=self.optimum(text).id)
 
@@ -478,6 +506,8 @@ class Study:
         Stage 1 start of its refinements); "task": the study's own task, on ``configuration``
         (by default the configuration of its heatmaps)."""
         s, scale = self.settings, self.scale
+        if self._is_task(text):
+            text, configuration = "task", TEXT_CONFIGURATION
         task, configuration = ((s.task, configuration or HEATMAP_CONFIGURATION) if text == "task"
                                else (TEXTS[text], TEXT_CONFIGURATION))
         return OptimumJob(text, task, configuration, scale.start_trials, scale.start_episodes,
@@ -485,7 +515,10 @@ class Study:
                           self.advisor(task))
 
     def text_evaluation(self, text: str, seed: int) -> EvalJob:
-        """Held-out evaluation of a text's final policy, scored under eq. 9 and its R^LLM."""
+        """Held-out evaluation of a text's final policy, scored under eq. 9 and its R^LLM (the
+        study's own evaluation where the text is its task)."""
+        if self._is_task(text):
+            return self.evaluation("ours", TEXT_CONFIGURATION, seed, STAGES[-1])
         return EvalJob(TEXT_CONFIGURATION, self.scale.eval_episodes, self.settings.env_config,
                        train=self.text_train(text, seed).id, stage=STAGES[-1],
                        shaped_by=self.optimum(text).id)
@@ -508,8 +541,12 @@ class Study:
                       if method == "best-fixed" else None)
             return EvalJob(configuration, self.scale.eval_episodes * len(self.scale.seeds), env,
                            baseline=method, gains_digest=digest)
+        shaped = (self.optimum("task", configuration).id
+                  if method == "ours" and configuration == TEXT_CONFIGURATION
+                  and stage == STAGES[-1] else None)  # also a text's (the task's) evaluation
         return EvalJob(configuration, self.scale.eval_episodes, env,
-                       train=self.train(method, configuration, seed).id, stage=stage)
+                       train=self.train(method, configuration, seed).id, stage=stage,
+                       shaped_by=shaped)
 
     def evaluations(self, method: str, configuration: str, stage: int | None = None
                     ) -> list[EvalJob]:
@@ -553,6 +590,8 @@ class Study:
         # the texts' searches, trainings and the conditioned pair ran at the end with one
         # worker idle
         jobs: list[Job] = [self.conditioned_training(), self.conditioned_evaluation()]
+        # the roots of the task families' chains (constant gains -> shaped optimum -> trainings)
+        jobs += [self.schedule(name, "constant") for name, f in FAMILIES.items() if f.train]
         jobs += self.text_jobs()
         for method, configuration in self.runs:
             for seed in self.scale.seeds:
@@ -565,18 +604,14 @@ class Study:
         jobs += self.videos()
         jobs += self.sweeps()
         jobs += self.schedules()
-        for name, family in FAMILIES.items():
-            if any(METHODS[m][1] for m in family.methods):
-                jobs.append(self.family_optimum(name))
-            for method in family.methods:
-                for seed in self.scale.seeds:
-                    jobs.append(self.family_train(name, method, seed))
-                    jobs.append(self.family_evaluation(name, method, seed))
-            if family.stability:
-                jobs.append(self.family_baseline(name))
-                jobs += self.family_certifications(name)
+        for name in FAMILIES:
+            jobs += [j for j in self.family_jobs(name) if not isinstance(j, ScheduleJob)]
         jobs += self.certifications()
-        return jobs
+        unique: dict[str, Job] = {}
+        for job in jobs:  # a text that is the study's own task names the study's jobs again
+            if unique.setdefault(job.id, job) != job:
+                raise RuntimeError(f"two different jobs are called {job.id}")
+        return list(unique.values())
 
     def conditioned_training(self):
         """One policy for every text (``avmc train --conditioned``) on TEXT_CONFIGURATION."""
@@ -599,13 +634,35 @@ class Study:
                                   scale.conditioned_optimum_trials, scale.start_episodes,
                                   scale.simplex_resolution)
 
+    def family_jobs(self, name: str) -> list[Job]:
+        """Every job of one task family: its gain laws, the shaped optimum its refined methods
+        start at, its trainings and evaluations, and (where it reports stability) the paper's
+        best-fixed in it and the certificate checks (``avmc reproduce --family NAME``)."""
+        family = FAMILIES[name]
+        jobs: list[Job] = [j for j in self.schedules() if j.family == name]
+        if any(METHODS[m][1] for m in family.methods):
+            jobs.append(self.family_optimum(name))
+        for method in family.methods:
+            for seed in self.scale.seeds:
+                jobs.append(self.family_train(name, method, seed))
+                jobs.append(self.family_evaluation(name, method, seed))
+        if family.stability:
+            jobs.append(self.family_baseline(name))
+            jobs += self.family_certifications(name)
+        return jobs
+
     def schedules(self) -> list[ScheduleJob]:
-        """Every gain law of every family, tuned and evaluated (the headroom table)."""
-        scale = self.scale
+        """Every gain law of every family, tuned and evaluated (the headroom table); the
+        paper family's constant law is the shipped best-fixed where the study's env is the
+        one it was tuned in (a reading and nothing else)."""
+        scale, s = self.scale, self.settings
+        shipped = not s.env
         return [ScheduleJob(name, law, family.configuration, scale.schedule_trials,
                             scale.schedule_episodes_per_trial,
                             scale.eval_episodes * len(scale.seeds),
-                            {**self.settings.env_config, **family.env})
+                            {**s.env_config, **family.env},
+                            shipped_best_fixed_digest(s.reading, family.configuration)
+                            if shipped and name == "paper" and law == "constant" else None)
                 for name, family in FAMILIES.items() for law in family.laws]
 
     def schedule(self, family: str, law: str) -> ScheduleJob:

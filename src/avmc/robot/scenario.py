@@ -31,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
 from avmc.errors import InputError
 from avmc.robot import panda
@@ -66,14 +67,24 @@ class ObstacleEntry:
     def at(self, time_s: float, rest_m: np.ndarray, center_out: np.ndarray,
            velocity_out: np.ndarray) -> None:
         """The centre [m] and velocity [m/s] at ``time_s``, written into the outputs."""
-        start = np.asarray(self.start_m)
-        path = rest_m - start
-        length = float(np.linalg.norm(path))
-        travelled = min(max(time_s - self.start_s, 0.0) * self.speed_m_s, length)
-        moving = self.start_s <= time_s and travelled < length and length > 0.0
-        direction = path / length if length > 0.0 else path
-        center_out[:] = start + travelled * direction
-        velocity_out[:] = self.speed_m_s * direction if moving else 0.0
+        entry_state(time_s, np.asarray(self.start_m, dtype=float), np.asarray(rest_m, float),
+                    self.speed_m_s, self.start_s, center_out, velocity_out)
+
+
+@njit(cache=True)
+def entry_state(time_s, start, rest, speed, start_s, center_out, velocity_out):
+    """An entering obstacle's centre and velocity at ``time_s`` (ObstacleEntry): on the
+    straight line from ``start`` to ``rest`` at ``speed`` from ``start_s`` on, then at rest."""
+    length = 0.0
+    for c in range(3):
+        length += (rest[c] - start[c]) ** 2
+    length = np.sqrt(length)
+    travelled = min(max(time_s - start_s, 0.0) * speed, length)
+    moving = start_s <= time_s and travelled < length and length > 0.0
+    for c in range(3):
+        direction = (rest[c] - start[c]) / length if length > 0.0 else 0.0
+        center_out[c] = start[c] + travelled * direction
+        velocity_out[c] = speed * direction if moving else 0.0
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from avmc.robot import native, panda
 from avmc.robot.contact import ContactGeoms, ObstacleSet, apply_obstacle_forces, obstacle_reaction
 from avmc.robot.kinematics import DataViews
 from avmc.robot.native import mj_step1, mj_step2
-from avmc.robot.scenario import Scenario
+from avmc.robot.scenario import Scenario, entry_state
 
 __all__ = ["ARM_CONTACT_GEOMS", "default_camera", "max_abs", "Scene", "scene_xml", "StepResult",
            "STIFFNESS_COLOUR_RANGE_N_PER_M", "stiffness_rgba", "UNSTABLE_SPEED_RAD_S"]
@@ -76,6 +76,17 @@ def _native_step(
     mj_step2(model_address, data_address)
     mj_step1(model_address, data_address)
     return force, stable_state(warning_counts, qvel)
+
+
+@njit(cache=True)
+def _move_entering(time_s, starts, rests, speeds, start_s, centers, velocities, mocap_pos,
+                   mocap_ids):  # pragma: no cover - numba
+    """Every entering obstacle's centre and velocity at ``time_s``, its mocap body with it."""
+    for k in range(starts.shape[0]):
+        entry_state(time_s, starts[k], rests[k], speeds[k], start_s[k], centers[k],
+                    velocities[k])
+        for c in range(3):
+            mocap_pos[mocap_ids[k], c] = centers[k, c]
 
 
 def default_camera() -> mujoco.MjvCamera:
@@ -212,6 +223,13 @@ class Scene:
         self.obstacles = ObstacleSet.from_spheres(scenario.obstacles)
         self._entries = scenario.obstacle_entries
         self._rest_centers_m = self.obstacles.center_m.copy()
+        entries = scenario.obstacle_entries
+        self._entry_args = (
+            np.array([e.start_m for e in entries], dtype=float).reshape(-1, 3),
+            self._rest_centers_m, np.array([e.speed_m_s for e in entries], dtype=float),
+            np.array([e.start_s for e in entries], dtype=float), self.obstacles.center_m,
+            self.obstacles.velocity_m_s, data.mocap_pos,
+            np.array(self._obstacle_mocap[:len(entries)], dtype=np.int64))
         self.obstacle_force_n = np.zeros((len(scenario.obstacles), 3))  # F_k of the last step
         self.obstacle_energy_j = np.zeros(len(scenario.obstacles))  # their springs' energy
         self.geom_force_n[:] = 0.0
@@ -228,10 +246,8 @@ class Scene:
     def move_obstacles(self, time_s: float) -> None:
         """Put entering obstacles where they are at ``time_s`` into the episode, with their
         velocity (the contact's damping is relative to it); the mocap bodies follow."""
-        for k, entry in enumerate(self._entries):
-            entry.at(time_s, self._rest_centers_m[k], self.obstacles.center_m[k],
-                     self.obstacles.velocity_m_s[k])
-            self.data.mocap_pos[self._obstacle_mocap[k]] = self.obstacles.center_m[k]
+        if self._entries:
+            _move_entering(time_s, *self._entry_args)
 
     def set_target(self, target_m: np.ndarray) -> None:
         """Move the target (its marker too) within an episode."""
