@@ -176,6 +176,13 @@ def test_commands_take_the_family(tmp_path):
     from avmc.experiments.controllers import resolve_controller
     from avmc.experiments.robustness import robustness
 
+    assert main(["schedule", "--nodes", "E", "--family", "dynamic", "--law", "constant",
+                 "--trials", "2", "--episodes-per-trial", "1", "--episodes", "1",
+                 "--out", str(tmp_path / "laws")]) == 0
+    row = json.loads((tmp_path / "laws" / "headroom.json").read_text())[0]
+    assert row["env"]["motion"]["target_jump_s"] == [1.0, 1.5]
+    assert main(["tune-baseline", "--nodes", "E", "--family", "dynamic", "--trials", "2",
+                 "--episodes-per-trial", "1", "--out", str(tmp_path / "tuned")]) == 0
     assert main(["eval", "--controller", "best-fixed", "--nodes", "E", "--family", "dynamic",
                  "--episodes", "2", "--out", str(tmp_path / "eval")]) == 0
     record = json.loads((tmp_path / "eval" / "metrics.json").read_text())

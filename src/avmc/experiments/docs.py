@@ -104,8 +104,9 @@ STUDY_SECTIONS = {"readings": "Readings of the paper", "headroom": "Adaptation h
 
 def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
     """Replace the marked sections ``<scale> claims`` and, where the page has them,
-    ``<scale> readings|headroom|certificate|text|conditioned`` of ``path`` with those of each
-    finished study (scale name -> study folder)."""
+    ``<scale> readings|headroom|dynamic|certificate|text|conditioned`` of ``path`` with those
+    of each finished study (scale name -> study folder); a study of one family's jobs
+    (``--only-family``) replaces only that family's section."""
     path = Path(path)
     text = path.read_text()
     for scale, folder in studies.items():
@@ -115,12 +116,16 @@ def update_study_doc(path: Path, studies: dict[str, Path]) -> Path:
         body = report.read_text()
         study = read_json(Path(folder) / "study.json", "study record")
         wall = study.get("wall_time_total_s", study["manifest"]["wall_time_s"]) / 60
-        claims = _report_section(body, "Claims")
-        text = replace_section(text, f"{scale} claims",
-                               [f"`avmc reproduce --scale {scale}`, reading "
-                                f"`{study['settings']['reading']}`, {wall:.1f} min wall on this "
-                                "machine (the study's own timing).", "", *claims])
+        family = study.get("only_family")  # a study of one family's jobs: its sections only
+        if family is None:
+            claims = _report_section(body, "Claims")
+            text = replace_section(text, f"{scale} claims",
+                                   [f"`avmc reproduce --scale {scale}`, reading "
+                                    f"`{study['settings']['reading']}`, {wall:.1f} min wall on "
+                                    "this machine (the study's own timing).", "", *claims])
         for name, heading in STUDY_SECTIONS.items():
+            if family is not None and name != family:  # the rest is the whole study's
+                continue
             if f"<!-- avmc:begin {scale} {name} -->" in text:
                 # links into the study folder do not resolve from the docs: left out
                 lines = [line for line in _report_section(body, heading)
