@@ -63,7 +63,8 @@ def _reproduce_locked(out: Path, study: Study, executor: str, workers: int,
             "wall_time_total_s": earlier_s + wall, "only_family": only_family})
         report = (write_report(out, study, summary, wall, earlier_s + wall)
                   if only_family is None else
-                  write_family_report(out, study, summary, wall, only_family))
+                  write_family_report(out, study, summary, wall, only_family,
+                                      earlier_s + wall))
     log(f"{len(summary.done)} jobs run, {len(summary.skipped)} skipped, "
         f"{len(summary.failed)} failed in {wall / 60:.1f} min -> {report}")
     return report

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avmc.evaluation.stats import Summary
+from avmc.evaluation.stats import Summary, welch
 from avmc.experiments.claims import fmt
 from avmc.experiments.results import Results, pooled
 from avmc.experiments.spec import FAMILIES, FAMILY_METHODS, EvalResult
@@ -107,11 +107,18 @@ def _lyapunov_verdict(rows: list[StabilityRow]) -> str:
     within = float(np.nanmean(lyap_return)) >= band.mean - band.ci95
     held = unstable == 0 and all(v == len(seeds) for v in lower.values()) and within
     where = "within PPO's 95 % interval or above" if within else "below PPO's 95 % interval"
+    pooled_tests = []
+    for key, what in (("overshoot_m", "overshoot"), ("oscillation_count", "oscillations")):
+        a, b = (np.concatenate([rows[s].result.values(key) for s in seeds]) for rows in (lyap, ppo))
+        pooled_tests.append(f"{what} {np.nanmean(a):.3g} vs {np.nanmean(b):.3g} "
+                            f"(Welch p = {welch(a, b)[1]:.3g})")
+    rings = [np.mean([row.rings for row in (rows[s] for s in seeds)]) for rows in (lyap, ppo)]
     return (f"Lyapunov PPO against PPO, seed by seed: unstable in {unstable:.1%} of its "
             f"episodes; lower mean overshoot on {lower['overshoot_m']} of {len(seeds)} seeds, "
             f"lower mean oscillation count on {lower['oscillation_count']} of {len(seeds)}; "
             f"return {fmt(lyap_return, '', 2)} against PPO's {fmt(ppo_return, '', 2)} "
-            f"({where}): the goal {'holds' if held else 'does not hold'}")
+            f"({where}): the goal {'holds' if held else 'does not hold'}. Pooled: "
+            f"{'; '.join(pooled_tests)}; rings on {rings[0]:.0%} of episodes vs {rings[1]:.0%}")
 
 
 def _complementary(rows: list[StabilityRow]) -> list[str]:
