@@ -318,7 +318,8 @@ def write_family_report(root: Path, study: Study, summary: RunSummary, wall_s: f
     r = Results(root, study)
     lines = [f"# avmc study — scale `{study.scale.name}`, the `{family}` family only", "",
              f"`avmc reproduce --scale {study.scale.name} --only-family {family}`: "
-             f"{(total_wall_s or wall_s) / 60:.1f} min wall; seeds {', '.join(map(str, study.scale.seeds))}, "
+             f"{(total_wall_s or wall_s) / 60:.1f} min wall; seeds "
+             f"{', '.join(map(str, study.scale.seeds))}, "
              f"{study.scale.steps} steps a training, {study.scale.eval_episodes} held-out "
              "episodes a seed. The rest of the study is not run here.", ""]
     lines += headroom_section(r, only=family)
