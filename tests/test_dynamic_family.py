@@ -141,7 +141,7 @@ def test_metrics_count_overshoot_and_oscillations_per_target():
 
 
 def test_snapshot_continues_after_the_jump_with_the_delay_line():
-    env = ReachEnv(config=dynamic("4-6-E"))
+    env = ReachEnv(config=dynamic("4-6-E", obstacle_observation=True))
     env.reset(seed=5)
     action = np.full(env.action_space.shape, 0.2, dtype=np.float32)
     jump_step = round(env.scenario.target_jump_s / env.scene.timestep_s)
@@ -150,6 +150,7 @@ def test_snapshot_continues_after_the_jump_with_the_delay_line():
     copy = ReachEnv(config=env.config)
     copy.reset(seed=0)
     copy.restore(env.snapshot())
+    assert np.array_equal(copy.scene.obstacles.center_m, env.scene.obstacles.center_m)
     for _ in range(30):
         a = env.step(action)
         b = copy.step(action)

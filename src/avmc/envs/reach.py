@@ -266,8 +266,7 @@ class ReachEnv(gym.Env):
         self.references_m = self.node_references.at_reset(self.scene.model, self.scene.data,
                                                           self.scene.target_m)
         self._steps = 0
-        self._jump_step = (max(1, round(scenario.target_jump_s / self.scene.timestep_s))
-                           if scenario.second_target_m is not None else -1)
+        self._jump_step = self._jump_step_of(scenario)
         self._delay_line = np.zeros((scenario.delay_steps, self.scene.model.nv))
         self._delay_head = 0
         self.last_gains = None
@@ -419,10 +418,11 @@ class ReachEnv(gym.Env):
         self.scene.restore_integration_state(snapshot["physics"])
         self.references_m = snapshot["references_m"].copy()
         self._steps = snapshot["steps"]
-        self._jump_step = (max(1, round(self.scenario.target_jump_s / self.scene.timestep_s))
-                           if self.scenario.second_target_m is not None else -1)
+        self._jump_step = self._jump_step_of(self.scenario)
         if 0 < self._jump_step <= self._steps:
             self.scene.set_target(np.asarray(self.scenario.second_target_m))
+        # where the last step left the entering obstacles (moved before each step)
+        self.scene.move_obstacles(max(self._steps - 1, 0) * self._timestep_s)
         line, self._delay_head = snapshot.get(
             "delay", (np.zeros((0, self.scene.model.nv)), 0))
         self._delay_line = line.copy()
@@ -584,6 +584,12 @@ class ReachEnv(gym.Env):
             costs = np.ones(self.config.n_obstacles)
             costs[: self.scene.obstacles.cost_scale.size] = self.scene.obstacles.cost_scale
             obs[layout.obstacle_costs] = 0.5 * np.log10(costs)
+
+    def _jump_step_of(self, scenario: Scenario) -> int:
+        """The physics step after which ``scenario``'s target jumps (-1: it does not)."""
+        if scenario.second_target_m is None:
+            return -1
+        return max(1, round(scenario.target_jump_s / self._timestep_s))
 
     def _delayed(self, task_torque_nm: np.ndarray) -> np.ndarray:
         """The torque computed ``delay_steps`` steps ago (zero before that); this step's joins

@@ -72,7 +72,7 @@ class ObstacleEntry:
 
 
 @njit(cache=True)
-def entry_state(time_s, start, rest, speed, start_s, center_out, velocity_out):
+def entry_state(time_s, start, rest, speed, start_s, center_out, velocity_out):  # pragma: no cover
     """An entering obstacle's centre and velocity at ``time_s`` (ObstacleEntry): on the
     straight line from ``start`` to ``rest`` at ``speed`` from ``start_s`` on, then at rest."""
     length = 0.0
