@@ -211,3 +211,4 @@ def test_commands_take_the_family(tmp_path):
     assert all(d.actuation_delay_steps == (0, 12) and d.payload_range_kg == (0.0, 2.0)
                for d in seen[:2])
     assert seen[-1].actuation_delay_steps == (4, 4) and seen[-1].joint_friction_nm == 0.2
+

@@ -168,6 +168,7 @@ def test_smoke_study_interrupted_resumed_and_rerun(tmp_path):
     assert all(f" {name}" in readings for name in READINGS)  # a column per reading
     assert re.search(rf"\d+ run now, {len(finished)} already finished, 0 failed", report)
     assert "episode.mp4" in report and "### Seed level" in report
+    assert "jobs run by a local pool of 2" in report  # who ran the jobs (Clients IV item 12)
     # rerunning finishes at once: every job is skipped
     assert main(["reproduce", "--scale", "smoke", "--out", str(out)]) == 0
     assert "0 run now" in (out / "REPORT.md").read_text()

@@ -15,9 +15,10 @@ The public API, bottom layer first (docs/design.md has the data flow):
 Bad user input raises :class:`InputError` (a ``ValueError``).
 """
 
-from importlib import import_module
+from importlib import import_module as _import_module
 
-from gymnasium.envs.registration import register, registry
+from gymnasium.envs.registration import register as _register
+from gymnasium.envs.registration import registry as _registry
 
 from avmc import _headless  # noqa: F401 - before MuJoCo is imported
 from avmc.control.configuration import NodeConfiguration
@@ -60,7 +61,7 @@ __all__ = [
 def __getattr__(name: str):
     if name in _LAZY:
         try:
-            module = import_module(_LAZY[name])
+            module = _import_module(_LAZY[name])
         except ImportError as err:  # an install without the extra: say which one
             from avmc.errors import missing_extra
 
@@ -74,12 +75,15 @@ def __getattr__(name: str):
 
 
 def __dir__() -> list[str]:
-    return sorted({*globals(), *_LAZY})
+    """The public names (``__all__``), the subpackages already imported and the dunders."""
+    modules = {n for n, v in globals().items() if type(v).__name__ == "module"
+               and not n.startswith("_")}
+    return sorted({*__all__, *modules, *(n for n in globals() if n.startswith("__"))})
 
 
-if ENV_ID not in registry:
+if ENV_ID not in _registry:
     # No max_episode_steps: the env truncates its own episodes where its settings say
     # (ReachEnv.max_episode_steps: episode_steps / control_every env steps), which a fixed
     # TimeLimit would contradict for any other episode_steps or control_every. The env itself
     # refuses step() before reset(), so the order-enforcing wrapper is redundant.
-    register(id=ENV_ID, entry_point="avmc.envs.reach:ReachEnv", order_enforce=False)
+    _register(id=ENV_ID, entry_point="avmc.envs.reach:ReachEnv", order_enforce=False)

@@ -47,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     training.add_commands(sub, Parser)
     advice.add_commands(sub)
     study.add_commands(sub, Parser)
+    for action in sub._choices_actions:  # `avmc COMMAND --help` opens with its line
+        command = sub.choices[action.dest]
+        if not command.description:
+            command.description = action.help[:1].upper() + action.help[1:] + "."
     return parser
 
 
@@ -58,6 +62,10 @@ def _fail(message: str, status: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv:  # bare `avmc`: the commands there are, as `avmc --help` lists them
+        build_parser().print_help(sys.stderr)
+        return 2
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)

@@ -141,6 +141,31 @@ CROSS_TIME_S = 0.02
 
 
 
+def _settings_of(render_mode, config: EnvConfig | None, settings: dict[str, Any]
+                 ) -> tuple[str | None, EnvConfig]:
+    """ReachEnv's arguments as (render mode, EnvConfig) (its docstring says what it takes)."""
+    if isinstance(render_mode, EnvConfig):  # ReachEnv(EnvConfig(...))
+        if config is not None:
+            raise TypeError("pass one EnvConfig, not two")
+        render_mode, config = None, render_mode
+    if "nodes" in settings:
+        if "configuration" in settings:
+            raise InputError("give the node configuration once: configuration= or nodes=")
+        settings = dict(settings)
+        settings["configuration"] = settings.pop("nodes")
+    if config is not None and settings:
+        raise TypeError("pass an EnvConfig or settings by name, not both")
+    try:
+        if config is None and ("family" in settings or "reading" in settings):
+            settings = dict(settings)
+            config = EnvChoice(family=settings.pop("family", None),
+                               reading=settings.pop("reading", None), settings=settings,
+                               configuration=settings.pop("configuration", None)).apply()
+        return render_mode, (config if config is not None else EnvConfig(**settings))
+    except ValidationError as err:
+        raise InputError(validation_message(err, "env settings")) from None
+
+
 # the processes that made a MuJoCo renderer: an EGL context does not survive fork, and a forked
 # child's first renderer then hangs for good (Gymnasium's async vector env forks by default)
 _RENDERING_PIDS: set[int] = set()
@@ -170,20 +195,11 @@ class ReachEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, config: EnvConfig | None = None,
                  **settings: Any) -> None:
-        """An env with ``config``, or with the settings given by name (``gymnasium.make``):
-        any EnvConfig field, and the command line's ``family`` and ``reading`` (applied first,
-        the other settings over them, as envs/config.py's EnvChoice does)."""
-        if config is not None and settings:
-            raise TypeError("pass an EnvConfig or settings by name, not both")
-        try:
-            if config is None and ("family" in settings or "reading" in settings):
-                settings = dict(settings)
-                config = EnvChoice(family=settings.pop("family", None),
-                                   reading=settings.pop("reading", None), settings=settings,
-                                   configuration=settings.pop("configuration", None)).apply()
-            self.config = config if config is not None else EnvConfig(**settings)
-        except ValidationError as err:
-            raise InputError(validation_message(err, "env settings")) from None
+        """An env with ``config`` (also as the first argument), or with the settings given by
+        name (``gymnasium.make``): any EnvConfig field, the command line's ``family`` and
+        ``reading`` (applied first, the other settings over them, as envs/config.py's
+        EnvChoice does), and ``nodes`` for ``configuration`` (the command line's word)."""
+        render_mode, self.config = _settings_of(render_mode, config, settings)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}; allowed: rgb_array")
         self.render_mode = render_mode

@@ -149,7 +149,8 @@ def seed_level_rows(r: Results) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- the report
-def setup_section(study: Study, wall_s: float, total_wall_s: float | None) -> list[str]:
+def setup_section(study: Study, wall_s: float, total_wall_s: float | None,
+                  executor: str = "local") -> list[str]:
     """What the study ran with: scale, evaluation, scenarios, gains, reading, machine."""
     scale, env = study.scale, EnvConfig(**study.settings.env_config)
     (kp_low, kp_high), (kd_low, kd_high) = env.stiffness_range_n_per_m, env.damping_range_n_s_per_m
@@ -175,7 +176,8 @@ def setup_section(study: Study, wall_s: float, total_wall_s: float | None) -> li
             f"{list(scale.heatmap_grid)}, {scale.heatmap_episodes} episodes per cell"
             + ("; also retrained per cell." if scale.retrain_heatmap else "."),
             f"* Machine: {platform.machine()}, {platform.system()}, Python "
-            f"{platform.python_version()}; wall time {wall_s / 60:.1f} min"
+            f"{platform.python_version()}; jobs run by {executor}; wall time "
+            f"{wall_s / 60:.1f} min"
             + (f" ({total_wall_s / 60:.1f} min with the earlier invocations)."
                if total_wall_s is not None and total_wall_s > wall_s + 1.0 else "."), ""]
 
@@ -279,7 +281,7 @@ def jobs_section(root: Path, summary: RunSummary) -> list[str]:
 
 
 def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
-                 total_wall_s: float | None = None) -> Path:
+                 total_wall_s: float | None = None, executor: str = "local") -> Path:
     """REPORT.md, claims.json and the figures of the study in ``root``."""
     root = Path(root)
     r = Results(root, study)
@@ -292,7 +294,7 @@ def write_report(root: Path, study: Study, summary: RunSummary, wall_s: float,
         lines += [f"**Incomplete: {len(summary.failed)} jobs failed and {len(summary.blocked)} "
                   f"were blocked by them (see Jobs); the claims below lack their results.**",
                   ""]
-    lines += setup_section(study, wall_s, total_wall_s)
+    lines += setup_section(study, wall_s, total_wall_s, executor)
     lines += claims_section(r, rows)
     lines += [""] + readings_section(study, sweeps, trained_mechanism(r, heat))
     lines += [""] + headroom_section(r)

@@ -61,7 +61,9 @@ def _reproduce_locked(out: Path, study: Study, executor: str, workers: int,
             "scale": study.scale.__dict__, "settings": study.settings.__dict__,
             "executor": executor, "jobs": summary.__dict__, "manifest": manifest(None, wall),
             "wall_time_total_s": earlier_s + wall, "only_family": only_family})
-        report = (write_report(out, study, summary, wall, earlier_s + wall)
+        where = ("a local pool of " + str(workers) if executor == "local"
+                 else "Ray" + (f" at {ray_address}" if ray_address else " (started here)"))
+        report = (write_report(out, study, summary, wall, earlier_s + wall, where)
                   if only_family is None else
                   write_family_report(out, study, summary, wall, only_family,
                                       earlier_s + wall))
