@@ -45,3 +45,62 @@ def test_dir_avmc_lists_the_api_not_its_imports():
     names = set(dir(avmc))
     assert {"ReachEnv", "EnvConfig", "LyapunovPPO", "ENV_ID"} <= names
     assert not {"import_module", "register", "registry"} & names
+
+
+def test_robustness_takes_the_nodes_of_a_trained_run_in_any_order(tmp_path):
+    """Clients IV item 4: `--controller hand-tuned RUN_ON_E` as `RUN_ON_E hand-tuned`."""
+    import csv
+
+    import yaml
+
+    from avmc.cli import main
+
+    tiny = {"n_envs": 4, "rollout_steps": 512, "batch_size": 128, "n_epochs": 1,
+            "env": {"configuration": "E", "episode_steps": 60}, "eval_every": 10**9,
+            "eval_episodes": 1, "checkpoint_every": 1024}
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump(tiny))
+    assert main(["train", "--config-file", str(config), "--steps", "512",
+                 "--out", str(tmp_path / "run")]) == 0
+    out = tmp_path / "robust"
+    assert main(["robustness", "--controller", "hand-tuned", str(tmp_path / "run"),
+                 "--episodes", "1", "--filters", "none", "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "robustness.csv").open()))
+    assert rows[0]["controller"] == "hand-tuned"  # in the order given
+    assert len({r["controller"] for r in rows}) == 2
+
+
+@pytest.mark.slow(weight=20)
+def test_a_run_stopped_by_ctrl_c_says_interrupted_and_resumes(tmp_path):
+    """Clients IV item 7: status.json says "interrupted" after SIGINT, not "running"."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    tiny = {"n_envs": 2, "rollout_steps": 256, "batch_size": 64, "n_epochs": 1,
+            "env": {"configuration": "E", "episode_steps": 60}, "eval_every": 10**9,
+            "eval_episodes": 1, "checkpoint_every": 256}
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump(tiny))
+    run = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "avmc.cli", "train", "--config-file",
+                                str(config), "--steps", "100000", "--out", str(run)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               start_new_session=True)
+    status = run / "seed-0" / "status.json"
+    deadline = time.time() + 120
+    while not (status.exists() and json.loads(status.read_text())["checkpoint"] >= 512):
+        assert time.time() < deadline and process.poll() is None
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGINT)
+    output = process.communicate(timeout=60)[0]
+    assert process.returncode == 130, output
+    assert "avmc train --resume" in output
+    record = json.loads(status.read_text())
+    assert record["state"] == "interrupted" and record["num_timesteps"] >= 512
+    assert json.loads((run / "seed-0" / "manifest.json").read_text())["state"] == "interrupted"

@@ -135,6 +135,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
 
 def cmd_robustness(args: argparse.Namespace) -> int:
     from avmc.evaluation.records import write_text
+    from avmc.experiments.controllers import is_trained
     from avmc.experiments.plots import plot_robustness
     from avmc.experiments.robustness import markdown_table, robustness, write_rows
 
@@ -143,11 +144,14 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     if not filters or not set(filters) <= {"none", "tank"}:
         raise UsageError(f"--filters must list none and/or tank, got {' '.join(args.filters)!r}")
     with locked_out_dir(args.out) as out:
-        controllers = []
-        for name in items(args.controller) or ["hand-tuned", "best-fixed"]:
-            chosen = controller(name, args)
-            args.nodes = args.nodes or chosen.env.configuration  # the others on the same nodes
-            controllers.append(chosen)
+        names = items(args.controller) or ["hand-tuned", "best-fixed"]
+        # the nodes: --nodes, else those of the first trained run given, whatever the order
+        # (the baselines then run on them too)
+        resolved = {}
+        for name in sorted(names, key=lambda n: not is_trained(n)):
+            resolved[name] = chosen = controller(name, args)
+            args.nodes = args.nodes or chosen.env.configuration
+        controllers = [resolved[name] for name in names]
         start = time.perf_counter()
         rows = robustness(controllers, args.episodes, args.seed, filters)
         csv_path = write_rows(rows, out)

@@ -105,6 +105,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         summary = run_jobs(jobs, root, "local" if args.jobs > 1 else "inline", args.jobs,
                            log=lambda *_: None, skip_finished=False)
     except StudyInterrupted as err:  # the runs keep their checkpoints
+        from avmc.rl.train import mark_interrupted
+
+        for folder in folders:  # a worker stopped from outside could not say so itself
+            mark_interrupted(folder)
         raise KeyboardInterrupt(f"{err}".replace("rerun the same command to resume",
                                                  f"continue with: avmc train --resume {root}")
                                 ) from None

@@ -4,7 +4,8 @@ A run folder holds::
 
     config.json        the resolved TrainConfig
     manifest.json      command, versions, git commit, seed, timings (updated at checkpoints)
-    status.json        {"state": "running" | "finished", "num_timesteps", "checkpoint", ...}
+    status.json        {"state": "running" | "interrupted" | "finished", "num_timesteps",
+                       "checkpoint", ...}
     curve.csv          one row per finished training episode
     updates.csv        one row per PPO update: the gains, alpha and beta the policy chose, its
                        std, the advantage scale, explained variance, KL (``ActionLog``)
@@ -74,8 +75,8 @@ from avmc.rl.normalization import LeanVecNormalize
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE, conditioned_policy
 
-__all__ = ["build_model", "load_run_config", "make_vec_env", "plan_run", "read_status",
-           "train_run", "write_policy_arrays"]
+__all__ = ["build_model", "load_run_config", "make_vec_env", "mark_interrupted", "plan_run",
+           "read_status", "train_run", "write_policy_arrays"]
 
 EVAL_FIELDS = ("timesteps", "return", "final_error_m", "success_rate", "peak_force_n",
                "decrease_rate")
@@ -690,9 +691,13 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         config.seed, run.wall_before_s, resumed_from=checkpoint, state="running",
         warm_start=warm, segments=segments))
     if config.total_steps > 0:  # 0: a conditioned run's distilled start, saved as it is
-        model.learn(total_timesteps=max(config.total_steps - start_steps, 1),
-                    callback=callbacks, reset_num_timesteps=checkpoint is None,
-                    tb_log_name=config.algo)
+        try:
+            model.learn(total_timesteps=max(config.total_steps - start_steps, 1),
+                        callback=callbacks, reset_num_timesteps=checkpoint is None,
+                        tb_log_name=config.algo)
+        except KeyboardInterrupt:  # Ctrl-C: say so where a reader looks (resume as before)
+            mark_interrupted(run_dir)
+            raise
     write_atomically(run_dir / MODEL_FILE, model.save)
     vec_normalize = model.get_vec_normalize_env()
     if vec_normalize is not None:
@@ -707,6 +712,17 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         steps_per_s=(steps - start_steps) / max(time.perf_counter() - run.start, 1e-9)))
     run.venv.close()
     return _read_status(run_dir)
+
+
+def mark_interrupted(run_dir: Path) -> None:
+    """status.json and manifest.json of a run stopped while "running" say "interrupted" (its
+    last checkpoint and step count kept: ``--resume`` goes on from there)."""
+    for name in ("status.json", "manifest.json"):
+        path = Path(run_dir) / name
+        if path.exists():
+            record = read_record(path, "run record")
+            if record.get("state") == "running":
+                write_json(path, {**record, "state": "interrupted"})
 
 
 def write_policy_arrays(folder: Path, model: PPO, vec_normalize) -> None:
