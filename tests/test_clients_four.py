@@ -47,13 +47,16 @@ def test_dir_avmc_lists_the_api_not_its_imports():
     assert not {"import_module", "register", "registry"} & names
 
 
-def test_robustness_takes_the_nodes_of_a_trained_run_in_any_order(tmp_path):
-    """Clients IV item 4: `--controller hand-tuned RUN_ON_E` as `RUN_ON_E hand-tuned`."""
+def test_robustness_order_and_one_line_per_run_folder(tmp_path, capsys):
+    """Clients IV item 4: `--controller hand-tuned RUN_ON_E` as `RUN_ON_E hand-tuned`; item 1:
+    `plot curves A B` draws one line per folder, its seeds pooled, never merged by algo."""
     import csv
+    import shutil
 
     import yaml
 
     from avmc.cli import main
+    from avmc.experiments.plots import _curve, run_groups
 
     tiny = {"n_envs": 4, "rollout_steps": 512, "batch_size": 128, "n_epochs": 1,
             "env": {"configuration": "E", "episode_steps": 60}, "eval_every": 10**9,
@@ -62,6 +65,15 @@ def test_robustness_takes_the_nodes_of_a_trained_run_in_any_order(tmp_path):
     config.write_text(yaml.safe_dump(tiny))
     assert main(["train", "--config-file", str(config), "--steps", "512",
                  "--out", str(tmp_path / "run")]) == 0
+    shutil.copytree(tmp_path / "run", tmp_path / "other")  # another experiment, same algo
+    groups = run_groups([tmp_path / "run", tmp_path / "other"], None, "curve.csv", _curve)
+    assert list(groups) == ["run (ppo E)", "other (ppo E)"]
+    assert all(len(curves) == 1 for curves in groups.values())
+    assert main(["plot", "curves", str(tmp_path / "run"), str(tmp_path / "other"), "--label",
+                 "fused", "sb3", "--out", str(tmp_path / "c.png")]) == 0
+    assert main(["plot", "curves", str(tmp_path / "run"), str(tmp_path / "other"), "--label",
+                 "one", "--out", str(tmp_path / "d.png")]) == 2
+    assert "one label per run folder" in capsys.readouterr().err
     out = tmp_path / "robust"
     assert main(["robustness", "--controller", "hand-tuned", str(tmp_path / "run"),
                  "--episodes", "1", "--filters", "none", "--out", str(out)]) == 0

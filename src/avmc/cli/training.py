@@ -220,7 +220,7 @@ def cmd_plot_curves(args: argparse.Namespace) -> int:
 
     require_extras("plot")
     out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
-    path = plot_learning_curves([Path(p) for p in args.runs], out)
+    path = plot_learning_curves([Path(p) for p in args.runs], out, labels=args.label)
     print(f"learning curves -> {path}")
     return 0
 
@@ -231,7 +231,8 @@ def cmd_plot_actions(args: argparse.Namespace) -> int:
 
     require_extras("plot")
     out = prepare_output_file(Path(args.out), (".png", ".pdf", ".svg"), "--out")
-    print(f"actions over training -> {plot_actions([Path(p) for p in args.runs], out)}")
+    figure = plot_actions([Path(p) for p in args.runs], out, labels=args.label)
+    print(f"actions over training -> {figure}")
     return 0
 
 
@@ -286,9 +287,15 @@ def add_commands(sub, parser_class) -> None:
     q = plots.add_parser("curves", help="learning curves, mean and 95 %% CI over seeds")
     q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
     q.add_argument("--out", default="curves.png", help="figure file (.png, .pdf, .svg)")
+    q.add_argument("--label", nargs="+", default=None,
+                   help="one label per run folder (default: the folder, its algorithm and "
+                        "nodes); each folder is one line, its seeds pooled")
     q.set_defaults(func=cmd_plot_curves)
     q = plots.add_parser("actions", help="the gains, alpha, beta and std the policy chose over "
                                          "training (updates.csv)")
     q.add_argument("runs", nargs="+", help="run folders (each with seed-N folders or one run)")
     q.add_argument("--out", default="actions.png", help="figure file (.png, .pdf, .svg)")
+    q.add_argument("--label", nargs="+", default=None,
+                   help="one label per run folder (default: the folder, its algorithm and "
+                        "nodes)")
     q.set_defaults(func=cmd_plot_actions)

@@ -115,17 +115,36 @@ def band(ax, x: np.ndarray, samples: np.ndarray, label: str, **style) -> None:
                     alpha=0.2)
 
 
-def plot_learning_curves(runs: list[Path], out: Path, n_bins: int = 30) -> Path:
-    """Return, final error and peak F_rep against steps; one line per algorithm/configuration."""
+def run_groups(runs: list[Path], labels: list[str] | None, record: str, read
+               ) -> dict[str, list[dict[str, np.ndarray]]]:
+    """One group per run folder given (its seeds pooled), in the order given, labelled by
+    ``labels`` or by the folder with its algorithm and nodes (as TensorBoard and rl-zoo3 plot
+    one line per experiment): two experiments are never merged into one line."""
+    if labels is not None and len(labels) != len(runs):
+        raise InputError(f"--label: give one label per run folder ({len(runs)}), got "
+                         f"{len(labels)}")
     groups: dict[str, list[dict[str, np.ndarray]]] = {}
-    for run in runs:
-        for folder in run_folders(Path(run), "curve.csv"):
-            groups.setdefault(_label(folder), []).append(_curve(folder))
+    for i, run in enumerate(runs):
+        folders = run_folders(Path(run), record)
+        label = (labels[i] if labels is not None
+                 else f"{Path(run).name or run} ({_label(folders[0])})")
+        if label in groups:  # the same name twice: the paths tell them apart
+            label = f"{run} ({_label(folders[0])})"
+        if label in groups:
+            raise InputError(f"{run} is given twice")
+        groups[label] = [read(folder) for folder in folders]
+    return groups
+
+
+def plot_learning_curves(runs: list[Path], out: Path, n_bins: int = 30,
+                         labels: list[str] | None = None) -> Path:
+    """Return, final error and peak F_rep against steps; one line per run folder given."""
+    groups = run_groups(runs, labels, "curve.csv", _curve)
     max_steps = max(c["timesteps"].max() for curves in groups.values() for c in curves)
     edges = np.linspace(0, max_steps, n_bins + 1)
     centres = 0.5 * (edges[1:] + edges[:-1])
     fig, axes = new_figure(1, len(CURVE_PANELS), figsize=(5 * len(CURVE_PANELS), 3.8))
-    for label, curves in sorted(groups.items()):
+    for label, curves in groups.items():
         for ax, (key, _) in zip(axes[0], CURVE_PANELS, strict=True):
             samples = np.array([binned(c["timesteps"], c[key], edges) for c in curves])
             band(ax, centres, samples, f"{label} (n={len(curves)} seeds)")
@@ -149,14 +168,11 @@ def _updates(folder: Path) -> dict[str, np.ndarray]:
     return columns
 
 
-def plot_actions(runs: list[Path], out: Path) -> Path:
+def plot_actions(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
     """What the policy does over training: the mean of every gain, alpha and beta per update
     (mean and 95 % CI over seeds), the policy's std and the value function's explained
-    variance; one line per algorithm/configuration."""
-    groups: dict[str, list[dict[str, np.ndarray]]] = {}
-    for run in runs:
-        for folder in run_folders(Path(run), "updates.csv"):
-            groups.setdefault(_label(folder), []).append(_updates(folder))
+    variance; one line per run folder given."""
+    groups = run_groups(runs, labels, "updates.csv", _updates)
     names = sorted({k[: -len("_mean")] for curves in groups.values() for c in curves
                     for k in c if k.endswith("_mean")},
                    key=lambda n: (n[:2] != "Kp", n[:2] != "Kd", n))
@@ -167,7 +183,7 @@ def plot_actions(runs: list[Path], out: Path) -> Path:
     for index, panel in enumerate(panels):
         ax = axes[index // ncols, index % ncols]
         key = panel if panel in ("policy_std", "train_explained_variance") else f"{panel}_mean"
-        for label, curves in sorted(groups.items()):
+        for label, curves in groups.items():
             usable = [c for c in curves if key in c]
             if not usable:
                 continue
