@@ -135,4 +135,13 @@ def test_sweep_takes_the_env_options_it_does_not_sweep(tmp_path, monkeypatch):
     env = seen[0]
     assert (env.torque_limit, env.safety_filter, env.obstacle_cost_range) == (
         "franka", "tank", EnvConfig(**family_settings("fragile")).obstacle_cost_range)
+    # every output says what it was made with (Clients IV item 6)
+    import json
+
+    record = json.loads((tmp_path / "sweep-literal.json").read_text())
+    assert record["env_config"]["torque_limit"] == "franka" and record["episodes"] == 1
+    assert json.loads((tmp_path / "manifest.json").read_text())["env_config"][
+        "safety_filter"] == "tank"
+    mechanism = (tmp_path / "mechanism.md").read_text()
+    assert "`torque_limit` = franka" in mechanism and "`safety_filter` = tank" in mechanism
     assert main(["sweep", "--nodes", "E", "--out", str(tmp_path)]) == 2  # it sweeps them

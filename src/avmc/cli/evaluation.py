@@ -181,6 +181,8 @@ def cmd_schedule(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from avmc.envs.config import EnvConfig
+    from avmc.evaluation.manifest import manifest
     from avmc.evaluation.records import write_json, write_text
     from avmc.experiments.sweeps import fixed_gain_sweep, sweep_table
 
@@ -193,11 +195,21 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     with locked_out_dir(args.out) as out:                              # and nodes over it
         start = time.perf_counter()
         sweeps = {}
+        # what each file was made with: the env settings under each cell's reading and nodes
+        settings = {"env_config": env.model_dump(mode="json"), "episodes": args.episodes}
         for name in names:
             sweeps[name] = fixed_gain_sweep(name, args.episodes, env)
-            write_json(out / f"sweep-{name}.json", sweeps[name].model_dump())
+            write_json(out / f"sweep-{name}.json", {**sweeps[name].model_dump(), **settings})
             print(f"{name}: swept ({time.perf_counter() - start:.0f} s)")
-        path = write_text(out / "mechanism.md", "\n".join(sweep_table(sweeps)) + "\n")
+        write_json(out / "manifest.json", manifest(None, time.perf_counter() - start,
+                                                   readings=names, **settings))
+        changed = {k: v for k, v in settings["env_config"].items()
+                   if v != EnvConfig().model_dump(mode="json")[k]
+                   and k not in ("node_reference", "torque_term", "configuration")}
+        note = ("Env settings besides each cell's reading and nodes: "
+                + (", ".join(f"`{k}` = {v}" for k, v in changed.items()) or "the defaults")
+                + f"; {args.episodes} episodes per cell (manifest.json).\n\n")
+        path = write_text(out / "mechanism.md", note + "\n".join(sweep_table(sweeps)) + "\n")
         print(f"{len(names)} readings x {args.episodes} episodes per cell in "
               f"{time.perf_counter() - start:.0f} s -> {path}")
         return 0
