@@ -116,3 +116,19 @@ def test_a_run_stopped_by_ctrl_c_says_interrupted_and_resumes(tmp_path):
     record = json.loads(status.read_text())
     assert record["state"] == "interrupted" and record["num_timesteps"] >= 512
     assert json.loads((run / "seed-0" / "manifest.json").read_text())["state"] == "interrupted"
+
+
+def test_a_stage_too_short_for_an_episode_is_said_before_training(capsys, tmp_path):
+    """Clients IV item 8: refine at 2048 steps gives each stage 683 steps over 8 envs: no
+    episode of 600 steps ends, and the note says curve.csv will be empty."""
+    from avmc.cli.training import _say_an_empty_curve
+    from avmc.experiments.refine import stage_budgets
+    from avmc.rl.config import TrainConfig
+
+    config = TrainConfig()
+    budgets = stage_budgets(2048, 3, config.rollout_steps)
+    _say_an_empty_curve(tmp_path / "stage-1", config, budgets[0])
+    err = capsys.readouterr().err
+    assert "curve.csv will be empty" in err and "stage-1" in err
+    _say_an_empty_curve(tmp_path / "stage-1", config, 300_000)
+    assert capsys.readouterr().err == ""

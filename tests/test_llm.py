@@ -603,6 +603,9 @@ def test_refinement_with_the_openai_backend_writes_no_key(monkeypatch, tmp_path,
     finally:
         server.close()
     assert len(server.requests) == 3  # one call per stage, never per step
+    progress = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
+    assert any("seed 0 stage 2/3]" in line for line in progress)  # a stage is not a seed
+    assert not any("seed 1" in line for line in progress)
     record = json.loads((out / "refine.json").read_text())
     assert all(s["advisor"]["backend"] == "openai" and not s["advisor"]["fallback"]
                for s in record["stages"])

@@ -86,11 +86,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                     configs[0].rollout_steps)
     for folder, config in zip(folders, configs, strict=True):
         print(f"{folder}: {plan_run(folder, config, resume)}")  # refuses before any run starts
-        episode = -(-config.env.episode_steps // config.env.control_every)  # env steps
-        if 0 < config.total_steps // config.n_envs < episode:
-            print(f"{folder}: note: {config.total_steps} steps over {config.n_envs} envs end "
-                  f"before any episode does ({episode} steps each): curve.csv will be empty",
-                  file=sys.stderr)
+        _say_an_empty_curve(folder, config, config.total_steps)
     if args.jobs > 1:
         inference_threads()
     start = None
@@ -166,9 +162,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if not args.task.strip():
         raise UsageError("--task must describe the task")
     advisor = make_advisor(args, config.env)  # fails here, before any work, without a key
-    _say_the_budget(overrides.get("total_steps"),
-                    stage_budgets(config.total_steps, args.stages, config.rollout_steps),
-                    config.rollout_steps)
+    budgets = stage_budgets(config.total_steps, args.stages, config.rollout_steps)
+    _say_the_budget(overrides.get("total_steps"), budgets, config.rollout_steps)
+    _say_an_empty_curve(Path(args.out) / "stage-1", config, budgets[0])
     existed = Path(args.out).exists()
     out = out_dir(args.out, "refinement folder")
     try:
@@ -180,6 +176,15 @@ def cmd_refine(args: argparse.Namespace) -> int:
         raise
     print(f"{len(results)} stages -> {out / 'refine.json'}")
     return 0
+
+
+def _say_an_empty_curve(folder: Path, config, steps: int) -> None:
+    """A note on stderr where ``steps`` over the config's envs end before any episode does
+    (curve.csv would be empty and `plot curves` refuse it later)."""
+    episode = -(-config.env.episode_steps // config.env.control_every)  # env steps
+    if 0 < steps // config.n_envs < episode:
+        print(f"{folder}: note: {steps} steps over {config.n_envs} envs end before any "
+              f"episode does ({episode} steps each): curve.csv will be empty", file=sys.stderr)
 
 
 def conditioned_start(args: argparse.Namespace, overrides: dict):

@@ -198,7 +198,9 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
             previous_dir = Path(start.policy)
         unfinished = (stage_dir / "status.json").exists()
         train_run(stage_dir, stage_config, resume=unfinished,
-                  warm_start=previous_dir if not unfinished else None)
+                  warm_start=previous_dir if not unfinished else None,
+                  label=f"{config.algo} {config.env.configuration} seed {config.seed} "
+                        f"stage {stage}/{stages}")
         evaluation = evaluate(TrainedRun.open(stage_dir).policy(), config.env, eval_episodes,
                               eval_seed)
         evaluation.save(stage_dir / "evaluation", {"stage": stage, "guidance":

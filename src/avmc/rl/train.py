@@ -592,9 +592,10 @@ class _Run:
 
 def train_run(
     run_dir: Path, config: TrainConfig, resume: bool = False, warm_start: Path | None = None,
-    prepare: Callable[[PPO, VecEnv, Path], None] | None = None,
+    prepare: Callable[[PPO, VecEnv, Path], None] | None = None, label: str | None = None,
 ) -> dict:
     """Train (start, resume or extend) one run in ``run_dir``; returns its final status.
+    ``label``: what its progress lines are headed by (default: algorithm, nodes and seed).
 
     ``warm_start``: a finished run folder whose policy, critics and normalisation statistics
     this run starts from (its own step count starts at 0). ``prepare(model, venv, run_dir)``:
@@ -607,7 +608,9 @@ def train_run(
         return _read_status(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with folder_lock(run_dir, "run folder"):
-        return _train_locked(run_dir, config, action, warm_start, prepare)
+        return _train_locked(run_dir, config, action, warm_start, prepare,
+                             label or f"{config.algo} {config.env.configuration} "
+                                      f"seed {config.seed}")
 
 
 def _restore_latest_usable(run: _Run, checkpoint: int) -> tuple[int, PPO, dict | None]:
@@ -636,7 +639,7 @@ def _restore_latest_usable(run: _Run, checkpoint: int) -> tuple[int, PPO, dict |
 
 
 def _train_locked(run_dir: Path, config: TrainConfig, action: str,
-                  warm_start: Path | None, prepare=None) -> dict:
+                  warm_start: Path | None, prepare=None, label: str = "") -> dict:
     set_torch_threads(config.torch_threads)
     status = _read_status(run_dir) or {}
     write_json(run_dir / "config.json", config.model_dump(mode="json"))
@@ -684,8 +687,7 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         ActionLog(run_dir / "updates.csv", config),
         Checkpointer(run, config.checkpoint_every, start_steps),
         HeldOutEvaluation(run_dir, config, last_eval),
-        Progress(config.total_steps, f"{config.algo} {config.env.configuration} "
-                                     f"seed {config.seed}"),
+        Progress(config.total_steps, label),
     ])
     write_json(run_dir / "manifest.json", manifest(
         config.seed, run.wall_before_s, resumed_from=checkpoint, state="running",
