@@ -132,3 +132,17 @@ def test_a_stage_too_short_for_an_episode_is_said_before_training(capsys, tmp_pa
     assert "curve.csv will be empty" in err and "stage-1" in err
     _say_an_empty_curve(tmp_path / "stage-1", config, 300_000)
     assert capsys.readouterr().err == ""
+
+
+def test_the_offline_reader_clamps_its_own_thresholds_silently():
+    """Clients IV item 10: no clamp note for a threshold the text never stated; one where it
+    stated a number beyond the bounds."""
+    from avmc.control.configuration import NodeConfiguration
+    from avmc.control.gains import GainBox
+    from avmc.llm.advisors import make_advisor
+    from avmc.llm.shaping import gain_limits
+
+    advisor = make_advisor("offline", gain_limits(GainBox(NodeConfiguration.parse("E"))))
+    assert advisor.advise("reach fast, touching is fine", None, 1).notes == []
+    notes = advisor.advise("never press it with more than 500 N", None, 1).notes
+    assert len(notes) == 1 and notes[0].startswith("thresholds.force_n 500")

@@ -248,6 +248,11 @@ class OfflineAdvisor:
         for task, (cues, source, reading) in zip(tasks, priorities, strict=True):
             guidance, explanation = self.guidance(task, feedback, cues, source, reading)
             guidance, notes = clamp_guidance(guidance, self.gain_limits)
+            # the reader's own derived thresholds are clamped silently: news to a user only
+            # where the text stated the number (Clients IV)
+            stated = {t["name"] for t in explanation.get("stated_thresholds", [])}
+            notes = [n for n in notes if not n.startswith("thresholds.")
+                     or n.split()[0].removeprefix("thresholds.") in stated]
             calls.append(AdvisorCall("offline", OFFLINE_MODEL,
                                      build_messages(task, feedback, stage), None,
                                      guidance.model_dump(mode="json"), notes,
