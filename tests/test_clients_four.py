@@ -146,3 +146,24 @@ def test_the_offline_reader_clamps_its_own_thresholds_silently():
     assert advisor.advise("reach fast, touching is fine", None, 1).notes == []
     notes = advisor.advise("never press it with more than 500 N", None, 1).notes
     assert len(notes) == 1 and notes[0].startswith("thresholds.force_n 500")
+
+
+def test_the_reader_training_reports_within_epochs_with_an_eta(monkeypatch):
+    """Clients IV item 5: `avmc train-reader` is never silent for minutes: a line with an ETA
+    at least every PROGRESS_EVERY_S within an epoch, and after each epoch."""
+    pytest.importorskip("torch")
+    from avmc.llm import adapter
+    from avmc.llm.encoder import load_encoder
+
+    monkeypatch.setattr(adapter, "PROGRESS_EVERY_S", 0.0)
+    lines: list[str] = []
+    texts = ["move fast", "hurry up", "move smoothly", "glide softly"]
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and no torch UserWarning on the way
+        adapter.train_classifier(load_encoder(), texts, [0, 0, 1, 1], 2, layers=1, rank=2,
+                                 epochs=2, batch=2, log=lines.append)
+    within = [line for line in lines if "texts (" in line]
+    assert len(within) == 4 and all("ETA" in line for line in lines)
+    assert lines[-1].startswith("epoch 2/2 on 4 texts") and lines[-1].endswith("ETA 0 s)")

@@ -28,6 +28,7 @@ ADAPTED = ("attention.self.query", "attention.self.key", "attention.self.value",
 LAYERS = 6  # the adapted layers, counted from the top (all six of MiniLM)
 RANK = 8
 EPOCHS = 3
+PROGRESS_EVERY_S = 30.0  # a progress line at least this often while an epoch runs
 PREFIX = "adapter/"
 HEAD_SCALE = 10.0  # the linear head reads the unit-norm embedding times this (a cosine classifier)
 
@@ -81,7 +82,7 @@ def train_classifier(enc, texts: list[str], labels: list[int], n_classes: int, s
                                     "weight_decay": 0.0},
                                    {"params": head.parameters(), "lr": 1e-2}])
     y = torch.tensor(labels)
-    started = time.perf_counter()
+    started = reported = time.perf_counter()
     for epoch in range(1, epochs + 1):
         order, total = torch.randperm(len(texts)), 0.0
         for start in range(0, len(texts), batch):
@@ -91,10 +92,17 @@ def train_classifier(enc, texts: list[str], labels: list[int], n_classes: int, s
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
+            now = time.perf_counter()
+            if log is not None and now - reported >= PROGRESS_EVERY_S:  # no silent minutes
+                reported, done = now, (epoch - 1) * len(texts) + start + len(idx)
+                eta = (now - started) / done * (epochs * len(texts) - done)
+                log(f"epoch {epoch}/{epochs}: {start + len(idx)}/{len(texts)} texts "
+                    f"({now - started:.0f} s, ETA {eta:.0f} s)")
         if log is not None:
+            elapsed = time.perf_counter() - started
             log(f"epoch {epoch}/{epochs} on {len(texts)} texts: loss {total / len(texts):.3f} "
-                f"({time.perf_counter() - started:.0f} s)")
+                f"({elapsed:.0f} s, ETA {elapsed / epoch * (epochs - epoch):.0f} s)")
     factors = {f"{prefix}{k}": v.detach().numpy().astype(np.float32) for k, v in params.items()}
     return (factors, head.weight.detach().numpy().astype(np.float32),
             head.bias.detach().numpy().astype(np.float32))
