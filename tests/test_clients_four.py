@@ -74,6 +74,21 @@ def test_robustness_order_and_one_line_per_run_folder(tmp_path, capsys):
     assert main(["plot", "curves", str(tmp_path / "run"), str(tmp_path / "other"), "--label",
                  "one", "--out", str(tmp_path / "d.png")]) == 2
     assert "one label per run folder" in capsys.readouterr().err
+    # item 2: an rl-zoo3 experiment folder evaluates (its final model and its statistics)
+    zoo = tmp_path / "logs" / "ppo" / "avmc-PandaReach-v1_1"
+    (zoo / "avmc-PandaReach-v1").mkdir(parents=True)
+    shutil.copy(tmp_path / "run" / "seed-0" / "model.zip", zoo / "avmc-PandaReach-v1.zip")
+    shutil.copy(tmp_path / "run" / "seed-0" / "vecnormalize.pkl",
+                zoo / "avmc-PandaReach-v1" / "vecnormalize.pkl")
+    (zoo / "avmc-PandaReach-v1" / "config.yml").write_text("[]\n")
+    assert main(["eval", "--controller", str(zoo), "--episodes", "1",
+                 "--out", str(tmp_path / "zoo-eval")]) == 0
+    import json
+
+    record = json.loads((tmp_path / "zoo-eval" / "metrics.json").read_text())
+    assert record["controllers"][0]["normalisation"].endswith(
+        "avmc-PandaReach-v1/vecnormalize.pkl")
+    assert record["env_config"]["configuration"] == "E"  # from its action size
     out = tmp_path / "robust"
     assert main(["robustness", "--controller", "hand-tuned", str(tmp_path / "run"),
                  "--episodes", "1", "--filters", "none", "--out", str(out)]) == 0
@@ -167,3 +182,25 @@ def test_the_reader_training_reports_within_epochs_with_an_eta(monkeypatch):
     within = [line for line in lines if "texts (" in line]
     assert len(within) == 4 and all("ETA" in line for line in lines)
     assert lines[-1].startswith("epoch 2/2 on 4 texts") and lines[-1].endswith("ETA 0 s)")
+
+
+def test_the_shipped_zoo_hyperparameters_are_the_papers():
+    """Clients IV item 2: assets/rl_zoo3_ppo.yml (for rl-zoo3's --conf-file) says what
+    TrainConfig's defaults say, so the two cannot drift apart."""
+    from importlib import resources
+
+    import yaml
+
+    from avmc.rl.config import TrainConfig
+
+    text = resources.files("avmc.assets").joinpath("rl_zoo3_ppo.yml").read_text()
+    zoo = yaml.safe_load(text)[avmc.ENV_ID]
+    c = TrainConfig()
+    assert zoo["n_envs"] * zoo["n_steps"] == c.rollout_steps and zoo["n_envs"] == c.n_envs
+    assert zoo["n_timesteps"] == c.total_steps and zoo["normalize"] is True
+    for key in ("batch_size", "n_epochs", "learning_rate", "gamma", "gae_lambda", "clip_range",
+                "ent_coef", "vf_coef", "max_grad_norm"):
+        assert zoo[key] == getattr(c, key), key
+    units = list(c.hidden_units)
+    assert f"pi=[{units[0]},{units[1]}]" in zoo["policy_kwargs"].replace(" ", "")
+    assert f"log_std_init={c.log_std_init}" in zoo["policy_kwargs"]

@@ -14,6 +14,8 @@ SKIPPED = {
     "reproduce": "the smoke study (tests/test_study.py runs `avmc reproduce --scale smoke`, "
                  "and a real Ray head runs it in tests/test_ecosystem.py)",
     "sac.zip": "made by the README's Python example (tests/test_ecosystem.py's SAC test)",
+    "logs/ppo/avmc-PandaReach-v1_1": "made by rl-zoo3 (tests/test_clients_four.py evaluates "
+                                     "a folder laid out as the zoo writes it)",
 }
 # small budgets: an option's value, or options added to a command (at the end, as a user would)
 BUDGETS = {"--steps": "6144", "--trials": "2", "--episodes": "1", "--states": "20",

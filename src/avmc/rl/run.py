@@ -37,7 +37,7 @@ from avmc.evaluation.records import read_learning_curve, read_record
 __all__ = ["MODEL_FILE", "conditioned_policy", "RecurrentPolicy", "TrainedRun", "algorithm_class",
            "checkpoint_models", "learning_curve", "start_folder",
            "policy_from_model", "run_folder", "run_folders", "seed_folder", "seed_folders",
-           "stage_folder", "stage_folders", "stage_of"]
+           "stage_folder", "stage_folders", "stage_of", "zoo_model"]
 
 MODEL_FILE = "model.zip"
 CONFIG_FILE = "config.json"
@@ -114,12 +114,24 @@ def run_folders(path: Path, holding: str = MODEL_FILE) -> list[Path]:
     path = Path(path)
     if (run_folder(path) / holding).exists() or (holding == MODEL_FILE and not path.is_dir()):
         return [run_folder(path)]
+    if holding == MODEL_FILE and (zoo := zoo_model(path)) is not None:
+        return [zoo]
     seeds = seed_folders(path, holding)
     if not seeds:
         what = {MODEL_FILE: "trained policy", "curve.csv": "learning curve",
                 "updates.csv": "record of updates"}.get(holding, holding)
         raise InputError(f"{path} holds no {what} ({holding}) yet")
     return seeds
+
+
+def zoo_model(folder: Path) -> Path | None:
+    """The final model of an rl-zoo3 experiment folder (``logs/ppo/ENV_1/``: ``ENV.zip`` beside
+    ``ENV/config.yml``, its VecNormalize statistics in ``ENV/vecnormalize.pkl``), or None."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return None
+    found = sorted(z for z in folder.glob("*.zip") if (folder / z.stem / "config.yml").exists())
+    return found[0] if len(found) == 1 else None
 
 
 def learning_curve(folder: Path) -> dict[str, np.ndarray] | None:
@@ -361,13 +373,15 @@ class TrainedRun:
     @property
     def normalisation_path(self) -> Path | None:
         """The VecNormalize file beside the model: vecnormalize.pkl (a run folder),
-        vecnormalize_N.pkl (a checkpoint), or <model>_vecnormalize.pkl (a bare zip)."""
+        vecnormalize_N.pkl (a checkpoint), <model>_vecnormalize.pkl (a bare zip) or
+        <model>/vecnormalize.pkl (an rl-zoo3 experiment)."""
         if self.normalisation is not None:
             return None if self.normalisation == "none" else Path(self.normalisation)
         steps = self.model_path.stem.split("_")[-1]
         for candidate in (self.folder / NORMALISATION_FILE,
                           self.folder / f"vecnormalize_{steps}.pkl",
-                          self.folder / f"{self.model_path.stem}_vecnormalize.pkl"):
+                          self.folder / f"{self.model_path.stem}_vecnormalize.pkl",
+                          self.folder / self.model_path.stem / NORMALISATION_FILE):
             if candidate.exists():
                 return candidate
         return None
