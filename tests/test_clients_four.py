@@ -65,6 +65,13 @@ def test_robustness_order_and_one_line_per_run_folder(tmp_path, capsys):
     config.write_text(yaml.safe_dump(tiny))
     assert main(["train", "--config-file", str(config), "--steps", "512",
                  "--out", str(tmp_path / "run")]) == 0
+    # item 7: a budget below a finished run's is refused in one line, nothing retrained
+    capsys.readouterr()
+    assert main(["train", "--resume", str(tmp_path / "run"), "--steps", "256"]) == 2
+    err = capsys.readouterr().err
+    last = err.splitlines()[-1]  # (after the note on rounding the budget to rollouts)
+    assert last.startswith("avmc: error:") and "already trained for 512 steps" in last, err
+    assert "Traceback" not in err
     shutil.copytree(tmp_path / "run", tmp_path / "other")  # another experiment, same algo
     groups = run_groups([tmp_path / "run", tmp_path / "other"], None, "curve.csv", _curve)
     assert list(groups) == ["run (ppo E)", "other (ppo E)"]

@@ -85,7 +85,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     _say_the_budget(overrides.get("total_steps"), [configs[0].total_steps],
                     configs[0].rollout_steps)
     for folder, config in zip(folders, configs, strict=True):
-        print(f"{folder}: {plan_run(folder, config, resume)}")  # refuses before any run starts
+        print(f"{folder}: {plan_run(folder, config, resume, overrides.get('total_steps'))}")
         _say_an_empty_curve(folder, config, config.total_steps)
     if args.jobs > 1:
         inference_threads()

@@ -466,10 +466,13 @@ def resume_configs(root: Path, overrides: dict, source: str | None
     return folders, configs
 
 
-def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> str:
+def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False,
+             requested_steps: int | None = None) -> str:
     """What :func:`train_run` will do in ``run_dir``: "start", "resume", "extend" (a finished
     run trained on to more steps) or "finished" (nothing left); InputError if the folder is in
-    use, holds a run with other settings, or an unfinished run without ``resume``."""
+    use, holds a run with other settings, an unfinished run without ``resume``, or a finished
+    run of more steps than ``requested_steps`` (what the user asked for, before the budget was
+    rounded up to whole rollouts)."""
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise InputError(f"run folder {run_dir} exists and is not a folder")
@@ -487,6 +490,10 @@ def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False) -> str:
                          f"({'; '.join(changed[:4])}); train into another --out")
     done = int(status["num_timesteps"])
     if status["state"] == "finished":
+        if requested_steps is not None and requested_steps < done:
+            raise InputError(f"{run_dir} is already trained for {done} steps, more than the "
+                             f"{requested_steps} asked for: --steps may only extend a finished "
+                             f"run; train into another --out")
         if config.total_steps > done:
             return "extend"
         if config.total_steps != stored.total_steps and config.total_steps < done:
