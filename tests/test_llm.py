@@ -249,8 +249,9 @@ def test_missing_key_fails_before_any_training(monkeypatch, tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize("key, why", [("true", "JSON literal"), ("Null", "JSON literal"),
-                                      ("00000", "all digits"), ("sk-abcdef ", "space"),
+@pytest.mark.parametrize("key, why", [("true", "too short"), ("Null", "too short"),
+                                      ("00000", "too short"), ("123456789", "plain word"),
+                                      ("NullNullNull", "plain word"), ("sk-abcdef ", "space"),
                                       (" sk-abcdef", "space")])
 def test_a_key_that_cannot_be_sent_or_redacted_is_refused_in_one_line(monkeypatch, tmp_path,
                                                                       capsys, key, why):
@@ -262,8 +263,9 @@ def test_a_key_that_cannot_be_sent_or_redacted_is_refused_in_one_line(monkeypatc
 
 @pytest.mark.parametrize("key", ["true", "null", "0000", "12.5"])
 def test_a_short_word_like_key_leaves_every_json_file_valid(monkeypatch, tmp_path, key):
-    """Redaction touches strings only: set, offline, a key like ``true`` once replaced the
-    literal in ``"success": true`` and left metrics.json invalid."""
+    """Set, offline, a key like ``true`` once replaced the literal in ``"success": true`` and
+    left metrics.json invalid; such a key is refused by the openai backend, never sent, and
+    so never redacted out of the user's words (Reliability IV)."""
     monkeypatch.setenv("OPENAI_API_KEY", key)
     out = tmp_path / "eval"
     assert main(["eval", "--controller", "hand-tuned", "--nodes", "E", "--episodes", "2",
@@ -274,7 +276,7 @@ def test_a_short_word_like_key_leaves_every_json_file_valid(monkeypatch, tmp_pat
     assert "[redacted]" not in json.dumps(metrics)
     write_json(tmp_path / "s.json", {"note": f"the key {key} in a string", key: 1})
     assert json.loads((tmp_path / "s.json").read_text()) == {
-        "note": "the key [redacted] in a string", "[redacted]": 1}
+        "note": f"the key {key} in a string", key: 1}
 
 
 def test_a_tasks_file_line_over_the_cap_is_refused_at_once(tmp_path, capsys):

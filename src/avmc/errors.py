@@ -7,9 +7,12 @@ exception is a bug or a fault of the machine and keeps its traceback.
 
 from __future__ import annotations
 
+import errno
+
 from pydantic import ValidationError
 
-__all__ = ["EXTRAS", "InputError", "missing_extra", "require_extras", "validation_message"]
+__all__ = ["EXTRAS", "InputError", "MACHINE_ERRNOS", "missing_extra", "require_extras",
+           "validation_message"]
 
 # the optional extras (pyproject.toml) and the top-level modules each brings
 EXTRAS: dict[str, tuple[str, ...]] = {
@@ -20,6 +23,11 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "video": ("imageio", "imageio_ffmpeg", "moviepy"),
     "ray": ("ray",),
 }
+
+
+# what an OSError may say that is the machine's, not the input's nor a bug: one line, exit 1
+MACHINE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS,
+                  errno.EPERM)
 
 
 class InputError(ValueError):

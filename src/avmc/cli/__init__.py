@@ -18,7 +18,6 @@ every subcommand:
 from __future__ import annotations
 
 import argparse
-import errno
 import os
 import sys
 
@@ -26,12 +25,10 @@ from pydantic import ValidationError
 
 from avmc.cli import advice, evaluation, study, training
 from avmc.cli.options import Parser, UsageError
-from avmc.errors import InputError, missing_extra, validation_message
+from avmc.errors import MACHINE_ERRNOS, InputError, missing_extra, validation_message
+from avmc.evaluation.records import url_secrets_known
 
 __all__ = ["UsageError", "build_parser", "main"]
-
-# what an OSError may say that is the machine's, not a bug: one line, exit 1
-MACHINE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EPERM)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,9 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _fail(message: str, status: int) -> int:
-    from avmc.evaluation.records import redact
+    from avmc.evaluation.records import escape_controls, redact
 
-    print(f"avmc: error: {redact(message)}", file=sys.stderr)
+    print(f"avmc: error: {escape_controls(redact(message), keep='')}", file=sys.stderr)
     return status
 
 
@@ -68,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         args = build_parser().parse_args(argv)
-        return args.func(args)
+        with url_secrets_known(getattr(args, "llm_base_url", None)):
+            return args.func(args)
     except (UsageError, InputError) as err:
         return _fail(str(err), 2)
     except ValidationError as err:

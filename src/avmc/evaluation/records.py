@@ -22,21 +22,23 @@ import math
 import os
 import stat
 import tempfile
+import unicodedata
 import urllib.parse
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
-from avmc.errors import InputError
+from avmc.errors import MACHINE_ERRNOS, InputError
 
 __all__ = [
     "CURVE_FIELDS",
     "CsvLog",
     "clip",
     "differences",
+    "escape_controls",
     "folder_lock",
     "prepare_output_dir",
     "prepare_output_file",
@@ -46,7 +48,10 @@ __all__ = [
     "read_numeric_csv",
     "read_record",
     "redact",
+    "secret_problem",
     "to_json",
+    "url_credentials",
+    "url_secrets_known",
     "write_atomically",
     "write_csv_rows",
     "write_json",
@@ -54,6 +59,7 @@ __all__ = [
 ]
 
 SECRET_ENV_VARS = ("OPENAI_API_KEY",)
+URL_ENV_VARS = ("OPENAI_BASE_URL",)  # the credentials of a base URL are secrets too
 REDACTED = "[redacted]"
 # One row per finished training episode (curve.csv of a training run).
 CURVE_FIELDS = ("episode", "timesteps", "return", "final_error_m", "reach_time_s",
@@ -62,53 +68,140 @@ CURVE_FIELDS = ("episode", "timesteps", "return", "final_error_m", "reach_time_s
 
 # ----------------------------------------------------------------------------- secrets
 PREFIX_CHARS = 8  # a cut copy of a secret this long or longer is redacted too
+MIN_SECRET_CHARS = 8  # a shorter secret could not be told apart from ordinary words
+
+
+def secret_problem(value: str) -> str | None:
+    """Why ``value`` cannot be a secret avmc sends and keeps out of what it writes, or None:
+    at least MIN_SECRET_CHARS printable ASCII characters (an HTTP header), no space at either
+    end, and of two kinds at least (letters, digits, signs): a word or a number such as
+    ``null``, ``EMPTY`` or ``0000`` would be redacted out of the user's own words."""
+    if len(value) < MIN_SECRET_CHARS:
+        return (f"is {len(value)} character(s) long: too short to be kept out of the files "
+                f"written; use at least {MIN_SECRET_CHARS}")
+    if not (value.isascii() and value.isprintable()):
+        return "holds characters an HTTP header cannot carry (non-ASCII or control characters)"
+    if value != value.strip():
+        return "begins or ends with a space, which an HTTP header cannot carry: remove it"
+    kinds = {"letter" if c.isalpha() else "digit" if c.isdigit() else "sign" for c in value}
+    if len(kinds) < 2:
+        return ("is a plain word or number: it could not be told apart from the words and "
+                "numbers in what is written; a key mixes letters with digits or signs")
+    return None
+
+
+def url_credentials(url: str | None) -> tuple[str, str] | None:
+    """(user, password) that ``url`` carries (``http://user:pass@host/v1``), percent-decoded,
+    or None."""
+    if not url or "@" not in url:
+        return None
+    try:
+        parts = urllib.parse.urlsplit(url)
+    except ValueError:
+        return None
+    if "@" not in parts.netloc:
+        return None
+    user, _, password = parts.netloc.rsplit("@", 1)[0].partition(":")
+    return urllib.parse.unquote(user), urllib.parse.unquote(password)
+
+
+@contextmanager
+def url_secrets_known(url: str | None) -> Iterator[None]:
+    """``url``, where it carries credentials, held in OPENAI_BASE_URL while the block runs:
+    where :func:`redact` (and every process started meanwhile) reads the secrets it keeps
+    out of what is written."""
+    if url_credentials(url) is None or os.environ.get(URL_ENV_VARS[0]) == url:
+        yield
+        return
+    before = os.environ.get(URL_ENV_VARS[0])
+    os.environ[URL_ENV_VARS[0]] = url
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(URL_ENV_VARS[0], None)
+        else:
+            os.environ[URL_ENV_VARS[0]] = before
 
 
 def _secrets() -> list[str]:
-    return [v for name in SECRET_ENV_VARS if len(v := os.environ.get(name, "")) >= 4]
+    """What avmc can send and must never write: the API key, and the password of a base URL
+    (with its user), from the environment; a value :func:`secret_problem` refuses is never
+    sent (refused at the door), so never redacted."""
+    found = [v for name in SECRET_ENV_VARS
+             if (v := os.environ.get(name, "")) and secret_problem(v) is None]
+    for name in URL_ENV_VARS:
+        if (creds := url_credentials(os.environ.get(name))) and not secret_problem(creds[1]):
+            found += [creds[1], f"{creds[0]}:{creds[1]}"]
+    return found
+
+
+def _escapes(secret: str) -> set[str]:
+    """``secret`` itself and as an escape writes it: inside a JSON string (with and without
+    ASCII escapes), as Python's repr quotes it (either quote), URL-encoded (path and form)."""
+    doubled = secret.replace("\\", "\\\\")
+    return {secret, json.dumps(secret)[1:-1], json.dumps(secret, ensure_ascii=False)[1:-1],
+            repr(secret)[1:-1], doubled, doubled.replace("'", "\\'"),
+            doubled.replace('"', '\\"'), urllib.parse.quote(secret, safe=""),
+            urllib.parse.quote_plus(secret)}
 
 
 @functools.lru_cache(maxsize=8)
 def _forms(secret: str) -> tuple[str, ...]:
-    """A secret as it may appear in text, longest first: itself, escaped inside a JSON string
-    (with and without ASCII escapes), as Python's repr quotes it, URL-encoded (path and form
-    style) and in base64 (standard and URL-safe, with and without padding)."""
+    """A secret as it may appear in text: every escape of it (:func:`_escapes`) and every
+    escape of those (a JSON string quoted inside another, a repr of a repr), and in base64
+    (standard and URL-safe, with and without padding: an HTTP Basic header)."""
     raw = secret.encode()
     b64 = [base64.b64encode(raw).decode(), base64.urlsafe_b64encode(raw).decode()]
-    forms = {secret, json.dumps(secret)[1:-1], json.dumps(secret, ensure_ascii=False)[1:-1],
-             repr(secret)[1:-1], urllib.parse.quote(secret, safe=""),
-             urllib.parse.quote_plus(secret), *b64, *(b.rstrip("=") for b in b64)}
-    return tuple(sorted(forms, key=len, reverse=True))
+    forms = {f for once in _escapes(secret) for f in _escapes(once)}
+    return tuple(sorted(forms | {*b64, *(b.rstrip("=") for b in b64)}, key=len, reverse=True))
 
 
-def _redact_form(text: str, form: str) -> str:
-    """``text`` with every copy of ``form``, and every prefix of it of PREFIX_CHARS or more
-    characters (a copy cut short), replaced by ``[redacted]``."""
-    head = form[:PREFIX_CHARS] if len(form) > PREFIX_CHARS else form
-    pieces, at = [], 0
+def _spans(text: str, form: str) -> Iterator[tuple[int, int]]:
+    """(start, end) of every copy of ``form`` in ``text``, and of every prefix of it of
+    PREFIX_CHARS or more characters (a copy cut short)."""
+    head = form[:PREFIX_CHARS]
+    at = 0
     while (found := text.find(head, at)) >= 0:
         end = found + len(head)
         while end - found < len(form) and end < len(text) and text[end] == form[end - found]:
             end += 1
-        pieces += [text[at:found], REDACTED]
-        at = end
-    return "".join(pieces) + text[at:] if pieces else text
+        yield found, end
+        at = found + 1
 
 
 def redact(text: str) -> str:
     """``text`` with every known secret, in every form it may take (:func:`_forms`) and cut
-    to any prefix of PREFIX_CHARS or more characters, replaced by ``[redacted]``. Redact
-    before truncating or quoting: a cut or an escape made first can hide a copy."""
-    for secret in _secrets():
-        for form in _forms(secret):
-            text = _redact_form(text, form)
-    return text
+    to any prefix of PREFIX_CHARS or more characters, replaced by ``[redacted]``: the union
+    of every form's copies, so that forms sharing a head (a key and its URL-encoding, up to
+    its first ``/``) cannot hide each other's tails. Redact before truncating or quoting: a
+    cut or an escape made first can hide a copy."""
+    spans = sorted(span for secret in _secrets() for form in _forms(secret)
+                   for span in _spans(text, form))
+    if not spans:
+        return text
+    pieces, at = [], 0
+    for start, end in spans:
+        if start > at:
+            pieces += [text[at:start], REDACTED]
+        elif not pieces:
+            pieces.append(REDACTED)
+        at = max(at, end)
+    return "".join(pieces) + text[at:]
 
 
 def clip(text: str, chars: int) -> str:
     """At most ``chars`` characters of ``text``, redacted first (what an error or a note may
     quote of an answer or a server's message)."""
     return redact(text)[:chars]
+
+
+def escape_controls(text: str, keep: str = "\n") -> str:
+    """``text`` with every control or format character (an escape sequence's ESC, a bell, a
+    carriage return, a bidirectional override) but those in ``keep`` written as a Python
+    escape (``\\x1b``): what a terminal shows of text a model or a file wrote."""
+    return "".join(c if c in keep or unicodedata.category(c) not in ("Cc", "Cf", "Zl", "Zp")
+                   else repr(c)[1:-1] for c in text)
 
 
 # ----------------------------------------------------------------------------- JSON
@@ -160,7 +253,7 @@ def write_atomically(path: Path, write: Callable[[Path], Any]) -> Path:
         fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
                                     suffix=f".tmp{path.suffix}")
     except OSError as err:
-        raise InputError(f"cannot write {path}: {_reason(err)}") from None
+        _refuse_write(path, err)
     tmp = Path(name)
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # what open() would give, not mkstemp's 0600
@@ -169,11 +262,21 @@ def write_atomically(path: Path, write: Callable[[Path], Any]) -> Path:
         os.replace(tmp, path)
     except OSError as err:
         tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write {path}: {_reason(err)}") from None
+        _refuse_write(path, err)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def _refuse_write(path: Path, err: OSError) -> NoReturn:
+    """One rule for a write that fails: the machine's refusal (a full disk, a size limit, no
+    permission) an OSError (exit 1), anything else (a file where a folder should be) an
+    InputError (exit 2); either names ``path``."""
+    message = f"cannot write {path}: {_reason(err)}"
+    if err.errno in MACHINE_ERRNOS:
+        raise OSError(err.errno, message) from None
+    raise InputError(message) from None
 
 
 def _reason(err: OSError) -> str:

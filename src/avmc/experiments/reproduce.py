@@ -38,7 +38,7 @@ def reproduce(out: Path, study: Study, executor: str = "local", workers: int = 2
     if study.settings.llm == "openai":
         from avmc.llm.advisors import require_api_key
 
-        require_api_key()  # before any job starts
+        require_api_key(study.settings.llm_base_url)  # before any job starts
     created = not Path(out).exists()
     out = prepare_output_dir(Path(out), "study folder")
     try:
