@@ -8,6 +8,7 @@ from pathlib import Path
 
 from avmc.cli.options import (
     MAX_TASK_CHARS,
+    episodes,
     inference_threads,
     llm_options,
     make_advisor,
@@ -16,7 +17,7 @@ from avmc.cli.options import (
     seed,
 )
 from avmc.errors import InputError, require_extras
-from avmc.evaluation.records import redact, to_json
+from avmc.evaluation.records import escape_controls, redact, to_json
 
 __all__ = ["add_commands"]
 
@@ -50,9 +51,10 @@ def cmd_advise(args: argparse.Namespace) -> int:
         for label in guidance.present():
             print(f"  {label}: lambda {guidance.weights[label]:.4f}")
         print(f"thresholds: {guidance.thresholds.model_dump()}")
-        print(redact(f"rationale: {guidance.rationale}"))
+        # a model's text reaches the terminal with its control characters escaped
+        print(escape_controls(redact(f"rationale: {guidance.rationale}"), keep=""))
         if args.explain:
-            print(redact("\n".join(explanation_lines(call.explanation))))
+            print(escape_controls(redact("\n".join(explanation_lines(call.explanation)))))
     return 0
 
 
@@ -158,7 +160,7 @@ def add_commands(sub) -> None:
     llm_options(p)
     nodes_option(p)
     p.add_argument("--feedback", default=None, help="a finished run (or stage) folder to judge")
-    p.add_argument("--episodes", type=positive_int, default=10,
+    p.add_argument("--episodes", type=episodes, default=10,
                    help="held-out episodes evaluated for --feedback")
     p.add_argument("--seed", type=seed, default=0, help="seed of those episodes (default 0)")
     p.add_argument("--json", action="store_true", help="print the Guidance as JSON")

@@ -22,10 +22,20 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from avmc.errors import InputError
-from avmc.evaluation.records import REDACTED, clip, read_json, write_json
+from avmc.evaluation.records import (
+    REDACTED,
+    clip,
+    escape_controls,
+    read_json,
+    redact,
+    secret_problem,
+    url_credentials,
+    url_secrets_known,
+    write_json,
+)
 from avmc.llm.feedback import Feedback
 from avmc.llm.guidance import (
     LABELS,
@@ -39,6 +49,7 @@ from avmc.llm.guidance import (
     guidance_json_schema,
 )
 from avmc.llm.quantities import stated_thresholds, strictest
+from avmc.llm.transport import AnswerTooLarge, bounded_http_client
 
 __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LABEL",
            "default_cache_dir", "DEFAULT_MODEL", "first_stage_terms", "HOLD_FRACTION",
@@ -363,29 +374,24 @@ def public_url(url: str | None) -> str | None:
     return urlunsplit(parts._replace(netloc=f"{REDACTED}@{host}"))
 
 
-def require_api_key() -> None:
-    """Fail before any work if the openai backend has no key it can send and we can redact:
-    set, at least 4 characters (a shorter one could not be told apart from ordinary text in
-    what is written), printable ASCII without a leading or trailing space (an HTTP header), not
-    a JSON literal nor all digits (it would match numbers in what is written)."""
+def require_api_key(base_url: str | None = None) -> None:
+    """Fail before any work if the openai backend has nothing it can send and we can redact
+    (:func:`~avmc.evaluation.records.secret_problem`): a key in OPENAI_API_KEY, or the
+    password of a base URL that carries credentials (then sent as HTTP Basic authentication
+    in place of the key)."""
+    url = base_url or os.environ.get("OPENAI_BASE_URL")
+    if (creds := url_credentials(url)) is not None:
+        if problem := secret_problem(creds[1]):
+            raise InputError(f"the password in the base URL {problem} (a local server that "
+                             f"ignores it takes any such value)")
+        return
     key = os.environ.get("OPENAI_API_KEY", "")
     if not key:
         raise InputError("--llm openai needs an API key: set OPENAI_API_KEY (for a local "
-                         "server that ignores keys, any value of 4 or more characters)")
-    if len(key) < 4:
-        raise InputError(f"OPENAI_API_KEY is {len(key)} character(s) long: too short to be "
-                         f"kept out of the files written safely; use at least 4 (a local "
-                         f"server that ignores keys takes any)")
-    if not (key.isascii() and key.isprintable()):
-        raise InputError("OPENAI_API_KEY holds characters an HTTP header cannot carry "
-                         "(non-ASCII or control characters)")
-    if key != key.strip():
-        raise InputError("OPENAI_API_KEY begins or ends with a space, which an HTTP header "
-                         "cannot carry: remove it")
-    if key.lower() in ("true", "false", "null") or key.isdigit():
-        raise InputError("OPENAI_API_KEY is a JSON literal or all digits: it could not be told "
-                         "apart from the numbers and literals in the files written; use "
-                         "another (a local server that ignores keys takes any)")
+                         "server that ignores keys, any value such as sk-local-0)")
+    if problem := secret_problem(key):
+        raise InputError(f"OPENAI_API_KEY {problem} (a local server that ignores keys takes "
+                         f"any, such as sk-local-0)")
 
 
 STRUCTURED_MODES = ("json_schema", "json_object", "none")
@@ -454,7 +460,8 @@ class OpenAIAdvisor:
 
     @property
     def _server(self) -> str:
-        return f"{public_url(self.base_url) or 'https://api.openai.com/v1'}|{self.model}"
+        url = self.base_url or os.environ.get("OPENAI_BASE_URL")
+        return f"{public_url(url) or 'https://api.openai.com/v1'}|{self.model}"
 
     def _known_servers(self) -> dict:
         """What the cache remembers of each server's response format ({} for a missing,
@@ -499,8 +506,16 @@ class OpenAIAdvisor:
     def _client(self):
         from openai import OpenAI
 
-        require_api_key()
-        return OpenAI(base_url=self.base_url, timeout=self.timeout_s, max_retries=0)
+        url = self.base_url or os.environ.get("OPENAI_BASE_URL")
+        require_api_key(url)
+        key = os.environ.get("OPENAI_API_KEY")
+        if (creds := url_credentials(url)) is not None:
+            (self.log or _stderr)(f"advisor: the base URL carries credentials: requests are "
+                                  f"sent with HTTP Basic authentication as user "
+                                  f"{escape_controls(creds[0])!r}, not with OPENAI_API_KEY")
+            key = key or "unsent"  # the client wants one; Basic authentication replaces it
+        return OpenAI(api_key=key, base_url=url, timeout=self.timeout_s, max_retries=0,
+                      http_client=bounded_http_client(self.timeout_s))
 
     def _parse(self, answer: str, task: str, feedback: Feedback | None
                ) -> tuple[Guidance, list[str]]:
@@ -516,6 +531,15 @@ class OpenAIAdvisor:
         return clamp_guidance(guidance, self.gain_limits)
 
     def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
+        """The Guidance of ``task`` (and ``feedback``) for ``stage``, from the cache, the
+        server or, failing both, the offline advisor; the base URL's credentials known to
+        the redactor meanwhile, and the answer kept redacted."""
+        with url_secrets_known(self.base_url):
+            call = self._advise(task, feedback, stage)
+            call.raw_answer = redact(call.raw_answer) if call.raw_answer else call.raw_answer
+        return call
+
+    def _advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
         messages = build_messages(task, feedback, stage, self.protocol)
         cached = self._cache / f"{self.cache_key(messages)}.json"
         if cached.exists() and (hit := self._cached(cached, messages, task, feedback)):
@@ -544,11 +568,15 @@ class OpenAIAdvisor:
                 errors.append(f"gave up after {self.deadline_s:g} s (the call's deadline): the "
                               f"server was still answering")
                 break
-            except GuidanceError as err:
+            except (GuidanceError, AnswerTooLarge) as err:  # not a Guidance: ask again
                 errors.append(f"attempt {attempt}: {err}")
                 attempt, retries_left = attempt + 1, self.http_retries
                 continue
             except (APIStatusError, APITimeoutError, APIConnectionError) as err:
+                if isinstance(err.__cause__, AnswerTooLarge):  # not a Guidance: ask again
+                    errors.append(f"attempt {attempt}: {err.__cause__}")
+                    attempt, retries_left = attempt + 1, self.http_retries
+                    continue
                 text = f"attempt {attempt}: {type(err).__name__}: {clip(str(err), 200)}"
                 status = getattr(err, "status_code", None)
                 if mode != "none" and status is not None and status not in (401, 403, 429):
@@ -624,21 +652,45 @@ class OpenAIAdvisor:
                 max_tokens=self.max_tokens, **kwargs)
         except ValueError as err:  # a 200 whose body is not JSON (an HTML page, a proxy's)
             raise GuidanceError(f"the server's answer is not JSON: {clip(str(err), 100)}") from None
-        if not hasattr(response, "choices"):  # a JSON array, a string, another API's object
-            raise GuidanceError(f"the server's answer is not a chat completion "
-                                f"({type(response).__name__}: {clip(str(response), 80)!r})")
-        if not response.choices:
-            raise GuidanceError("no choices in the answer")
-        message = response.choices[0].message
-        if getattr(message, "refusal", None):
-            raise GuidanceError(f"refused: {clip(message.refusal, 100)}")
-        if not message.content:
-            raise GuidanceError("empty answer")
-        usage = response.usage
-        return message.content, {
-            "prompt_tokens": getattr(usage, "prompt_tokens", None),
-            "completion_tokens": getattr(usage, "completion_tokens", None),
+        except RecursionError:  # a body of 100 000 nested arrays
+            raise GuidanceError("the server's answer is nested too deeply to be JSON one "
+                                "can read") from None
+        return answer_text(response), {
+            "prompt_tokens": _count(getattr(response, "usage", None), "prompt_tokens"),
+            "completion_tokens": _count(getattr(response, "usage", None), "completion_tokens"),
         }
+
+
+def answer_text(response: Any) -> str:
+    """The assistant's text of a chat completion, or GuidanceError for any other shape (the
+    client builds its objects without validating them: ``choices`` may be a number, a message
+    ``null``, its content a list, its refusal an object)."""
+    choices = getattr(response, "choices", None)
+    if not isinstance(choices, list):  # a JSON array, a string, another API's object
+        raise GuidanceError(f"the server's answer is not a chat completion "
+                            f"({type(response).__name__}: {clip(repr(response), 80)})")
+    if not choices:
+        raise GuidanceError("no choices in the answer")
+    message = getattr(choices[0], "message", None)
+    if message is None or not hasattr(message, "content"):
+        raise GuidanceError(f"the answer's first choice has no message "
+                            f"({clip(repr(choices[0]), 80)})")
+    refusal = getattr(message, "refusal", None)
+    if refusal:
+        raise GuidanceError(f"refused: {clip(str(refusal), 100)}")
+    content = message.content
+    if not isinstance(content, str):
+        what = "empty" if content is None else f"{type(content).__name__}, not text"
+        raise GuidanceError(f"the answer's content is {what}")
+    if not content:
+        raise GuidanceError("empty answer")
+    return content
+
+
+def _count(usage: Any, name: str) -> int | None:
+    """A token count of the answer's usage, where it is one (an integer, not a bool)."""
+    value = getattr(usage, name, None)
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
 def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,
@@ -650,7 +702,7 @@ def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,
     if backend == "offline":
         return OfflineAdvisor(gain_limits, parse_priority(priority))
     if backend == "openai":
-        require_api_key()
+        require_api_key(base_url)
         if priority is not None:
             raise InputError("--priority steers the offline advisor; with --llm openai the "
                              "model reads the task")

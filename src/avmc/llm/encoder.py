@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avmc.errors import needs_extra
+from avmc.errors import InputError, needs_extra
 
 __all__ = ["MAX_TOKENS", "MiniLM", "embed", "load_encoder", "model_dir"]
 
@@ -142,6 +142,12 @@ class MiniLM:
                            self.w[f"{p}.output.LayerNorm.bias"], self.eps)
 
     def _batch(self, texts: list[str]) -> np.ndarray:
+        for text in texts:
+            if not isinstance(text, str):
+                raise InputError(f"a text to encode must be a str, got {type(text).__name__}")
+            if not text.isascii() and _unpaired(text):
+                raise InputError("a text to encode must be UTF-8 text: it holds an unpaired "
+                                 "surrogate (a byte no UTF-8 text holds, passed through)")
         encodings = self.tokenizer.encode_batch(texts)
         ids = np.array([e.ids for e in encodings])
         mask = np.array([e.attention_mask for e in encodings], dtype=np.float32)
@@ -192,3 +198,12 @@ def load_encoder() -> MiniLM:
 def embed(texts: list[str]) -> np.ndarray:
     """Unit-norm embeddings (n, 384), eq. 10."""
     return load_encoder().encode(list(texts))
+
+
+def _unpaired(text: str) -> bool:
+    """Whether ``text`` holds a surrogate (the form an undecodable byte takes in a str)."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return True
+    return False

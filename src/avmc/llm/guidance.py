@@ -16,8 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from avmc.evaluation.records import clip
 
 __all__ = ["clamp_guidance", "extract_json", "GAIN_PRIOR_NAMES", "GainPriors", "Guidance",
-           "guidance_from_answer", "guidance_json_schema", "GuidanceError", "LABELS",
-           "RATIONALE_MAX_CHARS", "THRESHOLD_BOUNDS", "Thresholds", "WEIGHT_BOUNDS"]
+           "guidance_from_answer", "guidance_from_file", "guidance_json_schema", "GuidanceError",
+           "LABELS", "RATIONALE_MAX_CHARS", "THRESHOLD_BOUNDS", "Thresholds", "WEIGHT_BOUNDS"]
 
 Label = Literal["rigid", "unsafe", "inefficient"]
 LABELS: tuple[Label, ...] = ("rigid", "unsafe", "inefficient")
@@ -169,9 +169,37 @@ REQUIRED_ANSWER_FIELDS = ("labels", "weights", "thresholds")
 def guidance_from_answer(
     text: str, gain_limits: dict[str, tuple[float, float]]
 ) -> tuple[Guidance, list[str]]:
-    """Parse, validate and clamp an answer; GuidanceError if it is not a Guidance (every
-    field of REQUIRED_ANSWER_FIELDS given, every label named in ``labels``)."""
-    data = extract_json(text)
+    """Parse, validate and clamp a model's answer; GuidanceError if it is not a Guidance
+    (every field of REQUIRED_ANSWER_FIELDS given, every label named in ``labels``). What a
+    model returns cannot claim to be the user's: its priorities are the model's ("llm"),
+    normalised to sum to 1."""
+    guidance, notes = _validated(extract_json(text), gain_limits)
+    if guidance.priority_source not in (None, "llm"):
+        notes.append(f"priority_source {guidance.priority_source!r} of the answer read as "
+                     f"'llm' (a model's answer is not the user's)")
+    return _with_priorities(guidance, "llm", notes)
+
+
+def guidance_from_file(
+    text: str, gain_limits: dict[str, tuple[float, float]]
+) -> tuple[Guidance, list[str]]:
+    """The Guidance of a file (``--guidance``, what ``avmc advise --json`` writes): exactly
+    one JSON object, nothing around it (a UTF-8 byte-order mark allowed), validated and
+    clamped as an answer is; its priorities normalised, their source kept."""
+    try:
+        data = json.loads(text.removeprefix("\ufeff"))
+    except RecursionError:
+        raise GuidanceError("its JSON is nested too deeply") from None
+    except ValueError as err:  # prose around the object, two objects, an integer too long
+        raise GuidanceError(f"not one JSON object ({str(err).split(';')[0]})") from None
+    if not isinstance(data, dict):
+        raise GuidanceError(f"it holds a JSON {type(data).__name__}, not one object")
+    guidance, notes = _validated(data, gain_limits)
+    return _with_priorities(guidance, guidance.priority_source, notes)
+
+
+def _validated(data: dict, gain_limits: dict[str, tuple[float, float]]
+               ) -> tuple[Guidance, list[str]]:
     missing = [f for f in REQUIRED_ANSWER_FIELDS if f not in data]
     if missing:
         raise GuidanceError(f"schema violation: the answer gives no {', '.join(missing)}")
@@ -184,4 +212,25 @@ def guidance_from_answer(
         first = err.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "answer"
         raise GuidanceError(f"schema violation at {where}: {first['msg']}") from None
-    return clamp_guidance(guidance, gain_limits)
+    guidance, notes = clamp_guidance(guidance, gain_limits)
+    given = data["thresholds"] if isinstance(data["thresholds"], dict) else {}
+    notes += [f"thresholds.{name} not given: the default {getattr(Thresholds(), name):g}"
+              for name in THRESHOLD_BOUNDS if name not in given]
+    return guidance, notes
+
+
+def _with_priorities(guidance: Guidance, source: str | None, notes: list[str]
+                     ) -> tuple[Guidance, list[str]]:
+    """``guidance`` with its priorities summing to 1 (a note where they did not; none where
+    they sum to 0) and ``source`` as their source (None without priorities)."""
+    priorities = guidance.priorities
+    if priorities is not None:
+        total = sum(priorities.values())
+        if total <= 0.0:
+            notes.append("priorities dropped: they sum to 0")
+            priorities = None
+        elif abs(total - 1.0) > 1e-6:
+            notes.append(f"priorities normalised: they summed to {total:g}")
+            priorities = {k: v / total for k, v in priorities.items()}
+    source = source if priorities is not None else None
+    return guidance.model_copy(update={"priorities": priorities, "priority_source": source}), notes
