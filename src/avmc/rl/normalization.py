@@ -23,6 +23,8 @@ from numba import njit
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+from avmc.rl.unpickling import read_vec_normalize
+
 __all__ = ["LeanVecNormalize", "normalize_observations", "normalize_rewards"]
 
 
@@ -196,8 +198,11 @@ class LeanVecNormalize(VecNormalize):
 
     @classmethod
     def load(cls, load_path, venv: VecEnv) -> LeanVecNormalize:
-        """Any VecNormalize file, as a LeanVecNormalize around ``venv``."""
-        return cls.of(VecNormalize.load(load_path, venv))
+        """Any VecNormalize file, as a LeanVecNormalize around ``venv`` (read without running
+        code from it: :func:`~avmc.rl.unpickling.read_vec_normalize`)."""
+        normalize = read_vec_normalize(load_path)
+        normalize.set_venv(venv)
+        return cls.of(normalize)
 
     @classmethod
     def of(cls, normalize: VecNormalize) -> LeanVecNormalize:

@@ -33,6 +33,7 @@ from avmc.envs.config import EnvConfig
 from avmc.errors import InputError, validation_message
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_learning_curve, read_record
+from avmc.rl.unpickling import load_model, read_vec_normalize
 
 __all__ = ["MODEL_FILE", "conditioned_policy", "RecurrentPolicy", "TrainedRun", "algorithm_class",
            "checkpoint_models", "learning_curve", "start_folder",
@@ -434,12 +435,12 @@ class TrainedRun:
         notes = []
         status = self.folder / "status.json"
         if self.recorded and status.exists() and self.model_path.name == MODEL_FILE:
-            done = read_record(status, "run status", required={"num_timesteps": int})
+            done = self.model_steps()
             asked = self.record.get("total_steps")
-            if isinstance(asked, int) and done["num_timesteps"] < asked:
-                notes.append(f"{self.folder} trained {done['num_timesteps']} of the {asked} steps "
-                             f"its config asks for (an extension that did not finish): "
-                             f"evaluated at {done['num_timesteps']}")
+            if isinstance(asked, int) and isinstance(done, int) and done < asked:
+                notes.append(f"{self.folder} trained {done} of the {asked} steps its config "
+                             f"asks for (an extension that did not finish): its "
+                             f"{MODEL_FILE}, evaluated, stands at {done} steps")
         if self.folder.name.startswith("stage-"):
             later = [p.name for p in stage_folders(self.folder.parent)
                      if stage_of(p) > self.stage and not (p / MODEL_FILE).exists()]
@@ -448,13 +449,27 @@ class TrainedRun:
                              f"{self.folder.name}, the last finished stage")
         return notes
 
+    def model_steps(self) -> int | None:
+        """The steps the model evaluated was trained for (its own record, not the run's
+        status: an extension killed after a checkpoint leaves the finished model behind), or
+        None where the file does not say."""
+        try:
+            with zipfile.ZipFile(self.model_path) as archive:
+                steps = json.loads(archive.read("data")).get("num_timesteps")
+        except (zipfile.BadZipFile, KeyError, OSError, ValueError, AttributeError,
+                RecursionError):
+            return None
+        return steps if isinstance(steps, int) and not isinstance(steps, bool) else None
+
     def load_model(self) -> tuple[Any, Any]:
         """(SB3 model, its VecNormalize or None), on the CPU, normalisation frozen; InputError
         if the run was trained on normalised observations and their statistics are gone."""
         damaged = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError, KeyError,
                    RuntimeError, AttributeError, ImportError, OSError)
         try:
-            model = algorithm_class(self.algo).load(self.model_path, device="cpu")
+            model = load_model(algorithm_class(self.algo), self.model_path, device="cpu")
+        except InputError:  # said by the reader of its pickled fields
+            raise
         except damaged as err:
             if isinstance(err, ImportError) and getattr(err, "name", None):
                 raise
@@ -468,15 +483,8 @@ class TrainedRun:
                                  f"{NORMALISATION_FILE} is missing: its policy cannot be "
                                  f"evaluated without it")
             return model, None
-        try:
-            with path.open("rb") as f:
-                vec_normalize = pickle.load(f)
-            vec_normalize.training = False
-            vec_normalize.normalize_obs  # noqa: B018 - a VecNormalize, not any pickle
-        except (pickle.UnpicklingError, EOFError, ValueError, AttributeError, TypeError,
-                ImportError, IndexError, KeyError) as err:
-            raise InputError(f"{path} is not a VecNormalize ({type(err).__name__}: "
-                             f"{str(err)[:100]})") from None
+        vec_normalize = read_vec_normalize(path)  # no code run from it
+        vec_normalize.training = False
         return model, vec_normalize
 
     def policy(self, model: Any = None, vec_normalize: Any = None, guidance: Any = None

@@ -27,6 +27,7 @@ extended to more steps the same way; any other change of settings is refused
 
 from __future__ import annotations
 
+import contextlib
 import math
 import pickle
 import random
@@ -74,6 +75,7 @@ from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
 from avmc.rl.normalization import LeanVecNormalize
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE, conditioned_policy
+from avmc.rl.unpickling import load_model, read_vec_normalize
 
 __all__ = ["build_model", "load_run_config", "make_vec_env", "mark_interrupted", "plan_run",
            "read_status", "train_run", "write_policy_arrays"]
@@ -142,6 +144,14 @@ def normalizer(config: TrainConfig) -> type[VecNormalize]:
     """The fused learner's LeanVecNormalize (rl/normalization.py: SB3's numbers, bit for bit,
     at a sixth of the cost); SB3's own VecNormalize with ``learner: sb3``."""
     return LeanVecNormalize if config.learner == "fused" else VecNormalize
+
+
+def load_normalizer(config: TrainConfig, path: Path, venv: VecEnv) -> VecNormalize:
+    """The statistics file ``path`` around ``venv``, as :func:`normalizer` would hold them,
+    read without running code from it."""
+    normalize = read_vec_normalize(path)
+    normalize.set_venv(venv)
+    return LeanVecNormalize.of(normalize) if config.learner == "fused" else normalize
 
 
 def build_model(config: TrainConfig, venv: VecEnv, run_dir: Path) -> PPO:
@@ -430,9 +440,14 @@ def _read_status(run_dir: Path) -> dict | None:
 
 def read_status(path: Path) -> dict:
     """A run's status.json: its state and the steps it has trained (InputError naming the
-    file if it is no such record)."""
-    return read_record(path, "run status", required={"state": str, "num_timesteps": int},
-                       typed={"checkpoint": int})
+    file if it is no such record, or counts steps below 0)."""
+    status = read_record(path, "run status", required={"state": str, "num_timesteps": int},
+                         typed={"checkpoint": int})
+    for name in ("num_timesteps", "checkpoint"):
+        if isinstance(status.get(name), int) and status[name] < 0:
+            raise InputError(f"run status {path}: {name!r} is {status[name]}, below 0: a "
+                             f"damaged record")
+    return status
 
 
 def load_run_config(run_dir: Path) -> TrainConfig:
@@ -495,6 +510,12 @@ def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False,
                              f"{requested_steps} asked for: --steps may only extend a finished "
                              f"run; train into another --out")
         if config.total_steps > done:
+            if status.get("checkpoint") != done:  # an extension starts from the finished model
+                raise InputError(f"run status {run_dir / 'status.json'} says finished at {done} "
+                                 f"steps but names no checkpoint of them (checkpoint "
+                                 f"{status.get('checkpoint')!r}): it cannot be extended; "
+                                 f"train into another --out")
+            _check_logs(run_dir)
             return "extend"
         if config.total_steps != stored.total_steps and config.total_steps < done:
             raise InputError(f"{run_dir} is already trained for {done} steps, more than the "
@@ -502,7 +523,17 @@ def plan_run(run_dir: Path, config: TrainConfig, resume: bool = False,
         return "finished"
     if not resume:
         raise InputError(f"{run_dir} holds an unfinished run; continue it with --resume")
+    _check_logs(run_dir)
     return "resume"
+
+
+def _check_logs(run_dir: Path) -> None:
+    """InputError naming the first of a run's logs and records a resume would continue that
+    is not avmc's (another header, not a record), before any work starts."""
+    for name, fields in (("curve.csv", CURVE_FIELDS), ("evaluations.csv", EVAL_FIELDS),
+                         ("updates.csv", ("timesteps",))):
+        read_csv_rows(run_dir / name, fields)
+    _read_manifest(run_dir)
 
 
 def _env_stack(venv: VecEnv) -> tuple[VecNormalize | None, DummyVecEnv]:
@@ -567,14 +598,13 @@ class _Run:
         folder = self.run_dir / "checkpoints"
         normalize, dummy = _env_stack(self.venv)
         if normalize is not None and (folder / f"vecnormalize_{checkpoint}.pkl").exists():
-            self.venv = normalizer(self.config).load(
-                str(folder / f"vecnormalize_{checkpoint}.pkl"), dummy)
+            self.venv = load_normalizer(self.config, folder / f"vecnormalize_{checkpoint}.pkl",
+                                        dummy)
             normalize = self.venv
         # force_reset=False: the observation the model last saw belongs to the envs restored
         # below (SB3 would otherwise reset them at the first learn() step)
-        model = algorithm_class(self.config.algo).load(folder / f"model_{checkpoint}.zip",
-                                                       env=self.venv, device="cpu",
-                                                       force_reset=False)
+        model = load_model(algorithm_class(self.config.algo), folder / f"model_{checkpoint}.zip",
+                           env=self.venv, device="cpu", force_reset=False)
         model.fused = self.config.learner == "fused"
         state_path = folder / f"state_{checkpoint}.pkl"
         if not state_path.exists():  # a checkpoint of an older avmc: fresh episodes
@@ -659,11 +689,9 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
         checkpoint, model, curve_state = _restore_latest_usable(run, checkpoint)
         start_steps = checkpoint
         # the curve continues from the checkpoint: drop rows written after it
-        rows = [r for r in read_csv_rows(run_dir / "curve.csv")
-                if int(r["timesteps"]) <= checkpoint]
+        rows = _rows_up_to(run_dir / "curve.csv", CURVE_FIELDS, checkpoint)
         write_csv_rows(run_dir / "curve.csv", CURVE_FIELDS, rows)
-        evals = [r for r in read_csv_rows(run_dir / "evaluations.csv")
-                 if int(r["timesteps"]) <= checkpoint]
+        evals = _rows_up_to(run_dir / "evaluations.csv", EVAL_FIELDS, checkpoint)
         write_csv_rows(run_dir / "evaluations.csv", EVAL_FIELDS, evals)
         first_episode = len(rows)
         last_eval = int(evals[-1]["timesteps"]) if evals else 0
@@ -683,8 +711,7 @@ def _train_locked(run_dir: Path, config: TrainConfig, action: str,
     timestep = run.venv.unwrapped.envs[0].unwrapped.step_s
     run.curve = LearningCurve(run_dir / "curve.csv", first_episode, timestep, curve_state)
     if checkpoint is not None:  # like the curve, the update log continues from the checkpoint
-        updates = [r for r in read_csv_rows(run_dir / "updates.csv")
-                   if int(r["timesteps"]) <= checkpoint]
+        updates = _rows_up_to(run_dir / "updates.csv", ("timesteps",), checkpoint)
         if updates:
             write_csv_rows(run_dir / "updates.csv", list(updates[0]), updates)
     else:
@@ -752,13 +779,25 @@ def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
         raise InputError(f"cannot warm-start from {source}: it holds no finished {MODEL_FILE}")
     normalize, dummy = _env_stack(run.venv)
     if (source / "vecnormalize.pkl").exists() and normalize is not None:
-        run.venv = normalizer(run.config).load(str(source / "vecnormalize.pkl"), dummy)
-    model = algorithm_class(run.config.algo).load(source / MODEL_FILE, env=run.venv,
-                                                  device="cpu")
+        run.venv = load_normalizer(run.config, source / "vecnormalize.pkl", dummy)
+    model = load_model(algorithm_class(run.config.algo), source / MODEL_FILE, env=run.venv,
+                       device="cpu")
     model.tensorboard_log = str(run_dir / "tb")
     model.fused = run.config.learner == "fused"
     model.set_random_seed(run.config.seed)
     return model
+
+
+def _rows_up_to(path: Path, fields: tuple[str, ...], steps: int) -> list[dict[str, str]]:
+    """The rows of the log ``path`` (its header starting with ``fields``: InputError naming
+    the file otherwise) written up to ``steps``; a row whose step count is no integer is
+    dropped."""
+    rows = []
+    for row in read_csv_rows(path, fields):
+        with contextlib.suppress(ValueError):
+            if int(row["timesteps"]) <= steps:
+                rows.append(row)
+    return rows
 
 
 def _read_manifest(run_dir: Path) -> dict:
