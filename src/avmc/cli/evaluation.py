@@ -12,14 +12,16 @@ from avmc.cli.options import (
     controller,
     env_choice,
     env_options,
+    episodes,
     inference_threads,
     items,
     llm_options,
     locked_out_dir,
     make_advisor,
     normalisation_option,
-    positive_int,
     run_options,
+    states,
+    trials,
 )
 from avmc.control.configuration import DEFAULT_CONFIGURATION
 from avmc.envs.readings import READINGS
@@ -230,7 +232,7 @@ def _add_evaluations(sub) -> None:
     p.add_argument("--controller", default="hand-tuned", help=CONTROLLER_HELP)
     normalisation_option(p)
     llm_options(p, conditioned=True)
-    p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes")
+    p.add_argument("--episodes", type=episodes, default=30, help="held-out episodes")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an evaluation already in --out")
     run_options(p, "output folder (metrics.json, traces.npz)")
@@ -238,8 +240,8 @@ def _add_evaluations(sub) -> None:
 
     p = sub.add_parser("tune-baseline", help="search the best constant gains (CMA-ES)")
     env_options(p, nodes_default=DEFAULT_CONFIGURATION)
-    p.add_argument("--trials", type=positive_int, default=200, help="CMA-ES trials")
-    p.add_argument("--episodes-per-trial", type=positive_int, default=8,
+    p.add_argument("--trials", type=trials, default=200, help="CMA-ES trials")
+    p.add_argument("--episodes-per-trial", type=episodes, default=8,
                    help="training scenarios per trial")
     run_options(p, "output folder (best_fixed.json)")
     p.set_defaults(func=cmd_tune_baseline)
@@ -249,11 +251,11 @@ def _add_evaluations(sub) -> None:
                             "beside eq. 9's best-fixed, held-out")
     llm_options(p)
     env_options(p, nodes_default=TEXT_CONFIGURATION)
-    p.add_argument("--trials", type=positive_int, default=StageStart.trials,
+    p.add_argument("--trials", type=trials, default=StageStart.trials,
                    help="CMA-ES trials")
-    p.add_argument("--episodes-per-trial", type=positive_int, default=StageStart.episodes,
+    p.add_argument("--episodes-per-trial", type=episodes, default=StageStart.episodes,
                    help="training scenarios per trial")
-    p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes")
+    p.add_argument("--episodes", type=episodes, default=30, help="held-out episodes")
     run_options(p, "output folder (optimum.json)")
     p.set_defaults(func=cmd_shaped_optimum)
 
@@ -271,8 +273,8 @@ def _add_checks(sub) -> None:
     env_options(p)
     p.add_argument("--controller", required=True,
                    help="a run folder (the learned critic is checked if it is lyapunov-ppo)")
-    p.add_argument("--episodes", type=positive_int, default=10, help="fresh rollouts")
-    p.add_argument("--states", type=positive_int, default=1000, help="workspace states")
+    p.add_argument("--episodes", type=episodes, default=10, help="fresh rollouts")
+    p.add_argument("--states", type=states, default=1000, help="workspace states")
     run_options(p, "output folder (certificate.json)")
     p.set_defaults(func=cmd_certify)
 
@@ -282,7 +284,7 @@ def _add_checks(sub) -> None:
                    help="one or more: hand-tuned, best-fixed, a gain file or a run folder "
                         "(default: hand-tuned and best-fixed)")
     normalisation_option(p)
-    p.add_argument("--episodes", type=positive_int, default=20, help="held-out episodes")
+    p.add_argument("--episodes", type=episodes, default=20, help="held-out episodes")
     p.add_argument("--filters", nargs="+", default=["none", "tank"], help="none and/or tank")
     run_options(p, "output folder")
     p.set_defaults(func=cmd_robustness)
@@ -294,10 +296,10 @@ def _add_checks(sub) -> None:
                    help="one or more of constant, distance, distance-speed, time, "
                         "distance-time, contact, fragility, distance-fragility "
                         "(experiments/schedules.py)")
-    p.add_argument("--trials", type=positive_int, default=400, help="CMA-ES trials")
-    p.add_argument("--episodes-per-trial", type=positive_int, default=8,
+    p.add_argument("--trials", type=trials, default=400, help="CMA-ES trials")
+    p.add_argument("--episodes-per-trial", type=episodes, default=8,
                    help="training scenarios per CMA-ES trial")
-    p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes")
+    p.add_argument("--episodes", type=episodes, default=30, help="held-out episodes")
     run_options(p, "output folder (headroom.json)")
     p.set_defaults(func=cmd_schedule)
 
@@ -306,6 +308,6 @@ def _add_checks(sub) -> None:
     p.add_argument("--reading", nargs="+", default=["all"],
                    help=f"one or more of {', '.join(READINGS)}, or all (default)")
     env_options(p, swept=True)
-    p.add_argument("--episodes", type=positive_int, default=10, help="held-out episodes per cell")
+    p.add_argument("--episodes", type=episodes, default=10, help="held-out episodes per cell")
     run_options(p, "output folder (sweep-<reading>.json, mechanism.md)", with_seed=False)
     p.set_defaults(func=cmd_sweep)

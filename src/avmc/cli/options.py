@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -66,14 +66,44 @@ def configuration(name: str) -> str:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def _quoted(text: str, chars: int = 40) -> str:  # a huge argument is not echoed whole
+    return repr(text if len(text) <= chars else text[:chars] + "...")
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
         value = 0
     if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {_quoted(text)}")
     return value
+
+
+# what one command may be asked for: more is a typo or runs for days with nothing to show
+# (an evaluation keeps ~0.4 MB a held-out episode)
+MAX_EPISODES, MAX_TRIALS, MAX_STAGES, MAX_JOBS, MAX_STATES = 5_000, 10_000, 100, 1_024, 10**6
+
+
+def at_most(limit: int, what: str) -> Callable[[str], int]:
+    """A positive integer of at most ``limit`` (``what`` names it in the error)."""
+
+    def parse(text: str) -> int:
+        value = positive_int(text)
+        if value > limit:
+            raise argparse.ArgumentTypeError(f"expected at most {limit} {what}, got "
+                                             f"{_quoted(text)}")
+        return value
+
+    parse.__name__ = what.replace(" ", "_")
+    return parse
+
+
+episodes = at_most(MAX_EPISODES, "episodes")
+trials = at_most(MAX_TRIALS, "trials")
+stages = at_most(MAX_STAGES, "stages")
+jobs = at_most(MAX_JOBS, "jobs")
+states = at_most(MAX_STATES, "states")
 
 
 def steps(text: str) -> int:
@@ -89,6 +119,15 @@ MAX_TASK_CHARS = 10_000  # a task is a paragraph: the reader takes seconds per 1
 
 
 def task(text: str) -> str:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as err:  # bytes of no UTF-8 text, passed through as surrogates
+        byte = ord(text[err.start]) - 0xDC00
+        raise argparse.ArgumentTypeError(
+            f"expected UTF-8 text, got a byte no UTF-8 text holds (0x{byte:02x} at "
+            f"character {err.start + 1})" if 0 <= byte < 256 else
+            f"expected UTF-8 text, got an unpaired surrogate at character {err.start + 1}"
+        ) from None
     if len(text) > MAX_TASK_CHARS:
         raise argparse.ArgumentTypeError(f"expected a task of at most {MAX_TASK_CHARS} "
                                          f"characters, got {len(text)}")
@@ -98,10 +137,12 @@ def task(text: str) -> str:
 def url(text: str) -> str:
     from urllib.parse import urlparse
 
+    from avmc.llm.advisors import public_url
+
     parsed = urlparse(text)
     if parsed.scheme not in ("http", "https") or not parsed.netloc:
         raise argparse.ArgumentTypeError(f"expected an http(s) URL like "
-                                         f"http://localhost:11434/v1, got {text!r}")
+                                         f"http://localhost:11434/v1, got {public_url(text)!r}")
     return text
 
 
@@ -321,7 +362,7 @@ def controller(name: str, args: argparse.Namespace):
 def task_guidance(args: argparse.Namespace, env):
     """The Guidance of ``--guidance FILE`` or of ``--task`` read by the ``--llm`` advisor for the
     env ``env``, or None if neither is given (its priorities said on stderr)."""
-    from avmc.llm.guidance import GuidanceError, guidance_from_answer
+    from avmc.llm.guidance import GuidanceError, guidance_from_file
     from avmc.llm.shaping import gain_limits
 
     path, text = getattr(args, "guidance", None), getattr(args, "task", None)
@@ -333,7 +374,7 @@ def task_guidance(args: argparse.Namespace, env):
         except (OSError, UnicodeDecodeError) as err:
             raise InputError(f"--guidance {path}: cannot read it ({type(err).__name__})") from None
         try:
-            guidance, notes = guidance_from_answer(raw, gain_limits(env.gain_box()))
+            guidance, notes = guidance_from_file(raw, gain_limits(env.gain_box()))
         except GuidanceError as err:
             raise InputError(f"--guidance {path} is not a Guidance: {err}") from None
     elif text is not None:

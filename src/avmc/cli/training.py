@@ -10,14 +10,17 @@ from avmc.cli.options import (
     UsageError,
     env_choice,
     env_options,
+    episodes,
     inference_threads,
+    jobs,
     llm_options,
     make_advisor,
     out_dir,
-    positive_int,
     run_options,
     seeds,
+    stages,
     training_options,
+    trials,
 )
 from avmc.control.configuration import DEFAULT_CONFIGURATION
 from avmc.errors import InputError, require_extras
@@ -250,14 +253,14 @@ def add_commands(sub, parser_class) -> None:
     training_options(p, algo_default=None)
     p.add_argument("--seeds", nargs="+", action="extend", default=None,
                    help="e.g. 0-4 or 0 2 5 (default 0)")
-    p.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel")
+    p.add_argument("--jobs", type=jobs, default=1, help="runs in parallel")
     p.add_argument("--out", default=None, help="run folder (one seed-N folder per seed)")
     p.add_argument("--resume", default=None,
                    help="continue the runs in this folder (--steps may extend them)")
-    p.add_argument("--pool-trials", type=positive_int, default=None,
+    p.add_argument("--pool-trials", type=trials, default=None,
                    help="with --conditioned: CMA-ES trials per anchor of the start's pool "
                         "(default 30)")
-    p.add_argument("--pool-episodes", type=positive_int, default=None,
+    p.add_argument("--pool-episodes", type=episodes, default=None,
                    help="with --conditioned: training scenarios per trial (default 24)")
     p.add_argument("--conditioned", action="store_true",
                    help="one policy for every task: it reads the Guidance, drawn per episode "
@@ -270,8 +273,8 @@ def add_commands(sub, parser_class) -> None:
     llm_options(p)
     env_options(p)  # --nodes: DEFAULT_CONFIGURATION, or a conditioned --start's own
     training_options(p, algo_default=None, fallback=REFINE_ALGO)
-    p.add_argument("--stages", type=positive_int, default=3, help="refinement stages")
-    p.add_argument("--eval-episodes", type=positive_int, default=30,
+    p.add_argument("--stages", type=stages, default=3, help="refinement stages")
+    p.add_argument("--eval-episodes", type=episodes, default=30,
                    help="held-out episodes evaluated after each stage")
     p.add_argument("--start", default=StageStart.mode,
                    help=f"where Stage 1's policy starts: {START_MODES[0]}, the best constant "
@@ -280,9 +283,9 @@ def add_commands(sub, parser_class) -> None:
                         "(avmc train --conditioned), its policy held at each stage's Guidance "
                         "and fine-tuned with the run's own settings (default --steps "
                         f"{REFINE_FROM_CONDITIONED_STEPS})")
-    p.add_argument("--start-trials", type=positive_int, default=StageStart.trials,
+    p.add_argument("--start-trials", type=trials, default=StageStart.trials,
                    help="CMA-ES trials of the shaped-optimum search")
-    p.add_argument("--start-episodes", type=positive_int, default=StageStart.episodes,
+    p.add_argument("--start-episodes", type=episodes, default=StageStart.episodes,
                    help="training scenarios per trial of the shaped-optimum search")
     run_options(p, "refinement folder")
     p.set_defaults(func=cmd_refine)

@@ -259,6 +259,7 @@ class ReachEnv(gym.Env):
         self.last_gains: VMCGains | None = None
         self.last_torque_nm = np.zeros(self.scene.model.nv)
         self._steps = 0
+        self._ended_by: str | None = None  # why the episode was aborted, until reset()
         self.error_m = float("nan")
         self._last_obs = np.zeros(obs_dim, dtype=np.float32)
         self._renderer: mujoco.Renderer | None = None
@@ -277,6 +278,7 @@ class ReachEnv(gym.Env):
         if scenario is None:
             scenario = sample_scenario(self.distribution, self.np_random)
         self.scenario = scenario
+        self._ended_by = None
         self._set_payload(self.disturbances.payload_kg + scenario.payload_kg)
         self.scene.reset(scenario)
         self.references_m = self.node_references.at_reset(self.scene.model, self.scene.data,
@@ -305,7 +307,14 @@ class ReachEnv(gym.Env):
         terminated, truncated, info). A non-finite action ends the episode (info "abort")."""
         if self.scenario is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended_by is not None:
+            raise RuntimeError(f"the episode ended ({self._ended_by}): call reset() before "
+                               f"step()")
         action = np.asarray(action)
+        if action.dtype not in (np.float64, np.float32):
+            if action.dtype.kind not in "fiu":  # complex, str, bool, object
+                raise ValueError(f"action must hold real numbers, got dtype {action.dtype}")
+            action = action.astype(np.float64)  # float16, integers
         if action.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, "
                              f"got {action.shape}")
@@ -429,6 +438,7 @@ class ReachEnv(gym.Env):
     def restore(self, snapshot: dict) -> None:
         """Continue the episode of a :meth:`snapshot` (of an env with the same settings)."""
         self.scenario = snapshot["scenario"]
+        self._ended_by = None
         self._set_payload(self.disturbances.payload_kg + self.scenario.payload_kg)
         self.scene.reset(self.scenario)
         self.scene.restore_integration_state(snapshot["physics"])
@@ -654,6 +664,7 @@ class ReachEnv(gym.Env):
         steps_left = max(self.config.episode_steps - self._steps, 1)
         penalty = -self._max_step_penalty * steps_left
         self._steps += 1
+        self._ended_by = reason
         obs = np.nan_to_num(self._last_obs, nan=0.0, posinf=0.0, neginf=0.0)
         info = {
             "error_m": self.error_m,

@@ -113,6 +113,11 @@ def resolve_controller(name: str, choice: EnvChoice | None = None,
                           "normalisation": None if statistics is None else str(statistics),
                           "notes": run.shortfall(),
                           **({"guidance": served.model_dump(mode="json")} if served else {})})
+    budgets = {run.folder.name: run.model_steps() for run in runs}
+    if len(set(budgets.values())) > 1:
+        described[0]["notes"].append(
+            f"{name}: the seeds pooled stand at different budgets (steps: "
+            f"{', '.join(f'{k} {v}' for k, v in budgets.items())})")
     if unfinished:
         described[0]["notes"].append(
             f"{name}: pooled {len(runs)} finished seed(s); not yet finished, left out: "

@@ -141,7 +141,7 @@ def read_overrides(path: Path) -> dict[str, Any]:
     if path.suffix not in (".toml", ".yaml", ".yml"):
         raise InputError(f"config file {path} must end in .toml, .yaml or .yml")
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is no setting
         if path.suffix == ".toml":
             data = tomllib.loads(text)
         else:
