@@ -10,7 +10,9 @@ from avmc.cli.options import (
     UsageError,
     env_choice,
     env_options,
+    episodes,
     items,
+    jobs,
     llm_options,
     positive_int,
     run_options,
@@ -29,9 +31,19 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     choice = env_choice(args, reading=False, configuration=False)
     settings = StudySettings(args.llm, args.task, args.llm_model, args.llm_base_url,
                              args.reading or DEFAULT_READING, choice.overrides())
-    report = reproduce(Path(args.out), Study(SCALES[args.scale], settings), args.executor,
+    if args.executor == "local" and args.ray_address:
+        raise UsageError("--ray-address is for --executor ray (leave out --executor local)")
+    executor = args.executor or ("ray" if args.ray_address else "local")
+    report = reproduce(Path(args.out), Study(SCALES[args.scale], settings), executor,
                        args.jobs, args.ray_address, only_family=args.only_family)
     jobs = read_json(report.with_name("study.json"), "study record")["jobs"]
+    if jobs.get("lost"):
+        print(f"avmc: error: {jobs['lost']}: {len(jobs['done']) + len(jobs['skipped'])} jobs "
+              f"finished and are kept, {len(jobs['failed'])} were lost while running and "
+              f"{len(jobs['blocked'])} never started; {report} holds what finished; rerun the "
+              f"same command against a live cluster (its --ray-address) to resume",
+              file=sys.stderr)
+        return 1
     if jobs["failed"] or jobs["blocked"]:
         print(f"avmc: error: {len(jobs['failed'])} jobs failed and {len(jobs['blocked'])} "
               f"were blocked: {report} is incomplete (its Jobs section says why)",
@@ -95,14 +107,16 @@ def add_commands(sub, parser_class) -> None:
     p.add_argument("--scale", choices=tuple(SCALES), default="quick",
                    help="smoke (minutes, a check), quick (about 20 min on 2 cores) or full "
                         "(the paper's 5 seeds x 300 000 steps)")
-    p.add_argument("--executor", choices=("local", "ray"), default="local",
-                   help="local process pool, or Ray (--ray-address)")
-    p.add_argument("--jobs", type=positive_int, default=2, help="jobs in parallel")
+    p.add_argument("--executor", choices=("local", "ray"), default=None,
+                   help="local process pool (the default), or Ray (the default with "
+                        "--ray-address)")
+    p.add_argument("--jobs", type=jobs, default=2, help="jobs in parallel")
     p.add_argument("--only-family", choices=tuple(FAMILIES), default=None,
                    help="run only the jobs of one task family's sections (its gain laws, "
                         "trainings, evaluations and, for dynamic, its stability): REPORT.md "
                         "then holds those sections alone")
-    p.add_argument("--ray-address", default=None, help="an existing Ray cluster")
+    p.add_argument("--ray-address", default=None,
+                   help="an existing Ray cluster, HOST:PORT or auto (implies --executor ray)")
     run_options(p, "study folder", with_seed=False)
     p.set_defaults(func=cmd_reproduce)
 
@@ -111,10 +125,10 @@ def add_commands(sub, parser_class) -> None:
                             "each text's constant optima (REPORT.md, a figure)")
     p.add_argument("--controller", required=True,
                    help="the folder of an avmc train --conditioned run (its seed-N runs)")
-    p.add_argument("--episodes", type=positive_int, default=30, help="held-out episodes a text")
+    p.add_argument("--episodes", type=episodes, default=30, help="held-out episodes a text")
     p.add_argument("--optimum-trials", type=int, default=60,
                    help="CMA-ES trials of each text's shaped optimum (0: leave it out)")
-    p.add_argument("--optimum-episodes", type=positive_int, default=32,
+    p.add_argument("--optimum-episodes", type=episodes, default=32,
                    help="training scenarios per trial")
     p.add_argument("--simplex-resolution", type=positive_int, default=10,
                    help="steps a side of the priority grid the figure is drawn on")
@@ -124,7 +138,7 @@ def add_commands(sub, parser_class) -> None:
     p = sub.add_parser("docs", help="regenerate the numbers in the docs from runs")
     docs = p.add_subparsers(dest="page", required=True, parser_class=parser_class)
     q = docs.add_parser("baselines", help="docs/baselines.md, evaluated now")
-    q.add_argument("--episodes", type=positive_int, default=50, help="held-out episodes")
+    q.add_argument("--episodes", type=episodes, default=50, help="held-out episodes")
     q.add_argument("--seed", type=seed, default=0, help="seed of those episodes (default 0)")
     q.add_argument("--out", default="docs/baselines.md", help="the page to write")
     q.set_defaults(func=cmd_docs_baselines)

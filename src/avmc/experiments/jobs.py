@@ -29,7 +29,7 @@ import traceback
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field, fields
 from multiprocessing import get_context
 from pathlib import Path
@@ -40,8 +40,8 @@ from pydantic import BaseModel, ValidationError
 from avmc.errors import InputError, missing_extra
 from avmc.evaluation.records import differences, read_json, to_json, write_json
 
-__all__ = ["EXECUTORS", "Job", "RunSummary", "StudyInterrupted", "check_ray_address", "job_dir",
-           "job_identity", "read_result", "run_jobs"]
+__all__ = ["EXECUTORS", "ExecutorLost", "Job", "RunSummary", "StudyInterrupted",
+           "check_ray_address", "job_dir", "job_identity", "read_result", "run_jobs"]
 
 EXECUTORS = ("local", "ray", "inline")
 # Bumped when what a job writes changes meaning: every older result is then stale.
@@ -51,6 +51,10 @@ BROKEN_POOL_RETRIES = 1  # a job that was running when a worker died is retried 
 
 class StudyInterrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM stopped the study; finished jobs are kept, a rerun resumes."""
+
+
+class ExecutorLost(Exception):
+    """The executor's cluster stopped answering (a Ray head killed): no job can run on."""
 
 
 @dataclass(frozen=True)
@@ -182,6 +186,7 @@ class RunSummary:
     skipped: list[str] = field(default_factory=list)
     blocked: list[str] = field(default_factory=list)
     rerun: list[str] = field(default_factory=list)  # stale or corrupt results, run again
+    lost: str | None = None  # why the executor stopped (its cluster gone), or None
 
 
 def _identities(jobs: list[Job]) -> dict[str, str]:
@@ -278,8 +283,7 @@ def run_jobs(jobs: list[Job], root: Path, executor: str = "local", workers: int 
     """
     if executor not in EXECUTORS:
         raise InputError(f"unknown executor {executor!r}; allowed: {', '.join(EXECUTORS)}")
-    ids = [j.id for j in jobs]
-    if len(set(ids)) != len(ids):
+    if len({j.id for j in jobs}) != len(jobs):
         raise ValueError("job ids must be unique")
     root = Path(root)
     identities = _identities(jobs)
@@ -294,8 +298,7 @@ def run_jobs(jobs: list[Job], root: Path, executor: str = "local", workers: int 
             summary.rerun.append(job.id)
     if done:
         log(f"{len(done)} of {len(jobs)} jobs already finished: skipped")
-    if executor == "inline":
-        workers = 1
+    workers = 1 if executor == "inline" else workers
     backend = {"ray": lambda: _RayBackend(ray_address, workers),
                "local": lambda: _PoolBackend(workers), "inline": _InlineBackend}[executor]()
     pending = [j for j in jobs if j.id not in done]
@@ -305,10 +308,10 @@ def run_jobs(jobs: list[Job], root: Path, executor: str = "local", workers: int 
     try:
         with _stop_on_signals():
             while True:
+                # a failure blocks what needs it, transitively
                 blocked = {j.id for j in pending if any(n in failed for n in j.needs)}
-                for job_id in blocked:  # a failure blocks what needs it, transitively
-                    failed.add(job_id)
-                    summary.blocked.append(job_id)
+                failed |= blocked
+                summary.blocked += sorted(blocked)
                 pending = [j for j in pending if j.id not in blocked]
                 ready = [j for j in pending if all(n in done for n in j.needs)]
                 while ready and len(running) < workers:
@@ -319,7 +322,12 @@ def run_jobs(jobs: list[Job], root: Path, executor: str = "local", workers: int 
                     log(f"started {job.id}")
                 if not running:
                     break
-                for outcome in backend.wait_any():
+                try:
+                    outcomes = backend.wait_any()
+                except ExecutorLost as err:  # what finished is kept; a rerun resumes
+                    _lose_running(err, running, summary, f"{len(done)} of {len(jobs)}", log)
+                    break
+                for outcome in outcomes:
                     job = running.pop(outcome["id"])
                     if outcome.get("broken") and broken_retries.get(job.id, 0) < \
                             BROKEN_POOL_RETRIES:
@@ -344,6 +352,16 @@ def run_jobs(jobs: list[Job], root: Path, executor: str = "local", workers: int 
         backend.close()
     summary.blocked += [j.id for j in pending if j.id not in summary.blocked]
     return summary
+
+
+def _lose_running(err: ExecutorLost, running: dict[str, Job], summary: RunSummary,
+                  finished: str, log: Callable[[str], Any]) -> None:
+    """Every job ``running`` lost with its executor: failed, and said once."""
+    summary.lost = str(err)
+    summary.failed += list(running)
+    log(f"{err}: {finished} jobs finished, {len(running)} lost while running "
+        f"({', '.join(running)}); rerun the same command against a live cluster to resume")
+    running.clear()
 
 
 # ----------------------------------------------------------------------------- executors
@@ -445,6 +463,9 @@ def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
                          f"or leave out --ray-address")
 
 
+RAY_PROBE_EVERY_S = 2.0  # how often a wait on Ray jobs checks that the cluster's head answers
+
+
 class _RayBackend:
     """The same jobs as Ray tasks (a local Ray, or a cluster at ``address``)."""
 
@@ -467,22 +488,45 @@ class _RayBackend:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
                          runtime_env=runtime_env)
         self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
+        self.gcs_address = ray.get_runtime_context().gcs_address
         self.refs: dict[Any, str] = {}
 
     def submit(self, job: Job, root: str, identity: str) -> None:
         self.refs[self.remote.remote(job, root, identity)] = job.id
 
     def wait_any(self) -> list[dict]:
-        ready, _ = self.ray.wait(list(self.refs), num_returns=1)
+        """The outcomes of the jobs that end next; ExecutorLost, within seconds, where the
+        cluster's head stops answering (before Ray's own timeout ends this process)."""
+        while not (ready := self.ray.wait(list(self.refs), num_returns=1,
+                                          timeout=RAY_PROBE_EVERY_S)[0]):
+            self._check_head()
         outcomes = []
         for ref in ready:
             job_id = self.refs.pop(ref)
             try:
                 outcomes.append(self.ray.get(ref))
             except Exception as err:  # noqa: BLE001 - a dead Ray worker fails its job
+                self._check_head()  # not resubmitted to a cluster that is gone
                 outcomes.append({"id": job_id, "ok": False, "broken": True,
                                  "error": f"worker died: {err}", "wall_s": math.nan})
         return outcomes
+
+    def _check_head(self) -> None:
+        """ExecutorLost if the head's GCS port refuses connections twice, a second apart."""
+        import socket
+
+        host, _, port = self.gcs_address.rpartition(":")
+        for attempt in range(2):
+            try:
+                socket.create_connection((host, int(port)), timeout=2.0).close()
+                return
+            except OSError:
+                if attempt == 0:
+                    time.sleep(1.0)
+        self.refs.clear()
+        with suppress(Exception):
+            self.ray.shutdown()  # disconnects: Ray would end this process ~60 s later
+        raise ExecutorLost(f"the Ray cluster at {self.gcs_address} stopped answering")
 
     def terminate(self) -> None:
         for ref in self.refs:

@@ -274,8 +274,13 @@ def jobs_section(root: Path, summary: RunSummary) -> list[str]:
         lines.append("")
     lines += [f"* rerun `{job_id}` (its earlier result was stale or not valid)"
               for job_id in summary.rerun]
+    if summary.lost:
+        lines += [f"* **{summary.lost}**: the jobs it ran are lost, those after them never "
+                  f"started; rerun the same command against a live cluster to resume"]
     for job_id in summary.failed:
-        error = read_json(job_dir(root, job_id) / "error.json", "job error")["error"]
+        path = job_dir(root, job_id) / "error.json"
+        error = (read_json(path, "job error")["error"] if path.exists()
+                 else summary.lost or "no error recorded")
         lines.append(f"* failed `{job_id}`: {error}")
     return lines + [f"* blocked `{job_id}`" for job_id in summary.blocked]
 
