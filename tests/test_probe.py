@@ -112,3 +112,103 @@ def test_bad_input_is_one_line_and_leaves_nothing_behind(case, tmp_path, monkeyp
         if path.suffix == ".json":
             json.loads(path.read_text())  # every JSON file written still parses
     assert not [p for p in _files(tmp_path) if ".tmp" in p.name or p.name.endswith(".partial")]
+
+
+# ----------------------------------------------------------------------------- Reliability IV
+def _model_with_code(d):
+    """A run folder whose model.zip holds a pickled field that would create ``d/planted``."""
+    from tests.test_reliability_four import _Plant, _tiny_run, _with_field
+
+    run = _tiny_run(d / "run")
+    _with_field(run / "model.zip", "policy_class", _Plant(d / "planted"))
+    return run
+
+
+FOUR = {
+    "episodes unbounded": lambda d: ["eval", "--episodes", "9" * 30, "--out", str(d / "o")],
+    "stages unbounded": lambda d: ["refine", "--stages", "9" * 30, "--out", str(d / "o")],
+    "trials unbounded": lambda d: ["tune-baseline", "--trials", "100000000",
+                                   "--out", str(d / "o")],
+    "jobs unbounded": lambda d: ["train", "--jobs", "9" * 30, "--out", str(d / "o")],
+    "undecodable task": lambda d: ["advise", "--task", "go \udcff fast"],
+    "undecodable eval task": lambda d: ["eval", "--task", "go \udcff fast", "--out",
+                                        str(d / "o")],
+    "model file with code": lambda d: ["eval", "--controller", str(_model_with_code(d)),
+                                       "--episodes", "1", "--out", str(d / "o")],
+    "ray address alone": lambda d: ["reproduce", "--ray-address", "127.0.0.1:1",
+                                    "--out", str(d / "o")],
+    "ray address with local": lambda d: ["reproduce", "--executor", "local", "--ray-address",
+                                         "127.0.0.1:1", "--out", str(d / "o")],
+    "word key": lambda d: ["advise", "--llm", "openai", "--task", "reach"],
+    "weak url password": lambda d: ["advise", "--llm", "openai", "--llm-base-url",
+                                    "http://u:pass@127.0.0.1:9/v1", "--task", "reach"],
+    "toml with a bom and a bad value": lambda d: _with(d / "c.toml", "\ufeffbogus = 1\n", [
+        "train", "--config-file", str(d / "c.toml"), "--out", str(d / "o")]),
+}
+
+
+@pytest.mark.parametrize("case", FOUR)
+def test_reliability_four_input_is_one_line_and_runs_nothing(case, tmp_path, monkeypatch,
+                                                             capsys):
+    monkeypatch.setenv("OPENAI_API_KEY", "null" if case == "word key" else KEY)
+    monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))
+    argv = FOUR[case](tmp_path)
+    capsys.readouterr()
+    status = main(argv)
+    out = capsys.readouterr()
+    lines = out.err.strip().splitlines()
+    assert status == 2 and len(lines) == 1 and lines[0].startswith("avmc: error: "), out.err
+    assert not (tmp_path / "planted").exists() and not (tmp_path / "o").exists()
+    for form in _key_forms(KEY):
+        assert form not in out.out and form not in out.err, form
+
+
+@pytest.mark.slow(weight=4)
+@pytest.mark.parametrize("seed", range(6))
+def test_keys_of_every_printable_character_never_reach_a_stream_or_file(seed, tmp_path,
+                                                                        monkeypatch, capsys):
+    """A key drawn from every printable ASCII character, echoed whole and cut by the server in
+    every form: gone from stdout, stderr and every file."""
+    import random
+
+    from avmc.evaluation.records import secret_problem
+    from tests.test_reliability_four import ENCODINGS, Server, _everything_written, _leaked
+
+    rng = random.Random(seed)
+    key = ""
+    while not key or secret_problem(key):
+        key = "".join(rng.choice([chr(c) for c in range(32, 127)])
+                      for _ in range(rng.randint(12, 60))).strip()
+    said = " | ".join(encode(key) + " / " + encode(key[:10]) for encode in ENCODINGS.values())
+    body = json.dumps({"error": {"message": f"bad key {said}", "type": "x"}}).encode()
+    server = Server(lambda _: (401, {}, body))
+    monkeypatch.setenv("OPENAI_API_KEY", key)
+    monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / "cache"))
+    try:
+        assert main(["advise", "--llm", "openai", "--llm-base-url", server.url, "--task",
+                     "reach the target", "--json", "--explain"]) == 0
+    finally:
+        server.close()
+    out = capsys.readouterr()
+    for stream in (out.out, out.err, _everything_written(tmp_path)):
+        assert not _leaked(stream, key), (key, stream[:400])
+
+
+@pytest.mark.slow(weight=4)
+def test_every_answer_shape_is_the_offline_fallback_on_the_command_line(tmp_path, monkeypatch,
+                                                                       capsys):
+    from tests.test_reliability_four import SHAPES, Server, _body
+
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)
+    for shape in SHAPES:
+        monkeypatch.setenv("AVMC_CACHE_DIR", str(tmp_path / shape / "cache"))
+        server = Server(lambda _, s=shape: (200, {}, _body(s)))
+        try:
+            status = main(["advise", "--llm", "openai", "--llm-base-url", server.url,
+                           "--task", "reach the target", "--json"])
+        finally:
+            server.close()
+        out = capsys.readouterr()
+        assert status == 0 and "Traceback" not in out.err, (shape, out.err)
+        assert "the offline advisor answers" in out.err, shape
+        json.loads(out.out)  # the fallback's Guidance

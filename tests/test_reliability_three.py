@@ -84,12 +84,26 @@ def test_two_commands_writing_one_folder_at_once_are_refused(tmp_path, capsys, a
     assert main([*argv, "--out", str(out)]) == 0  # once it is free, the command runs
 
 
+def _set_model_steps(path, steps):
+    """The model file ``path`` as if trained for ``steps`` (its data's num_timesteps)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(members["data"])
+    members["data"] = json.dumps({**data, "num_timesteps": steps}).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, blob in members.items():
+            archive.writestr(name, blob)
+
+
 def _run_with_logs(folder):
     """A tiny run folder (tests/test_reliability_two.py's) with a status and both logs."""
     from avmc.evaluation.records import CURVE_FIELDS, write_csv_rows, write_json
     from tests.test_reliability_two import _a_run
 
     run = _a_run(folder)
+    _set_model_steps(run / "model.zip", 2048)
     config = json.loads((run / "config.json").read_text())
     write_json(run / "config.json", {**config, "total_steps": 2048})  # what the status says
     write_json(run / "status.json", {"state": "finished", "num_timesteps": 2048,
@@ -228,7 +242,7 @@ def test_a_full_disk_names_the_file_it_could_not_write(tmp_path, capsys, monkeyp
     monkeypatch.setattr(Path, "write_text", full)
     out = tmp_path / "e"
     assert main(["eval", "--controller", "hand-tuned", "--nodes", "E", "--episodes", "1",
-                 "--out", str(out)]) == 2
+                 "--out", str(out)]) == 1  # the machine's, as for every file (Reliability IV)
     err = capsys.readouterr().err
     assert f"cannot write {out / 'metrics.json'}: no space left on the device" in err
     assert len(err.strip().splitlines()) == 1
