@@ -612,3 +612,29 @@ def test_a_ray_head_killed_mid_study_ends_in_seconds_with_what_finished(tmp_path
     assert summary.failed == [jobs[0].id] and summary.blocked == [jobs[1].id]
     assert sum(line.startswith("started") for line in lines) == 1  # none sent to a dead head
     assert any("rerun the same command" in line for line in lines)
+
+
+def test_a_study_whose_cluster_was_lost_reports_what_finished_and_how_to_resume(
+        tmp_path, monkeypatch, capsys):
+    from avmc.evaluation.records import write_json
+    from avmc.experiments import reproduce as reproduce_module
+    from avmc.experiments.jobs import RunSummary
+    from avmc.experiments.report import write_report
+    from avmc.experiments.study import SCALES, Study
+
+    study = Study(SCALES["smoke"])
+    lost = "the Ray cluster at 127.0.0.1:6379 stopped answering"
+    running = study.videos()[0].id  # lost while it ran: no error.json of its own
+    summary = RunSummary(done=[], failed=[running], blocked=["eval/x"], lost=lost)
+    report = write_report(tmp_path, study, summary, 1.0).read_text()
+    assert f"* failed `{running}`: {lost}" in report and "rerun the same command" in report
+
+    def fake_reproduce(out, study, *args, **kwargs):
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "study.json", {"jobs": summary.__dict__})
+        return out / "REPORT.md"
+
+    monkeypatch.setattr(reproduce_module, "reproduce", fake_reproduce)
+    assert main(["reproduce", "--scale", "smoke", "--out", str(tmp_path / "s")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and lost in err[0] and "to resume" in err[0], err
