@@ -284,8 +284,9 @@ def llm_options(p: argparse.ArgumentParser, conditioned: bool = False) -> None:
     else:
         p.add_argument("--task", type=task, default=DEFAULT_TASK,
                        help="the task in natural language")
-    p.add_argument("--llm", choices=("offline", "openai"), default="offline",
-                   help="advisor backend (default offline: rules + sentence encoder)")
+    p.add_argument("--llm", choices=("offline", "openai", "local"), default="offline",
+                   help="advisor backend (default offline: rules + sentence encoder; local: "
+                        "Gemma 3 270M here, the 'local' extra)")
     p.add_argument("--llm-model", default=None, help="chat model (default gpt-4o)")
     p.add_argument("--llm-base-url", type=url, default=None,
                    help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1")

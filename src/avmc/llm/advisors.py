@@ -24,7 +24,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Protocol
 
-from avmc.errors import InputError
+from avmc.errors import InputError, extra_line
 from avmc.evaluation.records import (
     REDACTED,
     clip,
@@ -53,8 +53,8 @@ from avmc.llm.transport import AnswerTooLarge, bounded_http_client
 
 __all__ = ["Advisor", "AdvisorCall", "BASE_WEIGHT", "build_messages", "CUE_OF_LABEL",
            "default_cache_dir", "DEFAULT_MODEL", "first_stage_terms", "HOLD_FRACTION",
-           "load_prompt", "make_advisor", "OfflineAdvisor", "OpenAIAdvisor", "PROMPT_VERSION",
-           "require_api_key"]
+           "load_prompt", "LocalAdvisor", "make_advisor", "OfflineAdvisor", "OpenAIAdvisor",
+           "PROMPT_VERSION", "require_api_key"]
 
 # v2: the Guidance decides Stage 1's start; v3: thresholds the task states with units
 PROMPT_VERSION = "advisor-v3"
@@ -433,6 +433,8 @@ class OpenAIAdvisor:
     structured_output: bool = True
     protocol: str = "guidance"  # or "classify" (PROTOCOLS): what the model is asked to write
     log: Callable[[str], None] | None = None
+    api_key: str | None = None  # a local server's placeholder, no secret: OPENAI_API_KEY unread
+    identity: str | None = None  # names the server in the cache and records instead of its URL
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -441,7 +443,7 @@ class OpenAIAdvisor:
 
     def settings(self) -> dict:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens,
-                "base_url": public_url(self.base_url),
+                "base_url": self.identity or public_url(self.base_url),
                 "structured_output": self.structured_output,
                 "prompt": PROTOCOLS[self.protocol], "protocol": self.protocol}
 
@@ -460,8 +462,8 @@ class OpenAIAdvisor:
 
     @property
     def _server(self) -> str:
-        url = self.base_url or os.environ.get("OPENAI_BASE_URL")
-        return f"{public_url(url) or 'https://api.openai.com/v1'}|{self.model}"
+        url = self.identity or public_url(self.base_url or os.environ.get("OPENAI_BASE_URL"))
+        return f"{url or 'https://api.openai.com/v1'}|{self.model}"
 
     def _known_servers(self) -> dict:
         """What the cache remembers of each server's response format ({} for a missing,
@@ -507,6 +509,9 @@ class OpenAIAdvisor:
         from openai import OpenAI
 
         url = self.base_url or os.environ.get("OPENAI_BASE_URL")
+        if self.api_key is not None:
+            return OpenAI(api_key=self.api_key, base_url=url, timeout=self.timeout_s,
+                          max_retries=0, http_client=bounded_http_client(self.timeout_s))
         require_api_key(url)
         key = os.environ.get("OPENAI_API_KEY")
         if (creds := url_credentials(url)) is not None:
@@ -693,6 +698,40 @@ def _count(usage: Any, name: str) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
+@dataclass
+class LocalAdvisor:
+    """The openai backend's advisor against the local model's server (``--llm local``,
+    ``llm/local.py``): the ``classify`` protocol, no key, the server started on first use."""
+
+    gain_limits: dict[str, tuple[float, float]]
+    cache_dir: Path | None = None
+    log: Callable[[str], None] | None = None
+    server: Any = None  # its LocalServer, once started
+
+    def _advisor(self) -> OpenAIAdvisor:
+        from avmc.llm.local import LOCAL_KEY, LOCAL_MODEL, LocalServer, model_file
+
+        log = self.log or _stderr
+        cache = Path(self.cache_dir or default_cache_dir())
+        if self.server is None:  # the model file once per machine, beside the answer cache
+            self.server = LocalServer(model_file(default_cache_dir().parent / "models"))
+        url = self.server.start(log)
+        return OpenAIAdvisor(self.gain_limits, model=LOCAL_MODEL, base_url=url,
+                             cache_dir=cache, protocol="classify", api_key=LOCAL_KEY,
+                             identity=f"local:{LOCAL_MODEL}", log=log, timeout_s=60.0,
+                             deadline_s=120.0, max_tokens=80)
+
+    def describe(self) -> dict:
+        from avmc.llm.local import LOCAL_MODEL
+
+        return {"backend": "local", "model": LOCAL_MODEL, "protocol": "classify"}
+
+    def advise(self, task: str, feedback: Feedback | None, stage: int) -> AdvisorCall:
+        call = self._advisor().advise(task, feedback, stage)
+        call.backend = "local"
+        return call
+
+
 def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,
                  model: str | None = None, base_url: str | None = None,
                  cache_dir: Path | None = None, priority: str | None = None,
@@ -708,4 +747,13 @@ def make_advisor(backend: str, gain_limits: dict[str, tuple[float, float]], *,
                              "model reads the task")
         return OpenAIAdvisor(gain_limits, model=model or DEFAULT_MODEL, base_url=base_url,
                              cache_dir=cache_dir, protocol=protocol)
-    raise InputError(f"unknown advisor backend {backend!r}; allowed: offline, openai")
+    if backend == "local":
+        from avmc.llm.local import local_available
+
+        if not local_available():
+            raise InputError(extra_line({"local": "llama_cpp"}))
+        if priority is not None or model is not None or base_url is not None:
+            raise InputError("--llm local runs its own model (Gemma 3 270M) here: it takes no "
+                             "--priority, --llm-model or --llm-base-url")
+        return LocalAdvisor(gain_limits, cache_dir=cache_dir)
+    raise InputError(f"unknown advisor backend {backend!r}; allowed: offline, openai, local")
