@@ -106,7 +106,9 @@ class Server:
         self.httpd.daemon_threads = True
         self.port = self.httpd.server_address[1]
         self.url = f"http://127.0.0.1:{self.port}/v1"
-        threading.Thread(target=self.httpd.serve_forever, daemon=True).start()
+        # a short poll: shutdown() waits for it (0.5 s a server by default)
+        threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.02},
+                         daemon=True).start()
 
     def close(self):
         self.httpd.shutdown()
@@ -474,6 +476,7 @@ def test_the_eval_note_names_the_steps_of_the_model_it_evaluated(tmp_path, capsy
     assert "different budgets" in err and "seed-0 2048" in err and "seed-1 4096" in err
 
 
+@pytest.mark.slow(weight=4)  # trains 1024 steps each
 @pytest.mark.parametrize("file, content, message", [
     ("curve.csv", "a,b,c\n1,2,3\n", "curve.csv is not an avmc log"),
     ("evaluations.csv", "a,b\n1,2\n", "evaluations.csv is not an avmc log"),
@@ -614,6 +617,7 @@ def test_a_ray_head_killed_mid_study_ends_in_seconds_with_what_finished(tmp_path
     assert any("rerun the same command" in line for line in lines)
 
 
+@pytest.mark.slow(weight=4)  # the smoke study's report and figures
 def test_a_study_whose_cluster_was_lost_reports_what_finished_and_how_to_resume(
         tmp_path, monkeypatch, capsys):
     from avmc.evaluation.records import write_json
