@@ -488,7 +488,8 @@ class _RayBackend:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
                          runtime_env=runtime_env)
         self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
-        self.gcs_address = ray.get_runtime_context().gcs_address
+        # the head to watch (None where this Ray does not say: then Ray's own timeout holds)
+        self.gcs_address = getattr(ray.get_runtime_context(), "gcs_address", None)
         self.refs: dict[Any, str] = {}
 
     def submit(self, job: Job, root: str, identity: str) -> None:
@@ -515,6 +516,8 @@ class _RayBackend:
         """ExecutorLost if the head's GCS port refuses connections twice, a second apart."""
         import socket
 
+        if not self.gcs_address or ":" not in self.gcs_address:
+            return
         host, _, port = self.gcs_address.rpartition(":")
         for attempt in range(2):
             try:
