@@ -303,18 +303,24 @@ SHAPES = ["content 5", "content list", "content object", "content true", "refusa
           "message missing"]
 
 
-@pytest.mark.parametrize("shape", SHAPES)
-def test_every_answer_shape_falls_back_to_the_offline_advisor(monkeypatch, tmp_path, shape):
+def _ask(monkeypatch, tmp_path, headers, body, **settings):
+    """(the openai advisor's call of TASK against a server answering ``headers`` and
+    ``body`` to every request, that server)."""
     from avmc.llm.advisors import OpenAIAdvisor
 
     monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
-    server = Server(lambda _: (200, {}, _body(shape)))
+    server = Server(lambda _: (200, headers, body))
     try:
-        advisor = OpenAIAdvisor(LIMITS, model="m", base_url=server.url, attempts=2,
-                                cache_dir=tmp_path / "cache", log=lambda _: None)
-        call = advisor.advise(TASK, None, 1)
+        advisor = OpenAIAdvisor(LIMITS, model="m", base_url=server.url,
+                                cache_dir=tmp_path / "cache", log=lambda _: None, **settings)
+        return advisor.advise(TASK, None, 1), server
     finally:
         server.close()
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_every_answer_shape_falls_back_to_the_offline_advisor(monkeypatch, tmp_path, shape):
+    call, _ = _ask(monkeypatch, tmp_path, {}, _body(shape), attempts=2)
     assert call.fallback and len(call.errors) == 2 and call.parsed() is not None, call.errors
 
 
@@ -333,35 +339,17 @@ def test_an_answer_shape_in_the_command_line_is_a_fallback_not_a_traceback(monke
 
 
 def test_a_gzip_bomb_is_refused_before_it_inflates(monkeypatch, tmp_path):
-    from avmc.llm.advisors import OpenAIAdvisor
-
     bomb = gzip.compress(b"[" * (64 << 20), compresslevel=9)  # 64 MiB in ~65 kB
-    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
-    server = Server(lambda _: (200, {"content-encoding": "gzip"}, bomb))
     start = time.perf_counter()
-    try:
-        advisor = OpenAIAdvisor(LIMITS, model="m", base_url=server.url, attempts=2,
-                                cache_dir=tmp_path / "cache", log=lambda _: None)
-        call = advisor.advise(TASK, None, 1)
-    finally:
-        server.close()
+    call, server = _ask(monkeypatch, tmp_path, {"content-encoding": "gzip"}, bomb, attempts=2)
     assert time.perf_counter() - start < 10.0
     assert call.fallback and all("inflates to more than" in e for e in call.errors), call.errors
     assert len(server.headers) == 2  # one request an attempt: not retried as a network error
 
 
 def test_a_gzipped_answer_is_read(monkeypatch, tmp_path):
-    from avmc.llm.advisors import OpenAIAdvisor
-
-    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-1234")
-    server = Server(lambda _: (200, {"content-encoding": "gzip"},
-                               gzip.compress(_completion(json.dumps(GOOD)))))
-    try:
-        advisor = OpenAIAdvisor(LIMITS, model="m", base_url=server.url,
-                                cache_dir=tmp_path / "cache", log=lambda _: None)
-        call = advisor.advise(TASK, None, 1)
-    finally:
-        server.close()
+    call, server = _ask(monkeypatch, tmp_path, {"content-encoding": "gzip"},
+                        gzip.compress(_completion(json.dumps(GOOD))))
     assert not call.fallback and call.parsed().rationale == GOOD["rationale"]
     assert server.headers[0].get("Accept-Encoding") == "gzip, deflate"
 
