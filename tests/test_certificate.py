@@ -171,7 +171,7 @@ def test_counterexample_guided_training_lowers_the_violation(tmp_path):
             "batch_size": 256, "n_epochs": 1, "eval_every": 10**9, "seed": 0,
             "env": {"configuration": "E"},
             "lyapunov": {"falsify_every": 1 if guided else 0, "falsify_states": 256,
-                         "critic_epochs": 20}})
+                         "critic_epochs": 20, "certificate_episodes": 0}})
         model = build_model(config, make_vec_env(config, 0), Path(tmp_path / str(guided)))
         model.tensorboard_log = None
         model.learn(2048)

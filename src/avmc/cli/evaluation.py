@@ -116,22 +116,25 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_certify(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
     from avmc.experiments.plots import plot_certificate
-    from avmc.rl.certificate import certify_run
+    from avmc.rl.certificate import certificate_tables, certify_run
+    from avmc.rl.run import run_folders
 
     require_extras("rl", "plot")
     inference_threads()
     with locked_out_dir(args.out) as out:
-        report, saved, path = certify_run(Path(args.controller), out, args.episodes, args.states,
-                                          args.seed, env_choice(args, configuration=False))
-        for name, c in report.candidates.items():
-            print(f"{path} [{name}: {c.condition}]: holds on {c.rollout_rate:.3f} of the rollout "
-                  f"transitions and {c.workspace_rate:.3f} of the workspace states in the region "
-                  f"({report.rollout_region_share:.2f} and {report.workspace_region_share:.2f} of "
-                  f"them); {len(c.counterexamples)} counterexamples")
-            if c.rollout_rate_along == c.rollout_rate_along:  # energy candidates
-                print(f"  along the rollouts, gain changes charged: {c.rollout_rate_along:.3f}")
-        print(f"-> {saved}, {plot_certificate(report, out / 'certificate.png')}")
+        seeds = run_folders(Path(args.controller))
+        rows, saved = [], []
+        for folder in seeds:  # every seed; one folder of out per seed where there are several
+            where = out / folder.name if len(seeds) > 1 else out
+            report, path, run = certify_run(folder, where, args.episodes, args.states,
+                                            args.seed, env_choice(args, configuration=False))
+            rows.append((str(run), asdict(report)))
+            saved += [path, plot_certificate(report, where / "certificate.png")]
+        print("\n".join(certificate_tables(rows)))
+        print("-> " + ", ".join(str(p) for p in saved))
         return 0
 
 

@@ -16,7 +16,6 @@ module only writes text. Verdicts, per claim, on per-episode values pooled over 
 
 from __future__ import annotations
 
-import math
 import platform
 from pathlib import Path
 
@@ -101,32 +100,30 @@ def headroom_section(r: Results, only: str | None = None) -> list[str]:
 
 
 def certificate_section(r: Results) -> list[str]:
-    """The certificate checks beside the paper's stability claim."""
+    """The certificate checks beside the paper's stability claim (the tables ``avmc certify``
+    prints)."""
+    from avmc.rl.certificate import certificate_tables
+
     lines = ["## Stability certificate", "",
              "The paper: \"Lyapunov-based RL enforces theoretical stability constraints\". "
              "Checked (rl/certificate.py, `avmc certify`) on fresh held-out rollouts and on "
-             "sampled workspace states, inside the stated region (outside a 2 cm ball around "
-             "the goal, not where an obstacle blocks the way): the learned critic against eq. 7, "
-             "the closed loop's stored energy V (kinetic + virtual springs + obstacle springs) "
-             "against non-increase at the step's gains, and the strict energy V + eps dU/dt "
-             "against a strict decrease; *along* charges the gain change between steps too.", "",
-             "| policy | candidate | rollouts | workspace | along (rollouts) "
-             "| region share (rollouts, workspace) | mean / max violation | counterexamples |",
-             "|---|---|---|---|---|---|---|---|"]
+             "sampled workspace states, every seed, inside the stated region: outside the "
+             "ultimate-boundedness ball of the Lyapunov settings (at rest the hand within its "
+             "radius of the target; docs/stability.md) and not where an obstacle blocks the "
+             "way. The learned critic against eq. 7; the closed loop's stored energy V "
+             "(kinetic + virtual springs + obstacle springs) against non-increase at the step's "
+             "gains, and the strict energy V + eps dU/dt against a strict decrease; *along* "
+             "charges the gain change between steps too. A rate over sampled states, not a "
+             "proof: no formal verification of the critic is attempted.", ""]
+    rows, figures = [], []
     for job in r.study.certifications():
         result = r.study.result(r.root, job)
-        if result is None:
-            continue
-        for name, c in result.candidates.items():
-            along = c.get("rollout_rate_along")  # None (NaN in JSON) for the learned critic
-            along = "–" if along is None or math.isnan(along) else f"{along:.3f}"
-            lines.append(f"| `{job.train}` | {name} | {c['rollout_rate']:.3f} | "
-                         f"{c['workspace_rate']:.3f} | {along} | "
-                         f"{result.rollout_region_share:.2f}, "
-                         f"{result.workspace_region_share:.2f} | {c['mean_violation']:.3g} / "
-                         f"{c['max_violation']:.3g} | {len(c['counterexamples'])} |")
-        lines.append(f"| | figure | [certificate.png](jobs/{job.id}/certificate.png) "
-                     "| | | | | |")
+        if result is not None:
+            rows.append((f"`{job.train}`", result.model_dump()))
+            figures.append(f"[{job.train}](jobs/{job.id}/certificate.png)")
+    lines += certificate_tables(rows)
+    if figures:
+        lines += ["", "Figures: " + ", ".join(figures) + "."]
     return lines
 
 

@@ -717,12 +717,11 @@ class Study:
                 for m in f.methods for s in scale.seeds]
 
     def certifications(self) -> list[CertifyJob]:
-        """The certificate checks of ours and of the Lyapunov ablation (4-6-E, first seed)."""
-        seed = self.scale.seeds[0]
+        """The certificate checks of ours and of the Lyapunov ablation (4-6-E, every seed)."""
         return [CertifyJob(self.train(method, HEATMAP_CONFIGURATION, seed).id,
                            self.scale.certify_episodes, self.scale.certify_states,
                            STAGES[-1] if METHODS[method][1] else None)
-                for method in ("ours", "lyapunov")]
+                for method in ("ours", "lyapunov") for seed in self.scale.seeds]
 
     def sweeps(self) -> list[SweepJob]:
         """The fixed-gain mechanism sweep of every reading (experiments/sweeps.py)."""

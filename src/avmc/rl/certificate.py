@@ -42,7 +42,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,12 +57,16 @@ from avmc.rl.lyapunov import descent_violation
 from avmc.robot import panda
 from avmc.robot.scenario import sample_scenarios, sample_workspace_state
 
-__all__ = ["CANDIDATES", "CROSS_TIME_S", "CandidateReport", "CertificateReport", "Counterexample",
-           "Region", "certify_run", "check_certificate", "holds", "search_counterexamples"]
+__all__ = ["CANDIDATES", "CROSS_TIME_S", "KINDS", "CandidateReport", "CertificateReport",
+           "Counterexample", "Region", "certificate_tables", "certify_run", "check_certificate",
+           "holds", "lipschitz_reach", "search_counterexamples"]
 
 Critic = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> L (n,)
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
 CANDIDATES = ("learned", "physical", "strict")
+KINDS = ("transient", "near obstacle", "rest")  # the parts of the region (Region.kind)
+REST_SPEED_M_S = 0.02
+NEAR_OBSTACLE_M = 0.10
 ENERGY_TOLERANCE_J = 1e-9
 # what one step's change must not exceed, and the condition in words
 TOLERANCE = {"learned": 0.0, "physical": ENERGY_TOLERANCE_J, "strict": -ENERGY_TOLERANCE_J}
@@ -73,11 +77,25 @@ CONDITIONS = {"learned": "L(o') - L(o) + c cost(o) <= 0 (eq. 7)",
 
 @dataclass(frozen=True)
 class Region:
-    """The states where a decrease is asked (module docstring)."""
+    """The states where a decrease is asked (module docstring): outside the ball
+    (e / goal_radius)^2 + (v / goal_speed)^2 <= 1 of the hand's error e and speed v, and not
+    blocked. :meth:`of` gives the ball of a Lyapunov PPO run's settings, c(o) <= (r / s_e)^2."""
 
-    goal_radius_m: float = 0.02
-    goal_speed_m_s: float = 0.05
+    goal_radius_m: float = 0.03
+    goal_speed_m_s: float = 0.1
     blocked_margin_m: float = 0.03  # the hand capsule's radius: its straight path meets the sphere
+
+    @classmethod
+    def of(cls, settings) -> Region:
+        """The ultimate-boundedness ball of ``LyapunovSettings``: radius r at rest, speed
+        r s_v / s_e at the target."""
+        r = settings.ball_radius_m
+        return cls(r, r * settings.speed_scale_m_s / settings.error_scale_m)
+
+    def in_ball(self, error_m: float, speed_m_s: float) -> bool:
+        if self.goal_radius_m <= 0 or self.goal_speed_m_s <= 0:
+            return False
+        return (error_m / self.goal_radius_m) ** 2 + (speed_m_s / self.goal_speed_m_s) ** 2 <= 1
 
     def classify(self, env: ReachEnv, obs: np.ndarray) -> str:
         """"goal", "blocked" or "inside" for the env's current state (``obs`` its observation)."""
@@ -86,7 +104,7 @@ class Region:
         hand = obs[layout.position(ee)].astype(float)
         error = float(np.linalg.norm(obs[layout.error(ee)]))
         speed = float(np.linalg.norm(obs[layout.velocity(ee)]))
-        if error < self.goal_radius_m and speed < self.goal_speed_m_s:
+        if self.in_ball(error, speed):
             return "goal"
         if _touching(env):
             return "blocked"
@@ -96,6 +114,21 @@ class Region:
             if _segment_distance(hand, target, center) < radius + self.blocked_margin_m:
                 return "blocked"
         return "inside"
+
+    def kind(self, env: ReachEnv, obs: np.ndarray) -> str:
+        """Which part of the region an inside state is in (docs/stability.md, "Where eq. 7
+        fails"): at rest off the goal (hand slower than REST_SPEED_M_S), near an obstacle
+        (the hand within NEAR_OBSTACLE_M of a sphere's surface), or in the transient."""
+        layout = env.layout
+        ee = layout.end_effector
+        if float(np.linalg.norm(obs[layout.velocity(ee)])) < REST_SPEED_M_S:
+            return "rest"
+        hand = obs[layout.position(ee)].astype(float)
+        obstacles = env.scene.obstacles
+        for center, radius in zip(obstacles.center_m, obstacles.radius_m, strict=True):
+            if np.linalg.norm(hand - center) < radius + NEAR_OBSTACLE_M:
+                return "near obstacle"
+        return "transient"
 
 
 def _touching(env: ReachEnv) -> bool:
@@ -141,6 +174,9 @@ class CandidateReport:
     mean_violation: float  # over the violating states in the region
     max_violation: float
     counterexamples: list[Counterexample] = field(default_factory=list)
+    # per part of the region (KINDS): shares, rates and the critic's error (_breakdown)
+    breakdown: dict[str, dict] = field(default_factory=dict)
+    median_margin: float = math.nan  # of -Delta over the holding states in the region
 
 
 @dataclass(frozen=True)
@@ -154,7 +190,9 @@ class CertificateReport:
     rollout_excluded: dict[str, float]  # share of transitions at the goal / blocked
     workspace_excluded: dict[str, float]
     safety_filter: str
+    rollout_final_error_m: list[float] = field(default_factory=list)  # where each rollout ends
     workspace_samples: list[dict] = field(default_factory=list)  # for the figure
+    lipschitz: dict = field(default_factory=dict)  # the learned critic's (lipschitz_reach)
 
     # the learned candidate's figures under the names earlier reports used
     @property
@@ -212,13 +250,16 @@ class _Checker:
             along[name] = (after - env.stored_energy_j(before, state=state, cross_time_s=eps)
                            + tank_change)
         self.previous_gains = gains
+        record = {"change": change, "along": along, "where": where,
+                  "kind": self.region.kind(env, obs) if where == "inside" else where,
+                  "cost": float(self.cost(obs[None].astype(float))[0])}
         if self.critic is not None:
             pair = np.stack([obs, next_obs]).astype(float)
             values = self.critic(pair)
-            change["learned"] = float(descent_violation(values[0], values[1],
-                                                        self.cost(pair[:1])[0], self.c))
-        return ({"change": change, "along": along, "where": where}, next_obs,
-                terminated or truncated)
+            record["value"] = float(values[0])
+            change["learned"] = float(descent_violation(values[0], values[1], record["cost"],
+                                                        self.c))
+        return record, next_obs, terminated or truncated
 
     def reset(self, scenario) -> np.ndarray:
         self.previous_gains = None
@@ -235,6 +276,22 @@ class _Checker:
         return {"end_effector_m": obs[self.layout.position(ee)].astype(float).tolist(),
                 "error_m": float(np.linalg.norm(obs[self.layout.error(ee)])),
                 "speed_m_s": float(np.linalg.norm(obs[self.layout.velocity(ee)]))}
+
+
+def _rollout(checker: _Checker, scenario) -> tuple[list[dict], float]:
+    """One deterministic episode's transitions, each with its realised (undiscounted)
+    cost-to-go outside the ball, cut where the target jumps (what L is regressed on,
+    rl/lyapunov.py), and the episode's final error."""
+    obs, done, episode = checker.reset(scenario), False, []
+    while not done:
+        result, obs, done = checker.transition(obs)
+        episode.append(result)
+    running = 0.0
+    for result in reversed(episode):
+        charged = 0.0 if result["where"] == "goal" else result["cost"]
+        running = charged + (0.0 if result["where"] == "target jump" else running)
+        result["cost_to_go"] = running
+    return episode, checker.where(obs)["error_m"]
 
 
 def search_counterexamples(violation: Callable[[object], float],
@@ -291,12 +348,11 @@ def check_certificate(
     scenarios = sample_scenarios(max(rollout_episodes, workspace_states // 10, 1), seed, "eval",
                                  checker.env.distribution)
     # 1. fresh deterministic rollouts
-    rollout = []
+    rollout, final_errors = [], []
     for scenario in scenarios[:rollout_episodes]:
-        obs, done = checker.reset(scenario), False
-        while not done:
-            result, obs, done = checker.transition(obs)
-            rollout.append(result)
+        episode, final_error = _rollout(checker, scenario)
+        rollout += episode
+        final_errors.append(final_error)
     # 2. states across the workspace, one step each
     samples = []
     for _ in range(workspace_states):
@@ -339,7 +395,7 @@ def check_certificate(
         workspace_region_share=_share(samples, "inside"),
         rollout_excluded={k: _share(rollout, k) for k in ("goal", "blocked")},
         workspace_excluded={k: _share(samples, k) for k in ("goal", "blocked")},
-        safety_filter=checker.env.config.safety_filter,
+        safety_filter=checker.env.config.safety_filter, rollout_final_error_m=final_errors,
         workspace_samples=[{"error_m": s["error_m"], "speed_m_s": s["speed_m_s"],
                             "end_effector_m": s["end_effector_m"], "where": s["where"],
                             **{f"change_{c}": s["change"][c] for c in candidates}}
@@ -356,22 +412,65 @@ def _rate(items: list[dict], candidate: str, key: str = "change") -> float:
     return float(np.mean([holds(candidate, i[key][candidate]) for i in items]))
 
 
+def _breakdown(candidate: str, rollout: list[dict], samples: list[dict]) -> dict[str, dict]:
+    """Per part of the region (Region.kind): its share of the in-region states, the rate
+    there, and for the learned critic its error against the realised cost-to-go (rollouts)."""
+    table = {}
+    for kind in KINDS:
+        row = {}
+        for name, items in (("rollout", rollout), ("workspace", samples)):
+            chosen = [i for i in items if i["kind"] == kind]
+            row[f"{name}_share"] = len(chosen) / len(items) if items else math.nan
+            row[f"{name}_rate"] = _rate(chosen, candidate)
+        chosen = [i for i in rollout if i["kind"] == kind and "value" in i]
+        if candidate == "learned" and chosen:
+            error = np.array([i["value"] - i["cost_to_go"] for i in chosen])
+            row["critic_minus_cost_to_go_median"] = float(np.median(error))
+            row["critic_abs_error_median"] = float(np.median(np.abs(error)))
+            row["cost_to_go_median"] = float(np.median([i["cost_to_go"] for i in chosen]))
+        table[kind] = row
+    return table
+
+
 def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
                       found: list[Counterexample]) -> CandidateReport:
     inside_rollout = [r for r in rollout if r["where"] == "inside"]
     inside_samples = [s for s in samples if s["where"] == "inside"]
     violations = [i["change"][candidate] for i in inside_rollout + inside_samples
                   if not holds(candidate, i["change"][candidate])]
+    margins = [-i["change"][candidate] for i in inside_rollout + inside_samples
+               if holds(candidate, i["change"][candidate])]
     return CandidateReport(
         candidate=candidate, condition=CONDITIONS[candidate],
+        breakdown=_breakdown(candidate, inside_rollout, inside_samples),
         rollout_rate=_rate(inside_rollout, candidate),
         workspace_rate=_rate(inside_samples, candidate),
         rollout_rate_all=_rate(rollout, candidate),
         workspace_rate_all=_rate(samples, candidate),
         rollout_rate_along=_rate(inside_rollout, candidate, "along"),
+        median_margin=float(np.median(margins)) if margins else math.nan,
         mean_violation=float(np.mean(violations)) if violations else 0.0,
         max_violation=float(np.max(violations)) if violations else 0.0,
         counterexamples=found)
+
+
+def lipschitz_reach(weights: list[np.ndarray], margin: float, box_std: float = 2.0) -> dict:
+    """What a Lipschitz bound says beyond the sampled states (docs/stability.md).
+
+    L = Softplus(W_k tanh(... tanh(W_1 o + b_1) ...)) is Lipschitz in the normalised
+    observation with a constant at most the product of the weights' spectral norms (tanh and
+    Softplus are 1-Lipschitz). A state where eq. 7 holds with margin m = -Delta keeps it for
+    every state within m / (2 Lip) of it *if* its successor moves no further (the one-step
+    map's own constant is not bounded here, nor the cost's change). Covering a box of
+    +-``box_std`` in each of the d coordinates (unit variance each) with such balls needs
+    (box_std / radius)^d of them: its log10 says how far sampling is from a proof.
+    """
+    bound = float(np.prod([np.linalg.norm(w, 2) for w in weights]))
+    d = int(weights[0].shape[1])
+    radius = margin / (2.0 * bound) if math.isfinite(margin) and margin > 0 else math.nan
+    cells = d * math.log10(box_std / radius) if math.isfinite(radius) else math.nan
+    return {"bound": bound, "median_margin": margin, "radius": radius, "dimensions": d,
+            "log10_cells": cells}
 
 
 def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int,
@@ -399,5 +498,82 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     report = check_certificate(
         policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env,
         settings.descent_rate, rollout_episodes=episodes, workspace_states=states,
-        cross_time_s=cross_time_s, seed=seed)
+        region=Region.of(settings), cross_time_s=cross_time_s, seed=seed)
+    if critic is not None:
+        weights = [p.detach().cpu().numpy() for name, p in
+                   model.lyapunov_critic.named_parameters() if name.endswith("weight")]
+        report = replace(report, lipschitz=lipschitz_reach(
+            weights, report.candidates["learned"].median_margin))
     return report, report.save(Path(out_dir)), run.path
+
+
+# ----------------------------------------------------------------------------- the tables
+LEARNED_HEADER = [
+    "| policy | rollouts | workspace | region: share of the rollout steps outside the ball "
+    "| left out (rollouts): ball, blocked | ball radius (m) | episodes end: median / max "
+    "error (m), inside the ball | counterexamples |",
+    "|---|---|---|---|---|---|---|---|"]
+ENERGY_HEADER = [
+    "| policy | candidate | rollouts | workspace | along (rollouts) "
+    "| region share (rollouts, workspace) | mean / max violation |",
+    "|---|---|---|---|---|---|---|"]
+KIND_HEADER = [
+    "| policy | " + " | ".join(f"{k}: share, rate" for k in KINDS)
+    + " | critic − cost-to-go, median (transient, near obstacle) |",
+    "|---|" + "---|" * (len(KINDS) + 1)]
+
+
+def certificate_tables(rows: list[tuple[str, dict]]) -> list[str]:
+    """The certificate tables of REPORT.md and ``avmc certify`` from (label, certificate
+    record) pairs (``asdict(CertificateReport)`` or a study's CertifyResult): the learned
+    critic per policy with the region, the ball and where the episodes end; where in the
+    region eq. 7 fails; the energy candidates."""
+    learned = [(label, r) for label, r in rows if "learned" in r["candidates"]]
+    lines = []
+    if learned:
+        lines += ["The learned critic against "
+                  f"{CONDITIONS['learned']}, asked outside the ball:", "", *LEARNED_HEADER]
+        for label, r in learned:
+            c, ex = r["candidates"]["learned"], r["rollout_excluded"]
+            ends = np.asarray(r.get("rollout_final_error_m") or [math.nan])
+            radius = r["region"]["goal_radius_m"]
+            outside = 1.0 - ex["goal"]
+            share = r["rollout_region_share"] / outside if outside > 0 else math.nan
+            lines.append(
+                f"| {label} | {_fmt(c['rollout_rate'])} | {_fmt(c['workspace_rate'])} | "
+                f"{_fmt(share, '.2f')} | {ex['goal']:.2f}, {ex['blocked']:.2f} | {radius:.3f} | "
+                f"{np.median(ends):.3f} / {np.max(ends):.3f}, {np.mean(ends <= radius):.0%} | "
+                f"{len(c['counterexamples'])} |")
+        lipschitz = [(label, r["lipschitz"]) for label, r in learned if r.get("lipschitz")]
+        if lipschitz:
+            lines += ["", "What a Lipschitz bound adds (lipschitz_reach): " + "; ".join(
+                f"{label}: Lip ≤ {x['bound']:.3g}, median margin {_fmt(x['median_margin'], '.3g')}"
+                f", so each sample covers a ball of {_fmt(x['radius'], '.2g')} (normalised "
+                f"units) and ±2 std in {x['dimensions']} dimensions need 10^"
+                f"{_fmt(x['log10_cells'], '.0f')} of them" for label, x in lipschitz) + "."]
+        lines += ["", "Where in the region eq. 7 fails (rollouts; Region.kind: *rest* "
+                  f"slower than {REST_SPEED_M_S} m/s, *near obstacle* within "
+                  f"{NEAR_OBSTACLE_M} m of a sphere, *transient* the rest):", "", *KIND_HEADER]
+        for label, r in learned:
+            table = r["candidates"]["learned"].get("breakdown") or {}
+            cells = [f"{_fmt(table[k]['rollout_share'], '.2f')}, "
+                     f"{_fmt(table[k]['rollout_rate'])}"
+                     if k in table else "–" for k in KINDS]
+            error = [_fmt(table.get(k, {}).get("critic_minus_cost_to_go_median", math.nan),
+                          ".2f") for k in ("transient", "near obstacle")]
+            lines.append(f"| {label} | " + " | ".join(cells) + f" | {', '.join(error)} |")
+    energy = [(label, name, r) for label, r in rows for name in r["candidates"]
+              if name != "learned"]
+    if energy:
+        lines += ["", *ENERGY_HEADER]
+        for label, name, r in energy:
+            c = r["candidates"][name]
+            lines.append(f"| {label} | {name} | {_fmt(c['rollout_rate'])} | "
+                         f"{_fmt(c['workspace_rate'])} | {_fmt(c.get('rollout_rate_along'))} | "
+                         f"{r['rollout_region_share']:.2f}, {r['workspace_region_share']:.2f} | "
+                         f"{c['mean_violation']:.3g} / {c['max_violation']:.3g} |")
+    return lines
+
+
+def _fmt(x, spec: str = ".3f") -> str:
+    return "–" if x is None or not math.isfinite(float(x)) else format(x, spec)

@@ -51,10 +51,13 @@ from avmc.rl.fused import (
     torch_parameters,
 )
 
-__all__ = ["combine_advantages", "descent_violation", "dual_ascent", "energy_descent",
-           "goal_observation",
-           "lambda_returns", "LyapunovCritic", "LyapunovPPO", "LyapunovSettings", "standardise",
-           "task_cost", "violation_advantage"]
+__all__ = ["combine_advantages", "current_settings", "descent_violation", "dual_ascent",
+           "energy_descent", "goal_observation", "lambda_returns", "LyapunovCritic",
+           "LyapunovPPO", "LyapunovSettings", "outside_ball", "standardise", "task_cost",
+           "violation_advantage"]
+
+
+PAIR_BLOCK = 4096  # the critic fit's pairs are padded to a multiple of this
 
 
 class LyapunovSettings(BaseModel):
@@ -63,11 +66,19 @@ class LyapunovSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     descent_rate: float = Field(0.1, gt=0, lt=1)  # c in eq. 7
+    # ultimate boundedness: eq. 7 is asked outside the ball c(o) <= (r / s_e)^2 (at rest: the
+    # hand within r of the target), and the critic's cost-to-go charges nothing inside it, so
+    # a loop that comes to rest inside the ball owes no decrease there (docs/stability.md)
+    ball_radius_m: float = Field(0.03, ge=0, le=0.05)
+    # the hinge asks L(o') - L(o) + (c + margin) c(o) <= 0: eq. 7 with room to spare
+    descent_margin: float = Field(0.2, ge=0)
     error_scale_m: float = Field(0.3, gt=0)
     speed_scale_m_s: float = Field(1.0, gt=0)
     critic_learning_rate: float = Field(3e-4, gt=0)
     critic_epochs: int = Field(10, ge=1)
-    pin_weight: float = Field(1.0, ge=0)
+    # L(o*) pinned to 0; off by default since the ball's cost-to-go is 0 there already, and
+    # the pin dragged L to 0 along the slow approach just outside the ball (docs/stability.md)
+    pin_weight: float = Field(0.0, ge=0)
     # L is regressed on the cost-to-go with this discount: 1 (the total future cost) gives
     # L(o') - L(o) = -c(o) along converging trajectories, eq. 7 with margin 1 - c; PPO's 0.99
     # would ask a parked or slow policy for what a discounted sum cannot give
@@ -89,6 +100,27 @@ class LyapunovSettings(BaseModel):
     # that may inject energy
     candidate: Literal["learned", "energy"] = "learned"
     energy_violation_budget: float = Field(0.05, ge=0, lt=1)
+    # the certificate fit at the end of learn(): the critic fitted to the trained policy's own
+    # deterministic closed loop (certificate_episodes rollouts of training scenarios, their
+    # realised cost-to-go, and certificate_states workspace states stepped once), then
+    # certificate_rounds falsifier rounds each refitted (0 episodes: off)
+    certificate_episodes: int = Field(32, ge=0)
+    certificate_states: int = Field(2048, ge=1)
+    certificate_epochs: int = Field(30, ge=1)
+    certificate_rounds: int = Field(2, ge=0)
+    # its env steps (rollouts and workspace states) at most this share of the training's
+    certificate_share: float = Field(0.1, gt=0, le=1)
+    # the hinge's weight in the certificate fit: with the regression's cost-to-go of order 10
+    # and eq. 7's per-step decrease of order 0.001, descent_weight's 1 leaves the hinge
+    # unheard there (docs/stability.md measures it)
+    certificate_descent_weight: float = Field(100.0, ge=0)
+
+
+def current_settings(settings: LyapunovSettings) -> LyapunovSettings:
+    """Settings unpickled from the model file of an older avmc lack the newer fields: rebuilt,
+    those take their defaults."""
+    known = {k: v for k, v in vars(settings).items() if k in LyapunovSettings.model_fields}
+    return LyapunovSettings(**known)
 
 
 # ----------------------------------------------------------------------------- pure pieces
@@ -99,6 +131,13 @@ def task_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> 
     e = raw_obs[..., layout.error(ee)] / settings.error_scale_m
     v = raw_obs[..., layout.velocity(ee)] / settings.speed_scale_m_s
     return (e * e).sum(-1) + (v * v).sum(-1)
+
+
+def outside_ball(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> np.ndarray:
+    """Whether observations lie outside the ultimate-boundedness ball, c(o) > (r / s_e)^2:
+    where eq. 7 is asked."""
+    threshold = (settings.ball_radius_m / settings.error_scale_m) ** 2
+    return task_cost(raw_obs, n_nodes, settings) > threshold
 
 
 def goal_observation(raw_obs: np.ndarray, n_nodes: int) -> np.ndarray:
@@ -235,11 +274,13 @@ class LyapunovPPO(FusedLearner, PPO):
         self.counterexamples = np.zeros((0, 2, 0))  # raw (o, o') pairs that violated eq. 7
         self.lyapunov_updates = 0
         self._step_energies: list[list[float]] = []  # energy candidate: V_eps after each step
+        self._step_jumps: list[list[bool]] = []  # whether the step moved the target
         self._last_energies: np.ndarray | None = None
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
+        self.lyapunov = current_settings(self.lyapunov)
         obs_dim = int(np.prod(self.observation_space.shape))
         self.lyapunov_critic = LyapunovCritic(obs_dim).to(self.device)
         self.lyapunov_optimizer = th.optim.Adam(
@@ -273,7 +314,7 @@ class LyapunovPPO(FusedLearner, PPO):
         return self.lyapunov.candidate == "energy"
 
     def collect_rollouts(self, env, callback, rollout_buffer: RolloutBuffer, n_rollout_steps):
-        self._step_energies = []
+        self._step_energies, self._step_jumps = [], []
         ok = super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
         if ok:
             if self.energy_candidate:
@@ -284,7 +325,9 @@ class LyapunovPPO(FusedLearner, PPO):
 
     def _update_info_buffer(self, infos: list[dict], dones: np.ndarray | None = None) -> None:
         super()._update_info_buffer(infos, dones)
-        if self.energy_candidate:  # SB3 calls this once per rollout step, after env.step
+        # SB3 calls this once per rollout step, after env.step
+        self._step_jumps.append([bool(info.get("target_jumped", False)) for info in infos])
+        if self.energy_candidate:
             self._step_energies.append([info.get("stored_energy_j", np.nan) for info in infos])
 
     def _apply_energy_constraint(self, buffer: RolloutBuffer) -> None:
@@ -327,17 +370,27 @@ class LyapunovPPO(FusedLearner, PPO):
         last_obs = np.asarray(self._last_obs)
         raw = self.raw_observations(obs)
         costs = task_cost(raw, self.n_nodes, self.lyapunov)
+        outside = outside_ball(raw, self.n_nodes, self.lyapunov)
         values = self.lyapunov_values(obs)  # the frozen critic of this rollout
         last_values = self.lyapunov_values(last_obs)
         next_values = np.concatenate([values[1:], last_values[None]], axis=0)
-        starts = buffer.episode_starts
-        last_starts = np.asarray(self._last_episode_starts, dtype=np.float32)
-        valid = np.concatenate([starts[1:], last_starts[None]], axis=0) < 0.5
+        # a target that jumps starts a new task: the cost-to-go is cut there, as at an
+        # episode's end, and the step across the jump is not asked to decrease
+        jumps = (np.asarray(self._step_jumps, dtype=np.float32).reshape(outside.shape)
+                 if np.size(self._step_jumps) == outside.size else np.zeros(outside.shape))
+        cut = np.concatenate([buffer.episode_starts[1:], self._last_episode_starts[None]],
+                             axis=0).astype(np.float32)
+        cut = np.maximum(cut, jumps)
+        starts = np.concatenate([buffer.episode_starts[:1], cut[:-1]], axis=0)
+        last_starts = cut[-1]
+        # eq. 7 is asked of transitions within a task that start outside the ball
+        valid = (cut < 0.5) & outside
         violation = descent_violation(values, next_values, costs, self.lyapunov.descent_rate)
         mean_violation = float(violation[valid].mean()) if valid.any() else 0.0
         self.multiplier = dual_ascent(self.multiplier, mean_violation, self.lyapunov)
-        self._lyapunov_targets = lambda_returns(costs, values, last_values, starts, last_starts,
-                                                self.lyapunov.critic_gamma, self.gae_lambda)
+        self._lyapunov_targets = lambda_returns(costs * outside, values, last_values, starts,
+                                                last_starts, self.lyapunov.critic_gamma,
+                                                self.gae_lambda)
         next_obs = np.concatenate([obs[1:], last_obs[None]], axis=0)
         self._transitions = (obs[valid], next_obs[valid], costs[valid])  # for the descent loss
         buffer.advantages[:] = combine_advantages(
@@ -367,22 +420,113 @@ class LyapunovPPO(FusedLearner, PPO):
             self.logger.record("lyapunov/critic_loss", loss)
         self.logger.record("lyapunov/counterexamples", len(self.counterexamples))
 
-    def falsify(self, n_states: int, rng: np.random.Generator | None = None,
-                keep: bool = True) -> float:
-        """Step ``n_states`` workspace states once under the deterministic policy; keep those
-        that violate eq. 7 under the current critic as counterexamples (unless ``keep`` is
-        False); returns their share."""
+    def learn(self, *args: Any, **kwargs: Any):
+        model = super().learn(*args, **kwargs)
+        if (self.lyapunov.certificate_episodes and self.env_config is not None
+                and not self.energy_candidate):
+            self.fit_certificate()
+        return model
+
+    def _falsifier(self) -> tuple:
+        """The falsifier's env and its 32 training scenarios (built once)."""
         from avmc.envs.reach import ReachEnv
-        from avmc.robot.scenario import sample_scenarios, sample_workspace_state
+        from avmc.robot.scenario import sample_scenarios
 
         if getattr(self, "_falsifier_env", None) is None:
             self._falsifier_env = ReachEnv(**self.env_config)
             self._falsifier_scenarios = sample_scenarios(32, self.seed or 0, "train",
                                                         self._falsifier_env.distribution)
-        env, scenarios = self._falsifier_env, self._falsifier_scenarios
-        self._falsify_calls = getattr(self, "_falsify_calls", 0) + 1
-        rng = rng or np.random.default_rng([self.seed or 0, int(self.num_timesteps),
-                                            self._falsify_calls])
+        return self._falsifier_env, self._falsifier_scenarios
+
+    def fit_certificate(self) -> dict[str, float]:
+        """Fit the critic to the trained deterministic policy's own closed loop: regressed on
+        the realised cost-to-go (outside the ball) of fresh rollouts of training scenarios, the
+        hinge of eq. 7 (with its margin) on their transitions outside the ball and on
+        workspace states stepped once, then ``certificate_rounds`` falsifier rounds, each
+        refitted with what they found. Held-out scenarios are left for ``avmc certify``."""
+        settings = self.lyapunov
+        rng = np.random.default_rng([self.seed or 0, int(self.num_timesteps), 7])
+        from avmc.robot.scenario import sample_scenarios
+
+        env, _ = self._falsifier()
+        # at most a tenth of the training's env steps (a short test run fits briefly)
+        budget = max(int(settings.certificate_share * self.num_timesteps), 1)
+        episodes = min(settings.certificate_episodes, max(budget // env.max_episode_steps, 1))
+        n_states = min(settings.certificate_states, budget)
+        scenarios = sample_scenarios(episodes, self.seed or 0, "train", env.distribution)
+        raw_now, raw_next, to_go = self._deterministic_rollouts(scenarios, rng)
+        if len(raw_now) < self.batch_size:  # not one minibatch: nothing to fit
+            return {}
+        ws_now, ws_next = self._workspace_pairs(n_states, rng)
+        pairs_now = np.concatenate([raw_now, ws_now])
+        pairs_next = np.concatenate([raw_next, ws_next])  # NaN: the step across a jump
+        asked = (outside_ball(pairs_now, self.n_nodes, settings)
+                 & np.isfinite(pairs_next).all(axis=1))
+        # the regression's states, a whole number of minibatches (the compiled fit's shape)
+        keep = np.sort(rng.permutation(len(raw_now))[:len(raw_now) // self.batch_size
+                                                      * self.batch_size])
+        self._critic_obs = self.policy_observations(raw_now[keep])
+        self._lyapunov_targets = to_go[keep]
+        self._goal_obs = self.policy_observations(goal_observation(raw_now[keep], self.n_nodes))
+        cost = task_cost(pairs_now[asked], self.n_nodes, settings)
+        found = []
+        for round_ in range(settings.certificate_rounds + 1):  # the counterexamples join in
+            self._transitions = (self.policy_observations(pairs_now[asked]),
+                                 self.policy_observations(pairs_next[asked]), cost)
+            self.train_lyapunov_critic(settings.certificate_epochs,
+                                       settings.certificate_descent_weight)
+            if round_ < settings.certificate_rounds:
+                found.append(self.falsify(n_states, rng))
+        # (the last fit is left in flight: the next reader of the critic waits for it)
+        stats = {f"certificate/falsifier_violation_rate_{i}": v for i, v in enumerate(found)}
+        if getattr(self, "_logger", None) is not None:
+            for key, value in stats.items():
+                self.logger.record(key, value)
+        return stats
+
+    def _deterministic_rollouts(self, scenarios: list, rng: np.random.Generator
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw (o, o') of every step of the deterministic policy's episodes on ``scenarios``,
+        and the realised cost-to-go of each o (the ball's cost, ``critic_gamma``)."""
+        env, _ = self._falsifier()
+        low, high = self.action_space.low, self.action_space.high
+        mean_action = numpy_policy(torch_parameters(self.policy))
+        features = self._falsifier_features(rng, len(scenarios))
+        nows, nexts, to_go = [], [], []
+        gamma = self.lyapunov.critic_gamma
+        for scenario, feature in zip(scenarios, features, strict=True):
+            obs = np.concatenate([env.reset(options={"scenario": scenario})[0], feature])
+            episode, jumped = [obs], []
+            done = False
+            while not done:
+                policy_obs = self.policy_observations(obs).astype(np.float32)[None]
+                action = np.clip(mean_action(policy_obs)[0][0], low, high).astype(np.float32)
+                step, _, terminated, truncated, info = env.step(action)
+                obs = np.concatenate([step, feature])
+                episode.append(obs)
+                jumped.append(bool(info.get("target_jumped", False)))
+                done = terminated or truncated
+            raw = np.asarray(episode, dtype=float)
+            cost = task_cost(raw[:-1], self.n_nodes, self.lyapunov)
+            cost = cost * outside_ball(raw[:-1], self.n_nodes, self.lyapunov)
+            returns = np.zeros_like(cost)
+            running = 0.0
+            for t in reversed(range(len(cost))):  # cut where the target jumps (a new task)
+                running = cost[t] + (0.0 if jumped[t] else gamma * running)
+                returns[t] = running
+            keep = ~np.asarray(jumped)  # no pair across a jump
+            nows.append(raw[:-1])
+            nexts.append(np.where(keep[:, None], raw[1:], np.nan))
+            to_go.append(returns)
+        return np.concatenate(nows), np.concatenate(nexts), np.concatenate(to_go)
+
+    def _workspace_pairs(self, n_states: int, rng: np.random.Generator
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Raw (o, o') of ``n_states`` workspace states stepped once under the deterministic
+        policy (training scenarios, ``sample_workspace_state``)."""
+        from avmc.robot.scenario import sample_workspace_state
+
+        env, scenarios = self._falsifier()
         starts = []
         for _ in range(n_states):
             scenario = scenarios[int(rng.integers(len(scenarios)))]
@@ -400,11 +544,22 @@ class LyapunovPPO(FusedLearner, PPO):
             obs = self.policy_observations(raw_now[i]).astype(np.float32)[None]
             action = np.clip(mean_action(obs)[0][0], low, high)
             raw_next[i] = np.concatenate([env.step(action.astype(np.float32))[0], features[i]])
+        return raw_now, raw_next
+
+    def falsify(self, n_states: int, rng: np.random.Generator | None = None,
+                keep: bool = True) -> float:
+        """Step ``n_states`` workspace states once under the deterministic policy; keep those
+        that violate eq. 7 outside the ball under the current critic as counterexamples
+        (unless ``keep`` is False); returns their share."""
+        self._falsify_calls = getattr(self, "_falsify_calls", 0) + 1
+        rng = rng or np.random.default_rng([self.seed or 0, int(self.num_timesteps),
+                                            self._falsify_calls])
+        raw_now, raw_next = self._workspace_pairs(n_states, rng)
         cost = task_cost(raw_now, self.n_nodes, self.lyapunov)
         delta = descent_violation(self.lyapunov_values(self.policy_observations(raw_now)),
                                   self.lyapunov_values(self.policy_observations(raw_next)),
                                   cost, self.lyapunov.descent_rate)
-        bad = delta > 0.0
+        bad = (delta > 0.0) & outside_ball(raw_now, self.n_nodes, self.lyapunov)
         if not keep:
             return float(bad.mean())
         pairs = np.stack([raw_now[bad], raw_next[bad]], axis=1)
@@ -422,7 +577,8 @@ class LyapunovPPO(FusedLearner, PPO):
         distribution = GuidanceDistribution(**self.guidance_distribution)
         return np.stack([guidance_features(distribution.sample(rng)) for _ in range(n)])
 
-    def train_lyapunov_critic(self) -> float | None:
+    def train_lyapunov_critic(self, epochs: int | None = None,
+                              descent_weight: float | None = None) -> float | None:
         """Fit L to its targets (TD(lambda); the cost-to-go, ``critic_gamma``, or with the
         energy candidate the injected energy); for the learned candidate also pin L(o*) to 0
         and hinge the descent condition over the rollout's transitions and the
@@ -450,23 +606,23 @@ class LyapunovPPO(FusedLearner, PPO):
         n, m = obs.shape[0], len(now) if learned else 0
         generator = th.Generator().manual_seed(int(self.num_timesteps))
         orders, pairs = [], []
-        for _ in range(settings.critic_epochs):
+        for _ in range(epochs or settings.critic_epochs):
             orders.append(th.randperm(n, generator=generator))
             if learned:
                 pairs.append(th.randint(0, max(m, 1), (n,), generator=generator))
-        hinge = learned and settings.descent_weight > 0 and m > 0
-        if self._fused_ok():
-            return self._fit_critic_fused(obs, target, goal, now, after, cost, orders, pairs,
-                                          learned, hinge)
-        return self._fit_critic_torch(obs, target, goal, now, after, cost, orders, pairs,
-                                      learned, hinge)
+        weight = settings.descent_weight if descent_weight is None else descent_weight
+        hinge = learned and weight > 0 and m > 0
+        fit = self._fit_critic_fused if self._fused_ok() else self._fit_critic_torch
+        return fit(obs, target, goal, now, after, cost, orders, pairs, learned, hinge, weight)
 
     def _fit_critic_fused(self, obs, target, goal, now, after, cost, orders, pairs, learned,
-                          hinge) -> float:
+                          hinge, weight) -> float:
         settings, d = self.lyapunov, self._obs_dim
         n = len(obs)
         # the pairs padded to a fixed length: one compiled program whatever their number
-        capacity = n + settings.counterexample_buffer
+        # (more pairs than that in the certificate fit: rounded up, few programs)
+        capacity = max(n + settings.counterexample_buffer,
+                       -(-len(now) // PAIR_BLOCK) * PAIR_BLOCK if hinge else 0)
         padded = [np.zeros((capacity, d), np.float32), np.zeros((capacity, d), np.float32),
                   np.zeros(capacity, np.float32)]
         if hinge:
@@ -482,8 +638,9 @@ class LyapunovPPO(FusedLearner, PPO):
         self._pending_critic = critic_update_async(
             params, adam, data, order, pair_index, settings.critic_learning_rate,
             batch_size=self.batch_size, learned=learned, hinge=hinge,
-            pin_weight=settings.pin_weight, descent_rate=settings.descent_rate,
-            descent_weight=settings.descent_weight)
+            pin_weight=settings.pin_weight,
+            descent_rate=settings.descent_rate + settings.descent_margin,
+            descent_weight=weight)
         return None
 
     def _sync_critic(self) -> None:
@@ -503,8 +660,9 @@ class LyapunovPPO(FusedLearner, PPO):
         super().save(*args, **kwargs)
 
     def _fit_critic_torch(self, obs, target, goal, now, after, cost, orders, pairs, learned,
-                          hinge) -> float:
+                          hinge, weight) -> float:
         settings = self.lyapunov
+        hinge_rate = settings.descent_rate + settings.descent_margin
 
         def tensor(x):
             return th.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
@@ -527,8 +685,8 @@ class LyapunovPPO(FusedLearner, PPO):
                 if learned:
                     loss = loss + settings.pin_weight * th.mean(values[1] ** 2)
                 if hinge:
-                    delta = values[2] - values[3] + settings.descent_rate * cost[j]
-                    loss = loss + settings.descent_weight * th.mean(th.relu(delta))
+                    delta = values[2] - values[3] + hinge_rate * cost[j]
+                    loss = loss + weight * th.mean(th.relu(delta))
                 self.lyapunov_optimizer.zero_grad()
                 loss.backward()
                 self.lyapunov_optimizer.step()

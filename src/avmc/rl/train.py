@@ -71,7 +71,7 @@ from avmc.llm.conditioning import (
 from avmc.llm.shaping import ShapedReward, clip_to_priors, prior_action_bounds
 from avmc.rl.config import TrainConfig, initial_action
 from avmc.rl.fused import FusedPPO
-from avmc.rl.lyapunov import LyapunovPPO, descent_violation, task_cost
+from avmc.rl.lyapunov import LyapunovPPO, descent_violation, outside_ball, task_cost
 from avmc.rl.normalization import LeanVecNormalize
 from avmc.rl.policy import algorithm_class, policy_from_model, set_torch_threads
 from avmc.rl.run import MODEL_FILE, conditioned_policy
@@ -421,7 +421,8 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
             values = model.lyapunov_values(model.policy_observations(raw_obs))
             cost = task_cost(raw_obs[:-1], model.n_nodes, model.lyapunov)
             delta = descent_violation(values[:-1], values[1:], cost, model.lyapunov.descent_rate)
-            satisfied.extend((delta <= 0.0).tolist())
+            asked = outside_ball(raw_obs[:-1], model.n_nodes, model.lyapunov)  # the stated ball
+            satisfied.extend((delta[asked] <= 0.0).tolist())
     summary = result.summary
     return {
         "return": summary.episode_return.mean,

@@ -1,0 +1,175 @@
+"""The learned critic's certificate (issue 48): the ultimate-boundedness ball, the cost-to-go cut
+where a target jumps, the certificate fit at the end of training, where eq. 7 fails, the tables
+REPORT.md and ``avmc certify`` share."""
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avmc.envs.observation import ObservationLayout
+from avmc.rl.certificate import KINDS, Region, certificate_tables
+from avmc.rl.lyapunov import (
+    LyapunovSettings,
+    current_settings,
+    lambda_returns,
+    outside_ball,
+    task_cost,
+)
+
+LAYOUT = ObservationLayout(3)
+EE = LAYOUT.end_effector
+
+
+def _observation(error_m: float, speed_m_s: float) -> np.ndarray:
+    obs = np.zeros(LAYOUT.core_size)
+    obs[LAYOUT.error(EE)] = [error_m, 0.0, 0.0]
+    obs[LAYOUT.velocity(EE)] = [0.0, speed_m_s, 0.0]
+    return obs
+
+
+@pytest.mark.parametrize("error_m, speed_m_s, outside", [
+    (0.0, 0.0, False), (0.029, 0.0, False), (0.031, 0.0, True),  # at rest: the radius
+    (0.0, 0.09, False), (0.0, 0.11, True),  # at the target: r s_v / s_e = 0.1 m/s
+    (0.02, 0.08, True),  # an ellipsoid, not a box: (2/3)^2 + (0.8)^2 > 1
+])
+def test_the_ball_is_where_the_cost_is_below_its_radius(error_m, speed_m_s, outside):
+    settings = LyapunovSettings(ball_radius_m=0.03)
+    obs = _observation(error_m, speed_m_s)
+    assert bool(outside_ball(obs[None], 3, settings)[0]) is outside
+    # the certificate's region has the same ball
+    assert Region.of(settings).in_ball(error_m, speed_m_s) is not outside
+
+
+def test_ball_and_region_agree_on_random_states():
+    rng = np.random.default_rng(0)
+    for radius in (0.0, 0.02, 0.05):
+        settings = LyapunovSettings(ball_radius_m=radius)
+        region = Region.of(settings)
+        for error, speed in rng.uniform(0, 0.2, (200, 2)):
+            obs = _observation(error, speed)[None]
+            assert bool(outside_ball(obs, 3, settings)[0]) is not region.in_ball(error, speed)
+
+
+def test_the_ball_radius_is_bounded_by_the_issue():
+    with pytest.raises(ValueError, match="less than or equal to 0.05"):
+        LyapunovSettings(ball_radius_m=0.06)
+
+
+def test_settings_of_an_older_model_file_take_the_new_defaults():
+    old = LyapunovSettings(descent_rate=0.2)
+    for name in ("ball_radius_m", "certificate_episodes", "descent_margin"):
+        del old.__dict__[name]  # what an unpickled older file holds
+    settings = current_settings(old)
+    assert settings.descent_rate == 0.2
+    assert settings.ball_radius_m == LyapunovSettings().ball_radius_m
+    assert settings.certificate_episodes == LyapunovSettings().certificate_episodes
+
+
+def test_the_cost_to_go_is_cut_where_the_task_restarts():
+    """lambda_returns with lambda = 1 and no critic is the realised sum: cut at a start."""
+    costs = np.ones((6, 1))
+    starts = np.array([[0], [0], [0], [1], [0], [0]], dtype=float)  # a new task at step 3
+    targets = lambda_returns(costs, np.zeros((6, 1)), np.zeros(1), starts, np.zeros(1),
+                             1.0, 1.0)
+    assert targets[:, 0].tolist() == [3, 2, 1, 3, 2, 1]
+
+
+@pytest.fixture(scope="module")
+def short_model(tmp_path_factory):
+    from avmc.envs.families import family_settings
+    from avmc.rl.config import build_config
+    from avmc.rl.train import build_model, make_vec_env
+
+    config = build_config({
+        "algo": "lyapunov-ppo", "total_steps": 2048, "n_envs": 4, "rollout_steps": 1024,
+        "batch_size": 256, "n_epochs": 1, "eval_every": 10**9, "seed": 0,
+        "env": {"configuration": "E", **family_settings("dynamic")},
+        "lyapunov": {"certificate_episodes": 0}})
+    folder = tmp_path_factory.mktemp("short")
+    model = build_model(config, make_vec_env(config, 0), Path(folder))
+    model.tensorboard_log = None
+    model.learn(2048)
+    return model
+
+
+@pytest.mark.slow(weight=6)
+def test_rollouts_cut_the_cost_to_go_at_a_target_jump(short_model):
+    """In the dynamic family the target jumps: the realised cost-to-go starts again there and
+    the step across the jump is not a pair eq. 7 is asked of."""
+    from avmc.robot.scenario import sample_scenarios
+
+    model = short_model
+    env, _ = model._falsifier()
+    settings, jumps = model.lyapunov, 0
+    for scenario in sample_scenarios(3, 0, "train", env.distribution):  # one episode each
+        now, after, to_go = model._deterministic_rollouts([scenario], np.random.default_rng(0))
+        across = ~np.isfinite(after).all(axis=1)
+        jumps += across.sum()
+        cost = (task_cost(now, model.n_nodes, settings)
+                * outside_ball(now, model.n_nodes, settings))
+        for t in np.flatnonzero(across):
+            assert to_go[t] == pytest.approx(cost[t])  # nothing after the jump is charged
+        # within a task, L's target falls by the step's cost (0 inside the ball)
+        within = np.flatnonzero(~across[:-1])
+        np.testing.assert_allclose(to_go[within] - to_go[within + 1], cost[within],
+                                   rtol=1e-9, atol=1e-9)
+        assert to_go[-1] == pytest.approx(cost[-1])  # the episode's end cuts it too
+    assert jumps > 0  # the family's targets jump within the episode
+
+
+@pytest.mark.slow(weight=10)
+def test_the_certificate_fit_lowers_the_violations_on_fresh_states(short_model):
+    """The fit at the end of learn(): on fresh workspace states (another generator than the
+    fit's) eq. 7 fails less often outside the ball than before it."""
+    import copy
+
+    model = copy.deepcopy(short_model)
+    fresh = np.random.default_rng(123)
+    before = model.falsify(400, rng=fresh, keep=False)
+    model.lyapunov = model.lyapunov.model_copy(update={
+        "certificate_episodes": 4, "certificate_states": 1024, "certificate_epochs": 100,
+        "certificate_share": 1.0})
+    stats = model.fit_certificate()
+    after = model.falsify(400, rng=np.random.default_rng(123), keep=False)
+    assert len(stats) == model.lyapunov.certificate_rounds
+    assert after < 0.75 * before, (before, after)  # measured: 1.0 -> 0.54
+
+
+def _record(rollout_rate=0.9, radius=0.03, ends=(0.01, 0.02), breakdown=None):
+    from avmc.rl.certificate import CandidateReport, CertificateReport
+
+    learned = CandidateReport("learned", "eq. 7", rollout_rate, 0.97, 0.5, 0.6, float("nan"),
+                              0.01, 0.1, breakdown=breakdown or {})
+    strict = CandidateReport("strict", "V_eps", 1.0, 1.0, 1.0, 1.0, 0.95, 0.0, 0.0)
+    return asdict(CertificateReport(
+        {"learned": learned, "strict": strict}, asdict(Region(radius, radius / 0.3)), 100, 50,
+        0.3, 0.6, {"goal": 0.5, "blocked": 0.2}, {"goal": 0.1, "blocked": 0.3}, "none",
+        list(ends)))
+
+
+def test_the_certificate_tables_name_the_ball_the_region_and_the_endings():
+    breakdown = {k: {"rollout_share": share, "rollout_rate": rate}
+                 for k, share, rate in zip(KINDS, (0.2, 0.7, 0.1), (1.0, 0.8, float("nan")),
+                                           strict=True)}
+    lines = certificate_tables([("seed-0", _record(breakdown=breakdown)),
+                                ("seed-1", _record(0.95, ends=(0.01, 0.04)))])
+    text = "\n".join(lines)
+    seed0 = next(line for line in lines if line.startswith("| seed-0 | 0.900"))
+    # the region: 0.3 of all steps is 0.6 of the 0.5 outside the ball
+    assert "| 0.60 | 0.50, 0.20 | 0.030 | 0.015 / 0.020, 100% |" in seed0
+    assert "0.040, 50%" in text  # seed 1: one of its two episodes ends outside the ball
+    assert "| seed-0 | 0.20, 1.000 | 0.70, 0.800 | 0.10, – |" in text
+    assert "| seed-1 | strict | 1.000 | 1.000 | 0.950 |" in text
+
+
+def test_the_lipschitz_reach_of_a_known_network():
+    from avmc.rl.certificate import lipschitz_reach
+
+    weights = [np.diag([2.0, 1.0]), np.array([[3.0, 0.0]])]  # spectral norms 2 and 3
+    reach = lipschitz_reach(weights, margin=0.6)
+    assert reach["bound"] == pytest.approx(6.0)
+    assert reach["radius"] == pytest.approx(0.05)  # 0.6 / (2 * 6)
+    assert reach["log10_cells"] == pytest.approx(2 * np.log10(2.0 / 0.05))
+    assert np.isnan(lipschitz_reach(weights, margin=float("nan"))["radius"])
