@@ -53,7 +53,7 @@ from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import CROSS_TIME_S, ReachEnv
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import write_json
-from avmc.rl.lyapunov import descent_violation
+from avmc.rl.lyapunov import descent_violation, lambda_returns
 from avmc.robot import panda
 from avmc.robot.scenario import sample_scenarios, sample_workspace_state
 
@@ -286,11 +286,13 @@ def _rollout(checker: _Checker, scenario) -> tuple[list[dict], float]:
     while not done:
         result, obs, done = checker.transition(obs)
         episode.append(result)
-    running = 0.0
-    for result in reversed(episode):
-        charged = 0.0 if result["where"] == "goal" else result["cost"]
-        running = charged + (0.0 if result["where"] == "target jump" else running)
-        result["cost_to_go"] = running
+    charged = np.array([[0.0 if r["where"] == "goal" else r["cost"]] for r in episode])
+    jumped = np.array([[r["where"] == "target jump"] for r in episode], dtype=float)
+    starts = np.concatenate([np.zeros((1, 1)), jumped[:-1]])
+    zeros = np.zeros_like(starts)
+    to_go = lambda_returns(charged, zeros, zeros[0], starts, np.ones(1), 1.0, 1.0)[:, 0]
+    for result, value in zip(episode, to_go, strict=True):
+        result["cost_to_go"] = float(value)
     return episode, checker.where(obs)["error_m"]
 
 

@@ -509,11 +509,11 @@ class LyapunovPPO(FusedLearner, PPO):
             raw = np.asarray(episode, dtype=float)
             cost = task_cost(raw[:-1], self.n_nodes, self.lyapunov)
             cost = cost * outside_ball(raw[:-1], self.n_nodes, self.lyapunov)
-            returns = np.zeros_like(cost)
-            running = 0.0
-            for t in reversed(range(len(cost))):  # cut where the target jumps (a new task)
-                running = cost[t] + (0.0 if jumped[t] else gamma * running)
-                returns[t] = running
+            # the realised return (lambda = 1, no critic), cut where the target jumps
+            starts = np.concatenate([[0.0], np.asarray(jumped[:-1], dtype=float)])[:, None]
+            zeros = np.zeros_like(starts)
+            returns = lambda_returns(cost[:, None], zeros, zeros[0], starts, np.ones(1),
+                                     gamma, 1.0)[:, 0]
             keep = ~np.asarray(jumped)  # no pair across a jump
             nows.append(raw[:-1])
             nexts.append(np.where(keep[:, None], raw[1:], np.nan))
