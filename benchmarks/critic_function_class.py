@@ -5,7 +5,7 @@ training scenarios (their realised cost-to-go outside the ball and eq. 7's hinge
 100 and margin 0.2, 60 epochs, torch), then eq. 7 is checked on held-out rollouts inside the
 certificate's region. Variants: the network alone, with each obstacle's centre and radius as
 inputs (``--obstacles``), and L = network + kappa c_B(o), a known term of the task cost
-outside the ball beside the network (``--kappa``).
+beyond the ball beside the network (``--kappa``; ``known_cost``, the package's candidate).
 
     python benchmarks/critic_function_class.py RUN/seed-0 --scenarios 64 --kappa 0 50
 
@@ -23,7 +23,7 @@ import torch as th
 
 from avmc.rl.certificate import Region
 from avmc.rl.fused import numpy_policy, torch_parameters
-from avmc.rl.lyapunov import LyapunovCritic, outside_ball, task_cost
+from avmc.rl.lyapunov import LyapunovCritic, known_cost, outside_ball, task_cost
 from avmc.rl.run import TrainedRun
 from avmc.robot.scenario import sample_scenarios
 
@@ -70,7 +70,7 @@ def holds(model, vec_normalize, data, critic, kappa: float, obstacles: bool) -> 
     def value(raw, seen):
         z = vec_normalize.normalize_obs(raw)
         z = np.hstack([z, 5.0 * seen]) if obstacles else z
-        known = task_cost(raw, n, settings) * outside_ball(raw, n, settings)
+        known = known_cost(raw, n, settings)
         with th.no_grad():
             return critic(th.as_tensor(z, dtype=th.float32)).numpy() + kappa * known
 
@@ -87,8 +87,7 @@ def fit(model, vec_normalize, data, kappa: float, obstacles: bool, epochs: int =
         return th.as_tensor(np.hstack([z, 5.0 * seen]) if obstacles else z, dtype=th.float32)
 
     def known(raw):
-        return th.as_tensor(task_cost(raw, n, settings) * outside_ball(raw, n, settings),
-                            dtype=th.float32)
+        return th.as_tensor(known_cost(raw, n, settings), dtype=th.float32)
 
     now, after = inputs(data["now"], data["obstacles"]), inputs(data["next"],
                                                                 data["obstacles_next"])

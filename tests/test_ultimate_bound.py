@@ -13,6 +13,7 @@ from avmc.rl.certificate import KINDS, Region, certificate_tables
 from avmc.rl.lyapunov import (
     LyapunovSettings,
     current_settings,
+    known_cost,
     lambda_returns,
     outside_ball,
     task_cost,
@@ -67,6 +68,39 @@ def test_settings_of_an_older_model_file_take_the_new_defaults():
     assert settings.certificate_episodes == LyapunovSettings().certificate_episodes
 
 
+def test_the_known_term_is_the_cost_beyond_the_ball_and_continuous():
+    settings = LyapunovSettings(ball_radius_m=0.03)
+    errors = np.linspace(0.0, 0.2, 401)
+    obs = np.stack([_observation(e, 0.0) for e in errors])
+    c_b = known_cost(obs, 3, settings)
+    inside = ~outside_ball(obs, 3, settings)
+    assert np.all(c_b[inside] == 0.0) and np.all(c_b[~inside] > 0.0)
+    threshold = (0.03 / 0.3) ** 2
+    np.testing.assert_allclose(c_b[~inside], task_cost(obs, 3, settings)[~inside] - threshold)
+    first = np.flatnonzero(~inside)[0]  # 0.5 mm beyond the surface: no jump to c's 0.01
+    assert 0.0 < c_b[first] < 0.05 * threshold
+    moving = _observation(0.1, 0.5)[None]  # the speed counts as the cost does
+    assert known_cost(moving, 3, settings)[0] == pytest.approx(
+        (0.1 / 0.3) ** 2 + 0.5 ** 2 - threshold)
+
+
+def test_the_known_terms_lipschitz_bound_holds_on_the_box():
+    """kappa c_B in normalised coordinates: no two states of the box further apart in L than
+    the bound times their distance."""
+    from avmc.rl.certificate import known_term_lipschitz
+
+    settings, rng = LyapunovSettings(), np.random.default_rng(1)
+    d = LAYOUT.core_size
+    mean, std = rng.normal(0, 0.2, d), rng.uniform(0.05, 0.5, d)
+    bound = known_term_lipschitz(50.0, mean, std, 3, settings)
+    z = rng.uniform(-2.0, 2.0, (2000, d))
+    values = 50.0 * known_cost(mean + std * z, 3, settings)
+    i, j = rng.integers(0, len(z), (2, 5000))
+    i, j = i[i != j], j[i != j]
+    ratio = np.abs(values[i] - values[j]) / np.linalg.norm(z[i] - z[j], axis=1)
+    assert 0.2 * bound < ratio.max() <= bound
+
+
 def test_the_cost_to_go_is_cut_where_the_task_restarts():
     """lambda_returns with lambda = 1 and no critic is the realised sum: cut at a start."""
     costs = np.ones((6, 1))
@@ -92,6 +126,36 @@ def short_model(tmp_path_factory):
     model.tensorboard_log = None
     model.learn(2048)
     return model
+
+
+def test_the_candidate_is_the_network_plus_the_known_term(short_model):
+    """L(o) = L_phi(o) + kappa c_B(o), whichever form of the observation L is asked with."""
+    import copy
+
+    model = copy.deepcopy(short_model)
+    assert model.known_weight == 0.0  # trained, not fitted: the network alone
+    env, _ = model._falsifier()
+    raw = np.stack([env.reset(seed=s)[0] for s in range(8)])
+    obs = model.policy_observations(raw)
+    network = model.lyapunov_values(obs, raw)
+    kappa = model.known_weight = model.lyapunov.known_cost_weight
+    full = model.lyapunov_values(obs, raw)
+    np.testing.assert_allclose(full, model.lyapunov_values(obs), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(full - network, kappa * known_cost(raw, model.n_nodes,
+                                                                    model.lyapunov), rtol=1e-6)
+    assert np.all(full - network > 0)  # reset states are far from their targets
+
+
+def test_the_fitted_candidate_is_saved_with_the_model(short_model, tmp_path):
+    """A model file holds the kappa its critic was fitted with (older files: none, 0)."""
+    import copy
+
+    from avmc.rl.lyapunov import LyapunovPPO
+
+    model = copy.deepcopy(short_model)
+    model.known_weight = 50.0
+    model.save(tmp_path / "model.zip")
+    assert LyapunovPPO.load(tmp_path / "model.zip").known_weight == 50.0
 
 
 @pytest.mark.slow(weight=6)
@@ -134,6 +198,7 @@ def test_the_certificate_fit_lowers_the_violations_on_fresh_states(short_model):
     stats = model.fit_certificate()
     after = model.falsify(400, rng=np.random.default_rng(123), keep=False)
     assert len(stats) == model.lyapunov.certificate_rounds
+    assert model.known_weight == model.lyapunov.known_cost_weight  # the fitted candidate's
     assert after < 0.75 * before, (before, after)  # measured: 1.0 -> 0.54
 
 

@@ -59,7 +59,7 @@ from avmc.robot.scenario import sample_scenarios, sample_workspace_state
 
 __all__ = ["CANDIDATES", "CROSS_TIME_S", "KINDS", "CandidateReport", "CertificateReport",
            "Counterexample", "Region", "certificate_tables", "certify_run", "check_certificate",
-           "holds", "lipschitz_reach", "search_counterexamples"]
+           "holds", "known_term_lipschitz", "lipschitz_reach", "search_counterexamples"]
 
 Critic = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> L (n,)
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
@@ -456,23 +456,41 @@ def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
         counterexamples=found)
 
 
-def lipschitz_reach(weights: list[np.ndarray], margin: float, box_std: float = 2.0) -> dict:
+def lipschitz_reach(weights: list[np.ndarray], margin: float, box_std: float = 2.0,
+                    known_bound: float = 0.0) -> dict:
     """What a Lipschitz bound says beyond the sampled states (docs/stability.md).
 
-    L = Softplus(W_k tanh(... tanh(W_1 o + b_1) ...)) is Lipschitz in the normalised
+    L_phi = Softplus(W_k tanh(... tanh(W_1 o + b_1) ...)) is Lipschitz in the normalised
     observation with a constant at most the product of the weights' spectral norms (tanh and
-    Softplus are 1-Lipschitz). A state where eq. 7 holds with margin m = -Delta keeps it for
-    every state within m / (2 Lip) of it *if* its successor moves no further (the one-step
-    map's own constant is not bounded here, nor the cost's change). Covering a box of
+    Softplus are 1-Lipschitz); ``known_bound`` is the known term's over the same box
+    (:func:`known_term_lipschitz`), added. A state where eq. 7 holds with margin m = -Delta
+    keeps it for every state within m / (2 Lip) of it *if* its successor moves no further (the
+    one-step map's own constant is not bounded here, nor the cost's change). Covering a box of
     +-``box_std`` in each of the d coordinates (unit variance each) with such balls needs
     (box_std / radius)^d of them: its log10 says how far sampling is from a proof.
     """
-    bound = float(np.prod([np.linalg.norm(w, 2) for w in weights]))
+    bound = float(np.prod([np.linalg.norm(w, 2) for w in weights])) + known_bound
     d = int(weights[0].shape[1])
     radius = margin / (2.0 * bound) if math.isfinite(margin) and margin > 0 else math.nan
     cells = d * math.log10(box_std / radius) if math.isfinite(radius) else math.nan
     return {"bound": bound, "median_margin": margin, "radius": radius, "dimensions": d,
             "log10_cells": cells}
+
+
+def known_term_lipschitz(kappa: float, mean: np.ndarray, std: np.ndarray, n_nodes: int,
+                         settings, box_std: float = 2.0) -> float:
+    """A Lipschitz constant of kappa c_B(o) in the normalised observation z = (o - mean) / std
+    over the box |z_i| <= box_std: c_B's derivative in z_i is 2 o_i std_i / s_i^2 on the
+    end-effector's error and velocity (s_i their scales), at most 2 (|mean_i| + box_std std_i)
+    std_i / s_i^2 there, and 0 elsewhere."""
+    layout = ObservationLayout(n_nodes)
+    ee = layout.end_effector
+    scale = np.zeros(len(mean))
+    scale[layout.error(ee)] = settings.error_scale_m
+    scale[layout.velocity(ee)] = settings.speed_scale_m_s
+    on = scale > 0
+    slope = 2.0 * (np.abs(mean[on]) + box_std * std[on]) * std[on] / scale[on] ** 2
+    return float(kappa * np.linalg.norm(slope))
 
 
 def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int,
@@ -493,7 +511,7 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
         if not model.energy_candidate:  # (that candidate's critic values injection: no L)
             def critic(raw):
                 obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
-                return model.lyapunov_values(obs)
+                return model.lyapunov_values(obs, raw)
     else:
         settings, n_nodes = LyapunovSettings(), run.env.n_nodes
     env = (env_choice or EnvChoice()).apply(run.env)
@@ -504,8 +522,14 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     if critic is not None:
         weights = [p.detach().cpu().numpy() for name, p in
                    model.lyapunov_critic.named_parameters() if name.endswith("weight")]
+        known = 0.0
+        if model.known_weight and vec_normalize is not None:
+            rms = vec_normalize.obs_rms
+            known = known_term_lipschitz(model.known_weight, rms.mean,
+                                         np.sqrt(rms.var + vec_normalize.epsilon), n_nodes,
+                                         settings)
         report = replace(report, lipschitz=lipschitz_reach(
-            weights, report.candidates["learned"].median_margin))
+            weights, report.candidates["learned"].median_margin, known_bound=known))
     return report, report.save(Path(out_dir)), run.path
 
 

@@ -230,11 +230,11 @@ def critic_forward(params: dict, obs, xp=np):
 
 @cache
 def _compiled_critic_update(batch_size: int, learned: bool, hinge: bool, pin_weight: float,
-                            descent_rate: float, descent_weight: float):
+                            descent_weight: float):
     jax = _jax()
     import jax.numpy as jnp
 
-    def loss_fn(params, obs, target, goal, now, after, cost):
+    def loss_fn(params, obs, target, goal, now, after, offset):
         # one forward pass over every input of the minibatch: larger matmuls, ~1.5x faster
         parts = [obs, *((goal,) if learned else ()), *((after, now) if hinge else ())]
         values = critic_forward(params, jnp.concatenate(parts), jnp).reshape(len(parts), -1)
@@ -242,7 +242,7 @@ def _compiled_critic_update(batch_size: int, learned: bool, hinge: bool, pin_wei
         if learned:
             loss = loss + pin_weight * jnp.mean(values[1] ** 2)
         if hinge:
-            delta = values[2] - values[3] + descent_rate * cost
+            delta = values[2] - values[3] + offset  # the hinge on eq. 7 (LyapunovPPO)
             loss = loss + descent_weight * jnp.mean(jax.nn.relu(delta))
         return loss
 
@@ -251,8 +251,8 @@ def _compiled_critic_update(batch_size: int, learned: bool, hinge: bool, pin_wei
     def step(carry, idx, data, lr):
         params, m, v, t = carry
         i, j = idx
-        obs, target, goal, now, after, cost = data
-        loss, grads = grad_fn(params, obs[i], target[i], goal[i], now[j], after[j], cost[j])
+        obs, target, goal, now, after, offset = data
+        loss, grads = grad_fn(params, obs[i], target[i], goal[i], now[j], after[j], offset[j])
         return _adam_step(params, m, v, t, grads, lr, 1e-8), loss  # torch's default eps
 
     @jax.jit
@@ -267,19 +267,19 @@ def _compiled_critic_update(batch_size: int, learned: bool, hinge: bool, pin_wei
 
 def critic_update(params: dict, adam: tuple[dict, dict, float], data: tuple, order: np.ndarray,
                   pairs: np.ndarray, learning_rate: float, *, batch_size: int, learned: bool,
-                  hinge: bool, pin_weight: float, descent_rate: float, descent_weight: float
+                  hinge: bool, pin_weight: float, descent_weight: float
                   ) -> tuple[dict, tuple[dict, dict, float], np.ndarray]:
     """Every epoch and minibatch of the Lyapunov critic's fit in one compiled call.
 
-    ``data``: (obs, target, goal, now, after, cost), the first three indexed by ``order``
-    (n_epochs, n), the pairs by ``pairs`` (n_epochs, n); pad the pairs to a fixed length so
-    that a new count of counterexamples does not compile a new program. Returns the new
-    parameters, Adam state and the loss of every minibatch.
+    ``data``: (obs, target, goal, now, after, offset), the first three indexed by ``order``
+    (n_epochs, n), the pairs by ``pairs`` (n_epochs, n); the hinge is relu(L(after) - L(now)
+    + offset), the offset the part of eq. 7's Delta that is not the network's; pad the pairs
+    to a fixed length so that a new count of counterexamples does not compile a new program.
+    Returns the new parameters, Adam state and the loss of every minibatch.
     """
     return finish(critic_update_async(
         params, adam, data, order, pairs, learning_rate, batch_size=batch_size, learned=learned,
-        hinge=hinge, pin_weight=pin_weight, descent_rate=descent_rate,
-        descent_weight=descent_weight))
+        hinge=hinge, pin_weight=pin_weight, descent_weight=descent_weight))
 
 
 def critic_update_async(params: dict, adam: tuple[dict, dict, float], data: tuple,
@@ -289,8 +289,7 @@ def critic_update_async(params: dict, adam: tuple[dict, dict, float], data: tupl
     thread; :func:`finish` waits for the result (as NumPy)."""
     update = _compiled_critic_update(
         settings["batch_size"], settings["learned"], settings["hinge"],
-        float(settings["pin_weight"]), float(settings["descent_rate"]),
-        float(settings["descent_weight"]))
+        float(settings["pin_weight"]), float(settings["descent_weight"]))
     m, v, t = adam
     return update(params, m, v, np.float32(t), data, np.asarray(order, dtype=np.int32),
                   np.asarray(pairs, dtype=np.int32), np.float32(learning_rate))

@@ -8,10 +8,14 @@ LAC/SPPO, built on Stable-Baselines3 by subclassing :class:`~stable_baselines3.P
   error and velocity; s_e = 0.3 m, s_v = 1 m/s, so c ~ 1 at the start), zero at the goal o*;
 * a Lyapunov critic L_phi(o) >= 0 (2 x 128 Tanh MLP, Softplus output) trained to be a
   Lyapunov function: regressed on TD(lambda) targets of the total (undiscounted, by default)
-  cost-to-go, a term pinning L(o*) to 0, and the descent condition itself as a hinge loss on
+  cost-to-go outside the ultimate-boundedness ball, a term pinning L(o*) to 0 (off by
+  default), and the descent condition itself as a hinge loss on
   the rollout's transitions and on counterexamples that a falsifier finds every few updates by
   stepping sampled workspace states under the policy (Neural Lyapunov Control, Chang et al.
-  2019, learns with such a falsifier);
+  2019, learns with such a falsifier); at the end of training the certificate fit
+  (:meth:`LyapunovPPO.fit_certificate`) fits the candidate L = L_phi + kappa c_B, a known
+  term beside the network (c_B the task cost beyond the ball, ``known_cost``; kappa = 50), to
+  the trained policy's own closed loop;
 * the violation of the descent condition (eq. 7) with the critic frozen during the rollout,
   Delta_t = L(o_{t+1}) - L(o_t) + c c_t (c = 0.1);
 * a Lagrange multiplier lambda_L >= 0 raised by dual ascent on mean(Delta) and PPO's advantage
@@ -52,7 +56,7 @@ from avmc.rl.fused import (
 )
 
 __all__ = ["combine_advantages", "current_settings", "descent_violation", "dual_ascent",
-           "energy_descent", "goal_observation", "lambda_returns", "LyapunovCritic",
+           "energy_descent", "goal_observation", "known_cost", "lambda_returns", "LyapunovCritic",
            "LyapunovPPO", "LyapunovSettings", "outside_ball", "standardise", "task_cost",
            "violation_advantage"]
 
@@ -114,6 +118,12 @@ class LyapunovSettings(BaseModel):
     # and eq. 7's per-step decrease of order 0.001, descent_weight's 1 leaves the hinge
     # unheard there (docs/stability.md measures it)
     certificate_descent_weight: float = Field(100.0, ge=0)
+    # kappa: the certificate fit's candidate is L(o) = L_phi(o) + kappa c_B(o), c_B the task
+    # cost beyond the ball (known_cost): a known descent the network need not learn, that the
+    # slow approach near the goal keeps where a network alone flattens; training's constraint
+    # uses L_phi alone (measured: with the term the policies ended further off; 0: the network
+    # alone throughout; docs/stability.md)
+    known_cost_weight: float = Field(50.0, ge=0)
 
 
 def current_settings(settings: LyapunovSettings) -> LyapunovSettings:
@@ -138,6 +148,13 @@ def outside_ball(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) 
     where eq. 7 is asked."""
     threshold = (settings.ball_radius_m / settings.error_scale_m) ** 2
     return task_cost(raw_obs, n_nodes, settings) > threshold
+
+
+def known_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> np.ndarray:
+    """c_B(o) = max(c(o) - (r / s_e)^2, 0): the task cost beyond the ball, 0 inside it and
+    continuous across its surface."""
+    threshold = (settings.ball_radius_m / settings.error_scale_m) ** 2
+    return np.maximum(task_cost(raw_obs, n_nodes, settings) - threshold, 0.0)
 
 
 def goal_observation(raw_obs: np.ndarray, n_nodes: int) -> np.ndarray:
@@ -276,6 +293,10 @@ class LyapunovPPO(FusedLearner, PPO):
         self._step_energies: list[list[float]] = []  # energy candidate: V_eps after each step
         self._step_jumps: list[list[bool]] = []  # whether the step moved the target
         self._last_energies: np.ndarray | None = None
+        # kappa of the candidate L = L_phi + kappa c_B the critic is fitted as: 0 in training,
+        # the settings' known_cost_weight from the certificate fit on (saved with the model;
+        # a model file without it had no known term)
+        self.known_weight = 0.0
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -301,12 +322,24 @@ class LyapunovPPO(FusedLearner, PPO):
         vec_normalize = self.get_vec_normalize_env()
         return vec_normalize.normalize_obs(raw_obs) if vec_normalize is not None else raw_obs
 
-    def lyapunov_values(self, obs: np.ndarray) -> np.ndarray:
-        """L_phi of (policy-space) observations (..., obs_dim), as numpy."""
+    def lyapunov_values(self, obs: np.ndarray, raw_obs: np.ndarray | None = None
+                        ) -> np.ndarray:
+        """L(o) = L_phi(o) + kappa c_B(o) of (policy-space) observations (..., obs_dim), as
+        numpy; ``raw_obs`` the same unnormalised (else unnormalised here)."""
         self._sync_critic()
         with th.no_grad():
             tensor = th.as_tensor(obs, dtype=th.float32, device=self.device)
-            return self.lyapunov_critic(tensor).cpu().numpy()
+            network = self.lyapunov_critic(tensor).cpu().numpy()
+        if not self.known_weight:
+            return network
+        raw = self.raw_observations(obs) if raw_obs is None else raw_obs
+        return network + self.known_term(raw)
+
+    def known_term(self, raw_obs: np.ndarray) -> np.ndarray:
+        """kappa c_B(o) of raw observations: the part of L that is not the network."""
+        if not self.known_weight:
+            return np.zeros(raw_obs.shape[:-1])
+        return self.known_weight * known_cost(raw_obs, self.n_nodes, self.lyapunov)
 
     # -- rollout post-processing and training
     @property
@@ -344,6 +377,7 @@ class LyapunovPPO(FusedLearner, PPO):
         injected = np.maximum(delta, 0.0)
         obs, last_obs = buffer.observations, np.asarray(self._last_obs)
         self._critic_obs = obs.reshape(-1, obs.shape[-1])  # step-major, as the targets
+        self._critic_known = np.zeros(len(self._critic_obs))
         values, last_values = self.lyapunov_values(obs), self.lyapunov_values(last_obs)
         last_starts = np.asarray(self._last_episode_starts, dtype=np.float32)
         self._lyapunov_targets = lambda_returns(injected, values, last_values, starts,
@@ -368,11 +402,13 @@ class LyapunovPPO(FusedLearner, PPO):
         obs = buffer.observations  # (n, e, obs_dim), policy space
         self._critic_obs = obs.reshape(-1, obs.shape[-1])  # step-major, as the targets
         last_obs = np.asarray(self._last_obs)
-        raw = self.raw_observations(obs)
+        raw, last_raw = self.raw_observations(obs), self.raw_observations(last_obs)
         costs = task_cost(raw, self.n_nodes, self.lyapunov)
         outside = outside_ball(raw, self.n_nodes, self.lyapunov)
-        values = self.lyapunov_values(obs)  # the frozen critic of this rollout
-        last_values = self.lyapunov_values(last_obs)
+        known = self.known_term(raw)
+        self._critic_known = known.reshape(-1)
+        values = self.lyapunov_values(obs, raw)  # the frozen critic of this rollout
+        last_values = self.lyapunov_values(last_obs, last_raw)
         next_values = np.concatenate([values[1:], last_values[None]], axis=0)
         # a target that jumps starts a new task: the cost-to-go is cut there, as at an
         # episode's end, and the step across the jump is not asked to decrease
@@ -392,7 +428,10 @@ class LyapunovPPO(FusedLearner, PPO):
                                                 last_starts, self.lyapunov.critic_gamma,
                                                 self.gae_lambda)
         next_obs = np.concatenate([obs[1:], last_obs[None]], axis=0)
-        self._transitions = (obs[valid], next_obs[valid], costs[valid])  # for the descent loss
+        known_next = np.concatenate([known[1:], self.known_term(last_raw)[None]], axis=0)
+        # for the descent loss: (o, o', c(o), kappa (c_B(o') - c_B(o)))
+        self._transitions = (obs[valid], next_obs[valid], costs[valid],
+                             (known_next - known)[valid])
         buffer.advantages[:] = combine_advantages(
             buffer.advantages, violation_advantage(self._lyapunov_targets, values),
             self.multiplier)
@@ -421,6 +460,9 @@ class LyapunovPPO(FusedLearner, PPO):
         self.logger.record("lyapunov/counterexamples", len(self.counterexamples))
 
     def learn(self, *args: Any, **kwargs: Any):
+        # training's constraint asks the network alone (a warm start's critic, fitted with the
+        # known term, relearns its offset within a few updates)
+        self.known_weight = 0.0
         model = super().learn(*args, **kwargs)
         if (self.lyapunov.certificate_episodes and self.env_config is not None
                 and not self.energy_candidate):
@@ -439,8 +481,10 @@ class LyapunovPPO(FusedLearner, PPO):
         return self._falsifier_env, self._falsifier_scenarios
 
     def fit_certificate(self) -> dict[str, float]:
-        """Fit the critic to the trained deterministic policy's own closed loop: regressed on
-        the realised cost-to-go (outside the ball) of fresh rollouts of training scenarios, the
+        """Fit the candidate L = L_phi + kappa c_B (``known_cost_weight``, from here on the
+        model's ``known_weight``) to the trained deterministic policy's own closed loop: L
+        regressed on the realised cost-to-go (outside the ball) of fresh rollouts of training
+        scenarios, the
         hinge of eq. 7 (with its margin) on their transitions outside the ball and on
         workspace states stepped once, then ``certificate_rounds`` falsifier rounds, each
         refitted with what they found. Held-out scenarios are left for ``avmc certify``."""
@@ -457,6 +501,7 @@ class LyapunovPPO(FusedLearner, PPO):
         raw_now, raw_next, to_go = self._deterministic_rollouts(scenarios, rng)
         if len(raw_now) < self.batch_size:  # not one minibatch: nothing to fit
             return {}
+        self.known_weight = settings.known_cost_weight  # the certified candidate's kappa
         ws_now, ws_next = self._workspace_pairs(n_states, rng)
         pairs_now = np.concatenate([raw_now, ws_now])
         pairs_next = np.concatenate([raw_next, ws_next])  # NaN: the step across a jump
@@ -466,13 +511,15 @@ class LyapunovPPO(FusedLearner, PPO):
         keep = np.sort(rng.permutation(len(raw_now))[:len(raw_now) // self.batch_size
                                                       * self.batch_size])
         self._critic_obs = self.policy_observations(raw_now[keep])
+        self._critic_known = self.known_term(raw_now[keep])
         self._lyapunov_targets = to_go[keep]
         self._goal_obs = self.policy_observations(goal_observation(raw_now[keep], self.n_nodes))
         cost = task_cost(pairs_now[asked], self.n_nodes, settings)
+        known_step = self.known_term(pairs_next[asked]) - self.known_term(pairs_now[asked])
         found = []
         for round_ in range(settings.certificate_rounds + 1):  # the counterexamples join in
             self._transitions = (self.policy_observations(pairs_now[asked]),
-                                 self.policy_observations(pairs_next[asked]), cost)
+                                 self.policy_observations(pairs_next[asked]), cost, known_step)
             self.train_lyapunov_critic(settings.certificate_epochs,
                                        settings.certificate_descent_weight)
             if round_ < settings.certificate_rounds:
@@ -556,9 +603,10 @@ class LyapunovPPO(FusedLearner, PPO):
                                             self._falsify_calls])
         raw_now, raw_next = self._workspace_pairs(n_states, rng)
         cost = task_cost(raw_now, self.n_nodes, self.lyapunov)
-        delta = descent_violation(self.lyapunov_values(self.policy_observations(raw_now)),
-                                  self.lyapunov_values(self.policy_observations(raw_next)),
-                                  cost, self.lyapunov.descent_rate)
+        delta = descent_violation(
+            self.lyapunov_values(self.policy_observations(raw_now), raw_now),
+            self.lyapunov_values(self.policy_observations(raw_next), raw_next),
+            cost, self.lyapunov.descent_rate)
         bad = (delta > 0.0) & outside_ball(raw_now, self.n_nodes, self.lyapunov)
         if not keep:
             return float(bad.mean())
@@ -592,17 +640,25 @@ class LyapunovPPO(FusedLearner, PPO):
         self._sync_critic()  # a fit still in flight is the start of this one
         settings = self.lyapunov
         obs = np.asarray(self._critic_obs, dtype=np.float32)
-        target = np.asarray(self._lyapunov_targets, dtype=np.float32).reshape(-1)
+        # the network's targets: L's less the known term
+        known = getattr(self, "_critic_known", None)
+        target = (np.asarray(self._lyapunov_targets).reshape(-1)
+                  - (0.0 if known is None else known)).astype(np.float32)
         learned = not self.energy_candidate  # the energy candidate's critic is a value only
-        goal = now = after = cost = None
+        goal = now = after = offset = None
         if learned:
             goal = np.asarray(self._goal_obs, dtype=np.float32).reshape(-1, self._obs_dim)
-            now, after, cost = self._transitions
+            now, after, cost, known_step = self._transitions
             if len(self.counterexamples):  # raw pairs, normalised with today's statistics
                 extra = self.counterexamples
                 now = np.concatenate([now, self.policy_observations(extra[:, 0])])
                 after = np.concatenate([after, self.policy_observations(extra[:, 1])])
                 cost = np.concatenate([cost, task_cost(extra[:, 0], self.n_nodes, settings)])
+                known_step = np.concatenate([known_step, self.known_term(extra[:, 1])
+                                             - self.known_term(extra[:, 0])])
+            # the hinge's Delta = L_phi(o') - L_phi(o) + offset: eq. 7 with its margin
+            offset = ((settings.descent_rate + settings.descent_margin) * cost
+                      + known_step).astype(np.float32)
         n, m = obs.shape[0], len(now) if learned else 0
         generator = th.Generator().manual_seed(int(self.num_timesteps))
         orders, pairs = [], []
@@ -613,9 +669,9 @@ class LyapunovPPO(FusedLearner, PPO):
         weight = settings.descent_weight if descent_weight is None else descent_weight
         hinge = learned and weight > 0 and m > 0
         fit = self._fit_critic_fused if self._fused_ok() else self._fit_critic_torch
-        return fit(obs, target, goal, now, after, cost, orders, pairs, learned, hinge, weight)
+        return fit(obs, target, goal, now, after, offset, orders, pairs, learned, hinge, weight)
 
-    def _fit_critic_fused(self, obs, target, goal, now, after, cost, orders, pairs, learned,
+    def _fit_critic_fused(self, obs, target, goal, now, after, offset, orders, pairs, learned,
                           hinge, weight) -> float:
         settings, d = self.lyapunov, self._obs_dim
         n = len(obs)
@@ -627,7 +683,7 @@ class LyapunovPPO(FusedLearner, PPO):
                   np.zeros(capacity, np.float32)]
         if hinge:
             m = len(now)
-            for out, x in zip(padded, (now, after, cost), strict=True):
+            for out, x in zip(padded, (now, after, offset), strict=True):
                 out[:m] = x
         data = (obs, target, goal if learned else obs, *padded)
         order = th.stack(orders).numpy()
@@ -638,9 +694,7 @@ class LyapunovPPO(FusedLearner, PPO):
         self._pending_critic = critic_update_async(
             params, adam, data, order, pair_index, settings.critic_learning_rate,
             batch_size=self.batch_size, learned=learned, hinge=hinge,
-            pin_weight=settings.pin_weight,
-            descent_rate=settings.descent_rate + settings.descent_margin,
-            descent_weight=weight)
+            pin_weight=settings.pin_weight, descent_weight=weight)
         return None
 
     def _sync_critic(self) -> None:
@@ -659,17 +713,16 @@ class LyapunovPPO(FusedLearner, PPO):
         self._sync_critic()
         super().save(*args, **kwargs)
 
-    def _fit_critic_torch(self, obs, target, goal, now, after, cost, orders, pairs, learned,
+    def _fit_critic_torch(self, obs, target, goal, now, after, offset, orders, pairs, learned,
                           hinge, weight) -> float:
         settings = self.lyapunov
-        hinge_rate = settings.descent_rate + settings.descent_margin
 
         def tensor(x):
             return th.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
 
         obs, target = tensor(obs), tensor(target)
         if learned:
-            goal, now, after, cost = tensor(goal), tensor(now), tensor(after), tensor(cost)
+            goal, now, after, offset = tensor(goal), tensor(now), tensor(after), tensor(offset)
         n = obs.shape[0]
         loss_value = float("nan")
         for epoch, order in enumerate(orders):
@@ -685,7 +738,7 @@ class LyapunovPPO(FusedLearner, PPO):
                 if learned:
                     loss = loss + settings.pin_weight * th.mean(values[1] ** 2)
                 if hinge:
-                    delta = values[2] - values[3] + hinge_rate * cost[j]
+                    delta = values[2] - values[3] + offset[j]
                     loss = loss + weight * th.mean(th.relu(delta))
                 self.lyapunov_optimizer.zero_grad()
                 loss.backward()
@@ -699,6 +752,6 @@ class LyapunovPPO(FusedLearner, PPO):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs",
-                "_critic_obs", "_pending_critic", "_transitions", "_falsifier_env",
+                "_critic_obs", "_critic_known", "_pending_critic", "_transitions", "_falsifier_env",
                 "_falsifier_scenarios",
                 "_step_energies"]
