@@ -238,3 +238,31 @@ def test_the_lipschitz_reach_of_a_known_network():
     assert reach["radius"] == pytest.approx(0.05)  # 0.6 / (2 * 6)
     assert reach["log10_cells"] == pytest.approx(2 * np.log10(2.0 / 0.05))
     assert np.isnan(lipschitz_reach(weights, margin=float("nan"))["radius"])
+
+
+@pytest.mark.slow(weight=4)
+def test_only_the_last_refinement_stage_fits_the_certificate(tmp_path):
+    """Earlier stages' critics are not certified: no fit there (each stage's config.json says
+    so, and its warm-started model follows its own config); the last stage fits it."""
+    import json
+
+    from avmc.cli import main
+    from avmc.rl.lyapunov import LyapunovPPO
+
+    overrides = tmp_path / "tiny.toml"
+    overrides.write_text('n_envs = 4\nrollout_steps = 512\nbatch_size = 256\n'
+                         'eval_episodes = 1\n[env]\nepisode_steps = 200\n'
+                         '[lyapunov]\ncertificate_episodes = 4\ncertificate_share = 1.0\n')
+    out = tmp_path / "refine"
+    assert main(["refine", "--start-trials", "2", "--start-episodes", "1", "--stages", "2",
+                 "--steps", "4096", "--eval-episodes", "1", "--algo", "lyapunov-ppo",
+                 "--config-file", str(overrides), "--task", "reach gently",
+                 "--out", str(out)]) == 0
+    episodes, fitted = [], []
+    for stage in (1, 2):
+        config = json.loads((out / f"stage-{stage}" / "config.json").read_text())
+        episodes.append(config["lyapunov"]["certificate_episodes"])
+        model = LyapunovPPO.load(out / f"stage-{stage}" / "model.zip")
+        fitted.append((model.lyapunov.certificate_episodes, model.known_weight))
+    assert episodes == [0, 4]
+    assert fitted == [(0, 0.0), (4, model.lyapunov.known_cost_weight)]

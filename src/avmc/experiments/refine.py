@@ -194,6 +194,9 @@ def _refine_locked(out: Path, config: TrainConfig, budgets: list[int], task: str
         stage_config = base.model_copy(update={"total_steps": steps, "guidance": guidance,
                                                "seed": config.seed + stage - 1,
                                                "observe_guidance": start.mode == "conditioned"})
+        if stage < stages:  # only the last stage's critic is certified: no fit before it
+            stage_config = stage_config.model_copy(update={"lyapunov": (
+                stage_config.lyapunov.model_copy(update={"certificate_episodes": 0}))})
         if stage == 1 and start.mode == "conditioned":
             previous_dir = Path(start.policy)
         unfinished = (stage_dir / "status.json").exists()

@@ -775,7 +775,8 @@ def write_policy_arrays(folder: Path, model: PPO, vec_normalize) -> None:
 
 
 def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
-    """A model continuing from the finished run in ``source`` (its normalisation too)."""
+    """A model continuing from the finished run in ``source`` (its normalisation too), with
+    this run's Lyapunov settings."""
     if not (source / MODEL_FILE).exists():
         raise InputError(f"cannot warm-start from {source}: it holds no finished {MODEL_FILE}")
     normalize, dummy = _env_stack(run.venv)
@@ -785,6 +786,8 @@ def _warm_start(source: Path, run: _Run, run_dir: Path) -> PPO:
                        device="cpu")
     model.tensorboard_log = str(run_dir / "tb")
     model.fused = run.config.learner == "fused"
+    if isinstance(model, LyapunovPPO):  # the run's own settings, as its config.json says
+        model.lyapunov = run.config.lyapunov
     model.set_random_seed(run.config.seed)
     return model
 
