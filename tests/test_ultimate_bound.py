@@ -146,63 +146,16 @@ def test_the_candidate_is_the_network_plus_the_known_term(short_model):
     assert np.all(full - network > 0)  # reset states are far from their targets
 
 
-def test_a_fresh_critic_is_seeded_and_forgets_the_counterexamples(short_model):
-    """The certificate fit's fresh members leave the training critic and its counterexamples
-    (transitions of earlier policies) behind; the new critic is a function of the seed alone,
-    and torch's global generator is untouched."""
-    import copy
-
-    import torch as th
-
-    model, twin = copy.deepcopy(short_model), copy.deepcopy(short_model)
-    model.counterexamples = np.zeros((5, 2, model._obs_dim))
-    state = th.random.get_rng_state()
-    model.reset_critic(3)
-    assert th.equal(state, th.random.get_rng_state())
-    assert len(model.counterexamples) == 0
-    twin.reset_critic(3)
-    for a, b in zip(model.lyapunov_critic.parameters(), twin.lyapunov_critic.parameters(),
-                    strict=True):
-        assert th.equal(a, b)
-    trained = dict(short_model.lyapunov_critic.named_parameters())
-    assert not th.equal(trained["net.0.weight"],
-                        dict(model.lyapunov_critic.named_parameters())["net.0.weight"])
-    assert not model.lyapunov_optimizer.state  # a new optimiser
-
-
-def test_the_certified_network_is_the_mean_of_the_fits_critics(short_model):
-    """L_phi = the mean of the torch critic and the ensemble's (eq. 7 is linear in L)."""
-    import copy
-
-    from avmc.rl.fused import torch_parameters
-
-    model, other = copy.deepcopy(short_model), copy.deepcopy(short_model)
-    other.reset_critic(5)
-    env, _ = model._falsifier()
-    raw = np.stack([env.reset(seed=s)[0] for s in range(6)])
-    obs = model.policy_observations(raw)
-    alone = [m.lyapunov_values(obs, raw) for m in (model, other)]
-    model.critic_ensemble = [torch_parameters(other.lyapunov_critic)]
-    np.testing.assert_allclose(model.lyapunov_values(obs, raw), np.mean(alone, axis=0),
-                               rtol=1e-5)
-    assert not np.allclose(alone[0], alone[1])  # two different networks
-
-
 def test_the_fitted_candidate_is_saved_with_the_model(short_model, tmp_path):
     """A model file holds the kappa its critic was fitted with (older files: none, 0)."""
     import copy
 
-    from avmc.rl.fused import torch_parameters
     from avmc.rl.lyapunov import LyapunovPPO
 
     model = copy.deepcopy(short_model)
     model.known_weight = 50.0
-    model.critic_ensemble = [torch_parameters(model.lyapunov_critic)]
     model.save(tmp_path / "model.zip")
-    loaded = LyapunovPPO.load(tmp_path / "model.zip")
-    assert loaded.known_weight == 50.0
-    np.testing.assert_array_equal(loaded.critic_ensemble[0]["net.0.weight"],
-                                  model.critic_ensemble[0]["net.0.weight"])
+    assert LyapunovPPO.load(tmp_path / "model.zip").known_weight == 50.0
 
 
 @pytest.mark.slow(weight=6)
@@ -244,9 +197,8 @@ def test_the_certificate_fit_lowers_the_violations_on_fresh_states(short_model):
         "certificate_share": 1.0})
     stats = model.fit_certificate()
     after = model.falsify(400, rng=np.random.default_rng(123), keep=False)
-    assert len(stats) == model.lyapunov.certificate_rounds * model.lyapunov.certificate_critics
+    assert len(stats) == model.lyapunov.certificate_rounds
     assert model.known_weight == model.lyapunov.known_cost_weight  # the fitted candidate's
-    assert len(model.critic_ensemble) == model.lyapunov.certificate_critics - 1
     assert after < 0.75 * before, (before, after)  # measured: 1.0 -> 0.54
 
 
@@ -286,10 +238,6 @@ def test_the_lipschitz_reach_of_a_known_network():
     assert reach["radius"] == pytest.approx(0.05)  # 0.6 / (2 * 6)
     assert reach["log10_cells"] == pytest.approx(2 * np.log10(2.0 / 0.05))
     assert np.isnan(lipschitz_reach(weights, margin=float("nan"))["radius"])
-    # a mean of networks: the mean of their bounds; the known term's added
-    other = [np.eye(2), np.array([[1.0, 0.0]])]  # bound 1
-    assert lipschitz_reach(weights, 0.6, others=(other,), known_bound=2.0)["bound"] == \
-        pytest.approx(3.5 + 2.0)
 
 
 @pytest.mark.slow(weight=4)

@@ -457,22 +457,19 @@ def _candidate_report(candidate: str, rollout: list[dict], samples: list[dict],
 
 
 def lipschitz_reach(weights: list[np.ndarray], margin: float, box_std: float = 2.0,
-                    known_bound: float = 0.0, others: tuple = ()) -> dict:
+                    known_bound: float = 0.0) -> dict:
     """What a Lipschitz bound says beyond the sampled states (docs/stability.md).
 
     L_phi = Softplus(W_k tanh(... tanh(W_1 o + b_1) ...)) is Lipschitz in the normalised
     observation with a constant at most the product of the weights' spectral norms (tanh and
-    Softplus are 1-Lipschitz), and a mean of networks (``weights`` and ``others``, each a
-    list of weight matrices) at most the mean of theirs; ``known_bound`` is the known term's
-    over the same box (:func:`known_term_lipschitz`), added. A state where eq. 7 holds with
-    margin m = -Delta keeps it for every state within m / (2 Lip) of it *if* its successor
-    moves no further (the one-step map's own constant is not bounded here, nor the cost's
-    change). Covering a box of
+    Softplus are 1-Lipschitz); ``known_bound`` is the known term's over the same box
+    (:func:`known_term_lipschitz`), added. A state where eq. 7 holds with margin m = -Delta
+    keeps it for every state within m / (2 Lip) of it *if* its successor moves no further (the
+    one-step map's own constant is not bounded here, nor the cost's change). Covering a box of
     +-``box_std`` in each of the d coordinates (unit variance each) with such balls needs
     (box_std / radius)^d of them: its log10 says how far sampling is from a proof.
     """
-    bound = float(np.mean([np.prod([np.linalg.norm(w, 2) for w in member])
-                           for member in (weights, *others)])) + known_bound
+    bound = float(np.prod([np.linalg.norm(w, 2) for w in weights])) + known_bound
     d = int(weights[0].shape[1])
     radius = margin / (2.0 * bound) if math.isfinite(margin) and margin > 0 else math.nan
     cells = d * math.log10(box_std / radius) if math.isfinite(radius) else math.nan
@@ -531,11 +528,8 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
             known = known_term_lipschitz(model.known_weight, rms.mean,
                                          np.sqrt(rms.var + vec_normalize.epsilon), n_nodes,
                                          settings)
-        others = tuple([w for name, w in sorted(params.items()) if name.endswith("weight")]
-                       for params in model.critic_ensemble)
         report = replace(report, lipschitz=lipschitz_reach(
-            weights, report.candidates["learned"].median_margin, known_bound=known,
-            others=others))
+            weights, report.candidates["learned"].median_margin, known_bound=known))
     return report, report.save(Path(out_dir)), run.path
 
 

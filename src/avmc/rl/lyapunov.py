@@ -48,7 +48,6 @@ from avmc.envs.observation import ObservationLayout
 from avmc.rl.fused import (
     FusedLearner,
     adam_state,
-    critic_forward,
     critic_update_async,
     finish,
     numpy_policy,
@@ -119,11 +118,6 @@ class LyapunovSettings(BaseModel):
     # and eq. 7's per-step decrease of order 0.001, descent_weight's 1 leaves the hinge
     # unheard there (docs/stability.md measures it)
     certificate_descent_weight: float = Field(100.0, ge=0)
-    # the certified L_phi is the mean of this many critics fitted the same way: the training
-    # critic continued, the others freshly initialised (without the training's counterexamples,
-    # transitions of earlier policies); a fit's held-out rate moves by +-0.05 with its start,
-    # and eq. 7 is linear in L, so the mean holds wherever its members' errors cancel
-    certificate_critics: int = Field(3, ge=1)
     # kappa: the certificate fit's candidate is L(o) = L_phi(o) + kappa c_B(o), c_B the task
     # cost beyond the ball (known_cost): a known descent the network need not learn, that the
     # slow approach near the goal keeps where a network alone flattens; training's constraint
@@ -303,32 +297,17 @@ class LyapunovPPO(FusedLearner, PPO):
         # the settings' known_cost_weight from the certificate fit on (saved with the model;
         # a model file without it had no known term)
         self.known_weight = 0.0
-        # the certificate fit's other critics (parameters as NumPy; L_phi their mean with the
-        # torch critic's); none in training and in model files without them
-        self.critic_ensemble: list[dict[str, np.ndarray]] = []
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self.lyapunov = current_settings(self.lyapunov)
-        self._new_critic(LyapunovCritic(self._obs_dim))
-
-    def _new_critic(self, critic: LyapunovCritic) -> None:
-        self.lyapunov_critic = critic.to(self.device)
+        obs_dim = int(np.prod(self.observation_space.shape))
+        self.lyapunov_critic = LyapunovCritic(obs_dim).to(self.device)
         self.lyapunov_optimizer = th.optim.Adam(
             self.lyapunov_critic.parameters(), lr=self.lyapunov.critic_learning_rate,
             fused=True,  # one kernel per step: ~10 % of the critic's update time on a CPU
         )
-
-    def reset_critic(self, seed: int) -> None:
-        """A freshly initialised critic (seeded; torch's global generator left as it was), a
-        new optimiser and no counterexamples."""
-        self._sync_critic()
-        with th.random.fork_rng():
-            th.manual_seed(seed)
-            critic = LyapunovCritic(self._obs_dim)
-        self._new_critic(critic)
-        self.counterexamples = self.counterexamples[:0]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
@@ -351,11 +330,6 @@ class LyapunovPPO(FusedLearner, PPO):
         with th.no_grad():
             tensor = th.as_tensor(obs, dtype=th.float32, device=self.device)
             network = self.lyapunov_critic(tensor).cpu().numpy()
-        if self.critic_ensemble:  # L_phi: the mean of the certificate fit's critics
-            z = np.asarray(obs, dtype=np.float32)
-            network = (network + sum(critic_forward(params, z, np).astype(np.float32)
-                                     for params in self.critic_ensemble)
-                       ) / (1 + len(self.critic_ensemble))
         if not self.known_weight:
             return network
         raw = self.raw_observations(obs) if raw_obs is None else raw_obs
@@ -488,7 +462,7 @@ class LyapunovPPO(FusedLearner, PPO):
     def learn(self, *args: Any, **kwargs: Any):
         # training's constraint asks the network alone (a warm start's critic, fitted with the
         # known term, relearns its offset within a few updates)
-        self.known_weight, self.critic_ensemble = 0.0, []
+        self.known_weight = 0.0
         model = super().learn(*args, **kwargs)
         if (self.lyapunov.certificate_episodes and self.env_config is not None
                 and not self.energy_candidate):
@@ -528,7 +502,6 @@ class LyapunovPPO(FusedLearner, PPO):
         if len(raw_now) < self.batch_size:  # not one minibatch: nothing to fit
             return {}
         self.known_weight = settings.known_cost_weight  # the certified candidate's kappa
-        self.critic_ensemble = []  # L_phi is the torch critic alone while the members fit
         ws_now, ws_next = self._workspace_pairs(n_states, rng)
         pairs_now = np.concatenate([raw_now, ws_now])
         pairs_next = np.concatenate([raw_next, ws_next])  # NaN: the step across a jump
@@ -543,35 +516,20 @@ class LyapunovPPO(FusedLearner, PPO):
         self._goal_obs = self.policy_observations(goal_observation(raw_now[keep], self.n_nodes))
         cost = task_cost(pairs_now[asked], self.n_nodes, settings)
         known_step = self.known_term(pairs_next[asked]) - self.known_term(pairs_now[asked])
-        transitions = (self.policy_observations(pairs_now[asked]),
-                       self.policy_observations(pairs_next[asked]), cost, known_step)
-        found, members = [], []
-        for member in range(settings.certificate_critics):
-            if member:  # the first continues the training critic
-                self._sync_critic()
-                members.append(torch_parameters(self.lyapunov_critic))
-                self.reset_critic(int(rng.integers(2**31)))
-            found += self._fit_member(transitions, n_states, rng)
-        self._sync_critic()
-        self.critic_ensemble = members  # beside the torch critic, the last member
+        found = []
+        for round_ in range(settings.certificate_rounds + 1):  # the counterexamples join in
+            self._transitions = (self.policy_observations(pairs_now[asked]),
+                                 self.policy_observations(pairs_next[asked]), cost, known_step)
+            self.train_lyapunov_critic(settings.certificate_epochs,
+                                       settings.certificate_descent_weight)
+            if round_ < settings.certificate_rounds:
+                found.append(self.falsify(n_states, rng))
+        # (the last fit is left in flight: the next reader of the critic waits for it)
         stats = {f"certificate/falsifier_violation_rate_{i}": v for i, v in enumerate(found)}
         if getattr(self, "_logger", None) is not None:
             for key, value in stats.items():
                 self.logger.record(key, value)
         return stats
-
-    def _fit_member(self, transitions: tuple, n_states: int, rng: np.random.Generator
-                    ) -> list[float]:
-        """One critic of the certificate fit: fitted, then ``certificate_rounds`` falsifier
-        rounds each refitted with what they found; returns their violation rates."""
-        settings, found = self.lyapunov, []
-        for round_ in range(settings.certificate_rounds + 1):  # the counterexamples join in
-            self._transitions = transitions
-            self.train_lyapunov_critic(settings.certificate_epochs,
-                                       settings.certificate_descent_weight)
-            if round_ < settings.certificate_rounds:
-                found.append(self.falsify(n_states, rng))
-        return found
 
     def _deterministic_rollouts(self, scenarios: list, rng: np.random.Generator
                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
