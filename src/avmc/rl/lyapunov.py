@@ -55,10 +55,10 @@ from avmc.rl.fused import (
     torch_parameters,
 )
 
-__all__ = ["combine_advantages", "current_settings", "descent_violation", "dual_ascent",
-           "energy_descent", "goal_observation", "known_cost", "lambda_returns", "LyapunovCritic",
-           "LyapunovPPO", "LyapunovSettings", "outside_ball", "standardise", "task_cost",
-           "violation_advantage"]
+__all__ = ["ball_cost", "combine_advantages", "current_settings", "descent_violation",
+           "dual_ascent", "energy_descent", "goal_observation", "known_cost", "lambda_returns",
+           "LyapunovCritic", "LyapunovPPO", "LyapunovSettings", "outside_ball", "standardise",
+           "task_cost", "violation_advantage"]
 
 
 PAIR_BLOCK = 4096  # the critic fit's pairs are padded to a multiple of this
@@ -143,18 +143,21 @@ def task_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> 
     return (e * e).sum(-1) + (v * v).sum(-1)
 
 
+def ball_cost(settings: LyapunovSettings) -> float:
+    """(r / s_e)^2: the task cost on the ball's surface at rest."""
+    return (settings.ball_radius_m / settings.error_scale_m) ** 2
+
+
 def outside_ball(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> np.ndarray:
     """Whether observations lie outside the ultimate-boundedness ball, c(o) > (r / s_e)^2:
     where eq. 7 is asked."""
-    threshold = (settings.ball_radius_m / settings.error_scale_m) ** 2
-    return task_cost(raw_obs, n_nodes, settings) > threshold
+    return task_cost(raw_obs, n_nodes, settings) > ball_cost(settings)
 
 
 def known_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> np.ndarray:
     """c_B(o) = max(c(o) - (r / s_e)^2, 0): the task cost beyond the ball, 0 inside it and
     continuous across its surface."""
-    threshold = (settings.ball_radius_m / settings.error_scale_m) ** 2
-    return np.maximum(task_cost(raw_obs, n_nodes, settings) - threshold, 0.0)
+    return np.maximum(task_cost(raw_obs, n_nodes, settings) - ball_cost(settings), 0.0)
 
 
 def goal_observation(raw_obs: np.ndarray, n_nodes: int) -> np.ndarray:
