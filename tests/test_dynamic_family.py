@@ -212,3 +212,62 @@ def test_commands_take_the_family(tmp_path):
                for d in seen[:2])
     assert seen[-1].actuation_delay_steps == (4, 4) and seen[-1].joint_friction_nm == 0.2
 
+
+
+def test_the_system_state_holds_the_torques_in_flight_in_the_order_they_land():
+    """ReachEnv.system_state: the delay line's torques, the next to be applied first, in units
+    of the torque limit; the obstacle's centre, radius and velocity; the payload."""
+    env = ReachEnv(config=dynamic(disturbances={"actuation_delay_steps": (3, 5),
+                                                "payload_range_kg": (1.0, 1.0)}))
+    env.reset(seed=0)
+    delay = env.scenario.delay_steps
+    assert 3 <= delay <= 5
+    nv, slots = env.scene.model.nv, env.config.n_obstacles
+    assert env.system_state_size == 11 * slots + 5 * nv + 1
+    action = np.full(env.action_space.shape, 0.5, dtype=np.float32)
+    for _ in range(delay + 4):
+        env.step(action)
+        state = env.system_state()
+        flight = state[11 * slots:11 * slots + 5 * nv].reshape(5, nv)
+        limit = env.scene.torque_limit_nm
+        env.step(action)
+        # the first row is what the motors get at the next step, as commanded (ctrl)
+        np.testing.assert_allclose(flight[0] * limit, env.scene.data.ctrl, atol=1e-9)
+        assert not flight[delay:].any()  # rows beyond this episode's delay pad with zeros
+    obstacles = env.scene.obstacles
+    state = env.system_state()
+    np.testing.assert_array_equal(state[:3], obstacles.center_m[0])
+    assert state[3] == obstacles.radius_m[0]
+    np.testing.assert_array_equal(state[4:7], obstacles.velocity_m_s[0])
+    assert state[-1] == pytest.approx(1.0)  # the payload [kg]
+
+
+def test_a_jump_reports_the_step_as_the_old_task_saw_it():
+    """info['observation_before_jump']: the same arm state, the error and target of the
+    target before the jump."""
+    env = ReachEnv(config=dynamic("4-6-E"))
+    env.reset(seed=5)
+    old_target = env.scene.target_m.copy()
+    action = np.full(env.action_space.shape, 0.2, dtype=np.float32)
+    while True:
+        obs, _, _, _, info = env.step(action)
+        if info.get("target_jumped"):
+            break
+        assert "observation_before_jump" not in info
+    before, layout = info["observation_before_jump"], env.layout
+    ee = layout.end_effector
+    np.testing.assert_allclose(before[layout.target], old_target, atol=1e-6)
+    np.testing.assert_array_equal(before[layout.position(ee)], obs[layout.position(ee)])
+    np.testing.assert_allclose(before[layout.error(ee)],
+                               old_target - obs[layout.position(ee)], atol=1e-6)
+    assert not np.allclose(obs[layout.target], old_target)
+
+
+def test_a_scenario_with_a_longer_delay_than_the_config_draws_is_refused_a_system_state():
+    from dataclasses import replace
+
+    env = ReachEnv(config=dynamic(disturbances={"actuation_delay_steps": (0, 2)}))
+    scenario = replace(sample_scenarios(1, 0, dist=env.distribution)[0], delay_steps=6)
+    env.reset(options={"scenario": scenario})
+    with pytest.raises(ValueError, match="longer than the config's longest"):
+        env.system_state()

@@ -135,6 +135,9 @@ def scenario_distribution(config: EnvConfig) -> ScenarioDistribution:
         delay_steps=delay if delay[1] > 0 else None)
 
 
+# numbers per obstacle slot in ReachEnv.system_state: centre, radius, velocity, way to go, wait
+OBSTACLE_STATE = 11
+
 # eps [s] of the strict energy V + eps dU/dt (stored_energy_j), the default of the certificate
 # checks: well below the largest that decreases on every checked state (docs/stability.md)
 CROSS_TIME_S = 0.02
@@ -388,7 +391,8 @@ class ReachEnv(gym.Env):
             return self._abort("unstable", result.reason)
         self._steps += 1
         jumped = self._steps == self._jump_step
-        if jumped:
+        if jumped:  # the step's end seen by the old task, then the new target
+            before_jump = self._observe().copy()
             self._jump_target()
         obs = self._observe()
         error = self.error_m
@@ -406,6 +410,8 @@ class ReachEnv(gym.Env):
         }
         if jumped:
             info["target_jumped"] = True  # the error and reward are to the new target
+            # o' of the task that ended: a cost-to-go cut at the jump bootstraps from it
+            info["observation_before_jump"] = before_jump
         if self.tank is not None:
             info["tank_energy_j"] = self.tank.energy_j
             info["filter_active"] = filter_active
@@ -614,6 +620,37 @@ class ReachEnv(gym.Env):
             costs = np.ones(self.config.n_obstacles)
             costs[: self.scene.obstacles.cost_scale.size] = self.scene.obstacles.cost_scale
             obs[layout.obstacle_costs] = 0.5 * np.log10(costs)
+
+    @property
+    def system_state_size(self) -> int:
+        """Length of :meth:`system_state`."""
+        longest_delay = self.disturbances.actuation_delay_steps[1]
+        return OBSTACLE_STATE * self.config.n_obstacles + longest_delay * self.scene.model.nv + 1
+
+    def system_state(self) -> np.ndarray:
+        """What the closed loop's next states depend on beyond eq. 5's observation (the
+        certificate's critic reads it, rl/lyapunov.py): per obstacle slot its centre and
+        radius [m], velocity [m/s], way to its rest point [m] and time until it sets off [s]
+        (zeros for an empty slot); the torques on their way through the actuation delay, the
+        next to be applied first, in units of the torque limit (zero rows pad to the longest
+        delay the config draws); the payload [kg]."""
+        state = np.zeros(self.system_state_size)
+        obstacles, n = self.scene.obstacles, self.scene.obstacles.radius_m.size
+        per_slot = state[:OBSTACLE_STATE * self.config.n_obstacles].reshape(-1, OBSTACLE_STATE)
+        per_slot[:n, :3], per_slot[:n, 3] = obstacles.center_m, obstacles.radius_m
+        per_slot[:n, 4:7] = obstacles.velocity_m_s
+        per_slot[:n, 7:] = self.scene.obstacle_motion(self._steps * self._timestep_s)
+        line, head = self._delay_line, self._delay_head
+        if line.shape[0] > self.disturbances.actuation_delay_steps[1]:
+            raise ValueError(f"the scenario's delay of {line.shape[0]} steps is longer than "
+                             f"the config's longest, {self.disturbances.actuation_delay_steps[1]}"
+                             f": system_state has no room for its torques")
+        if line.shape[0]:
+            flight = np.roll(line, -head, axis=0) / self.scene.torque_limit_nm
+            start = OBSTACLE_STATE * self.config.n_obstacles
+            state[start:start + flight.size] = flight.ravel()
+        state[-1] = self.payload_kg
+        return state
 
     def _jump_step_of(self, scenario: Scenario) -> int:
         """The physics step after which ``scenario``'s target jumps (-1: it does not)."""

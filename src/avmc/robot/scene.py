@@ -249,6 +249,15 @@ class Scene:
         if self._entries:
             _move_entering(time_s, *self._entry_args)
 
+    def obstacle_motion(self, time_s: float) -> np.ndarray:
+        """(n_obstacles, 4): each obstacle's way still to go to its rest point [m] and the time
+        until it sets off [s] (0 once it has, and for one that does not enter)."""
+        motion = np.zeros((self.obstacles.radius_m.size, 4))
+        motion[:, :3] = self._rest_centers_m - self.obstacles.center_m
+        for k, entry in enumerate(self._entries):
+            motion[k, 3] = max(entry.start_s - time_s, 0.0)
+        return motion
+
     def set_target(self, target_m: np.ndarray) -> None:
         """Move the target (its marker too) within an episode."""
         self.target_m = np.array(target_m, dtype=float)
