@@ -184,3 +184,27 @@ def test_counterexample_guided_training_lowers_the_violation(tmp_path):
     # measured here: 0.19 against 0.97 (0.90 against 0.99 while the critic was fitted to other
     # steps' targets, before the fix in CHANGELOG.md)
     assert rates[True] < 0.6 * rates[False]
+
+
+def test_a_critic_of_the_system_state_is_handed_o_and_s():
+    """With system_state, the critic gets [o, s] of each state, s the env's system_state at
+    that state (here the obstacle's centre first), and the check runs as for one of o."""
+    from avmc.robot.scenario import sample_scenarios
+
+    env_config = EnvConfig(configuration="E")
+    d = ReachEnv(config=env_config).observation_space.shape[0]
+    seen = []
+
+    def reading(states):
+        seen.append(states.copy())
+        return cost(states[:, :d])
+
+    report = check_certificate(_hand_tuned(ReachEnv(config=env_config)), reading, cost,
+                               env_config, 0.1, rollout_episodes=1, workspace_states=5,
+                               counterexamples=1, refine_rounds=1, seed=0, system_state=True)
+    width = d + ReachEnv(config=env_config).system_state_size
+    assert {s.shape for s in seen} == {(2, width)}
+    env = ReachEnv(config=env_config)
+    env.reset(options={"scenario": sample_scenarios(1, 0, "eval", env.distribution)[0]})
+    np.testing.assert_allclose(seen[0][0, d:d + 3], env.scene.obstacles.center_m[0])
+    assert np.isfinite(report.candidates["learned"].rollout_rate)

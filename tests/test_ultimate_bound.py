@@ -128,58 +128,102 @@ def short_model(tmp_path_factory):
     return model
 
 
+def _states(model, n=8):
+    """Raw states [o, s] of reset episodes of the model's falsifier env."""
+    env, _ = model._falsifier()
+    return np.stack([np.concatenate([env.reset(seed=s)[0], env.system_state()])
+                     for s in range(n)])
+
+
 def test_the_candidate_is_the_network_plus_the_known_term(short_model):
-    """L(o) = L_phi(o) + kappa c_B(o), whichever form of the observation L is asked with."""
+    """L = L_psi(o, s) + kappa c_B(o): a certificate widened from the training critic is that
+    critic's function plus the known term, whatever s, until its s-weights move."""
     import copy
 
+    from avmc.rl.lyapunov import CertificateNetwork
+
     model = copy.deepcopy(short_model)
-    assert model.known_weight == 0.0  # trained, not fitted: the network alone
-    env, _ = model._falsifier()
-    raw = np.stack([env.reset(seed=s)[0] for s in range(8)])
-    obs = model.policy_observations(raw)
-    network = model.lyapunov_values(obs, raw)
+    assert model.known_weight == 0.0 and model.certificate is None  # trained, not fitted
+    states = _states(model)
+    d = model._obs_dim
+    raw = states[:, :d]
+    network = model.lyapunov_values(model.policy_observations(raw))
+    np.testing.assert_allclose(model.certificate_values(states), network)  # no certificate
+    model.certificate = CertificateNetwork.widened(model.lyapunov_critic, states, d)
     kappa = model.known_weight = model.lyapunov.known_cost_weight
-    full = model.lyapunov_values(obs, raw)
-    np.testing.assert_allclose(full, model.lyapunov_values(obs), rtol=1e-5, atol=1e-5)
+    assert model.reads_system_state
+    full = model.certificate_values(states)
     np.testing.assert_allclose(full - network, kappa * known_cost(raw, model.n_nodes,
-                                                                    model.lyapunov), rtol=1e-6)
+                                                                    model.lyapunov),
+                               rtol=1e-5, atol=1e-4)
     assert np.all(full - network > 0)  # reset states are far from their targets
+    other = states.copy()
+    other[:, d:] += 1.0  # another system state: zero weights do not read it
+    np.testing.assert_allclose(model.certificate_values(other), full, rtol=1e-6)
+    weights = dict(model.certificate.weights)
+    weights["net.0.weight"] = weights["net.0.weight"] + 0.1
+    model.certificate = CertificateNetwork(weights, model.certificate.system_mean,
+                                           model.certificate.system_std)
+    model._certificate_module = None
+    assert not np.allclose(model.certificate_values(other), model.certificate_values(states))
 
 
 def test_the_fitted_candidate_is_saved_with_the_model(short_model, tmp_path):
-    """A model file holds the kappa its critic was fitted with (older files: none, 0)."""
+    """A model file holds the certificate's network, standardisation and kappa (older files:
+    none, kappa 0)."""
     import copy
 
-    from avmc.rl.lyapunov import LyapunovPPO
+    from avmc.rl.lyapunov import CertificateNetwork, LyapunovPPO
 
     model = copy.deepcopy(short_model)
+    states = _states(model)
+    model.certificate = CertificateNetwork.widened(model.lyapunov_critic, states,
+                                                   model._obs_dim)
     model.known_weight = 50.0
     model.save(tmp_path / "model.zip")
-    assert LyapunovPPO.load(tmp_path / "model.zip").known_weight == 50.0
+    loaded = LyapunovPPO.load(tmp_path / "model.zip")
+    assert loaded.known_weight == 50.0 and loaded.reads_system_state
+    np.testing.assert_array_equal(loaded.certificate.system_std, model.certificate.system_std)
+    loaded._vec_normalize_env = model.get_vec_normalize_env()
+    np.testing.assert_allclose(loaded.certificate_values(states),
+                               model.certificate_values(states), rtol=1e-6)
 
 
 @pytest.mark.slow(weight=6)
-def test_rollouts_cut_the_cost_to_go_at_a_target_jump(short_model):
-    """In the dynamic family the target jumps: the realised cost-to-go starts again there and
-    the step across the jump is not a pair eq. 7 is asked of."""
+def test_rollouts_bootstrap_the_cost_to_go_where_a_task_is_cut(short_model):
+    """In the dynamic family the target jumps: the realised cost-to-go stops there and goes
+    on from the old task's o' (the env's observation_before_jump), as at the time limit; the
+    step across the jump is a transition of the old task."""
     from avmc.robot.scenario import sample_scenarios
 
     model = short_model
     env, _ = model._falsifier()
-    settings, jumps = model.lyapunov, 0
+    settings, jumps, d = model.lyapunov, 0, model._obs_dim
+    layout = env.layout
     for scenario in sample_scenarios(3, 0, "train", env.distribution):  # one episode each
-        now, after, to_go = model._deterministic_rollouts([scenario], np.random.default_rng(0))
-        across = ~np.isfinite(after).all(axis=1)
+        rollouts = model._deterministic_rollouts([scenario], np.random.default_rng(0))
+        now, after, to_go = rollouts.now, rollouts.after, rollouts.to_go
+        assert now.shape[1] == d + env.system_state_size and np.isfinite(after).all()
+        # the step at the jump: the next o has the new target, its o' the old one
+        across = np.append(~np.isclose(now[1:, layout.target],
+                                       now[:-1, layout.target]).all(axis=1), False)
+        np.testing.assert_allclose(after[:, layout.target], now[:, layout.target])
         jumps += across.sum()
         cost = (task_cost(now, model.n_nodes, settings)
                 * outside_ball(now, model.n_nodes, settings))
         for t in np.flatnonzero(across):
             assert to_go[t] == pytest.approx(cost[t])  # nothing after the jump is charged
+            np.testing.assert_array_equal(rollouts.tail[t - 5:t + 1],
+                                          np.tile(after[t], (6, 1)))  # the task's tail
+            assert rollouts.tail_discount[t] == 1.0  # one step to its tail (gamma 1)
         # within a task, L's target falls by the step's cost (0 inside the ball)
         within = np.flatnonzero(~across[:-1])
         np.testing.assert_allclose(to_go[within] - to_go[within + 1], cost[within],
                                    rtol=1e-9, atol=1e-9)
-        assert to_go[-1] == pytest.approx(cost[-1])  # the episode's end cuts it too
+        assert to_go[-1] == pytest.approx(cost[-1])  # the time limit cuts it too,
+        np.testing.assert_array_equal(rollouts.tail[-1], after[-1])  # and it goes on there
+        boot = rollouts.targets(lambda x: np.full(len(x), 2.0))
+        np.testing.assert_allclose(boot, to_go + 2.0)
     assert jumps > 0  # the family's targets jump within the episode
 
 
@@ -191,14 +235,19 @@ def test_the_certificate_fit_lowers_the_violations_on_fresh_states(short_model):
 
     model = copy.deepcopy(short_model)
     fresh = np.random.default_rng(123)
-    before = model.falsify(400, rng=fresh, keep=False)
+    before = model._falsify_certificate(400, fresh)[2]  # none fitted: the training critic
     model.lyapunov = model.lyapunov.model_copy(update={
         "certificate_episodes": 4, "certificate_states": 1024, "certificate_epochs": 100,
-        "certificate_share": 1.0})
+        "certificate_share": 1.0, "certificate_starts": 2, "certificate_validation_episodes": 2})
     stats = model.fit_certificate()
-    after = model.falsify(400, rng=np.random.default_rng(123), keep=False)
-    assert len(stats) == model.lyapunov.certificate_rounds
+    after = model._falsify_certificate(400, np.random.default_rng(123))[2]
+    rates = [stats[f"certificate/start_{k}_validation_rate"] for k in range(2)]
+    assert sum(key.startswith("certificate/start_0_falsifier") for key in stats) == 2
+    # the start kept is the one that held eq. 7 on the most validation transitions
+    assert model.certificate.validation_rate == max(rates)
+    assert rates[stats["certificate/kept_start"]] == max(rates)
     assert model.known_weight == model.lyapunov.known_cost_weight  # the fitted candidate's
+    assert model.reads_system_state
     assert after < 0.75 * before, (before, after)  # measured: 1.0 -> 0.54
 
 
@@ -266,3 +315,12 @@ def test_only_the_last_refinement_stage_fits_the_certificate(tmp_path):
         fitted.append((model.lyapunov.certificate_episodes, model.known_weight))
     assert episodes == [0, 4]
     assert fitted == [(0, 0.0), (4, model.lyapunov.known_cost_weight)]
+
+
+def test_the_tables_say_what_the_certified_candidate_reads():
+    record = _record()
+    record["critic"] = {"inputs": "o and the system state", "system_state_size": 96,
+                        "known_weight": 50.0, "validation_rate": 0.93}
+    text = "\n".join(certificate_tables([("seed-0", record)]))
+    assert ("seed-0: reads o and the system state (96 numbers), kappa 50, eq. 7 on 0.930 of "
+            "its validation transitions") in text

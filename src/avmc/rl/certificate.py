@@ -61,7 +61,9 @@ __all__ = ["CANDIDATES", "CROSS_TIME_S", "KINDS", "CandidateReport", "Certificat
            "Counterexample", "Region", "certificate_tables", "certify_run", "check_certificate",
            "holds", "known_term_lipschitz", "lipschitz_reach", "search_counterexamples"]
 
-Critic = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> L (n,)
+# raw observations (n, d) -> L (n,); with check_certificate's system_state, raw states
+# [o, s] (n, d + k), s the env's system_state
+Critic = Callable[[np.ndarray], np.ndarray]
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
 CANDIDATES = ("learned", "physical", "strict")
 KINDS = ("transient", "near obstacle", "rest")  # the parts of the region (Region.kind)
@@ -193,6 +195,8 @@ class CertificateReport:
     rollout_final_error_m: list[float] = field(default_factory=list)  # where each rollout ends
     workspace_samples: list[dict] = field(default_factory=list)  # for the figure
     lipschitz: dict = field(default_factory=dict)  # the learned critic's (lipschitz_reach)
+    # what the learned candidate is: its inputs, kappa, the fit's own validation rate
+    critic: dict = field(default_factory=dict)
 
     # the learned candidate's figures under the names earlier reports used
     @property
@@ -219,8 +223,10 @@ class _Checker:
     """Transitions from chosen states in one env, with every candidate's change."""
 
     def __init__(self, env: EnvConfig, policy: Policy, critic: Critic | None, cost: Cost,
-                 descent_rate: float, region: Region, cross_time_s: float) -> None:
+                 descent_rate: float, region: Region, cross_time_s: float,
+                 system_state: bool = False) -> None:
         self.env = ReachEnv(config=env)
+        self.system_state = system_state
         self.policy, self.critic, self.cost, self.c = policy, critic, cost, descent_rate
         self.region, self.eps = region, cross_time_s
         self.previous_gains: VMCGains | None = None  # of the step before, along a rollout
@@ -232,6 +238,7 @@ class _Checker:
         state = (env.scene.data.qpos.copy(), env.scene.data.qvel.copy())
         where = self.region.classify(env, obs)
         tank_before = env.tank.energy_j if env.tank is not None else 0.0
+        system = env.system_state() if self.system_state else np.zeros(0)
         next_obs, _, terminated, truncated, info = env.step(
             np.asarray(self.policy(obs), dtype=np.float32))
         if "target_jumped" in info:  # the task moved the goal: no decrease is asked of it
@@ -254,7 +261,9 @@ class _Checker:
                   "kind": self.region.kind(env, obs) if where == "inside" else where,
                   "cost": float(self.cost(obs[None].astype(float))[0])}
         if self.critic is not None:
-            pair = np.stack([obs, next_obs]).astype(float)
+            after = env.system_state() if self.system_state else np.zeros(0)
+            pair = np.stack([np.concatenate([obs, system]),
+                             np.concatenate([next_obs, after])]).astype(float)
             values = self.critic(pair)
             record["value"] = float(values[0])
             change["learned"] = float(descent_violation(values[0], values[1], record["cost"],
@@ -340,12 +349,14 @@ def check_certificate(
     region: Region | None = None,
     cross_time_s: float = CROSS_TIME_S,
     seed: int = 0,
+    system_state: bool = False,
 ) -> CertificateReport:
-    """Decrease rates of every candidate (``learned`` needs ``critic``) and the worst
-    counterexamples found (module docstring)."""
+    """Decrease rates of every candidate (``learned`` needs ``critic``, handed [o, s] with
+    ``system_state``: Critic) and the worst counterexamples found (module docstring)."""
     region = region or Region()
     rng = np.random.default_rng(seed)
-    checker = _Checker(env, policy, critic, cost, descent_rate, region, cross_time_s)
+    checker = _Checker(env, policy, critic, cost, descent_rate, region, cross_time_s,
+                       system_state)
     candidates = [c for c in CANDIDATES if c != "learned" or critic is not None]
     scenarios = sample_scenarios(max(rollout_episodes, workspace_states // 10, 1), seed, "eval",
                                  checker.env.distribution)
@@ -505,23 +516,25 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     run = TrainedRun.open_all(Path(path))[0]
     model, vec_normalize = run.load_model()
     policy = run.policy(model, vec_normalize)
-    critic = None
+    critic, reads_system = None, False
     if isinstance(model, LyapunovPPO):
         settings, n_nodes = model.lyapunov, model.n_nodes
+        model._vec_normalize_env = vec_normalize  # where SB3 keeps a VecNormalize env
         if not model.energy_candidate:  # (that candidate's critic values injection: no L)
-            def critic(raw):
-                obs = vec_normalize.normalize_obs(raw) if vec_normalize is not None else raw
-                return model.lyapunov_values(obs, raw)
+            critic, reads_system = model.certificate_values, model.reads_system_state
     else:
         settings, n_nodes = LyapunovSettings(), run.env.n_nodes
     env = (env_choice or EnvChoice()).apply(run.env)
     report = check_certificate(
         policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env,
         settings.descent_rate, rollout_episodes=episodes, workspace_states=states,
-        region=Region.of(settings), cross_time_s=cross_time_s, seed=seed)
+        region=Region.of(settings), cross_time_s=cross_time_s, seed=seed,
+        system_state=reads_system)
     if critic is not None:
+        network = (model.certificate.module() if model.certificate is not None
+                   else model.lyapunov_critic)
         weights = [p.detach().cpu().numpy() for name, p in
-                   model.lyapunov_critic.named_parameters() if name.endswith("weight")]
+                   network.named_parameters() if name.endswith("weight")]
         known = 0.0
         if model.known_weight and vec_normalize is not None:
             rms = vec_normalize.obs_rms
@@ -529,8 +542,19 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
                                          np.sqrt(rms.var + vec_normalize.epsilon), n_nodes,
                                          settings)
         report = replace(report, lipschitz=lipschitz_reach(
-            weights, report.candidates["learned"].median_margin, known_bound=known))
+            weights, report.candidates["learned"].median_margin, known_bound=known),
+            critic=_critic_record(model))
     return report, report.save(Path(out_dir)), run.path
+
+
+def _critic_record(model) -> dict:
+    """What a Lyapunov PPO model's certified candidate is (CertificateReport.critic)."""
+    certificate = model.certificate
+    return {"inputs": "o and the system state" if model.reads_system_state else "o",
+            "system_state_size": certificate.system_size if certificate is not None else 0,
+            "known_weight": float(model.known_weight),
+            "validation_rate": (certificate.validation_rate if certificate is not None
+                                else math.nan)}
 
 
 # ----------------------------------------------------------------------------- the tables
@@ -570,6 +594,7 @@ def certificate_tables(rows: list[tuple[str, dict]]) -> list[str]:
                 f"{_fmt(share, '.2f')} | {ex['goal']:.2f}, {ex['blocked']:.2f} | {radius:.3f} | "
                 f"{np.median(ends):.3f} / {np.max(ends):.3f}, {np.mean(ends <= radius):.0%} | "
                 f"{len(c['counterexamples'])} |")
+        lines += _critic_lines(learned)
         lipschitz = [(label, r["lipschitz"]) for label, r in learned if r.get("lipschitz")]
         if lipschitz:
             lines += ["", "What a Lipschitz bound adds (lipschitz_reach): " + "; ".join(
@@ -599,6 +624,19 @@ def certificate_tables(rows: list[tuple[str, dict]]) -> list[str]:
                          f"{r['rollout_region_share']:.2f}, {r['workspace_region_share']:.2f} | "
                          f"{c['mean_violation']:.3g} / {c['max_violation']:.3g} |")
     return lines
+
+
+def _critic_lines(learned: list[tuple[str, dict]]) -> list[str]:
+    """What each certified candidate reads, its kappa and its fit's validation rate."""
+    critics = [(label, r["critic"]) for label, r in learned if r.get("critic")]
+    if not critics:
+        return []
+    return ["", "The certified candidate L = L_psi + kappa c_B: " + "; ".join(
+        f"{label}: reads {c['inputs']}"
+        + (f" ({c['system_state_size']} numbers)" if c["system_state_size"] else "")
+        + f", kappa {c['known_weight']:g}, eq. 7 on {_fmt(c['validation_rate'])} of its "
+        "validation transitions (training scenarios the fit did not see)"
+        for label, c in critics) + "."]
 
 
 def _fmt(x, spec: str = ".3f") -> str:

@@ -35,6 +35,9 @@ certificate is V_eps itself, checked by ``avmc certify``.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -55,10 +58,10 @@ from avmc.rl.fused import (
     torch_parameters,
 )
 
-__all__ = ["ball_cost", "combine_advantages", "current_settings", "descent_violation",
-           "dual_ascent", "energy_descent", "goal_observation", "known_cost", "lambda_returns",
-           "LyapunovCritic", "LyapunovPPO", "LyapunovSettings", "outside_ball", "standardise",
-           "task_cost", "violation_advantage"]
+__all__ = ["ball_cost", "CertificateNetwork", "combine_advantages", "current_settings",
+           "descent_violation", "dual_ascent", "energy_descent", "goal_observation",
+           "known_cost", "lambda_returns", "LyapunovCritic", "LyapunovPPO", "LyapunovSettings",
+           "outside_ball", "Rollouts", "standardise", "task_cost", "violation_advantage"]
 
 
 PAIR_BLOCK = 4096  # the critic fit's pairs are padded to a multiple of this
@@ -124,6 +127,17 @@ class LyapunovSettings(BaseModel):
     # uses L_phi alone (measured: with the term the policies ended further off; 0: the network
     # alone throughout; docs/stability.md)
     known_cost_weight: float = Field(50.0, ge=0)
+    # the certificate's network reads the system state beside o (ReachEnv.system_state: the
+    # obstacles, the torques in flight through the actuation delay, the payload): the next
+    # state is a function of both, not of o alone (False: o alone; docs/stability.md)
+    certificate_system_state: bool = True
+    # the fit's own check: eq. 7 on the transitions of this many more training scenarios
+    # (CertificateNetwork.validation_rate; 0: none)
+    certificate_validation_episodes: int = Field(8, ge=0)
+    # the fit from this many starts (the training critic, then fresh networks), the one that
+    # holds eq. 7 on the most validation transitions kept (measured: the training critic's
+    # start was kept on each of 5 runs, docs/stability.md)
+    certificate_starts: int = Field(1, ge=1)
 
 
 def current_settings(settings: LyapunovSettings) -> LyapunovSettings:
@@ -269,6 +283,66 @@ class LyapunovCritic(nn.Module):
         return self.net(obs).squeeze(-1)
 
 
+@dataclass(frozen=True)
+class CertificateNetwork:
+    """The certified candidate's network L_psi (``LyapunovPPO.fit_certificate``): a
+    :class:`LyapunovCritic` of x = [z(o), (s - system_mean) / system_std], z the policy's
+    normalisation of eq. 5's observation and s the system state (``ReachEnv.system_state``;
+    empty when the fit reads o alone), standardised with the fit's own states. Weights as
+    numpy: saved with the model."""
+
+    weights: dict[str, np.ndarray]
+    system_mean: np.ndarray
+    system_std: np.ndarray
+    # the share of validation transitions (training scenarios the fit did not see) where it
+    # meets eq. 7 (NaN: not validated)
+    validation_rate: float = math.nan
+
+    @property
+    def system_size(self) -> int:
+        return int(self.system_mean.size)
+
+    def module(self) -> LyapunovCritic:
+        """The network as a torch module."""
+        critic = LyapunovCritic(int(self.weights["net.0.weight"].shape[1]))
+        critic.load_state_dict({k: th.as_tensor(v) for k, v in self.weights.items()})
+        return critic
+
+    @staticmethod
+    def widened(critic: LyapunovCritic, states: np.ndarray, obs_dim: int) -> CertificateNetwork:
+        """``critic`` (of o alone) with inputs for the system state columns of ``states``
+        (raw [o, s] rows), their weights zero: the same function until fitted."""
+        weights = {k: v.detach().cpu().numpy().copy() for k, v in critic.state_dict().items()}
+        system = np.asarray(states[:, obs_dim:], dtype=float)
+        first = weights["net.0.weight"]
+        weights["net.0.weight"] = np.hstack(
+            [first, np.zeros((first.shape[0], system.shape[1]), first.dtype)])
+        std = system.std(axis=0) if len(system) else np.zeros(system.shape[1])
+        return CertificateNetwork(weights, system.mean(axis=0) if len(system) else std,
+                                  np.where(std > 1e-6, std, 1.0))
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    """Raw observations of deterministic rollouts, per step: o, o' (NaN: none), the realised
+    cost-to-go of o within its task, the o' its task's cost goes on from after the cut (NaN:
+    it ends there) and gamma^k, k the steps from o to that tail."""
+
+    now: np.ndarray
+    after: np.ndarray
+    to_go: np.ndarray
+    tail: np.ndarray
+    tail_discount: np.ndarray
+
+    def targets(self, value: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """The cost-to-go, bootstrapped with ``value`` (L of raw observations) at the cut."""
+        known = np.isfinite(self.tail).all(axis=1)
+        boot = np.zeros(len(self.to_go))
+        if known.any():
+            boot[known] = value(self.tail[known])
+        return self.to_go + self.tail_discount * boot
+
+
 # ----------------------------------------------------------------------------- the algorithm
 class LyapunovPPO(FusedLearner, PPO):
     """PPO whose advantage carries a Lagrangian penalty on Lyapunov descent violations."""
@@ -300,6 +374,9 @@ class LyapunovPPO(FusedLearner, PPO):
         # the settings' known_cost_weight from the certificate fit on (saved with the model;
         # a model file without it had no known term)
         self.known_weight = 0.0
+        # the certified candidate's network (fit_certificate; None: none fitted, the candidate
+        # is the training critic's L_phi)
+        self.certificate: CertificateNetwork | None = None
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -325,18 +402,47 @@ class LyapunovPPO(FusedLearner, PPO):
         vec_normalize = self.get_vec_normalize_env()
         return vec_normalize.normalize_obs(raw_obs) if vec_normalize is not None else raw_obs
 
-    def lyapunov_values(self, obs: np.ndarray, raw_obs: np.ndarray | None = None
-                        ) -> np.ndarray:
-        """L(o) = L_phi(o) + kappa c_B(o) of (policy-space) observations (..., obs_dim), as
-        numpy; ``raw_obs`` the same unnormalised (else unnormalised here)."""
+    def lyapunov_values(self, obs: np.ndarray) -> np.ndarray:
+        """The training critic's L_phi(o) of (policy-space) observations (..., obs_dim), as
+        numpy: what training's constraint asks to decrease."""
         self._sync_critic()
         with th.no_grad():
             tensor = th.as_tensor(obs, dtype=th.float32, device=self.device)
-            network = self.lyapunov_critic(tensor).cpu().numpy()
-        if not self.known_weight:
-            return network
-        raw = self.raw_observations(obs) if raw_obs is None else raw_obs
-        return network + self.known_term(raw)
+            return self.lyapunov_critic(tensor).cpu().numpy()
+
+    @property
+    def reads_system_state(self) -> bool:
+        """Whether the certified candidate reads the system state beside o."""
+        return self.certificate is not None and self.certificate.system_size > 0
+
+    def certificate_values(self, states: np.ndarray) -> np.ndarray:
+        """The certified candidate L = L_psi(x) + kappa c_B(o) of raw states [o, s] (...,
+        obs_dim + k; s the system state when :attr:`reads_system_state`, else k = 0). With
+        no certificate fitted, L_phi(o) + kappa c_B(o) (a model file of avmc before the
+        certificate network had its critic fitted in place, kappa saved)."""
+        obs = states[..., :self._obs_dim]
+        if self.certificate is None:
+            return self.lyapunov_values(self.policy_observations(obs)) + self.known_term(obs)
+        self._sync_critic()
+        module = self._certificate_critic()
+        with th.no_grad():
+            network = module(th.as_tensor(self.certificate_inputs(states))).numpy()
+        return network + self.known_term(obs)
+
+    def certificate_inputs(self, states: np.ndarray) -> np.ndarray:
+        """x = [z(o), standardised s] of raw states [o, s] (CertificateNetwork)."""
+        d, c = self._obs_dim, self.certificate
+        z = self.policy_observations(states[..., :d])
+        system = (states[..., d:d + c.system_size] - c.system_mean) / c.system_std
+        return np.concatenate([z, system], axis=-1).astype(np.float32)
+
+    def _certificate_critic(self) -> LyapunovCritic:
+        """The certificate's torch module and its optimiser, built from its weights once."""
+        if getattr(self, "_certificate_module", None) is None:
+            self._certificate_module = self.certificate.module()
+            self._certificate_optimizer = th.optim.Adam(
+                self._certificate_module.parameters(), lr=self.lyapunov.critic_learning_rate)
+        return self._certificate_module
 
     def known_term(self, raw_obs: np.ndarray) -> np.ndarray:
         """kappa c_B(o) of raw observations: the part of L that is not the network."""
@@ -405,13 +511,12 @@ class LyapunovPPO(FusedLearner, PPO):
         obs = buffer.observations  # (n, e, obs_dim), policy space
         self._critic_obs = obs.reshape(-1, obs.shape[-1])  # step-major, as the targets
         last_obs = np.asarray(self._last_obs)
-        raw, last_raw = self.raw_observations(obs), self.raw_observations(last_obs)
+        raw = self.raw_observations(obs)
         costs = task_cost(raw, self.n_nodes, self.lyapunov)
         outside = outside_ball(raw, self.n_nodes, self.lyapunov)
-        known = self.known_term(raw)
-        self._critic_known = known.reshape(-1)
-        values = self.lyapunov_values(obs, raw)  # the frozen critic of this rollout
-        last_values = self.lyapunov_values(last_obs, last_raw)
+        self._critic_known = None  # training's constraint asks the network alone
+        values = self.lyapunov_values(obs)  # the frozen critic of this rollout
+        last_values = self.lyapunov_values(last_obs)
         next_values = np.concatenate([values[1:], last_values[None]], axis=0)
         # a target that jumps starts a new task: the cost-to-go is cut there, as at an
         # episode's end, and the step across the jump is not asked to decrease
@@ -431,10 +536,9 @@ class LyapunovPPO(FusedLearner, PPO):
                                                 last_starts, self.lyapunov.critic_gamma,
                                                 self.gae_lambda)
         next_obs = np.concatenate([obs[1:], last_obs[None]], axis=0)
-        known_next = np.concatenate([known[1:], self.known_term(last_raw)[None]], axis=0)
-        # for the descent loss: (o, o', c(o), kappa (c_B(o') - c_B(o)))
+        # for the descent loss: (o, o', c(o), the part of Delta that is not the network: 0)
         self._transitions = (obs[valid], next_obs[valid], costs[valid],
-                             (known_next - known)[valid])
+                             np.zeros(int(valid.sum())))
         buffer.advantages[:] = combine_advantages(
             buffer.advantages, violation_advantage(self._lyapunov_targets, values),
             self.multiplier)
@@ -463,9 +567,10 @@ class LyapunovPPO(FusedLearner, PPO):
         self.logger.record("lyapunov/counterexamples", len(self.counterexamples))
 
     def learn(self, *args: Any, **kwargs: Any):
-        # training's constraint asks the network alone (a warm start's critic, fitted with the
-        # known term, relearns its offset within a few updates)
-        self.known_weight = 0.0
+        # a certificate is of the policy it was fitted to: more training drops it (and
+        # training's constraint asks the network alone; an older file's critic, fitted in
+        # place with the known term, relearns its offset within a few updates)
+        self.known_weight, self.certificate, self._certificate_module = 0.0, None, None
         model = super().learn(*args, **kwargs)
         if (self.lyapunov.certificate_episodes and self.env_config is not None
                 and not self.energy_candidate):
@@ -484,13 +589,18 @@ class LyapunovPPO(FusedLearner, PPO):
         return self._falsifier_env, self._falsifier_scenarios
 
     def fit_certificate(self) -> dict[str, float]:
-        """Fit the candidate L = L_phi + kappa c_B (``known_cost_weight``, from here on the
-        model's ``known_weight``) to the trained deterministic policy's own closed loop: L
-        regressed on the realised cost-to-go (outside the ball) of fresh rollouts of training
-        scenarios, the
-        hinge of eq. 7 (with its margin) on their transitions outside the ball and on
-        workspace states stepped once, then ``certificate_rounds`` falsifier rounds, each
-        refitted with what they found. Held-out scenarios are left for ``avmc certify``."""
+        """Fit the certified candidate L = L_psi(o, s) + kappa c_B(o) (CertificateNetwork;
+        kappa the settings' ``known_cost_weight``, from here on the model's ``known_weight``)
+        to the trained deterministic policy's own closed loop: regressed on the cost-to-go
+        (outside the ball) of fresh rollouts of training scenarios, bootstrapped where a task
+        is cut (``_deterministic_rollouts``), the hinge of eq. 7 (with its margin) on their
+        transitions outside the ball and on workspace states stepped once, then
+        ``certificate_rounds`` falsifier rounds, each refitted with what it found; then
+        checked on the transitions of ``certificate_validation_episodes`` more training
+        scenarios (``CertificateNetwork.validation_rate``). With ``certificate_starts`` > 1
+        it is fitted from that many starts (the training critic, then fresh networks) and
+        the one best on validation is kept. Held-out scenarios are left for ``avmc
+        certify``."""
         settings = self.lyapunov
         rng = np.random.default_rng([self.seed or 0, int(self.num_timesteps), 7])
         from avmc.robot.scenario import sample_scenarios
@@ -500,80 +610,178 @@ class LyapunovPPO(FusedLearner, PPO):
         budget = max(int(settings.certificate_share * self.num_timesteps), 1)
         episodes = min(settings.certificate_episodes, max(budget // env.max_episode_steps, 1))
         n_states = min(settings.certificate_states, budget)
-        scenarios = sample_scenarios(episodes, self.seed or 0, "train", env.distribution)
-        raw_now, raw_next, to_go = self._deterministic_rollouts(scenarios, rng)
-        if len(raw_now) < self.batch_size:  # not one minibatch: nothing to fit
+        validating = settings.certificate_validation_episodes
+        scenarios = sample_scenarios(episodes + validating, self.seed or 0, "train",
+                                     env.distribution)
+        rollouts = self._deterministic_rollouts(scenarios[:episodes], rng)
+        if len(rollouts.now) < self.batch_size:  # not one minibatch: nothing to fit
             return {}
-        self.known_weight = settings.known_cost_weight  # the certified candidate's kappa
-        ws_now, ws_next = self._workspace_pairs(n_states, rng)
-        pairs_now = np.concatenate([raw_now, ws_now])
-        pairs_next = np.concatenate([raw_next, ws_next])  # NaN: the step across a jump
+        validation = (self._deterministic_rollouts(scenarios[episodes:], rng) if validating
+                      else None)
+        ws_now, ws_next = self._workspace_pairs(n_states, rng, system=True)
+        pairs_now = np.concatenate([rollouts.now, ws_now])
+        pairs_next = np.concatenate([rollouts.after, ws_next])  # NaN: no o'
         asked = (outside_ball(pairs_now, self.n_nodes, settings)
                  & np.isfinite(pairs_next).all(axis=1))
+        self._sync_critic()
+        # the first round's bootstrap: the trained network alone, its own candidate
+        first_targets = rollouts.targets(
+            lambda x: self.lyapunov_values(self.policy_observations(x[:, :self._obs_dim])))
+        fits, stats = [], {}
+        for start in range(settings.certificate_starts):
+            network = self.lyapunov_critic if start == 0 else self._fresh_critic(start)
+            self.certificate = CertificateNetwork.widened(
+                network, np.concatenate([rollouts.now, ws_now]), self._obs_dim)
+            self._certificate_module = None
+            found = self._fit_rounds(rollouts, first_targets, pairs_now[asked],
+                                     pairs_next[asked], n_states, rng)
+            self._sync_critic()
+            rate = self._validation_rate(validation) if validation is not None else math.nan
+            fits.append((rate, start, replace(self.certificate, validation_rate=rate)))
+            stats.update({f"certificate/start_{start}_falsifier_violation_rate_{i}": v
+                          for i, v in enumerate(found)})
+            stats[f"certificate/start_{start}_validation_rate"] = rate
+        # the best on validation (the earlier start on a tie; NaN: the only one)
+        rate, start, self.certificate = max(fits, key=lambda f: (np.nan_to_num(f[0], nan=-1.0),
+                                                                 -f[1]))
+        self._certificate_module = None
+        stats["certificate/kept_start"] = start
+        if getattr(self, "_logger", None) is not None:
+            for key, v in stats.items():
+                self.logger.record(key, v)
+        return stats
+
+    def _fit_rounds(self, rollouts: Rollouts, first_targets: np.ndarray, pairs_now: np.ndarray,
+                    pairs_next: np.ndarray, n_states: int, rng: np.random.Generator
+                    ) -> list[float]:
+        """The certificate fit's rounds from the current :attr:`certificate` (its docstring):
+        returns each falsifier round's violation rate."""
+        settings, raw_now = self.lyapunov, rollouts.now
         # the regression's states, a whole number of minibatches (the compiled fit's shape)
         keep = np.sort(rng.permutation(len(raw_now))[:len(raw_now) // self.batch_size
                                                       * self.batch_size])
-        self._critic_obs = self.policy_observations(raw_now[keep])
+        self._goal_obs = self.certificate_inputs(goal_observation(raw_now[keep], self.n_nodes))
+        self._critic_obs = self.certificate_inputs(raw_now[keep])
+        self.known_weight = settings.known_cost_weight  # the certified candidate's kappa
         self._critic_known = self.known_term(raw_now[keep])
-        self._lyapunov_targets = to_go[keep]
-        self._goal_obs = self.policy_observations(goal_observation(raw_now[keep], self.n_nodes))
-        cost = task_cost(pairs_now[asked], self.n_nodes, settings)
-        known_step = self.known_term(pairs_next[asked]) - self.known_term(pairs_now[asked])
         found = []
-        for round_ in range(settings.certificate_rounds + 1):  # the counterexamples join in
-            self._transitions = (self.policy_observations(pairs_now[asked]),
-                                 self.policy_observations(pairs_next[asked]), cost, known_step)
+        for round_ in range(settings.certificate_rounds + 1):
+            targets = first_targets if round_ == 0 else rollouts.targets(self.certificate_values)
+            self._lyapunov_targets = targets[keep]
+            self._transitions = (
+                self.certificate_inputs(pairs_now), self.certificate_inputs(pairs_next),
+                task_cost(pairs_now, self.n_nodes, settings),
+                self.known_term(pairs_next) - self.known_term(pairs_now))
             self.train_lyapunov_critic(settings.certificate_epochs,
-                                       settings.certificate_descent_weight)
-            if round_ < settings.certificate_rounds:
-                found.append(self.falsify(n_states, rng))
-        # (the last fit is left in flight: the next reader of the critic waits for it)
-        stats = {f"certificate/falsifier_violation_rate_{i}": v for i, v in enumerate(found)}
-        if getattr(self, "_logger", None) is not None:
-            for key, value in stats.items():
-                self.logger.record(key, value)
-        return stats
+                                       settings.certificate_descent_weight, certificate=True)
+            if round_ < settings.certificate_rounds:  # its counterexamples join the hinge
+                bad_now, bad_next, rate = self._falsify_certificate(n_states, rng)
+                pairs_now = np.concatenate([pairs_now, bad_now])
+                pairs_next = np.concatenate([pairs_next, bad_next])
+                found.append(rate)
+        return found
+
+    def _validation_rate(self, validation: Rollouts) -> float:
+        """The share of validation transitions outside the ball where the certified candidate
+        meets eq. 7."""
+        settings = self.lyapunov
+        asked = (outside_ball(validation.now, self.n_nodes, settings)
+                 & np.isfinite(validation.after).all(axis=1))
+        if not asked.any():
+            return math.nan
+        now, after = validation.now[asked], validation.after[asked]
+        delta = descent_violation(self.certificate_values(now), self.certificate_values(after),
+                                  task_cost(now, self.n_nodes, settings), settings.descent_rate)
+        return float(np.mean(delta <= 0.0))
+
+    def _fresh_critic(self, start: int) -> LyapunovCritic:
+        """A newly initialised critic of o, seeded by the run's seed and ``start`` (torch's
+        global generator left as it was)."""
+        with th.random.fork_rng():
+            th.manual_seed(int(1000 * (self.seed or 0) + start))
+            return LyapunovCritic(self._obs_dim)
+
+    def _falsify_certificate(self, n_states: int, rng: np.random.Generator
+                             ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Raw [o, s] pairs of workspace states stepped once that violate eq. 7 outside the
+        ball under the certified candidate, and their share."""
+        now, after = self._workspace_pairs(n_states, rng, system=True)
+        delta = descent_violation(self.certificate_values(now), self.certificate_values(after),
+                                  task_cost(now, self.n_nodes, self.lyapunov),
+                                  self.lyapunov.descent_rate)
+        bad = (delta > 0.0) & outside_ball(now, self.n_nodes, self.lyapunov)
+        return now[bad], after[bad], float(bad.mean())
+
+    def _system_state(self, env) -> np.ndarray:
+        """The falsifier env's system state, as the certificate reads it (empty: o alone)."""
+        return env.system_state() if self.lyapunov.certificate_system_state else np.zeros(0)
 
     def _deterministic_rollouts(self, scenarios: list, rng: np.random.Generator
-                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Raw (o, o') of every step of the deterministic policy's episodes on ``scenarios``,
-        and the realised cost-to-go of each o (the ball's cost, ``critic_gamma``)."""
+                                ) -> Rollouts:
+        """Raw states [o, s] and [o', s'] of every step of the deterministic policy's episodes
+        on ``scenarios`` (s the system state the certificate reads, ``_system_state``), the
+        realised cost-to-go of each o within its task (the ball's cost, ``critic_gamma``),
+        the observation its task's cost-to-go goes on from (NaN: none) and that tail's
+        discount.
+
+        A task ends at the episode's time limit, where the target jumps, or at an abort. The
+        first two are cuts, not ends of the cost (Gymnasium's truncation): the cost-to-go goes
+        on from the task's last o' (at a jump, the step's end seen by the old task, the env's
+        ``info["observation_before_jump"]``), and the fit bootstraps it with the critic's L
+        there (``_bootstrapped``); that step is a transition of the old task, hinged as any.
+        """
         env, _ = self._falsifier()
         low, high = self.action_space.low, self.action_space.high
         mean_action = numpy_policy(torch_parameters(self.policy))
         features = self._falsifier_features(rng, len(scenarios))
-        nows, nexts, to_go = [], [], []
+        d = self._obs_dim
+        nows, nexts, to_go, tails, discounts = [], [], [], [], []
         gamma = self.lyapunov.critic_gamma
         for scenario, feature in zip(scenarios, features, strict=True):
-            obs = np.concatenate([env.reset(options={"scenario": scenario})[0], feature])
-            episode, jumped = [obs], []
-            done = False
-            while not done:
-                policy_obs = self.policy_observations(obs).astype(np.float32)[None]
+            first = env.reset(options={"scenario": scenario})[0]
+            obs = np.concatenate([first, feature, self._system_state(env)])
+            episode, after, cut = [obs], [], []
+            terminated = truncated = False
+            while not (terminated or truncated):
+                policy_obs = self.policy_observations(obs[:d]).astype(np.float32)[None]
                 action = np.clip(mean_action(policy_obs)[0][0], low, high).astype(np.float32)
                 step, _, terminated, truncated, info = env.step(action)
-                obs = np.concatenate([step, feature])
+                system = self._system_state(env)
+                obs = np.concatenate([step, feature, system])
                 episode.append(obs)
-                jumped.append(bool(info.get("target_jumped", False)))
-                done = terminated or truncated
-            raw = np.asarray(episode, dtype=float)
+                jumped = bool(info.get("target_jumped", False))
+                old = info.get("observation_before_jump")
+                after.append(obs if not jumped else np.full_like(obs, np.nan) if old is None
+                             else np.concatenate([old, feature, system]))
+                cut.append(jumped)
+            raw, after = np.asarray(episode, dtype=float), np.asarray(after, dtype=float)
             cost = task_cost(raw[:-1], self.n_nodes, self.lyapunov)
             cost = cost * outside_ball(raw[:-1], self.n_nodes, self.lyapunov)
-            # the realised return (lambda = 1, no critic), cut where the target jumps
-            starts = np.concatenate([[0.0], np.asarray(jumped[:-1], dtype=float)])[:, None]
+            # the realised return (lambda = 1, no critic) within each task
+            cut[-1] = True
+            ends = np.asarray(cut, dtype=float)
+            starts = np.concatenate([[0.0], ends[:-1]])[:, None]
             zeros = np.zeros_like(starts)
             returns = lambda_returns(cost[:, None], zeros, zeros[0], starts, np.ones(1),
                                      gamma, 1.0)[:, 0]
-            keep = ~np.asarray(jumped)  # no pair across a jump
+            # each step's task goes on from its last o' (an abort ends the cost: NaN)
+            ends_at = np.flatnonzero(ends)
+            last = ends_at[np.searchsorted(ends_at, np.arange(len(ends)))]
+            tail = after[last]
+            if terminated:
+                tail[last == len(ends) - 1] = np.nan
             nows.append(raw[:-1])
-            nexts.append(np.where(keep[:, None], raw[1:], np.nan))
+            nexts.append(after)
             to_go.append(returns)
-        return np.concatenate(nows), np.concatenate(nexts), np.concatenate(to_go)
+            tails.append(tail)
+            discounts.append(gamma ** (last - np.arange(len(ends)) + 1.0))
+        return Rollouts(*(np.concatenate(x) for x in (nows, nexts, to_go, tails, discounts)))
 
-    def _workspace_pairs(self, n_states: int, rng: np.random.Generator
+    def _workspace_pairs(self, n_states: int, rng: np.random.Generator, system: bool = False
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Raw (o, o') of ``n_states`` workspace states stepped once under the deterministic
-        policy (training scenarios, ``sample_workspace_state``)."""
+        policy (training scenarios, ``sample_workspace_state``); with ``system``, the states
+        [o, s] the certificate reads (``_system_state``)."""
         from avmc.robot.scenario import sample_workspace_state
 
         env, scenarios = self._falsifier()
@@ -585,16 +793,20 @@ class LyapunovPPO(FusedLearner, PPO):
         # one reset per state: its deterministic action from its own observation, then the step
         low, high = self.action_space.low, self.action_space.high
         mean_action = numpy_policy(torch_parameters(self.policy))
-        raw_now = np.empty((n_states, self._obs_dim))
-        raw_next = np.empty_like(raw_now)
+        d = self._obs_dim
+        now, after = [], []
         features = self._falsifier_features(rng, n_states)
         for i, (scenario, q, qd) in enumerate(starts):
             env.reset(options={"scenario": scenario})
-            raw_now[i] = np.concatenate([env.set_state(q, qd), features[i]])
-            obs = self.policy_observations(raw_now[i]).astype(np.float32)[None]
-            action = np.clip(mean_action(obs)[0][0], low, high)
-            raw_next[i] = np.concatenate([env.step(action.astype(np.float32))[0], features[i]])
-        return raw_now, raw_next
+            obs = np.concatenate([env.set_state(q, qd), features[i]])
+            now.append(np.concatenate([obs, self._system_state(env)]) if system else obs)
+            policy_obs = self.policy_observations(obs).astype(np.float32)[None]
+            action = np.clip(mean_action(policy_obs)[0][0], low, high)
+            obs = np.concatenate([env.step(action.astype(np.float32))[0], features[i]])
+            after.append(np.concatenate([obs, self._system_state(env)]) if system else obs)
+        width = len(now[0]) if now else d
+        return (np.asarray(now, dtype=float).reshape(-1, width),
+                np.asarray(after, dtype=float).reshape(-1, width))
 
     def falsify(self, n_states: int, rng: np.random.Generator | None = None,
                 keep: bool = True) -> float:
@@ -607,8 +819,8 @@ class LyapunovPPO(FusedLearner, PPO):
         raw_now, raw_next = self._workspace_pairs(n_states, rng)
         cost = task_cost(raw_now, self.n_nodes, self.lyapunov)
         delta = descent_violation(
-            self.lyapunov_values(self.policy_observations(raw_now), raw_now),
-            self.lyapunov_values(self.policy_observations(raw_next), raw_next),
+            self.lyapunov_values(self.policy_observations(raw_now)),
+            self.lyapunov_values(self.policy_observations(raw_next)),
             cost, self.lyapunov.descent_rate)
         bad = (delta > 0.0) & outside_ball(raw_now, self.n_nodes, self.lyapunov)
         if not keep:
@@ -629,12 +841,15 @@ class LyapunovPPO(FusedLearner, PPO):
         return np.stack([guidance_features(distribution.sample(rng)) for _ in range(n)])
 
     def train_lyapunov_critic(self, epochs: int | None = None,
-                              descent_weight: float | None = None) -> float | None:
+                              descent_weight: float | None = None, certificate: bool = False
+                              ) -> float | None:
         """Fit L to its targets (TD(lambda); the cost-to-go, ``critic_gamma``, or with the
         energy candidate the injected energy); for the learned candidate also pin L(o*) to 0
         and hinge the descent condition over the rollout's transitions and the
         counterexamples; returns the last loss (None with the fused learner: the fit is
-        dispatched and its loss logged when the critic is next read).
+        dispatched and its loss logged when the critic is next read). With ``certificate``
+        the network fitted is the certificate's, on its inputs (training's counterexamples,
+        states without s, left out).
 
         The observations are the rollout's in step-major order, the order of the targets
         (SB3's ``RolloutBuffer.get`` flattens the buffer env-major during PPO's update; until
@@ -643,6 +858,8 @@ class LyapunovPPO(FusedLearner, PPO):
         self._sync_critic()  # a fit still in flight is the start of this one
         settings = self.lyapunov
         obs = np.asarray(self._critic_obs, dtype=np.float32)
+        critic = ((self._certificate_critic(), self._certificate_optimizer) if certificate
+                  else (self.lyapunov_critic, self.lyapunov_optimizer))
         # the network's targets: L's less the known term
         known = getattr(self, "_critic_known", None)
         target = (np.asarray(self._lyapunov_targets).reshape(-1)
@@ -650,9 +867,10 @@ class LyapunovPPO(FusedLearner, PPO):
         learned = not self.energy_candidate  # the energy candidate's critic is a value only
         goal = now = after = offset = None
         if learned:
-            goal = np.asarray(self._goal_obs, dtype=np.float32).reshape(-1, self._obs_dim)
+            goal = np.asarray(self._goal_obs, dtype=np.float32).reshape(-1, obs.shape[1])
             now, after, cost, known_step = self._transitions
-            if len(self.counterexamples):  # raw pairs, normalised with today's statistics
+            # training's counterexamples: raw pairs, normalised with today's statistics
+            if len(self.counterexamples) and not certificate:
                 extra = self.counterexamples
                 now = np.concatenate([now, self.policy_observations(extra[:, 0])])
                 after = np.concatenate([after, self.policy_observations(extra[:, 1])])
@@ -672,11 +890,12 @@ class LyapunovPPO(FusedLearner, PPO):
         weight = settings.descent_weight if descent_weight is None else descent_weight
         hinge = learned and weight > 0 and m > 0
         fit = self._fit_critic_fused if self._fused_ok() else self._fit_critic_torch
-        return fit(obs, target, goal, now, after, offset, orders, pairs, learned, hinge, weight)
+        return fit(critic, obs, target, goal, now, after, offset, orders, pairs, learned, hinge,
+                   weight)
 
-    def _fit_critic_fused(self, obs, target, goal, now, after, offset, orders, pairs, learned,
-                          hinge, weight) -> float:
-        settings, d = self.lyapunov, self._obs_dim
+    def _fit_critic_fused(self, critic, obs, target, goal, now, after, offset, orders, pairs,
+                          learned, hinge, weight) -> float:
+        settings, d = self.lyapunov, obs.shape[1]
         n = len(obs)
         # the pairs padded to a fixed length: one compiled program whatever their number
         # (more pairs than that in the certificate fit: rounded up, few programs)
@@ -691,10 +910,10 @@ class LyapunovPPO(FusedLearner, PPO):
         data = (obs, target, goal if learned else obs, *padded)
         order = th.stack(orders).numpy()
         pair_index = th.stack(pairs).numpy() if learned else np.zeros_like(order)
-        params, adam = adam_state(self.lyapunov_critic, self.lyapunov_optimizer)
+        params, adam = adam_state(*critic)
         # dispatched, not awaited: XLA fits the critic on the second core while the next
         # rollout steps the envs; the first reader of the critic waits (_sync_critic)
-        self._pending_critic = critic_update_async(
+        self._pending_critic = critic, critic_update_async(
             params, adam, data, order, pair_index, settings.critic_learning_rate,
             batch_size=self.batch_size, learned=learned, hinge=hinge,
             pin_weight=settings.pin_weight, descent_weight=weight)
@@ -706,8 +925,11 @@ class LyapunovPPO(FusedLearner, PPO):
         pending = self.__dict__.pop("_pending_critic", None)
         if pending is None:
             return
+        (module, optimizer), pending = pending
         params, adam, losses = finish(pending)
-        set_adam_state(self.lyapunov_critic, self.lyapunov_optimizer, params, adam)
+        set_adam_state(module, optimizer, params, adam)
+        if module is getattr(self, "_certificate_module", None):
+            self._store_certificate()
         self.last_critic_loss = float(losses[-1])
         if getattr(self, "_logger", None) is not None:
             self.logger.record("lyapunov/critic_loss", self.last_critic_loss)
@@ -716,9 +938,9 @@ class LyapunovPPO(FusedLearner, PPO):
         self._sync_critic()
         super().save(*args, **kwargs)
 
-    def _fit_critic_torch(self, obs, target, goal, now, after, offset, orders, pairs, learned,
-                          hinge, weight) -> float:
-        settings = self.lyapunov
+    def _fit_critic_torch(self, critic, obs, target, goal, now, after, offset, orders, pairs,
+                          learned, hinge, weight) -> float:
+        settings, (module, optimizer) = self.lyapunov, critic
 
         def tensor(x):
             return th.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
@@ -736,18 +958,26 @@ class LyapunovPPO(FusedLearner, PPO):
                 if learned:
                     j = pairs[epoch][start : start + self.batch_size]
                     parts += [goal[idx], *((after[j], now[j]) if hinge else ())]
-                values = th.split(self.lyapunov_critic(th.cat(parts)), [len(x) for x in parts])
+                values = th.split(module(th.cat(parts)), [len(x) for x in parts])
                 loss = th.mean((values[0] - target[idx]) ** 2)
                 if learned:
                     loss = loss + settings.pin_weight * th.mean(values[1] ** 2)
                 if hinge:
                     delta = values[2] - values[3] + offset[j]
                     loss = loss + weight * th.mean(th.relu(delta))
-                self.lyapunov_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
-                self.lyapunov_optimizer.step()
+                optimizer.step()
                 loss_value = float(loss.item())
+        if module is getattr(self, "_certificate_module", None):
+            self._store_certificate()
         return loss_value
+
+    def _store_certificate(self) -> None:
+        """The certificate module's weights into :attr:`certificate` (what is saved)."""
+        weights = {k: v.detach().cpu().numpy().copy()
+                   for k, v in self._certificate_module.state_dict().items()}
+        self.certificate = replace(self.certificate, weights=weights)
 
     @property
     def _obs_dim(self) -> int:
@@ -756,5 +986,6 @@ class LyapunovPPO(FusedLearner, PPO):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs",
                 "_critic_obs", "_critic_known", "_pending_critic", "_transitions", "_falsifier_env",
+                "_certificate_module", "_certificate_optimizer",
                 "_falsifier_scenarios",
                 "_step_energies"]

@@ -418,7 +418,7 @@ def evaluate_with_lyapunov(model: PPO, config: TrainConfig, episodes: int, seed:
             raw_obs = trace.observations.astype(float)
             if features is not None:
                 raw_obs = np.hstack([raw_obs, np.tile(features, (len(raw_obs), 1))])
-            values = model.lyapunov_values(model.policy_observations(raw_obs), raw_obs)
+            values = model.lyapunov_values(model.policy_observations(raw_obs))
             cost = task_cost(raw_obs[:-1], model.n_nodes, model.lyapunov)
             delta = descent_violation(values[:-1], values[1:], cost, model.lyapunov.descent_rate)
             asked = outside_ball(raw_obs[:-1], model.n_nodes, model.lyapunov)  # the stated ball
