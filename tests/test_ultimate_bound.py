@@ -149,6 +149,12 @@ def test_the_candidate_is_the_network_plus_the_known_term(short_model):
     raw = states[:, :d]
     network = model.lyapunov_values(model.policy_observations(raw))
     np.testing.assert_allclose(model.certificate_values(states), network)  # no certificate
+    # a file of avmc before the certificate network: its critic fitted in place, kappa saved
+    model.known_weight = 50.0
+    np.testing.assert_allclose(model.certificate_values(states) - network,
+                               50.0 * known_cost(raw, model.n_nodes, model.lyapunov),
+                               rtol=1e-5, atol=1e-4)
+    model.known_weight = 0.0
     model.certificate = CertificateNetwork.widened(model.lyapunov_critic, states, d)
     kappa = model.known_weight = model.lyapunov.known_cost_weight
     assert model.reads_system_state
