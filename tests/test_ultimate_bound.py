@@ -172,6 +172,8 @@ def test_the_candidate_is_the_network_plus_the_known_term(short_model):
                                            model.certificate.system_std)
     model._certificate_module = None
     assert not np.allclose(model.certificate_values(other), model.certificate_values(states))
+    with pytest.raises(ValueError, match="reads states of"):
+        model.certificate_values(raw)  # o without s: refused, not misread
 
 
 def test_the_fitted_candidate_is_saved_with_the_model(short_model, tmp_path):

@@ -417,9 +417,16 @@ class LyapunovPPO(FusedLearner, PPO):
 
     def certificate_values(self, states: np.ndarray) -> np.ndarray:
         """The certified candidate L = L_psi(x) + kappa c_B(o) of raw states [o, s] (...,
-        obs_dim + k; s the system state when :attr:`reads_system_state`, else k = 0). With
-        no certificate fitted, L_phi(o) + kappa c_B(o) (a model file of avmc before the
-        certificate network had its critic fitted in place, kappa saved)."""
+        obs_dim + k; s the system state when :attr:`reads_system_state`, else k = 0; another
+        width is a ValueError). With no certificate fitted, L_phi(o) + kappa c_B(o) of the
+        first obs_dim columns (a model file of avmc before the certificate network had its
+        critic fitted in place, kappa saved)."""
+        width = self._obs_dim + (self.certificate.system_size if self.reads_system_state else 0)
+        if states.shape[-1] != width and (self.certificate is not None
+                                          or states.shape[-1] < width):
+            raise ValueError(f"the certified candidate reads states of {width} numbers (the "
+                             f"policy's observation and the system state), got "
+                             f"{states.shape[-1]}")
         obs = states[..., :self._obs_dim]
         if self.certificate is None:
             return self.lyapunov_values(self.policy_observations(obs)) + self.known_term(obs)
