@@ -332,3 +332,35 @@ def test_the_tables_say_what_the_certified_candidate_reads():
     text = "\n".join(certificate_tables([("seed-0", record)]))
     assert ("seed-0: reads o and the system state (96 numbers), kappa 50, eq. 7 on 0.930 of "
             "its validation transitions") in text
+
+
+def test_the_fit_can_draw_its_one_step_states_near_the_rollouts(short_model):
+    """certificate_near_share: the fit's one-step states from perturbed snapshots of its
+    rollouts' steps outside the ball, each a few cm from where the loop was."""
+    import copy
+
+    from avmc.robot.scenario import sample_scenarios
+
+    model = copy.deepcopy(short_model)
+    model.lyapunov = model.lyapunov.model_copy(update={"certificate_near_share": 1.0})
+    env, _ = model._falsifier()
+    rng = np.random.default_rng(0)
+    rollouts = model._deterministic_rollouts(sample_scenarios(1, 0, "train", env.distribution),
+                                             rng)
+    d = model._obs_dim
+    outside = outside_ball(rollouts.now[:, :d], model.n_nodes, model.lyapunov)
+    assert len(rollouts.snapshots) == outside.sum() > 0
+    now, after = model._one_step_pairs(16, rng, rollouts)
+    assert now.shape == after.shape == (16, rollouts.now.shape[1])
+    layout = env.layout
+    hand = layout.position(layout.end_effector)
+
+    def gap(states):  # each state's hand to the nearest rollout state's outside the ball
+        return np.linalg.norm(states[:, None, hand] - rollouts.now[None, outside][..., hand],
+                              axis=2).min(axis=1)
+
+    model.lyapunov = model.lyapunov.model_copy(update={"certificate_near_share": 0.0})
+    far, _ = model._one_step_pairs(16, rng, rollouts)  # across the workspace again
+    assert far.shape == now.shape
+    # 0.02 rad per joint moves the hand a couple of cm; the workspace's +-0.5 rad, tens
+    assert np.median(gap(now)) < 0.03 < np.median(gap(far))

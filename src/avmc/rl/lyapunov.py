@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -138,6 +138,11 @@ class LyapunovSettings(BaseModel):
     # holds eq. 7 on the most validation transitions kept (measured: the training critic's
     # start was kept on each of 5 runs, docs/stability.md)
     certificate_starts: int = Field(1, ge=1)
+    # the share of the fit's one-step states (and its falsifier's) drawn near the training
+    # rollouts' states outside the ball, their joints perturbed (_perturbed), instead of
+    # across the workspace: where held-out rollouts fail (0: all across the workspace;
+    # measured in docs/stability.md, not yet the default)
+    certificate_near_share: float = Field(0.0, ge=0, le=1)
 
 
 def current_settings(settings: LyapunovSettings) -> LyapunovSettings:
@@ -333,6 +338,8 @@ class Rollouts:
     to_go: np.ndarray
     tail: np.ndarray
     tail_discount: np.ndarray
+    # env snapshots of the steps that start outside the ball (certificate_near_share > 0)
+    snapshots: list = field(default_factory=list)
 
     def targets(self, value: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """The cost-to-go, bootstrapped with ``value`` (L of raw observations) at the cut."""
@@ -341,6 +348,20 @@ class Rollouts:
         if known.any():
             boot[known] = value(self.tail[known])
         return self.to_go + self.tail_discount * boot
+
+
+NEAR_JOINT_RAD = 0.02  # the perturbation of a rollout's state in the certificate fit
+NEAR_SPEED_RAD_S = 0.05
+
+
+def _perturbed(env, snapshot: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The joint state of an env snapshot, perturbed (within the joint limits)."""
+    from avmc.robot import panda
+
+    env.restore(snapshot)
+    q = env.scene.data.qpos + rng.normal(0.0, NEAR_JOINT_RAD, env.scene.model.nq)
+    qd = env.scene.data.qvel + rng.normal(0.0, NEAR_SPEED_RAD_S, env.scene.model.nv)
+    return np.clip(q, panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD), qd
 
 
 # ----------------------------------------------------------------------------- the algorithm
@@ -625,7 +646,7 @@ class LyapunovPPO(FusedLearner, PPO):
             return {}
         validation = (self._deterministic_rollouts(scenarios[episodes:], rng) if validating
                       else None)
-        ws_now, ws_next = self._workspace_pairs(n_states, rng, system=True)
+        ws_now, ws_next = self._one_step_pairs(n_states, rng, rollouts)
         pairs_now = np.concatenate([rollouts.now, ws_now])
         pairs_next = np.concatenate([rollouts.after, ws_next])  # NaN: no o'
         asked = (outside_ball(pairs_now, self.n_nodes, settings)
@@ -708,11 +729,26 @@ class LyapunovPPO(FusedLearner, PPO):
             th.manual_seed(int(1000 * (self.seed or 0) + start))
             return LyapunovCritic(self._obs_dim)
 
+    def _one_step_pairs(self, n_states: int, rng: np.random.Generator,
+                        rollouts: Rollouts | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The fit's states stepped once, raw [o, s]: ``certificate_near_share`` of them near
+        the training rollouts' states outside the ball (``rollouts`` sets them for the fit's
+        falsifier rounds), the rest across the workspace."""
+        if rollouts is not None:
+            self._near = rollouts.snapshots
+        pool = getattr(self, "_near", [])
+        near = int(self.lyapunov.certificate_near_share * n_states) if pool else 0
+        far = self._workspace_pairs(n_states - near, rng, system=True)
+        if not near:
+            return far
+        close = self._workspace_pairs(near, rng, system=True, near=pool)
+        return np.concatenate([far[0], close[0]]), np.concatenate([far[1], close[1]])
+
     def _falsify_certificate(self, n_states: int, rng: np.random.Generator
                              ) -> tuple[np.ndarray, np.ndarray, float]:
         """Raw [o, s] pairs of workspace states stepped once that violate eq. 7 outside the
         ball under the certified candidate, and their share."""
-        now, after = self._workspace_pairs(n_states, rng, system=True)
+        now, after = self._one_step_pairs(n_states, rng)
         delta = descent_violation(self.certificate_values(now), self.certificate_values(after),
                                   task_cost(now, self.n_nodes, self.lyapunov),
                                   self.lyapunov.descent_rate)
@@ -743,6 +779,7 @@ class LyapunovPPO(FusedLearner, PPO):
         features = self._falsifier_features(rng, len(scenarios))
         d = self._obs_dim
         nows, nexts, to_go, tails, discounts = [], [], [], [], []
+        snapshots, near = [], self.lyapunov.certificate_near_share > 0
         gamma = self.lyapunov.critic_gamma
         for scenario, feature in zip(scenarios, features, strict=True):
             first = env.reset(options={"scenario": scenario})[0]
@@ -750,6 +787,8 @@ class LyapunovPPO(FusedLearner, PPO):
             episode, after, cut = [obs], [], []
             terminated = truncated = False
             while not (terminated or truncated):
+                if near and outside_ball(obs[None, :d], self.n_nodes, self.lyapunov)[0]:
+                    snapshots.append(env.snapshot())
                 policy_obs = self.policy_observations(obs[:d]).astype(np.float32)[None]
                 action = np.clip(mean_action(policy_obs)[0][0], low, high).astype(np.float32)
                 step, _, terminated, truncated, info = env.step(action)
@@ -782,18 +821,26 @@ class LyapunovPPO(FusedLearner, PPO):
             to_go.append(returns)
             tails.append(tail)
             discounts.append(gamma ** (last - np.arange(len(ends)) + 1.0))
-        return Rollouts(*(np.concatenate(x) for x in (nows, nexts, to_go, tails, discounts)))
+        return Rollouts(*(np.concatenate(x) for x in (nows, nexts, to_go, tails, discounts)),
+                        snapshots=snapshots)
 
-    def _workspace_pairs(self, n_states: int, rng: np.random.Generator, system: bool = False
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def _workspace_pairs(self, n_states: int, rng: np.random.Generator, system: bool = False,
+                         near: list | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Raw (o, o') of ``n_states`` workspace states stepped once under the deterministic
         policy (training scenarios, ``sample_workspace_state``); with ``system``, the states
-        [o, s] the certificate reads (``_system_state``)."""
+        [o, s] the certificate reads (``_system_state``). With ``near`` (env snapshots), the
+        states are drawn from them instead, joints perturbed by N(0, NEAR_JOINT_RAD) and
+        speeds by N(0, NEAR_SPEED_RAD_S): the neighbourhood of where the loop went."""
         from avmc.robot.scenario import sample_workspace_state
 
         env, scenarios = self._falsifier()
         starts = []
         for _ in range(n_states):
+            if near:
+                snapshot = near[int(rng.integers(len(near)))]
+                q, qd = _perturbed(env, snapshot, rng)
+                starts.append((snapshot, q, qd))
+                continue
             scenario = scenarios[int(rng.integers(len(scenarios)))]
             q, qd = sample_workspace_state(rng, np.asarray(scenario.start_q_rad))
             starts.append((scenario, q, qd))
@@ -803,15 +850,18 @@ class LyapunovPPO(FusedLearner, PPO):
         d = self._obs_dim
         now, after = [], []
         features = self._falsifier_features(rng, n_states)
-        for i, (scenario, q, qd) in enumerate(starts):
-            env.reset(options={"scenario": scenario})
+        for i, (start, q, qd) in enumerate(starts):
+            if near:
+                env.restore(start)
+            else:
+                env.reset(options={"scenario": start})
             obs = np.concatenate([env.set_state(q, qd), features[i]])
             now.append(np.concatenate([obs, self._system_state(env)]) if system else obs)
             policy_obs = self.policy_observations(obs).astype(np.float32)[None]
             action = np.clip(mean_action(policy_obs)[0][0], low, high)
             obs = np.concatenate([env.step(action.astype(np.float32))[0], features[i]])
             after.append(np.concatenate([obs, self._system_state(env)]) if system else obs)
-        width = len(now[0]) if now else d
+        width = len(now[0]) if now else d + (self._system_state(env).size if system else 0)
         return (np.asarray(now, dtype=float).reshape(-1, width),
                 np.asarray(after, dtype=float).reshape(-1, width))
 
@@ -993,6 +1043,6 @@ class LyapunovPPO(FusedLearner, PPO):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lyapunov_targets", "_goal_obs",
                 "_critic_obs", "_critic_known", "_pending_critic", "_transitions", "_falsifier_env",
-                "_certificate_module", "_certificate_optimizer",
+                "_certificate_module", "_certificate_optimizer", "_near",
                 "_falsifier_scenarios",
                 "_step_energies"]
