@@ -672,7 +672,7 @@ class LyapunovPPO(FusedLearner, PPO):
         # the best on validation (the earlier start on a tie; NaN: the only one)
         rate, start, self.certificate = max(fits, key=lambda f: (np.nan_to_num(f[0], nan=-1.0),
                                                                  -f[1]))
-        self._certificate_module = None
+        self._certificate_module, self._near = None, []  # (the snapshots: memory)
         stats["certificate/kept_start"] = start
         if getattr(self, "_logger", None) is not None:
             for key, v in stats.items():
