@@ -717,10 +717,14 @@ class LyapunovPPO(FusedLearner, PPO):
                  & np.isfinite(validation.after).all(axis=1))
         if not asked.any():
             return math.nan
-        now, after = validation.now[asked], validation.after[asked]
-        delta = descent_violation(self.certificate_values(now), self.certificate_values(after),
-                                  task_cost(now, self.n_nodes, settings), settings.descent_rate)
-        return float(np.mean(delta <= 0.0))
+        return float(np.mean(self._certificate_delta(validation.now[asked],
+                                                     validation.after[asked]) <= 0.0))
+
+    def _certificate_delta(self, now: np.ndarray, after: np.ndarray) -> np.ndarray:
+        """Delta of eq. 7 under the certified candidate for raw [o, s] pairs."""
+        return descent_violation(self.certificate_values(now), self.certificate_values(after),
+                                 task_cost(now, self.n_nodes, self.lyapunov),
+                                 self.lyapunov.descent_rate)
 
     def _fresh_critic(self, start: int) -> LyapunovCritic:
         """A newly initialised critic of o, seeded by the run's seed and ``start`` (torch's
@@ -749,10 +753,8 @@ class LyapunovPPO(FusedLearner, PPO):
         """Raw [o, s] pairs of workspace states stepped once that violate eq. 7 outside the
         ball under the certified candidate, and their share."""
         now, after = self._one_step_pairs(n_states, rng)
-        delta = descent_violation(self.certificate_values(now), self.certificate_values(after),
-                                  task_cost(now, self.n_nodes, self.lyapunov),
-                                  self.lyapunov.descent_rate)
-        bad = (delta > 0.0) & outside_ball(now, self.n_nodes, self.lyapunov)
+        bad = ((self._certificate_delta(now, after) > 0.0)
+               & outside_ball(now, self.n_nodes, self.lyapunov))
         return now[bad], after[bad], float(bad.mean())
 
     def _system_state(self, env) -> np.ndarray:
