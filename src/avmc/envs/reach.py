@@ -392,7 +392,7 @@ class ReachEnv(gym.Env):
         self._steps += 1
         jumped = self._steps == self._jump_step
         if jumped:  # the step's end seen by the old task, then the new target
-            before_jump = self._observe().copy()
+            before_jump = self._observe()  # a fresh array: the next one is another
             self._jump_target()
         obs = self._observe()
         error = self.error_m

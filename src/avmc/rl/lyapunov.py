@@ -139,7 +139,7 @@ class LyapunovSettings(BaseModel):
     # start was kept on each of 5 runs, docs/stability.md)
     certificate_starts: int = Field(1, ge=1)
     # the share of the fit's one-step states (and its falsifier's) drawn near the training
-    # rollouts' states outside the ball, their joints perturbed (_perturbed), instead of
+    # rollouts' states outside the ball, their joints perturbed (_workspace_pairs), instead of
     # across the workspace: where held-out rollouts fail (0: all across the workspace;
     # measured in docs/stability.md, not yet the default)
     certificate_near_share: float = Field(0.0, ge=0, le=1)
@@ -352,16 +352,6 @@ class Rollouts:
 
 NEAR_JOINT_RAD = 0.02  # the perturbation of a rollout's state in the certificate fit
 NEAR_SPEED_RAD_S = 0.05
-
-
-def _perturbed(env, snapshot: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The joint state of an env snapshot, perturbed (within the joint limits)."""
-    from avmc.robot import panda
-
-    env.restore(snapshot)
-    q = env.scene.data.qpos + rng.normal(0.0, NEAR_JOINT_RAD, env.scene.model.nq)
-    qd = env.scene.data.qvel + rng.normal(0.0, NEAR_SPEED_RAD_S, env.scene.model.nv)
-    return np.clip(q, panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD), qd
 
 
 # ----------------------------------------------------------------------------- the algorithm
@@ -833,15 +823,16 @@ class LyapunovPPO(FusedLearner, PPO):
         [o, s] the certificate reads (``_system_state``). With ``near`` (env snapshots), the
         states are drawn from them instead, joints perturbed by N(0, NEAR_JOINT_RAD) and
         speeds by N(0, NEAR_SPEED_RAD_S): the neighbourhood of where the loop went."""
+        from avmc.robot import panda
         from avmc.robot.scenario import sample_workspace_state
 
         env, scenarios = self._falsifier()
         starts = []
         for _ in range(n_states):
-            if near:
+            if near:  # a snapshot and the perturbation of its joint state
                 snapshot = near[int(rng.integers(len(near)))]
-                q, qd = _perturbed(env, snapshot, rng)
-                starts.append((snapshot, q, qd))
+                starts.append((snapshot, rng.normal(0.0, NEAR_JOINT_RAD, env.scene.model.nq),
+                               rng.normal(0.0, NEAR_SPEED_RAD_S, env.scene.model.nv)))
                 continue
             scenario = scenarios[int(rng.integers(len(scenarios)))]
             q, qd = sample_workspace_state(rng, np.asarray(scenario.start_q_rad))
@@ -855,6 +846,9 @@ class LyapunovPPO(FusedLearner, PPO):
         for i, (start, q, qd) in enumerate(starts):
             if near:
                 env.restore(start)
+                data = env.scene.data
+                q = np.clip(data.qpos + q, panda.JOINT_LOWER_RAD, panda.JOINT_UPPER_RAD)
+                qd = data.qvel + qd
             else:
                 env.reset(options={"scenario": start})
             obs = np.concatenate([env.set_state(q, qd), features[i]])
