@@ -4,9 +4,13 @@ Prints, for every reading of the paper (``envs/readings.py``), ``raw mj_step: N 
 ``env.step: N steps/s`` (the env from ``gymnasium.make``, random actions drawn beforehand,
 resets included) and their ``ratio``. Raw ``mj_step`` runs on the same model and data from an
 episode's start state with a zero command: the arm rests, nothing touches, the cheapest physics
-the scene has, so the ratio is a conservative one. Then ``native step`` against ``python
-step``: ``Scene.step`` through its one numba kernel (``robot/native.py``) and through four calls
-from Python, on two envs taking turns in 40 rounds (medians), the default reading. Usage:
+the scene has, so the ratio is a conservative one. Then ``fixed-gain episode``: whole episodes
+of constant gains (the hand-tuned ones) through ``run_episode``, compiled (envs/loop.py) and
+stepped (the same policy without ``gain_law``: env.step from Python), in steps/s and against raw
+``mj_step`` measured between them (medians of 5 rounds of 8 training scenarios each), the
+default reading. Then ``native step`` against ``python step``: ``Scene.step`` through its one
+numba kernel (``robot/native.py``) and through four calls from Python, on two envs taking turns
+in 40 rounds (medians), the default reading. Usage:
 
     python benchmarks/env_speed.py [--steps 60000] [--nodes 4-6-E] [--reading NAME]
 """
@@ -61,6 +65,36 @@ def measure(configuration: str, reading: str, steps: int) -> tuple[float, float]
     return float(np.median(raw)), float(np.median(stepped))
 
 
+def fixed_gain_episodes(configuration: str, rounds: int = 5) -> dict[str, float]:
+    """Rates [steps/s] of hand-tuned episodes compiled and stepped, and of raw mj_step, each
+    the median of ``rounds`` interleaved rounds of 8 training scenarios."""
+    from avmc.envs.reach import ReachEnv
+    from avmc.evaluation.episode import run_episode
+    from avmc.evaluation.fixed_gains import constant_policy, hand_tuned_action
+    from avmc.robot.scenario import sample_scenarios
+
+    env = ReachEnv(configuration=configuration)
+    scenarios = sample_scenarios(8, 0, "train", env.distribution)
+    policy = constant_policy(hand_tuned_action(env.gain_box))
+    routes = {"compiled": policy, "stepped": lambda obs: policy(obs)}
+
+    def rate(route) -> float:
+        start, steps = time.perf_counter(), 0
+        for scenario in scenarios:
+            steps += len(run_episode(env, route, scenario).reward)
+        return steps / (time.perf_counter() - start)
+
+    for route in routes.values():
+        rate(route)  # warm-up
+    rates: dict[str, list[float]] = {"compiled": [], "stepped": [], "raw": []}
+    for _ in range(rounds):
+        for name, route in routes.items():
+            rates[name].append(rate(route))
+        env.reset(options={"scenario": scenarios[0]})
+        rates["raw"].append(raw_steps_per_s(env.scene.model, env.scene.data, 4800))
+    return {name: float(np.median(r)) for name, r in rates.items()}
+
+
 def native_against_python(configuration: str, rounds: int = 40, steps: int = 600
                           ) -> tuple[float, float]:
     """(native, python) env.step rates [steps/s]: medians of interleaved rounds."""
@@ -89,6 +123,11 @@ def main() -> None:
         print(f"[{reading}] env.step: {env_rate:.0f} steps/s")
         print(f"[{reading}] ratio: {env_rate / raw_rate:.3f}")
     if avmc.robot.native.AVAILABLE:
+        episodes = fixed_gain_episodes(args.nodes)
+        for route in ("compiled", "stepped"):
+            print(f"fixed-gain episode, {route}: {episodes[route]:.0f} steps/s "
+                  f"(raw mj_step {episodes['raw']:.0f}: ratio "
+                  f"{episodes[route] / episodes['raw']:.3f})")
         native_rate, python_rate = native_against_python(args.nodes)
         print(f"native step: {native_rate:.0f} steps/s")
         print(f"python step: {python_rate:.0f} steps/s")

@@ -138,6 +138,12 @@ class GainBox:
     def _half_span(self) -> np.ndarray:
         return 0.5 * (self._to_unit(self.high) - self._unit_low)
 
+    @property
+    def unit_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(low, half_span, log_scale): the arguments :func:`map_from_unit_box` maps an action
+        with (the compiled loop's, envs/loop.py)."""
+        return self._unit_low, self._half_span, self._log_scale
+
     def fill(self, action: np.ndarray, values_out: np.ndarray) -> bool:
         """Write the gains of an action (clipped to [-1, 1]) into ``values_out`` (layout as
         the action); False if the action is not finite."""

@@ -24,10 +24,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
+from avmc.robot.kinematics import node_kinematics
 from avmc.robot.scene import UNSTABLE_SPEED_RAD_S
 
-__all__ = ["NODE_BLOCK", "ERROR", "POSITION", "VELOCITY", "ObservationLayout"]
+__all__ = ["NODE_BLOCK", "ERROR", "POSITION", "VELOCITY", "ObservationLayout", "observe",
+           "write_observation"]
 
 # Bounds of the observation space (ObservationLayout.bounds), per coordinate:
 WORKSPACE_M = 2.0  # positions: the Panda reaches 0.855 m from its shoulder at 0.333 m
@@ -151,3 +154,32 @@ class ObservationLayout:
             raise IndexError(f"node {node} of {self.n_nodes}")
         start = NODE_BLOCK * (node % self.n_nodes) + offset
         return slice(start, start + 3)
+
+
+@njit(cache=True)
+def write_observation(position, velocity, reference, target, obs_out):  # pragma: no cover
+    """The eq. 5 part of the observation from node kinematics and references; returns the
+    end-effector error |p_tar - p_E| [m]."""
+    k = position.shape[0]
+    for i in range(k):
+        base = NODE_BLOCK * i
+        for c in range(3):
+            obs_out[base + POSITION + c] = position[i, c]
+            obs_out[base + VELOCITY + c] = velocity[i, c]
+            obs_out[base + ERROR + c] = reference[i, c] - position[i, c]
+    error2 = 0.0
+    for c in range(3):
+        obs_out[NODE_BLOCK * k + c] = target[c]
+        error2 += (target[c] - position[k - 1, c]) ** 2
+    return float(np.sqrt(error2))
+
+
+@njit(cache=True)
+def observe(
+    site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, reference, target,
+    position_out, velocity_out, jacobian_out, obs_out,
+):  # pragma: no cover - numba
+    """Node kinematics and the observation of eq. 5; returns the end-effector error [m]."""
+    node_kinematics(site_xpos, site_ids, site_chain, xaxis, xanchor, qvel,
+                    position_out, velocity_out, jacobian_out)
+    return write_observation(position_out, velocity_out, reference, target, obs_out)

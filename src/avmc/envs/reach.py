@@ -67,7 +67,6 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-from numba import njit
 from pydantic import ValidationError
 
 from avmc.control.configuration import NodeConfiguration
@@ -76,11 +75,19 @@ from avmc.control.passivity import EnergyTank
 from avmc.control.references import NodeReferences
 from avmc.control.vmc import NodeKinematics, VirtualModelController, closed_loop_energy
 from avmc.envs.config import Disturbances, EnvChoice, EnvConfig
-from avmc.envs.observation import ERROR, NODE_BLOCK, POSITION, VELOCITY, ObservationLayout
+from avmc.envs.loop import (
+    JUMPED,
+    UNSTABLE,
+    feature_offsets,
+    finish_step,
+    run_law_steps,
+    write_extras,
+)
+from avmc.envs.observation import ObservationLayout, observe, write_observation
 from avmc.envs.reward import HELD_SUMS, ZERO_TERMS, reach_reward
 from avmc.errors import InputError, validation_message
 from avmc.robot.contact import apply_obstacle_forces
-from avmc.robot.kinematics import DataViews, node_kinematics
+from avmc.robot.kinematics import DataViews
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
 from avmc.robot.scene import Scene, default_camera
 
@@ -89,35 +96,6 @@ __all__ = ["CROSS_TIME_S", "Disturbances", "EnvConfig", "MAX_ERROR_M", "observe"
 
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
-
-
-@njit(cache=True)
-def write_observation(position, velocity, reference, target, obs_out):  # pragma: no cover
-    """The eq. 5 part of the observation from node kinematics and references; returns the
-    end-effector error |p_tar - p_E| [m]."""
-    k = position.shape[0]
-    for i in range(k):
-        base = NODE_BLOCK * i
-        for c in range(3):
-            obs_out[base + POSITION + c] = position[i, c]
-            obs_out[base + VELOCITY + c] = velocity[i, c]
-            obs_out[base + ERROR + c] = reference[i, c] - position[i, c]
-    error2 = 0.0
-    for c in range(3):
-        obs_out[NODE_BLOCK * k + c] = target[c]
-        error2 += (target[c] - position[k - 1, c]) ** 2
-    return float(np.sqrt(error2))
-
-
-@njit(cache=True)
-def observe(
-    site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, reference, target,
-    position_out, velocity_out, jacobian_out, obs_out,
-):  # pragma: no cover - numba
-    """Node kinematics and the observation of eq. 5; returns the end-effector error [m]."""
-    node_kinematics(site_xpos, site_ids, site_chain, xaxis, xanchor, qvel,
-                    position_out, velocity_out, jacobian_out)
-    return write_observation(position_out, velocity_out, reference, target, obs_out)
 
 
 def scenario_distribution(config: EnvConfig) -> ScenarioDistribution:
@@ -240,6 +218,15 @@ class ReachEnv(gym.Env):
             episode_time=self.config.observe_time,
             obstacle_cost=self.config.n_obstacles if self.config.observe_obstacle_cost else 0)
         self._extras = self.layout.size > self.layout.core_size
+        layout = self.layout
+        self._extras_at = np.array([  # where write_extras puts each (-1: not observed)
+            layout.obstacles.start if layout.n_obstacles else -1,
+            layout.contact.start if layout.contact_force else -1,
+            layout.torques.start if layout.joint_torques else -1,
+            layout.time.start if layout.episode_time else -1,
+            layout.obstacle_costs.start if layout.obstacle_cost else -1,
+            layout.n_obstacles], dtype=np.int64)
+        self._observed_costs, self._sqrt_cost = np.zeros(0), np.zeros(0)
         obs_dim = self.layout.size
         low, high = self.layout.bounds(self.scene.torque_limit_nm,
                                        self.disturbances.position_noise_m,
@@ -288,6 +275,7 @@ class ReachEnv(gym.Env):
         self._ended_by = None
         self._set_payload(self.disturbances.payload_kg + scenario.payload_kg)
         self.scene.reset(scenario)
+        self._episode_constants()
         self.references_m = self.node_references.at_reset(self.scene.model, self.scene.data,
                                                           self.scene.target_m)
         self._steps = 0
@@ -451,6 +439,7 @@ class ReachEnv(gym.Env):
         self._ended_by = None
         self._set_payload(self.disturbances.payload_kg + self.scenario.payload_kg)
         self.scene.reset(self.scenario)
+        self._episode_constants()
         self.scene.restore_integration_state(snapshot["physics"])
         self.references_m = snapshot["references_m"].copy()
         self._steps = snapshot["steps"]
@@ -547,6 +536,77 @@ class ReachEnv(gym.Env):
             self._renderer.close()
             self._renderer = None
 
+    # ------------------------------------------------------------------ the compiled loop
+    @property
+    def runs_compiled(self) -> bool:
+        """Whether :meth:`play_law` runs compiled (envs/loop.py): the native step, none of
+        what the kernels leave to Python (the energy tank, sensor noise, a push, the stored
+        energy in info) and one physics step per env step."""
+        return (self.scene.native and self.tank is None and not self._noisy
+                and self.disturbances.push_impulse_n_s <= 0 and not self._report_energy
+                and self._hold == 1)
+
+    def _loop_arguments(self) -> tuple:
+        """run_law_steps' arguments after the law, for the arrays the episode holds now."""
+        scene, views, out, nodes, gains = self.scene, self.scene.views, self._out, self.nodes, \
+            self._gains
+        box = (*self.gain_box.unit_map, self._gain_values, gains.stiffness_n_per_m,
+               gains.damping_n_s_per_m, gains.coordination,
+               self._override if self._override is not None else np.zeros(0))
+        vmc = (nodes.position_m, nodes.velocity_m_s, nodes.jacobian, self.references_m,
+               views.qfrc_gravcomp, self.vmc.torque_limit_nm, out.node_force_n, out.weights,
+               out.task_torque_nm, out.torque_nm, out.squared_norms)
+        sensor = (views.site_xpos, self.vmc.site_ids, self.vmc.site_chain, views.xaxis,
+                  views.xanchor, views.qvel, scene.target_m)
+        extras = (self._extras_at, scene.obstacles.center_m, scene.obstacles.radius_m,
+                  scene.geom_force_n, scene.hand_rows, self._observed_costs,
+                  scene.obstacle_force_n, self._sqrt_cost)
+        settings = np.array([self.config.lambda_torque, self.config.lambda_force,
+                             float(self._charge_total_torque), float(self._weighted_force),
+                             2.0])  # F^2 as pow(F, 2.0), the Python reward's (envs/loop.py)
+        return (box, vmc, self._delay_line, scene.entry_arguments, scene.native_arguments,
+                sensor, extras, settings, self._timestep_s)
+
+    def play_law(self, coefficients: np.ndarray, codes: np.ndarray, trace: tuple
+                 ) -> tuple[int, bool, list[int]]:
+        """Play the rest of the episode under a gain law (envs/loop.py) in compiled calls,
+        recording into ``trace`` (run_law_steps' arrays, indexed by the env step); returns
+        (steps recorded, whether it ended unstable, the steps after which the target jumped).
+        Needs :attr:`runs_compiled`; the env is left as its own steps would leave it."""
+        if not self.runs_compiled:
+            raise RuntimeError("this env's steps need Python (see runs_compiled)")
+        n = self.config.episode_steps
+        law = (np.ascontiguousarray(coefficients, dtype=float), np.asarray(codes, np.int64),
+               feature_offsets(self.layout), np.empty(self.gain_box.action_dim, np.float32))
+        clock = np.array([self._steps, n, self._jump_step, n, self._delay_head], np.int64)
+        start, jumps = self._steps, []
+        self.last_gains = self._gains
+        while True:
+            arguments = self._loop_arguments()
+            status = run_law_steps(law, arguments[0], arguments[1], arguments[2], clock,
+                                   *arguments[3:], trace)
+            self._steps, self._delay_head = int(clock[0]), int(clock[4])
+            self.last_torque_nm = self._out.torque_nm
+            if status != JUMPED:
+                break
+            jumps.append(self._steps - 1)
+            self._jump_target()  # then the step's end to the new target, as _physics_step
+            arguments = self._loop_arguments()
+            finish_step(self._steps - 1, arguments[1], arguments[5], arguments[6],
+                        arguments[7], clock, trace)
+        t = self._steps - 1
+        if t >= start:
+            self.error_m = float(trace[1][t])
+            self._last_obs = trace[0][t + 1].copy()
+        if status == UNSTABLE:
+            obs, penalty, _, _, _ = self._abort("unstable", self.scene.instability_reason())
+            t += 1
+            observations, error, force, reward, terms, gains, torque = trace[:7]
+            observations[t + 1], error[t], force[t], reward[t] = obs, self.error_m, 0.0, penalty
+            terms[t], gains[t], torque[t] = 0.0, self._gain_values, self._out.torque_nm
+            return t + 1 - start, True, jumps
+        return t + 1 - start, False, jumps
+
     # ------------------------------------------------------------------ helpers
     @property
     def controller(self) -> VirtualModelController:
@@ -603,23 +663,19 @@ class ReachEnv(gym.Env):
 
     def _observe_extras(self, obs: np.ndarray) -> None:
         """The optional observations after eq. 5 (ObservationLayout has their order)."""
-        layout = self.layout
-        if self.config.obstacle_observation:
-            obstacles = self.scene.obstacles
-            n = obstacles.radius_m.size
-            extra = np.zeros((self.config.n_obstacles, 4))
-            extra[:n, :3], extra[:n, 3] = obstacles.center_m, obstacles.radius_m
-            obs[layout.obstacles] = extra.ravel()
-        if self.config.observe_contact_force:
-            obs[layout.contact] = self.scene.hand_contact_force_n()
-        if self.config.observe_joint_torques:
-            obs[layout.torques] = self.last_torque_nm
-        if self.config.observe_time:
-            obs[layout.time] = self._steps / self.config.episode_steps
-        if self.config.observe_obstacle_cost:
-            costs = np.ones(self.config.n_obstacles)
-            costs[: self.scene.obstacles.cost_scale.size] = self.scene.obstacles.cost_scale
-            obs[layout.obstacle_costs] = 0.5 * np.log10(costs)
+        scene = self.scene
+        write_extras(obs, self._extras_at, scene.obstacles.center_m, scene.obstacles.radius_m,
+                     scene.geom_force_n, scene.hand_rows, self.last_torque_nm,
+                     self._steps / self.config.episode_steps, self._observed_costs)
+
+    def _episode_constants(self) -> None:
+        """What the episode's obstacles fix for its steps: the observed costs and sqrt(c_k)."""
+        cost_scale = self.scene.obstacles.cost_scale
+        costs = np.ones(self.layout.obstacle_cost)
+        if costs.size:
+            costs[: cost_scale.size] = cost_scale
+        self._observed_costs = 0.5 * np.log10(costs)
+        self._sqrt_cost = np.sqrt(cost_scale)
 
     @property
     def system_state_size(self) -> int:

@@ -18,7 +18,9 @@ from avmc.robot.scenario import Scenario
 __all__ = ["REWARD_TERMS", "EpisodeTrace", "Policy", "run_episode"]
 
 # observation -> action in [-1, 1]^n. A policy with a memory (sb3-contrib's RecurrentPPO) also
-# has a ``reset()`` method, which :func:`run_episode` calls before each episode.
+# has a ``reset()`` method, which :func:`run_episode` calls before each episode. One that is a
+# gain law of the observation (constant gains, experiments/schedules.py's laws) has
+# ``gain_law(layout) -> (coefficients, feature codes)`` (envs/loop.py): its episodes run compiled.
 Policy = Callable[[np.ndarray], np.ndarray]
 # the terms of eq. 9 an episode records, under both torque readings (envs/reward.py)
 REWARD_TERMS = RECORDED_TERMS
@@ -50,9 +52,16 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     """Play ``scenario`` with ``policy`` until the env truncates or terminates.
 
     ``frame_every``: also render a frame after the reset and every that many steps (the env
-    must have ``render_mode="rgb_array"``).
+    must have ``render_mode="rgb_array"``). A gain law (``policy.gain_law``) with finite
+    coefficients plays in compiled calls (:meth:`ReachEnv.play_law`) where the env allows
+    (:attr:`ReachEnv.runs_compiled`): the same episode, bit for bit.
     """
     obs, _ = env.reset(options={"scenario": scenario})
+    law = getattr(policy, "gain_law", None)
+    if law is not None and not frame_every and env.runs_compiled:
+        coefficients, codes = law(env.layout)
+        if np.all(np.isfinite(coefficients)):
+            return _compiled_episode(env, obs, coefficients, codes)
     if (reset := getattr(policy, "reset", None)) is not None:
         reset()  # a recurrent policy's memory starts afresh with the episode
     steps = env.max_episode_steps
@@ -92,3 +101,20 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     return EpisodeTrace(time_s, error[:n], force[:n], reward[:n], terms[:n], gains[:n],
                         torque[:n], unstable, observations[: n + 1], *filter_arrays,
                         frames=frames, segment_starts=np.array(jumps, dtype=int))
+
+
+def _compiled_episode(env: ReachEnv, obs: np.ndarray, coefficients: np.ndarray,
+                      codes: np.ndarray) -> EpisodeTrace:
+    """:func:`run_episode` for a gain law, through :meth:`ReachEnv.play_law`."""
+    steps, nv = env.max_episode_steps, env.scene.model.nv
+    observations = np.zeros((steps + 1, obs.shape[0]), dtype=obs.dtype)
+    observations[0] = obs
+    trace = (observations, np.full(steps, np.nan), np.zeros(steps), np.zeros(steps),
+             np.zeros((steps, len(REWARD_TERMS))), np.full((steps, env.gain_box.action_dim),
+                                                           np.nan),
+             np.zeros((steps, nv)), np.zeros(env.scene.obstacles.radius_m.size))
+    n, unstable, jumps = env.play_law(coefficients, codes, trace)
+    observations, error, force, reward, terms, gains, torque = trace[:7]
+    return EpisodeTrace(env.step_s * np.arange(1, n + 1), error[:n], force[:n], reward[:n],
+                        terms[:n], gains[:n], torque[:n], unstable, observations[: n + 1],
+                        segment_starts=np.array(jumps, dtype=int))

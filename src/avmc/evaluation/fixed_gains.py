@@ -34,6 +34,7 @@ from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import read_json
 
 __all__ = [
+    "ConstantPolicy",
     "FIXED_CONTROLLERS",
     "constant_policy",
     "fixed_gain_action",
@@ -51,10 +52,24 @@ HAND_TUNED_COORDINATION = (0.3, 0.5)
 BEST_FIXED_FILE = "best_fixed.json"
 
 
+class ConstantPolicy:
+    """A policy that always outputs one action (float32): the gain law with no features, so
+    its episodes run compiled (evaluation/episode.py)."""
+
+    def __init__(self, action: np.ndarray) -> None:
+        self.action = np.asarray(action, dtype=np.float32).copy()
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.action
+
+    def gain_law(self, layout) -> tuple[np.ndarray, np.ndarray]:
+        """(coefficients (n, 1): the action, feature codes: none), as envs/loop.py reads."""
+        return self.action.astype(float)[:, None], np.zeros(0, dtype=np.int64)
+
+
 def constant_policy(action: np.ndarray) -> Policy:
     """A policy that always outputs ``action``."""
-    fixed = np.asarray(action, dtype=np.float32).copy()
-    return lambda obs: fixed
+    return ConstantPolicy(action)
 
 
 def hand_tuned_action(box: GainBox) -> np.ndarray:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from avmc.envs.config import EnvConfig
+from avmc.envs.loop import LAW_FEATURES, feature_offsets, law_action
 from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
 from avmc.errors import InputError, needs_extra
@@ -62,9 +63,6 @@ LAWS = {
     "fragility": ("fragility",),
     "distance-fragility": ("distance", "fragility"),
 }
-DISTANCE_SCALE_M = 0.6
-SPEED_SCALE_M_S = 1.0
-FORCE_SCALE_N = 40.0
 
 
 def law_env(law: str, env: EnvConfig | None = None) -> EnvConfig:
@@ -85,27 +83,20 @@ class GainLaw:
     layout: ObservationLayout
     coefficients: np.ndarray
 
-    def features(self, obs: np.ndarray) -> np.ndarray:
-        ee = self.layout.end_effector
-        values = []
-        for feature in LAWS[self.law]:
-            if feature == "distance":
-                x = np.linalg.norm(obs[self.layout.error(ee)]) / DISTANCE_SCALE_M
-            elif feature == "speed":
-                x = np.linalg.norm(obs[self.layout.velocity(ee)]) / SPEED_SCALE_M_S
-            elif feature == "time":
-                x = float(obs[self.layout.time][0])  # t / T in [0, 1]
-            elif feature == "fragility":  # log10(cost) / 2 of the first obstacle: [-0.5, 0.5]
-                values.append(float(obs[self.layout.obstacle_costs][0]))
-                continue
-            else:
-                x = np.linalg.norm(obs[self.layout.contact]) / FORCE_SCALE_N
-            values.append(min(x, 1.0) - 0.5)
-        return np.array(values)
+    @property
+    def codes(self) -> np.ndarray:
+        """The law's features as envs/loop.py numbers them."""
+        return np.array([LAW_FEATURES.index(f) for f in LAWS[self.law]], dtype=np.int64)
+
+    def gain_law(self, layout: ObservationLayout) -> tuple[np.ndarray, np.ndarray]:
+        """(coefficients, feature codes): what a compiled episode plays (evaluation/episode.py)."""
+        return np.ascontiguousarray(self.coefficients, dtype=float), self.codes
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        s = np.concatenate([[1.0], self.features(obs)])
-        return np.clip(self.coefficients @ s, -1.0, 1.0).astype(np.float32)
+        action = np.empty(self.coefficients.shape[0], dtype=np.float32)
+        law_action(np.ascontiguousarray(self.coefficients, dtype=float), self.codes,
+                   feature_offsets(self.layout), np.asarray(obs), action)
+        return action
 
     def record(self) -> dict:
         return {"law": self.law, "coefficients": self.coefficients.tolist()}

@@ -19,8 +19,9 @@ from avmc.robot.kinematics import DataViews
 from avmc.robot.native import mj_step1, mj_step2
 from avmc.robot.scenario import Scenario, entry_state
 
-__all__ = ["ARM_CONTACT_GEOMS", "default_camera", "max_abs", "Scene", "scene_xml", "StepResult",
-           "STIFFNESS_COLOUR_RANGE_N_PER_M", "stiffness_rgba", "UNSTABLE_SPEED_RAD_S"]
+__all__ = ["ARM_CONTACT_GEOMS", "default_camera", "max_abs", "move_entering", "native_step",
+           "Scene", "scene_xml", "StepResult", "STIFFNESS_COLOUR_RANGE_N_PER_M", "stiffness_rgba",
+           "UNSTABLE_SPEED_RAD_S"]
 
 ARM_CONTACT_GEOMS = (
     "link0_geom", "link1_geom", "link2_geom", "link3_geom", "link4_geom", "link5_geom",
@@ -59,7 +60,7 @@ def stable_state(warning_counts, qvel):  # pragma: no cover - numba
 
 
 @njit(cache=True)
-def _native_step(
+def native_step(
     motor_torque, model_address, data_address, ctrl, qfrc_applied, geom_xpos, geom_xmat,
     geom_ids, radius, half_length, chain, center, obstacle_radius, stiffness, damping, xaxis,
     xanchor, qvel, obstacle_force_out, geom_force_out, energy_out, obstacle_velocity,
@@ -79,7 +80,7 @@ def _native_step(
 
 
 @njit(cache=True)
-def _move_entering(time_s, starts, rests, speeds, start_s, centers, velocities, mocap_pos,
+def move_entering(time_s, starts, rests, speeds, start_s, centers, velocities, mocap_pos,
                    mocap_ids):  # pragma: no cover - numba
     """Every entering obstacle's centre and velocity at ``time_s``, its mocap body with it."""
     for k in range(starts.shape[0]):
@@ -163,7 +164,7 @@ class Scene:
         ids = [self.model.geom(name).id for name in ARM_CONTACT_GEOMS]
         self.contact_geoms = ContactGeoms.from_model(self.model, ids)
         self.geom_force_n = np.zeros((len(ids), 3))  # each contact geom's force, last step
-        self._hand_rows = np.array([ARM_CONTACT_GEOMS.index(n) for n in HAND_GEOMS])
+        self.hand_rows = np.array([ARM_CONTACT_GEOMS.index(n) for n in HAND_GEOMS])
         self._target_mocap = self.model.body("target").mocapid[0]
         self._obstacle_mocap = [self.model.body(f"obstacle{i}").mocapid[0]
                                 for i in range(n_obstacles)]
@@ -181,10 +182,10 @@ class Scene:
         self._warning_counts = self._warnings.number  # a view into mjData
         # step through one numba kernel that calls MuJoCo itself (robot/native.py)
         self.native = native.AVAILABLE
-        self._native_args = self._native_arrays()
+        self.native_arguments = self._native_arrays()
 
     def _native_arrays(self) -> tuple:
-        """The arguments of ``_native_step`` after the torque: the current episode's obstacles
+        """The arguments of ``native_step`` after the torque: the current episode's obstacles
         (:meth:`reset` builds them anew)."""
         views, geoms, obstacles = self.views, self.contact_geoms, self.obstacles
         return (self.model._address, self.data._address, self._ctrl, self._qfrc_applied,
@@ -224,7 +225,7 @@ class Scene:
         self._entries = scenario.obstacle_entries
         self._rest_centers_m = self.obstacles.center_m.copy()
         entries = scenario.obstacle_entries
-        self._entry_args = (
+        self.entry_arguments = (
             np.array([e.start_m for e in entries], dtype=float).reshape(-1, 3),
             self._rest_centers_m, np.array([e.speed_m_s for e in entries], dtype=float),
             np.array([e.start_s for e in entries], dtype=float), self.obstacles.center_m,
@@ -234,7 +235,7 @@ class Scene:
         self.obstacle_energy_j = np.zeros(len(scenario.obstacles))  # their springs' energy
         self.geom_force_n[:] = 0.0
         self._no_force = [0.0] * len(scenario.obstacles)
-        self._native_args = self._native_arrays()
+        self.native_arguments = self._native_arrays()
         self.move_obstacles(0.0)
         mujoco.mj_step1(model, data)
 
@@ -247,7 +248,7 @@ class Scene:
         """Put entering obstacles where they are at ``time_s`` into the episode, with their
         velocity (the contact's damping is relative to it); the mocap bodies follow."""
         if self._entries:
-            _move_entering(time_s, *self._entry_args)
+            move_entering(time_s, *self.entry_arguments)
 
     def obstacle_motion(self, time_s: float) -> np.ndarray:
         """(n_obstacles, 4): each obstacle's way still to go to its rest point [m] and the time
@@ -271,7 +272,7 @@ class Scene:
 
     def hand_contact_force_n(self) -> np.ndarray:
         """The obstacles' force on the hand and fingers at the last step (3,) [N]."""
-        return self.geom_force_n[self._hand_rows].sum(axis=0)
+        return self.geom_force_n[self.hand_rows].sum(axis=0)
 
     def integration_state(self) -> np.ndarray:
         """Everything MuJoCo integrates from (time, qpos, qvel, warm start, ...), a copy."""
@@ -289,7 +290,7 @@ class Scene:
     def step(self, motor_torque_nm: np.ndarray) -> StepResult:
         """Command the motors, add the obstacles' reaction and advance one time step."""
         if self.native:
-            force, stable = _native_step(motor_torque_nm, *self._native_args)
+            force, stable = native_step(motor_torque_nm, *self.native_arguments)
         else:
             model, data = self.model, self.data
             self._ctrl[:] = motor_torque_nm
@@ -300,12 +301,12 @@ class Scene:
             mujoco.mj_step2(model, data)
             mujoco.mj_step1(model, data)
             stable = stable_state(self._warning_counts, self.views.qvel)
-        unstable, reason = (False, "") if stable else (True, self._instability_reason())
+        unstable, reason = (False, "") if stable else (True, self.instability_reason())
         per_obstacle = np.sqrt((self.obstacle_force_n**2).sum(axis=1)).tolist() if force else \
             list(self._no_force)
         return StepResult(force, unstable, reason, per_obstacle)
 
-    def _instability_reason(self) -> str:
+    def instability_reason(self) -> str:
         """Why :func:`stable_state` failed after the last step."""
         bad = [mujoco.mjtWarning(w).name for w in _INSTABILITY_WARNINGS
                if self._warning_counts[w] > 0]
