@@ -76,11 +76,14 @@ from avmc.control.references import NodeReferences
 from avmc.control.vmc import NodeKinematics, VirtualModelController, closed_loop_energy
 from avmc.envs.config import Disturbances, EnvChoice, EnvConfig
 from avmc.envs.loop import (
+    INVALID,
     JUMPED,
     UNSTABLE,
+    bind,
     feature_offsets,
-    finish_step,
-    run_law_steps,
+    finish_bound,
+    play_bound,
+    step_bound,
     write_extras,
 )
 from avmc.envs.observation import ObservationLayout, observe, write_observation
@@ -218,15 +221,6 @@ class ReachEnv(gym.Env):
             episode_time=self.config.observe_time,
             obstacle_cost=self.config.n_obstacles if self.config.observe_obstacle_cost else 0)
         self._extras = self.layout.size > self.layout.core_size
-        layout = self.layout
-        self._extras_at = np.array([  # where write_extras puts each (-1: not observed)
-            layout.obstacles.start if layout.n_obstacles else -1,
-            layout.contact.start if layout.contact_force else -1,
-            layout.torques.start if layout.joint_torques else -1,
-            layout.time.start if layout.episode_time else -1,
-            layout.obstacle_costs.start if layout.obstacle_cost else -1,
-            layout.n_obstacles], dtype=np.int64)
-        self._observed_costs, self._sqrt_cost = np.zeros(0), np.zeros(0)
         obs_dim = self.layout.size
         low, high = self.layout.bounds(self.scene.torque_limit_nm,
                                        self.disturbances.position_noise_m,
@@ -258,6 +252,32 @@ class ReachEnv(gym.Env):
         self._last_obs = np.zeros(obs_dim, dtype=np.float32)
         self._renderer: mujoco.Renderer | None = None
         self._energy_scratch: mujoco.MjData | None = None
+        self._init_loop(obs_dim)
+
+    def _init_loop(self, obs_dim: int) -> None:
+        """The compiled loop's own arrays (envs/loop.py): where the extras go, the episode's
+        trace, the settings and the clock."""
+        layout = self.layout
+        self._extras_at = np.array([  # where write_extras puts each (-1: not observed)
+            layout.obstacles.start if layout.n_obstacles else -1,
+            layout.contact.start if layout.contact_force else -1,
+            layout.torques.start if layout.joint_torques else -1,
+            layout.time.start if layout.episode_time else -1,
+            layout.obstacle_costs.start if layout.obstacle_cost else -1,
+            layout.n_obstacles], dtype=np.int64)
+        self._observed_costs, self._sqrt_cost = np.zeros(0), np.zeros(0)
+        steps, nv = self.config.episode_steps, self.scene.model.nv
+        self._trace = (np.zeros((steps + 1, obs_dim), np.float32), np.zeros(steps),
+                       np.zeros(steps), np.zeros(steps), np.zeros((steps, 4)),
+                       np.zeros((steps, self.gain_box.action_dim)), np.zeros((steps, nv)),
+                       np.zeros(0))
+        self._loop_settings = np.array([  # F^2 as pow(F, 2.0), the Python reward's
+            self.config.lambda_torque, self.config.lambda_force, float(self._charge_total_torque),
+            float(self._weighted_force), 2.0, self._timestep_s])
+        self._clock = np.array([0, 0, -1, steps, 0], np.int64)  # as play_law's
+        self._bound_for: tuple | None = None  # what the loop was bound for (None: not bound)
+        self._compiled = (self.tank is None and not self._noisy and self._hold == 1
+                          and self.disturbances.push_impulse_n_s <= 0 and not self._report_energy)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -313,6 +333,8 @@ class ReachEnv(gym.Env):
         if action.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, "
                              f"got {action.shape}")
+        if self._compiled and self._steps < self.config.episode_steps and self.scene.native:
+            return self._compiled_step(action)
         if not self.gain_box.fill(action, self._gain_values):
             return self._abort("invalid_action", "non-finite action")
         result = self._physics_step() if self._hold == 1 else self._held_steps(action)
@@ -542,12 +564,11 @@ class ReachEnv(gym.Env):
         """Whether :meth:`play_law` runs compiled (envs/loop.py): the native step, none of
         what the kernels leave to Python (the energy tank, sensor noise, a push, the stored
         energy in info) and one physics step per env step."""
-        return (self.scene.native and self.tank is None and not self._noisy
-                and self.disturbances.push_impulse_n_s <= 0 and not self._report_energy
-                and self._hold == 1)
+        return self._compiled and self.scene.native
 
-    def _loop_arguments(self) -> tuple:
-        """run_law_steps' arguments after the law, for the arrays the episode holds now."""
+    def _loop_groups(self) -> tuple:
+        """The arrays the compiled loop reads and writes, grouped as run_law_steps takes them
+        (envs/loop.py's LAYOUT), for the episode as it stands."""
         scene, views, out, nodes, gains = self.scene, self.scene.views, self._out, self.nodes, \
             self._gains
         box = (*self.gain_box.unit_map, self._gain_values, gains.stiffness_n_per_m,
@@ -561,18 +582,32 @@ class ReachEnv(gym.Env):
         extras = (self._extras_at, scene.obstacles.center_m, scene.obstacles.radius_m,
                   scene.geom_force_n, scene.hand_rows, self._observed_costs,
                   scene.obstacle_force_n, self._sqrt_cost)
-        settings = np.array([self.config.lambda_torque, self.config.lambda_force,
-                             float(self._charge_total_torque), float(self._weighted_force),
-                             2.0])  # F^2 as pow(F, 2.0), the Python reward's (envs/loop.py)
         return (box, vmc, self._delay_line, scene.entry_arguments, scene.native_arguments,
-                sensor, extras, settings, self._timestep_s)
+                sensor, extras, self._loop_settings, self._trace)
 
-    def play_law(self, coefficients: np.ndarray, codes: np.ndarray, trace: tuple
-                 ) -> tuple[int, bool, list[int]]:
-        """Play the rest of the episode under a gain law (envs/loop.py) in compiled calls,
-        recording into ``trace`` (run_law_steps' arrays, indexed by the env step); returns
-        (steps recorded, whether it ended unstable, the steps after which the target jumped).
-        Needs :attr:`runs_compiled`; the env is left as its own steps would leave it."""
+    def _bind(self) -> None:
+        """Bind the compiled loop to the episode's arrays (envs/loop.py's ``bind``)."""
+        groups = self._loop_groups()
+        self._table, self._shapes = bind(groups)
+        self._bound = groups  # alive while bound
+        self._bound_for = (self.references_m, self.scene.target_m, self.scene.native_arguments)
+
+    def _bound_now(self) -> bool:
+        """Whether the bound arrays are still the episode's (a reset, a restore or a jump
+        replaces some: then bind again)."""
+        if self._bound_for is None:
+            return False
+        references, target, scene = self._bound_for
+        return (references is self.references_m and target is self.scene.target_m
+                and scene is self.scene.native_arguments)
+
+    def play_law(self, coefficients: np.ndarray, codes: np.ndarray
+                 ) -> tuple[tuple[np.ndarray, ...], bool, list[int]]:
+        """Play the rest of the episode under a gain law (envs/loop.py) in compiled calls;
+        returns the trace of the steps made (observations from the current one on, error,
+        F_rep, reward, eq. 9's terms, gains, torque: copies), whether it ended unstable and
+        the steps after which the target jumped. Needs :attr:`runs_compiled`; the env is left
+        as its own steps would leave it."""
         if not self.runs_compiled:
             raise RuntimeError("this env's steps need Python (see runs_compiled)")
         n = self.config.episode_steps
@@ -580,32 +615,74 @@ class ReachEnv(gym.Env):
                feature_offsets(self.layout), np.empty(self.gain_box.action_dim, np.float32))
         clock = np.array([self._steps, n, self._jump_step, n, self._delay_head], np.int64)
         start, jumps = self._steps, []
+        self._trace[0][start] = self._last_obs
         self.last_gains = self._gains
         while True:
-            arguments = self._loop_arguments()
-            status = run_law_steps(law, arguments[0], arguments[1], arguments[2], clock,
-                                   *arguments[3:], trace)
+            if not self._bound_now():
+                self._bind()
+            status = play_bound(self._table, self._shapes, law, clock)
             self._steps, self._delay_head = int(clock[0]), int(clock[4])
             self.last_torque_nm = self._out.torque_nm
             if status != JUMPED:
                 break
             jumps.append(self._steps - 1)
             self._jump_target()  # then the step's end to the new target, as _physics_step
-            arguments = self._loop_arguments()
-            finish_step(self._steps - 1, arguments[1], arguments[5], arguments[6],
-                        arguments[7], clock, trace)
+            self._bind()
+            finish_bound(self._table, self._shapes, clock)
         t = self._steps - 1
         if t >= start:
-            self.error_m = float(trace[1][t])
-            self._last_obs = trace[0][t + 1].copy()
+            self.error_m = float(self._trace[1][t])
+            self._last_obs = self._trace[0][t + 1].copy()
+        made = t + 1
         if status == UNSTABLE:
             obs, penalty, _, _, _ = self._abort("unstable", self.scene.instability_reason())
-            t += 1
-            observations, error, force, reward, terms, gains, torque = trace[:7]
-            observations[t + 1], error[t], force[t], reward[t] = obs, self.error_m, 0.0, penalty
-            terms[t], gains[t], torque[t] = 0.0, self._gain_values, self._out.torque_nm
-            return t + 1 - start, True, jumps
-        return t + 1 - start, False, jumps
+            observations, error, force, reward, terms, gains, torque = self._trace[:7]
+            observations[made + 1], error[made], force[made] = obs, self.error_m, 0.0
+            reward[made], terms[made], gains[made] = penalty, 0.0, self._gain_values
+            torque[made] = self._out.torque_nm
+            made += 1
+        trace = tuple(a[start:made].copy() for a in self._trace[1:7])
+        return (self._trace[0][start:made + 1].copy(), *trace), status == UNSTABLE, jumps
+
+    def _compiled_step(self, action: np.ndarray):
+        """:meth:`_physics_step` for an action in one compiled call (envs/loop.py), the same
+        operations in the same order."""
+        if not self._bound_now():
+            self._bind()
+        t, clock = self._steps, self._clock
+        clock[0], clock[1], clock[2], clock[4] = t, t + 1, self._jump_step, self._delay_head
+        status, reward, error, force = step_bound(self._table, self._shapes, clock, action)
+        if status == INVALID:
+            return self._abort("invalid_action", "non-finite action")
+        self._delay_head = int(clock[4])
+        self.last_gains, self.last_torque_nm = self._gains, self._out.torque_nm
+        if status == UNSTABLE:
+            return self._abort("unstable", self.scene.instability_reason())
+        self._steps = t + 1
+        if status == JUMPED:  # the step's end seen by the old task, then the new target
+            before_jump = self._observe()
+            self._jump_target()
+            self._bind()
+            reward, error = finish_bound(self._table, self._shapes, clock)
+        obs = self._trace[0][t + 1].copy()
+        self.error_m, self._last_obs = error, obs
+        reward_error, torque_total, torque_task, reward_force = self._trace[4][t].tolist()
+        info = {
+            "error_m": error,
+            "force_rep_n": force,
+            "obstacle_force_n": self._trace[7].tolist(),
+            "reward_error": reward_error,
+            "reward_torque": torque_total if self._charge_total_torque else torque_task,
+            "reward_torque_total": torque_total,
+            "reward_torque_task": torque_task,
+            "reward_force": reward_force,
+            "unstable": False,
+            "invalid_action": False,
+        }
+        if status == JUMPED:
+            info["target_jumped"] = True
+            info["observation_before_jump"] = before_jump
+        return obs, reward, False, self._steps >= self.config.episode_steps, info
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -676,6 +753,8 @@ class ReachEnv(gym.Env):
             costs[: cost_scale.size] = cost_scale
         self._observed_costs = 0.5 * np.log10(costs)
         self._sqrt_cost = np.sqrt(cost_scale)
+        self._trace = (*self._trace[:7], np.zeros(cost_scale.size))  # |F_k| of a step
+        self._bound_for = None  # the episode's arrays are new: the loop binds again
 
     @property
     def system_state_size(self) -> int:

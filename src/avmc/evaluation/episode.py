@@ -61,7 +61,7 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
     if law is not None and not frame_every and env.runs_compiled:
         coefficients, codes = law(env.layout)
         if np.all(np.isfinite(coefficients)):
-            return _compiled_episode(env, obs, coefficients, codes)
+            return _compiled_episode(env, coefficients, codes)
     if (reset := getattr(policy, "reset", None)) is not None:
         reset()  # a recurrent policy's memory starts afresh with the episode
     steps = env.max_episode_steps
@@ -103,18 +103,11 @@ def run_episode(env: ReachEnv, policy: Policy, scenario: Scenario,
                         frames=frames, segment_starts=np.array(jumps, dtype=int))
 
 
-def _compiled_episode(env: ReachEnv, obs: np.ndarray, coefficients: np.ndarray,
-                      codes: np.ndarray) -> EpisodeTrace:
+def _compiled_episode(env: ReachEnv, coefficients: np.ndarray, codes: np.ndarray
+                      ) -> EpisodeTrace:
     """:func:`run_episode` for a gain law, through :meth:`ReachEnv.play_law`."""
-    steps, nv = env.max_episode_steps, env.scene.model.nv
-    observations = np.zeros((steps + 1, obs.shape[0]), dtype=obs.dtype)
-    observations[0] = obs
-    trace = (observations, np.full(steps, np.nan), np.zeros(steps), np.zeros(steps),
-             np.zeros((steps, len(REWARD_TERMS))), np.full((steps, env.gain_box.action_dim),
-                                                           np.nan),
-             np.zeros((steps, nv)), np.zeros(env.scene.obstacles.radius_m.size))
-    n, unstable, jumps = env.play_law(coefficients, codes, trace)
-    observations, error, force, reward, terms, gains, torque = trace[:7]
-    return EpisodeTrace(env.step_s * np.arange(1, n + 1), error[:n], force[:n], reward[:n],
-                        terms[:n], gains[:n], torque[:n], unstable, observations[: n + 1],
-                        segment_starts=np.array(jumps, dtype=int))
+    arrays, unstable, jumps = env.play_law(coefficients, codes)
+    observations, error, force, reward, terms, gains, torque = arrays
+    n = len(reward)
+    return EpisodeTrace(env.step_s * np.arange(1, n + 1), error, force, reward, terms, gains,
+                        torque, unstable, observations, segment_starts=np.array(jumps, dtype=int))
