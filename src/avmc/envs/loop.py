@@ -347,16 +347,18 @@ def _unpack(table, shapes):  # pragma: no cover - numba
 
 
 @njit(cache=True)
-def step_bound(table, shapes, clock, action):  # pragma: no cover - numba
-    """One env step of a bound env with ``action`` (its gains through the box first): RAN,
+def step_bound(table, shapes, clock, action, steps, jump_step, delay_head
+               ):  # pragma: no cover - numba
+    """One env step of a bound env with ``action`` (its gains through the box first), from
+    ``steps`` done (``clock`` takes them, the jump's step and the delay line's head): RAN,
     INVALID (a non-finite action: nothing stepped), UNSTABLE or JUMPED (:func:`_one_step`);
-    then the step's reward, error and F_rep (its trace row)."""
+    then the step's reward, error and F_rep (its trace row) and the delay line's head."""
     box, vmc, delay, motion, scene, sensor, extras, settings, trace = _unpack(table, shapes)
-    t = clock[0]
+    clock[0], clock[1], clock[2], clock[4] = steps, steps + 1, jump_step, delay_head
     if not map_from_unit_box(action, box[0], box[1], box[2], box[3]):
-        return INVALID, 0.0, 0.0, 0.0
+        return INVALID, 0.0, 0.0, 0.0, delay_head
     status = _one_step(box, vmc, delay, clock, motion, scene, sensor, extras, settings, trace)
-    return status, trace[3][t], trace[1][t], trace[2][t]
+    return status, trace[3][steps], trace[1][steps], trace[2][steps], clock[4]
 
 
 @njit(cache=True)

@@ -230,6 +230,7 @@ class ReachEnv(gym.Env):
         # one frame per step, played back in real time (Gymnasium's RecordVideo reads it)
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.step_s, 6)}
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
+        self._action_shape = self.action_space.shape
         limit = self.scene.torque_limit_nm
         self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)
         self._ee = k - 1  # the end-effector is the last node
@@ -330,9 +331,8 @@ class ReachEnv(gym.Env):
             if action.dtype.kind not in "fiu":  # complex, str, bool, object
                 raise ValueError(f"action must hold real numbers, got dtype {action.dtype}")
             action = action.astype(np.float64)  # float16, integers
-        if action.shape != self.action_space.shape:
-            raise ValueError(f"action must have shape {self.action_space.shape}, "
-                             f"got {action.shape}")
+        if action.shape != self._action_shape:
+            raise ValueError(f"action must have shape {self._action_shape}, got {action.shape}")
         if self._compiled and self._steps < self.config.episode_steps and self.scene.native:
             return self._compiled_step(action)
         if not self.gain_box.fill(action, self._gain_values):
@@ -650,11 +650,10 @@ class ReachEnv(gym.Env):
         if not self._bound_now():
             self._bind()
         t, clock = self._steps, self._clock
-        clock[0], clock[1], clock[2], clock[4] = t, t + 1, self._jump_step, self._delay_head
-        status, reward, error, force = step_bound(self._table, self._shapes, clock, action)
+        status, reward, error, force, self._delay_head = step_bound(
+            self._table, self._shapes, clock, action, t, self._jump_step, self._delay_head)
         if status == INVALID:
             return self._abort("invalid_action", "non-finite action")
-        self._delay_head = int(clock[4])
         self.last_gains, self.last_torque_nm = self._gains, self._out.torque_nm
         if status == UNSTABLE:
             return self._abort("unstable", self.scene.instability_reason())
