@@ -8,9 +8,14 @@ the scene has, so the ratio is a conservative one. Then ``fixed-gain episode``: 
 of constant gains (the hand-tuned ones) through ``run_episode``, compiled (envs/loop.py) and
 stepped (the same policy without ``gain_law``: env.step from Python), in steps/s and against raw
 ``mj_step`` measured between them (medians of 5 rounds of 8 training scenarios each), the
-default reading. Then ``native step`` against ``python step``: ``Scene.step`` through its one
-numba kernel (``robot/native.py``) and through four calls from Python, on two envs taking turns
-in 40 rounds (medians), the default reading. Usage:
+default reading. Then ``own physics``: env.step against ``mj_step`` on the very states its
+steps went through (each restored, with its command and the obstacles' force, and stepped;
+restoring alone timed apart and taken off), the default reading: what the env adds to the
+physics it runs, where the at-rest ratio above also counts that a moving arm's physics costs
+more than a resting one's. Then ``native step`` against ``python step``: env.step in one
+compiled call (``envs/loop.py``, calling MuJoCo through ``robot/native.py``) and the env's
+Python composition of it (``scene.native = False``), on two envs taking turns in 40 rounds
+(medians), the default reading. Usage:
 
     python benchmarks/env_speed.py [--steps 60000] [--nodes 4-6-E] [--reading NAME]
 """
@@ -95,6 +100,38 @@ def fixed_gain_episodes(configuration: str, rounds: int = 5) -> dict[str, float]
     return {name: float(np.median(r)) for name, r in rates.items()}
 
 
+def own_physics(configuration: str, steps: int = 6000) -> tuple[float, float]:
+    """(env.step rate, mj_step rate on the same states) [steps/s]: random actions, resets
+    included; the physics replayed from each step's integration state (mjSTATE_INTEGRATION:
+    time, qpos, qvel, act, warm start, ctrl, qfrc_applied, xfrc_applied, mocap)."""
+    env = gym.make(avmc.ENV_ID, configuration=configuration)
+    reach = env.unwrapped
+    model, data = reach.scene.model, reach.scene.data
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    actions = np.random.default_rng(1).uniform(
+        -1, 1, (steps, env.action_space.shape[0])).astype(np.float32)
+    env_steps_per_s(env, actions[:600])  # warm-up
+    rate = env_steps_per_s(env, actions)
+    states = np.empty((steps, mujoco.mj_stateSize(model, spec)))
+    env.reset(seed=0)
+    for i, action in enumerate(actions):
+        _, _, terminated, truncated, _ = env.step(action)
+        mujoco.mj_getState(model, data, states[i], spec)  # the next step's start, command in
+        if terminated or truncated:
+            env.reset()
+    scratch = mujoco.MjData(model)
+    start = time.perf_counter()
+    for state in states:
+        mujoco.mj_setState(model, scratch, state, spec)
+    restoring = time.perf_counter() - start
+    start = time.perf_counter()
+    for state in states:
+        mujoco.mj_setState(model, scratch, state, spec)
+        mujoco.mj_step(model, scratch)
+    physics = time.perf_counter() - start - restoring
+    return rate, steps / physics
+
+
 def native_against_python(configuration: str, rounds: int = 40, steps: int = 600
                           ) -> tuple[float, float]:
     """(native, python) env.step rates [steps/s]: medians of interleaved rounds."""
@@ -128,6 +165,9 @@ def main() -> None:
             print(f"fixed-gain episode, {route}: {episodes[route]:.0f} steps/s "
                   f"(raw mj_step {episodes['raw']:.0f}: ratio "
                   f"{episodes[route] / episodes['raw']:.3f})")
+        rate, physics = own_physics(args.nodes)
+        print(f"own physics: env.step {rate:.0f} steps/s, mj_step on its states {physics:.0f} "
+              f"steps/s: ratio {rate / physics:.3f}")
         native_rate, python_rate = native_against_python(args.nodes)
         print(f"native step: {native_rate:.0f} steps/s")
         print(f"python step: {python_rate:.0f} steps/s")
