@@ -21,6 +21,9 @@ export MUJOCO_GL ?= egl
 # process that finds no .pyc compiles what it imports from source every time, 0.56 s of
 # the 1 s that numba's first kernel took to load, 1.5 s of a text's 2.6-3.2 s cold start. As
 # pip's own compile step, a file that does not compile is left to fail where it is imported.
+# Last, the env's numba kernels are compiled once into their cache (envs/reach.py's
+# compile_kernels, ~25 s): else every process that steps an env first (each test worker, each
+# study worker) compiles them itself.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet uv
@@ -29,6 +32,8 @@ $(STAMP): pyproject.toml
 	  || $(BIN)/pip install --quiet -e ".[all,dev]"
 	$(BIN)/python -m compileall -q -j 0 -x '/tests?/' $$($(BIN)/python -c "import sysconfig; print(sysconfig.get_path('purelib'))") src > /dev/null \
 	  || true
+	$(BIN)/python -c "from avmc.envs.reach import compile_kernels; compile_kernels()" \
+	  || echo "the env's kernels were not compiled ahead: each process compiles them"
 	touch $(STAMP)
 
 install: $(STAMP)

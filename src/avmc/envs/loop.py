@@ -26,8 +26,8 @@ from avmc.envs.observation import observe
 from avmc.robot.scene import move_entering, native_step
 
 __all__ = ["DISTANCE_SCALE_M", "FORCE_SCALE_N", "INVALID", "JUMPED", "LAW_FEATURES", "LAYOUT",
-           "RAN", "SPEED_SCALE_M_S", "UNSTABLE", "bind", "feature_offsets", "finish_bound",
-           "finish_step", "law_action", "play_bound", "run_law_steps", "step_bound",
+           "RAN", "SPEED_SCALE_M_S", "UNSTABLE", "bind", "feature_offsets",
+           "finish_step", "law_action", "run_law_steps", "step_bound",
            "write_extras"]
 
 # A gain law's features, by code (their order here): what each reads of the observation.
@@ -128,94 +128,6 @@ def _reward(error, norms, force, per_obstacle, sqrt_cost, settings, terms_out
     return reward_error + reward_torque + reward_force
 
 
-@njit(cache=True)
-def _advance(box, vmc, delay_line, clock, motion, scene, step_s):  # pragma: no cover
-    """Eqs. 2-4 from the gains in ``box``'s values, the delay line, the entering obstacles and
-    one physics step (Scene.step); returns (F_rep, stable)."""
-    override, coordination = box[7], box[6]
-    for i in range(override.shape[0]):
-        coordination[i] = override[i]
-    position, velocity, jacobian, references, gravity, limit = vmc[:6]
-    force_out, weights_out, task_out, torque_out, norms_out = vmc[6:]
-    vmc_torque(position, velocity, jacobian, box[4], box[5], coordination, references,
-               gravity, limit, force_out, weights_out, task_out, torque_out, norms_out)
-    steps = clock[0]
-    if motion[0].shape[0] > 0:
-        move_entering(steps * step_s, *motion)
-    motor = task_out
-    if delay_line.shape[0] > 0:  # the torque of delay steps ago goes out, this one joins
-        head = clock[4]
-        motor = delay_line[head].copy()
-        delay_line[head, :] = task_out
-        clock[4] = (head + 1) % delay_line.shape[0]
-    return native_step(motor, *scene)
-
-
-@njit(cache=True)
-def finish_step(t, vmc, sensor, extras, reward_settings, clock, trace):  # pragma: no cover
-    """The end of step ``t``, which the physics has made (its F_rep in the trace): the nodes'
-    kinematics, eq. 5 and its extras, |F_k| per obstacle and eq. 9, recorded at ``t``."""
-    observations, error_out, force_out, reward_out, terms_out, gains_out, torque_out, \
-        per_obstacle = trace
-    site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, target = sensor
-    position, velocity, jacobian, references = vmc[:4]
-    obs = observations[t + 1]
-    error = observe(site_xpos, site_ids, site_chain, xaxis, xanchor, qvel, references, target,
-                    position, velocity, jacobian, obs)
-    at, center, radius, geom_force, hand_rows, costs, obstacle_force, sqrt_cost = extras
-    write_extras(obs, at, center, radius, geom_force, hand_rows, vmc[9], clock[0] / clock[3],
-                 costs)
-    force = force_out[t]
-    for k in range(obstacle_force.shape[0]):
-        f = obstacle_force[k]
-        per_obstacle[k] = (np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]) if force
-                           else 0.0)
-    reward_out[t] = _reward(error, vmc[10], force, per_obstacle, sqrt_cost, reward_settings,
-                            terms_out[t])
-    error_out[t] = error
-    torque_out[t, :] = vmc[9]
-
-
-@njit(cache=True)
-def _one_step(box, vmc, delay_line, clock, motion, scene, sensor, extras, settings, trace
-              ):  # pragma: no cover - numba
-    """Step ``clock[0]`` with the gains in ``box``'s values, recorded at its index: RAN,
-    UNSTABLE (made, not counted or recorded) or JUMPED (made and counted, its end left to
-    :func:`finish_step` once the target has moved)."""
-    t = clock[0]
-    force, stable = _advance(box, vmc, delay_line, clock, motion, scene, settings[5])
-    if not stable:
-        return UNSTABLE
-    clock[0] = t + 1
-    trace[2][t] = force
-    trace[5][t, :] = box[3]
-    if clock[0] == clock[2]:
-        return JUMPED
-    finish_step(t, vmc, sensor, extras, settings, clock, trace)
-    return RAN
-
-
-@njit(cache=True)
-def run_law_steps(law, box, vmc, delay_line, clock, motion, scene, sensor, extras, settings,
-                  trace):  # pragma: no cover - numba
-    """Physics steps from ``clock[0]`` (steps done) until ``clock[1]`` (``clock``: steps
-    done, the last to make, the one after which the target jumps, the episode's, the delay
-    line's head), the gains from the law, each recorded at its index in ``trace``
-    (observations (T + 1, d), error, F_rep, reward, terms (T, 4), gains (T, n), torque
-    (T, nv), |F_k| of the last step): RAN, or the UNSTABLE or JUMPED step it stopped at."""
-    coefficients, codes, feature_at, action = law
-    observations = trace[0]
-    low, half_span, log_scale, values = box[:4]
-    while clock[0] < clock[1]:
-        law_action(coefficients, codes, feature_at, observations[clock[0]], action)
-        map_from_unit_box(action, low, half_span, log_scale, values)
-        status = _one_step(box, vmc, delay_line, clock, motion, scene, sensor, extras,
-                           settings, trace)
-        if status != RAN:
-            return status
-    return RAN
-
-
 def feature_offsets(layout) -> np.ndarray:
     """Where law_action reads each feature of LAW_FEATURES in an observation of ``layout`` (an
     ObservationLayout; 0 for one it does not observe)."""
@@ -290,90 +202,175 @@ _f64, _i64, _bool, _i32, _f32 = (_pointer(t) for t in (types.float64, types.int6
                                                         types.float32))
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _f1(table, shapes, i):  # pragma: no cover - numba
     return carray(_f64(table[i]), (shapes[i, 1],))
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _f2(table, shapes, i):  # pragma: no cover - numba
     return carray(_f64(table[i]), (shapes[i, 0], shapes[i, 1]))
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _i1(table, shapes, i):  # pragma: no cover - numba
     return carray(_i64(table[i]), (shapes[i, 1],))
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _b2(table, shapes, i):  # pragma: no cover - numba
     return carray(_bool(table[i]), (shapes[i, 0], shapes[i, 1]))
 
 
+# Indices of the bound table (LAYOUT's order), by what the entry holds.
+LOW, HALF_SPAN, LOG_SCALE, VALUES, KP, KD, COORDINATION, HELD = range(8)
+POSITIONS, VELOCITIES, JACOBIAN, REFERENCES, GRAVITY, LIMIT, NODE_FORCE, WEIGHTS, TASK, TORQUE, \
+    NORMS = range(8, 19)
+DELAY_LINE = 19
+ENTRIES = 20  # Scene.entry_arguments, 8 entries
+NATIVE = 28  # Scene.native_arguments, 22 entries
+SITE_XPOS, SITE_IDS, SITE_CHAIN, XAXIS, XANCHOR, QVEL, TARGET = range(50, 57)
+EXTRAS_AT, CENTER, RADIUS, GEOM_FORCE, HAND_ROWS, COSTS, OBSTACLE_FORCE, SQRT_COST = \
+    range(57, 65)
+SETTINGS_AT = 65
+OBSERVATIONS, ERRORS, FORCES, REWARDS, TERMS, GAINS, TORQUES, PER_OBSTACLE = range(66, 74)
+
+
+@njit(cache=True, inline='always')
+def _copy(source, out):  # pragma: no cover - numba
+    """out[:] = source, without the shape check's error message (which compiles numba's
+    string formatting: seconds of a cold start)."""
+    for i in range(out.shape[0]):
+        out[i] = source[i]
+
+
+@njit(cache=True, inline='always')
+def _advance(table, shapes, clock, settings):  # pragma: no cover - numba
+    """Eqs. 2-4 from the gains in the values entry, the delay line, the entering obstacles and
+    one physics step (Scene.step); returns (F_rep, stable)."""
+    coordination, held = _f1(table, shapes, COORDINATION), _f1(table, shapes, HELD)
+    for i in range(held.shape[0]):
+        coordination[i] = held[i]
+    task = _f1(table, shapes, TASK)
+    vmc_torque(_f2(table, shapes, POSITIONS), _f2(table, shapes, VELOCITIES),
+               _f2(table, shapes, JACOBIAN), _f1(table, shapes, KP), _f1(table, shapes, KD),
+               coordination, _f2(table, shapes, REFERENCES), _f1(table, shapes, GRAVITY),
+               _f1(table, shapes, LIMIT), _f2(table, shapes, NODE_FORCE),
+               _f1(table, shapes, WEIGHTS), task, _f1(table, shapes, TORQUE),
+               _f1(table, shapes, NORMS))
+    starts = _f2(table, shapes, ENTRIES)
+    if starts.shape[0] > 0:
+        move_entering(clock[0] * settings[5], starts, _f2(table, shapes, ENTRIES + 1),
+                      _f1(table, shapes, ENTRIES + 2), _f1(table, shapes, ENTRIES + 3),
+                      _f2(table, shapes, ENTRIES + 4), _f2(table, shapes, ENTRIES + 5),
+                      _f2(table, shapes, ENTRIES + 6), _i1(table, shapes, ENTRIES + 7))
+    delay_line, motor = _f2(table, shapes, DELAY_LINE), task
+    if delay_line.shape[0] > 0:  # the torque of delay steps ago goes out, this one joins
+        head = clock[4]
+        motor = delay_line[head].copy()
+        _copy(task, delay_line[head])
+        clock[4] = (head + 1) % delay_line.shape[0]
+    n = NATIVE
+    warnings = carray(_i32(table[n + 21]), (2 * shapes[n + 21, 1] - 1,))[::2]
+    return native_step(
+        motor, table[n], table[n + 1], _f1(table, shapes, n + 2), _f1(table, shapes, n + 3),
+        _f2(table, shapes, n + 4), _f2(table, shapes, n + 5), _i1(table, shapes, n + 6),
+        _f1(table, shapes, n + 7), _f1(table, shapes, n + 8), _b2(table, shapes, n + 9),
+        _f2(table, shapes, n + 10), _f1(table, shapes, n + 11), _f1(table, shapes, n + 12),
+        _f1(table, shapes, n + 13), _f2(table, shapes, n + 14), _f2(table, shapes, n + 15),
+        _f1(table, shapes, n + 16), _f2(table, shapes, n + 17), _f2(table, shapes, n + 18),
+        _f1(table, shapes, n + 19), _f2(table, shapes, n + 20), warnings)
+
+
 @njit(cache=True)
-def _unpack(table, shapes):  # pragma: no cover - numba
-    """The groups :func:`bind` bound, viewed in place (indices: LAYOUT)."""
-    box = (_f1(table, shapes, 0), _f1(table, shapes, 1),
-           carray(_bool(table[2]), (shapes[2, 1],)), _f1(table, shapes, 3),
-           _f1(table, shapes, 4), _f1(table, shapes, 5), _f1(table, shapes, 6),
-           _f1(table, shapes, 7))
-    vmc = (_f2(table, shapes, 8), _f2(table, shapes, 9), _f2(table, shapes, 10),
-           _f2(table, shapes, 11), _f1(table, shapes, 12), _f1(table, shapes, 13),
-           _f2(table, shapes, 14), _f1(table, shapes, 15), _f1(table, shapes, 16),
-           _f1(table, shapes, 17), _f1(table, shapes, 18))
-    delay = _f2(table, shapes, 19)
-    motion = (_f2(table, shapes, 20), _f2(table, shapes, 21), _f1(table, shapes, 22),
-              _f1(table, shapes, 23), _f2(table, shapes, 24), _f2(table, shapes, 25),
-              _f2(table, shapes, 26), _i1(table, shapes, 27))
-    warnings = carray(_i32(table[49]), (2 * shapes[49, 1] - 1,))[::2]
-    scene = (table[28], table[29], _f1(table, shapes, 30), _f1(table, shapes, 31),
-             _f2(table, shapes, 32), _f2(table, shapes, 33), _i1(table, shapes, 34),
-             _f1(table, shapes, 35), _f1(table, shapes, 36), _b2(table, shapes, 37),
-             _f2(table, shapes, 38), _f1(table, shapes, 39), _f1(table, shapes, 40),
-             _f1(table, shapes, 41), _f2(table, shapes, 42), _f2(table, shapes, 43),
-             _f1(table, shapes, 44), _f2(table, shapes, 45), _f2(table, shapes, 46),
-             _f1(table, shapes, 47), _f2(table, shapes, 48), warnings)
-    sensor = (_f2(table, shapes, 50), _i1(table, shapes, 51), _b2(table, shapes, 52),
-              _f2(table, shapes, 53), _f2(table, shapes, 54), _f1(table, shapes, 55),
-              _f1(table, shapes, 56))
-    extras = (_i1(table, shapes, 57), _f2(table, shapes, 58), _f1(table, shapes, 59),
-              _f2(table, shapes, 60), _i1(table, shapes, 61), _f1(table, shapes, 62),
-              _f2(table, shapes, 63), _f1(table, shapes, 64))
-    settings = _f1(table, shapes, 65)
-    trace = (carray(_f32(table[66]), (shapes[66, 0], shapes[66, 1])), _f1(table, shapes, 67),
-             _f1(table, shapes, 68), _f1(table, shapes, 69), _f2(table, shapes, 70),
-             _f2(table, shapes, 71), _f2(table, shapes, 72), _f1(table, shapes, 73))
-    return box, vmc, delay, motion, scene, sensor, extras, settings, trace
+def finish_step(table, shapes, clock):  # pragma: no cover - numba
+    """The end of the step just made (its F_rep in the trace): the nodes' kinematics, eq. 5
+    and its extras, |F_k| per obstacle and eq. 9, recorded at its index; returns (reward,
+    error)."""
+    t, settings = clock[0] - 1, _f1(table, shapes, SETTINGS_AT)
+    obs = carray(_f32(table[OBSERVATIONS]), (shapes[OBSERVATIONS, 0],
+                                              shapes[OBSERVATIONS, 1]))[t + 1]
+    error = observe(_f2(table, shapes, SITE_XPOS), _i1(table, shapes, SITE_IDS),
+                    _b2(table, shapes, SITE_CHAIN), _f2(table, shapes, XAXIS),
+                    _f2(table, shapes, XANCHOR), _f1(table, shapes, QVEL),
+                    _f2(table, shapes, REFERENCES), _f1(table, shapes, TARGET),
+                    _f2(table, shapes, POSITIONS), _f2(table, shapes, VELOCITIES),
+                    _f2(table, shapes, JACOBIAN), obs)
+    torque = _f1(table, shapes, TORQUE)
+    write_extras(obs, _i1(table, shapes, EXTRAS_AT), _f2(table, shapes, CENTER),
+                 _f1(table, shapes, RADIUS), _f2(table, shapes, GEOM_FORCE),
+                 _i1(table, shapes, HAND_ROWS), torque, clock[0] / clock[3],
+                 _f1(table, shapes, COSTS))
+    force = _f1(table, shapes, FORCES)[t]
+    obstacle_force, per_obstacle = _f2(table, shapes, OBSTACLE_FORCE), \
+        _f1(table, shapes, PER_OBSTACLE)
+    for k in range(obstacle_force.shape[0]):
+        f = obstacle_force[k]
+        per_obstacle[k] = (np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]) if force
+                           else 0.0)
+    reward = _reward(error, _f1(table, shapes, NORMS), force, per_obstacle,
+                     _f1(table, shapes, SQRT_COST), settings, _f2(table, shapes, TERMS)[t])
+    _f1(table, shapes, REWARDS)[t] = reward
+    _f1(table, shapes, ERRORS)[t] = error
+    _copy(torque, _f2(table, shapes, TORQUES)[t])
+    return reward, error
+
+
+@njit(cache=True, inline='always')
+def _one_step(table, shapes, clock):  # pragma: no cover - numba
+    """Step ``clock[0]`` with the gains in the values entry, recorded at its index: RAN,
+    UNSTABLE (made, not counted or recorded) or JUMPED (made and counted, its end left to
+    :func:`finish_step` once the target has moved)."""
+    t, settings = clock[0], _f1(table, shapes, SETTINGS_AT)
+    force, stable = _advance(table, shapes, clock, settings)
+    if not stable:
+        return UNSTABLE
+    clock[0] = t + 1
+    _f1(table, shapes, FORCES)[t] = force
+    _copy(_f1(table, shapes, VALUES), _f2(table, shapes, GAINS)[t])
+    if clock[0] == clock[2]:
+        return JUMPED
+    finish_step(table, shapes, clock)
+    return RAN
+
+
+@njit(cache=True)
+def run_law_steps(table, shapes, coefficients, codes, feature_at, clock
+                  ):  # pragma: no cover - numba
+    """Physics steps of a bound env from ``clock[0]`` (steps done) until ``clock[1]``
+    (``clock``: steps done, the last to make, the one after which the target jumps, the
+    episode's, the delay line's head), the gains from the law of ``coefficients`` and
+    ``codes`` (:func:`law_action`), each recorded at its index in the trace (observations
+    (T + 1, d), error, F_rep, reward, eq. 9's terms (T, 4), gains (T, n), torque (T, nv), |F_k|
+    of the last step): RAN, or the UNSTABLE or JUMPED step it stopped at."""
+    observations = carray(_f32(table[OBSERVATIONS]), (shapes[OBSERVATIONS, 0],
+                                                       shapes[OBSERVATIONS, 1]))
+    low, half_span, values = _f1(table, shapes, LOW), _f1(table, shapes, HALF_SPAN), \
+        _f1(table, shapes, VALUES)
+    log_scale = carray(_bool(table[LOG_SCALE]), (shapes[LOG_SCALE, 1],))
+    action = np.empty(coefficients.shape[0], dtype=np.float32)
+    while clock[0] < clock[1]:
+        law_action(coefficients, codes, feature_at, observations[clock[0]], action)
+        map_from_unit_box(action, low, half_span, log_scale, values)
+        status = _one_step(table, shapes, clock)
+        if status != RAN:
+            return status
+    return RAN
 
 
 @njit(cache=True)
 def step_bound(table, shapes, clock, action, steps, jump_step, delay_head
                ):  # pragma: no cover - numba
-    """One env step of a bound env with ``action`` (its gains through the box first), from
-    ``steps`` done (``clock`` takes them, the jump's step and the delay line's head): RAN,
-    INVALID (a non-finite action: nothing stepped), UNSTABLE or JUMPED (:func:`_one_step`);
-    then the step's reward, error and F_rep (its trace row) and the delay line's head."""
-    box, vmc, delay, motion, scene, sensor, extras, settings, trace = _unpack(table, shapes)
+    """One env step of a bound env with ``action`` (float64; its gains through the box
+    first), from ``steps`` done (``clock`` takes them, the jump's step and the delay line's
+    head): RAN, INVALID (a non-finite action: nothing stepped), UNSTABLE or JUMPED
+    (:func:`_one_step`); then the step's reward, error and F_rep (its trace row) and the delay
+    line's head."""
     clock[0], clock[1], clock[2], clock[4] = steps, steps + 1, jump_step, delay_head
-    if not map_from_unit_box(action, box[0], box[1], box[2], box[3]):
+    log_scale = carray(_bool(table[LOG_SCALE]), (shapes[LOG_SCALE, 1],))
+    if not map_from_unit_box(action, _f1(table, shapes, LOW), _f1(table, shapes, HALF_SPAN),
+                             log_scale, _f1(table, shapes, VALUES)):
         return INVALID, 0.0, 0.0, 0.0, delay_head
-    status = _one_step(box, vmc, delay, clock, motion, scene, sensor, extras, settings, trace)
-    return status, trace[3][steps], trace[1][steps], trace[2][steps], clock[4]
-
-
-@njit(cache=True)
-def finish_bound(table, shapes, clock):  # pragma: no cover - numba
-    """:func:`finish_step` of the step just made (a jump's, once the target has moved);
-    returns its reward and error."""
-    box, vmc, delay, motion, scene, sensor, extras, settings, trace = _unpack(table, shapes)
-    t = clock[0] - 1
-    finish_step(t, vmc, sensor, extras, settings, clock, trace)
-    return trace[3][t], trace[1][t]
-
-
-@njit(cache=True)
-def play_bound(table, shapes, law, clock):  # pragma: no cover - numba
-    """:func:`run_law_steps` on a bound env."""
-    box, vmc, delay, motion, scene, sensor, extras, settings, trace = _unpack(table, shapes)
-    return run_law_steps(law, box, vmc, delay, clock, motion, scene, sensor, extras, settings,
-                         trace)
+    status = _one_step(table, shapes, clock)
+    return (status, _f1(table, shapes, REWARDS)[steps], _f1(table, shapes, ERRORS)[steps],
+            _f1(table, shapes, FORCES)[steps], clock[4])

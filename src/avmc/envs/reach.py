@@ -81,8 +81,8 @@ from avmc.envs.loop import (
     UNSTABLE,
     bind,
     feature_offsets,
-    finish_bound,
-    play_bound,
+    finish_step,
+    run_law_steps,
     step_bound,
     write_extras,
 )
@@ -94,8 +94,8 @@ from avmc.robot.kinematics import DataViews
 from avmc.robot.scenario import Scenario, ScenarioDistribution, sample_scenario
 from avmc.robot.scene import Scene, default_camera
 
-__all__ = ["CROSS_TIME_S", "Disturbances", "EnvConfig", "MAX_ERROR_M", "observe", "ReachEnv",
-           "scenario_distribution", "write_observation"]
+__all__ = ["compile_kernels", "CROSS_TIME_S", "Disturbances", "EnvConfig", "MAX_ERROR_M",
+           "observe", "ReachEnv", "scenario_distribution", "write_observation"]
 
 # Largest end-effector error that counts toward the instability penalty [m] (the arm's reach).
 MAX_ERROR_M = 1.9
@@ -231,6 +231,7 @@ class ReachEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.step_s, 6)}
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.gain_box.action_dim,), np.float32)
         self._action_shape = self.action_space.shape
+        self._action64 = np.zeros(self._action_shape)
         limit = self.scene.torque_limit_nm
         self._max_step_penalty = MAX_ERROR_M**2 + self.config.lambda_torque * float(limit @ limit)
         self._ee = k - 1  # the end-effector is the last node
@@ -567,8 +568,8 @@ class ReachEnv(gym.Env):
         return self._compiled and self.scene.native
 
     def _loop_groups(self) -> tuple:
-        """The arrays the compiled loop reads and writes, grouped as run_law_steps takes them
-        (envs/loop.py's LAYOUT), for the episode as it stands."""
+        """The arrays the compiled loop reads and writes, grouped as envs/loop.py's LAYOUT
+        lists them, for the episode as it stands."""
         scene, views, out, nodes, gains = self.scene, self.scene.views, self._out, self.nodes, \
             self._gains
         box = (*self.gain_box.unit_map, self._gain_values, gains.stiffness_n_per_m,
@@ -612,7 +613,7 @@ class ReachEnv(gym.Env):
             raise RuntimeError("this env's steps need Python (see runs_compiled)")
         n = self.config.episode_steps
         law = (np.ascontiguousarray(coefficients, dtype=float), np.asarray(codes, np.int64),
-               feature_offsets(self.layout), np.empty(self.gain_box.action_dim, np.float32))
+               feature_offsets(self.layout))
         clock = np.array([self._steps, n, self._jump_step, n, self._delay_head], np.int64)
         start, jumps = self._steps, []
         self._trace[0][start] = self._last_obs
@@ -620,7 +621,7 @@ class ReachEnv(gym.Env):
         while True:
             if not self._bound_now():
                 self._bind()
-            status = play_bound(self._table, self._shapes, law, clock)
+            status = run_law_steps(self._table, self._shapes, *law, clock)
             self._steps, self._delay_head = int(clock[0]), int(clock[4])
             self.last_torque_nm = self._out.torque_nm
             if status != JUMPED:
@@ -628,7 +629,7 @@ class ReachEnv(gym.Env):
             jumps.append(self._steps - 1)
             self._jump_target()  # then the step's end to the new target, as _physics_step
             self._bind()
-            finish_bound(self._table, self._shapes, clock)
+            finish_step(self._table, self._shapes, clock)
         t = self._steps - 1
         if t >= start:
             self.error_m = float(self._trace[1][t])
@@ -650,8 +651,10 @@ class ReachEnv(gym.Env):
         if not self._bound_now():
             self._bind()
         t, clock = self._steps, self._clock
+        action64 = self._action64  # float32 actions too: the same gains, one compiled kernel
+        action64[:] = action
         status, reward, error, force, self._delay_head = step_bound(
-            self._table, self._shapes, clock, action, t, self._jump_step, self._delay_head)
+            self._table, self._shapes, clock, action64, t, self._jump_step, self._delay_head)
         if status == INVALID:
             return self._abort("invalid_action", "non-finite action")
         self.last_gains, self.last_torque_nm = self._gains, self._out.torque_nm
@@ -662,7 +665,7 @@ class ReachEnv(gym.Env):
             before_jump = self._observe()
             self._jump_target()
             self._bind()
-            reward, error = finish_bound(self._table, self._shapes, clock)
+            reward, error = finish_step(self._table, self._shapes, clock)
         obs = self._trace[0][t + 1].copy()
         self.error_m, self._last_obs = error, obs
         reward_error, torque_total, torque_task, reward_force = self._trace[4][t].tolist()
@@ -852,3 +855,17 @@ class ReachEnv(gym.Env):
             "reason": reason,
         }
         return obs, penalty, True, False, info
+
+
+def compile_kernels() -> None:
+    """Compile the env's numba kernels, and cache them beside the sources: a step of each
+    route (compiled, Python) and a compiled episode. ``make install`` runs it once, so that
+    no later process pays the cold compile (~20 s for the compiled loop here)."""
+    env = ReachEnv(family="dynamic")  # a delay line and entering obstacles: every branch
+    env.reset(seed=0)
+    if env.runs_compiled:  # (not without the native library)
+        env.play_law(np.zeros((env.action_space.shape[0], 1)), np.zeros(0, dtype=np.int64))
+    for native in {env.scene.native, False}:
+        env.scene.native = native
+        env.reset(seed=0)
+        env.step(np.zeros(env.action_space.shape[0], dtype=np.float32))
