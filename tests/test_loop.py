@@ -155,7 +155,12 @@ def test_without_the_native_step_the_episode_steps_in_python():
                  run_episode(ReachEnv(), policy, scenario))
 
 
-@pytest.mark.parametrize("settings", SETTINGS.values(), ids=SETTINGS.keys())
+# the dynamic family (a delay line, entering obstacles, a jump) in the fast tier, the rest slow
+STEP_SETTINGS = [pytest.param(v, id=k, marks=() if k == "dynamic" else pytest.mark.slow)
+                 for k, v in SETTINGS.items()]
+
+
+@pytest.mark.parametrize("settings", STEP_SETTINGS)
 def test_an_env_step_compiled_is_the_python_step_bit_for_bit(settings):
     """Random actions (float32 and float64), through the target's jump where the family has
     one; the info dicts equal, key for key, and the env's state after each step."""

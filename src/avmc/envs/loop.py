@@ -1,17 +1,19 @@
-"""The closed loop compiled: ReachEnv's physics steps under a gain law, many in one numba call.
+"""The closed loop compiled: ReachEnv's step in one numba call, and a gain law's episode in one.
 
-A gain law maps the observation to an action, each component
+Each step is the operations of ``ReachEnv._physics_step`` in the same order: the gains through
+the action box, eqs. 2-4, the actuation delay, the entering obstacles, the obstacles' reaction
+and MuJoCo's step (``Scene.step``'s native kernel), eq. 5 with its extras, eq. 9. The env binds
+its arrays once (:func:`bind`: their addresses in a table, which the kernels view in place)
+and calls :func:`step_bound` for an env step. A gain law maps the observation to an action,
+each component
 
     a_k = clip(c_k0 + sum_j c_kj s_j, -1, 1)
 
 with the features s_j of ``LAW_FEATURES`` (scaled to about [-0.5, 0.5]); constant gains are the
-law with no features. :func:`run_law_steps` plays such a law for a run of physics steps, each
-the operations of ``ReachEnv._physics_step`` in the same order (the gains of eq. 3's box, eqs.
-2-4, the actuation delay, the entering obstacles, the obstacles' reaction and the physics in one
-native call, eq. 5's observation and its extras, eq. 9), writing what an episode trace records;
-it stops at an unstable step or where the target jumps (the env does the jump in Python), and
-:func:`conclude_step` then finishes that step. ``ReachEnv`` and the Python episode loop
-(``evaluation/episode.py``) call the same kernels, so the two routes agree bit for bit.
+law with no features. :func:`run_law_steps` plays one for a run of steps, recording what an
+episode trace records, and stops at an unstable step or where the target jumps (the env moves
+it in Python, then :func:`finish_step` ends that step). Both are bit for bit the env's Python
+composition of the same step (``scene.native = False``; tests/test_loop.py).
 """
 
 from __future__ import annotations
@@ -163,8 +165,8 @@ LAYOUT = BOX + VMC + DELAY + MOTION + SCENE + SENSOR + EXTRAS + SETTINGS + TRACE
 
 def bind(groups: tuple) -> tuple[np.ndarray, np.ndarray]:
     """(addresses, shapes) of the arrays in ``groups`` (box, vmc, delay line, motion, scene,
-    sensor, extras, settings, trace: the tuples of run_law_steps' arguments), in LAYOUT's
-    order; ValueError for an array of another dtype or dimension, or not contiguous."""
+    sensor, extras, settings, trace: ReachEnv._loop_groups), in LAYOUT's order; ValueError for
+    an array of another dtype or dimension, or not contiguous."""
     values = [v for group in groups for v in (group if isinstance(group, tuple) else (group,))]
     if len(values) != len(LAYOUT):
         raise ValueError(f"{len(values)} arrays to bind, the layout has {len(LAYOUT)}")
