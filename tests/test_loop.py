@@ -229,3 +229,36 @@ def test_bind_refuses_an_array_it_would_misread():
     groups[1] = (groups[1][0].T, *groups[1][1:])  # not contiguous
     with pytest.raises(ValueError, match="not contiguous"):
         bind(tuple(groups))
+
+
+def test_play_law_refuses_an_episode_it_cannot_play():
+    env = ReachEnv()
+    law = (np.zeros((8, 1)), np.zeros(0, dtype=np.int64))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.play_law(*law)
+    env.reset(seed=0)
+    arrays, unstable, _ = env.play_law(*law)
+    assert len(arrays[3]) == 600 and not unstable
+    with pytest.raises(RuntimeError, match="time limit"):
+        env.play_law(*law)
+
+
+def test_the_tables_indices_name_its_layout():
+    from avmc.envs import loop
+
+    layout = loop.LAYOUT
+    assert len(layout) == loop.PER_OBSTACLE + 1
+    assert layout[loop.LOG_SCALE] == loop.B1 and layout[loop.VALUES] == loop.F1
+    assert layout[loop.JACOBIAN] == loop.F2 and layout[loop.DELAY_LINE] == loop.F2
+    assert layout[loop.ENTRIES + 7] == loop.I1
+    assert layout[loop.NATIVE] == layout[loop.NATIVE + 1] == loop.ADDRESS
+    assert layout[loop.NATIVE + 9] == loop.B2 and layout[loop.NATIVE + 21] == loop.WARNINGS
+    assert layout[loop.SITE_CHAIN] == loop.B2 and layout[loop.TARGET] == loop.F1
+    assert layout[loop.EXTRAS_AT] == layout[loop.HAND_ROWS] == loop.I1
+    assert layout[loop.OBSERVATIONS] == loop.F32_2 and layout[loop.TERMS] == loop.F2
+    env = ReachEnv()
+    env.reset(seed=0)
+    groups = env._loop_groups()
+    assert [len(g) if isinstance(g, tuple) else 1 for g in groups] == [
+        len(loop.BOX), len(loop.VMC), 1, len(loop.MOTION), len(loop.SCENE), len(loop.SENSOR),
+        len(loop.EXTRAS), 1, len(loop.TRACE)]

@@ -148,7 +148,7 @@ F1, F2, I1, B1, B2, WARNINGS, F32_2, ADDRESS = range(8)  # what each table entry
 _KIND_DTYPES = {F1: np.float64, F2: np.float64, I1: np.int64, B1: np.bool_, B2: np.bool_,
                 WARNINGS: np.int32, F32_2: np.float32}
 _KIND_NDIM = {F1: 1, F2: 2, I1: 1, B1: 1, B2: 2, WARNINGS: 1, F32_2: 2}
-# the table's layout: one kind per entry, in the order _unpack reads them
+# the table's layout: one kind per entry, in the order of the indices below
 BOX = (F1, F1, B1, F1, F1, F1, F1, F1)  # low, half_span, log_scale, values, Kp, Kd, alpha.., held
 VMC = (F2, F2, F2, F2, F1, F1, F2, F1, F1, F1, F1)  # VirtualModelController.torque's arrays
 DELAY = (F2,)

@@ -611,7 +611,12 @@ class ReachEnv(gym.Env):
         as its own steps would leave it."""
         if not self.runs_compiled:
             raise RuntimeError("this env's steps need Python (see runs_compiled)")
+        if self.scenario is None or self._ended_by is not None:
+            raise RuntimeError("call reset() before play_law()" if self.scenario is None else
+                               f"the episode ended ({self._ended_by}): call reset() first")
         n = self.config.episode_steps
+        if self._steps >= n:
+            raise RuntimeError(f"the episode is at its time limit ({n} steps): call reset()")
         law = (np.ascontiguousarray(coefficients, dtype=float), np.asarray(codes, np.int64),
                feature_offsets(self.layout))
         clock = np.array([self._steps, n, self._jump_step, n, self._delay_head], np.int64)
