@@ -43,7 +43,8 @@ SCALE ?= quick
 run: $(STAMP)
 	$(BIN)/avmc reproduce --scale $(SCALE) --out $(RUNS)/$(SCALE)
 
-# The full suite, what CI runs (4.5-6 min here, 5.5-7 with the install), on TEST_WORKERS processes
+# The full suite, what CI runs (4.5-7.5 min here by machine and hour, 1.5-2 more with the
+# install), on TEST_WORKERS processes
 # (pytest-xdist; default: the cores, at most 4; 0 runs it in this process). pytest may keep
 # its assertion-rewritten test modules (tests/__pycache__) even where PYTHONDONTWRITEBYTECODE
 # is set: each worker otherwise rewrites all of them on every run (~3 s of CPU each here).
