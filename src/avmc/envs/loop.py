@@ -25,6 +25,7 @@ from numba.extending import intrinsic
 from avmc.control.gains import map_from_unit_box
 from avmc.control.vmc import vmc_torque
 from avmc.envs.observation import observe
+from avmc.envs.reward import step_reward
 from avmc.robot.scene import move_entering, native_step
 
 __all__ = ["DISTANCE_SCALE_M", "FORCE_SCALE_N", "INVALID", "JUMPED", "LAW_FEATURES", "LAYOUT",
@@ -102,32 +103,6 @@ def write_extras(obs, at, center, radius, geom_force, hand_rows, torque, time_fr
     if at[4] >= 0:
         for i in range(costs.shape[0]):
             obs[at[4] + i] = costs[i]
-
-
-@njit(cache=True)
-def _reward(error, norms, force, per_obstacle, sqrt_cost, settings, terms_out
-            ):  # pragma: no cover - numba
-    """Eq. 9 (envs/reward.py reads the same terms): the reward, and into ``terms_out`` the
-    error, total-torque, task-torque and force terms. ``settings``: (lambda_tau, lambda_F,
-    1 to charge the total torque, 1 to weigh each obstacle's force by its cost, 2.0, and the
-    physics step [s]). F^2 is pow(F, 2.0), as Python's ``F**2`` is (libm's pow, 1 ulp off
-    F * F on ~0.1 % of values): the exponent is read at run time, so that LLVM does not fold
-    it into a product."""
-    lambda_torque, lambda_force = settings[0], settings[1]
-    reward_error = -error * error
-    torque_total = -lambda_torque * norms[0]
-    torque_task = -lambda_torque * norms[1]
-    reward_torque = torque_total if settings[2] > 0.0 else torque_task
-    if settings[3] > 0.0:
-        weighted = 0.0
-        for k in range(per_obstacle.shape[0]):
-            weighted += sqrt_cost[k] * per_obstacle[k]
-        reward_force = -lambda_force * weighted ** settings[4]
-    else:
-        reward_force = -lambda_force * force ** settings[4]
-    terms_out[0], terms_out[1] = reward_error, torque_total
-    terms_out[2], terms_out[3] = torque_task, reward_force
-    return reward_error + reward_torque + reward_force
 
 
 def feature_offsets(layout) -> np.ndarray:
@@ -310,7 +285,7 @@ def finish_step(table, shapes, clock):  # pragma: no cover - numba
         f = obstacle_force[k]
         per_obstacle[k] = (np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]) if force
                            else 0.0)
-    reward = _reward(error, _f1(table, shapes, NORMS), force, per_obstacle,
+    reward = step_reward(error, _f1(table, shapes, NORMS), force, per_obstacle,
                      _f1(table, shapes, SQRT_COST), settings, _f2(table, shapes, TERMS)[t])
     _f1(table, shapes, REWARDS)[t] = reward
     _f1(table, shapes, ERRORS)[t] = error
