@@ -7,9 +7,10 @@ A gain law maps what the policy observes to an action: each action component is
 
 with features s_j scaled to about [-0.5, 0.5] (the end-effector's distance to the target, its
 speed, the time in the episode, the contact force at the hand), computed by envs/loop.py's
-``law_action``, so that a law's episodes run compiled (``GainLaw.gain_law``). Laws of growing richness, each
-tuned exactly like best-fixed (CMA-ES over the coefficients, the mean eq. 9 return on training
-scenarios, the first trial at the hand-tuned gains), and evaluated on held-out scenarios, bound
+``law_action``, so that a law's episodes run compiled (``GainLaw.gain_law``). Laws of growing
+richness, each tuned exactly like best-fixed (CMA-ES over the coefficients, the mean eq. 9
+return on training scenarios, the first trial at the hand-tuned gains), and evaluated on
+held-out scenarios, bound
 what state-dependent gains can add over constant ones: if the richest law gains nothing over
 ``constant``, a learned policy can only match best-fixed, not beat it.
 
