@@ -87,7 +87,7 @@ from avmc.envs.loop import (
     write_extras,
 )
 from avmc.envs.observation import ObservationLayout, observe, write_observation
-from avmc.envs.reward import HELD_SUMS, ZERO_TERMS, reach_reward
+from avmc.envs.reward import HELD_SUMS, ZERO_TERMS, named_terms, step_reward
 from avmc.errors import InputError, validation_message
 from avmc.robot.contact import apply_obstacle_forces
 from avmc.robot.kinematics import DataViews
@@ -277,6 +277,7 @@ class ReachEnv(gym.Env):
             self.config.lambda_torque, self.config.lambda_force, float(self._charge_total_torque),
             float(self._weighted_force), 2.0, self._timestep_s])
         self._clock = np.array([0, 0, -1, steps, 0], np.int64)  # as play_law's
+        self._terms = np.zeros(4)  # eq. 9's terms of the Python composition's step
         self._bound_for: tuple | None = None  # what the loop was bound for (None: not bound)
         self._compiled = (self.tank is None and not self._noisy and self._hold == 1
                           and self.disturbances.push_impulse_n_s <= 0 and not self._report_energy)
@@ -407,15 +408,15 @@ class ReachEnv(gym.Env):
             self._jump_target()
         obs = self._observe()
         error = self.error_m
-        reward, terms = reach_reward(
-            error, out.squared_norms, result.force_rep_n, result.obstacle_force_n,
-            self.scene.obstacles.cost_scale if self._weighted_force else None,
-            self.config.lambda_torque, self.config.lambda_force, self._charge_total_torque)
+        terms = self._terms  # eq. 9 with the episode's sqrt(c_k), as the compiled step
+        reward = step_reward(error, out.squared_norms, result.force_rep_n,
+                             np.array(result.obstacle_force_n), self._sqrt_cost,
+                             self._loop_settings, terms)
         info = {
             "error_m": error,
             "force_rep_n": result.force_rep_n,
             "obstacle_force_n": result.obstacle_force_n,  # |F_k| of each obstacle
-            **terms,  # eq. 9's (envs/reward.py)
+            **named_terms(terms, self._charge_total_torque),  # eq. 9's (envs/reward.py)
             "unstable": False,
             "invalid_action": False,
         }
@@ -673,16 +674,11 @@ class ReachEnv(gym.Env):
             reward, error = finish_step(self._table, self._shapes, clock)
         obs = self._trace[0][t + 1].copy()
         self.error_m, self._last_obs = error, obs
-        reward_error, torque_total, torque_task, reward_force = self._trace[4][t].tolist()
         info = {
             "error_m": error,
             "force_rep_n": force,
             "obstacle_force_n": self._trace[7].tolist(),
-            "reward_error": reward_error,
-            "reward_torque": torque_total if self._charge_total_torque else torque_task,
-            "reward_torque_total": torque_total,
-            "reward_torque_task": torque_task,
-            "reward_force": reward_force,
+            **named_terms(self._trace[4][t], self._charge_total_torque),
             "unstable": False,
             "invalid_action": False,
         }

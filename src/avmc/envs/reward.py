@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["HELD_SUMS", "RECORDED_TERMS", "REWARD_TERMS", "ZERO_TERMS", "reach_reward",
-           "step_reward"]
+__all__ = ["HELD_SUMS", "RECORDED_TERMS", "REWARD_TERMS", "ZERO_TERMS", "named_terms",
+           "reach_reward", "step_reward"]
 
 # every term in a step's ``info``: the charged torque term, and what each reading would charge
 REWARD_TERMS = ("reward_error", "reward_torque", "reward_torque_total", "reward_torque_task",
@@ -68,9 +68,15 @@ def reach_reward(error_m: float, squared_torques: tuple[float, float], force_rep
         np.sqrt(cost_scale) if weighted else np.zeros(0),
         np.array([lambda_torque, lambda_force, float(charge_total_torque), float(weighted),
                   2.0]), terms)
+    return reward, named_terms(terms, charge_total_torque)
+
+
+def named_terms(terms: np.ndarray, charge_total_torque: bool) -> dict[str, float]:
+    """:func:`step_reward`'s terms (RECORDED_TERMS' order) by name, the charged torque term
+    (``reward_torque``) among them: what a step's ``info`` carries (REWARD_TERMS)."""
     error, torque_total, torque_task, force = terms.tolist()
-    return reward, {"reward_error": error,
-                    "reward_torque": torque_total if charge_total_torque else torque_task,
-                    "reward_torque_total": torque_total,
-                    "reward_torque_task": torque_task,
-                    "reward_force": force}
+    return {"reward_error": error,
+            "reward_torque": torque_total if charge_total_torque else torque_task,
+            "reward_torque_total": torque_total,
+            "reward_torque_task": torque_task,
+            "reward_force": force}
