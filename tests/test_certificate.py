@@ -10,7 +10,11 @@ from avmc.envs.config import EnvConfig
 from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import ReachEnv
 from avmc.evaluation.fixed_gains import hand_tuned_action
-from avmc.rl.certificate import check_certificate, search_counterexamples
+from avmc.rl.certificate import (
+    ENERGY_TOLERANCE_J,
+    check_certificate,
+    search_counterexamples,
+)
 
 LAYOUT = ObservationLayout(3)
 POSITION, ERROR = LAYOUT.position(-1), LAYOUT.error(-1)
@@ -86,6 +90,36 @@ def test_the_physical_candidate_decreases_at_constant_gains_without_contact():
         assert energy.workspace_rate == 1.0 and energy.rollout_rate == 1.0
         assert energy.rollout_rate_along == 1.0  # constant gains: nothing to charge
         assert energy.counterexamples == []
+
+
+def test_the_stored_energy_counts_a_payloads_weight():
+    """Gravity compensation leaves a payload's weight: its potential m g z is stored energy.
+    With it, the energy of an arm at held gains does not rise while the payload drags the hand
+    down; without it, the springs' energy rises as they stretch."""
+    from avmc.envs.config import Disturbances
+
+    env = ReachEnv(configuration="4-6-E", n_obstacles=0,
+                   disturbances=Disturbances(payload_kg=2.0))
+    action = hand_tuned_action(env.gain_box).astype(np.float32)
+    env.reset(seed=0)
+    hand = env._hand
+    energies, without = [], []
+    for _ in range(300):
+        env.step(action)
+        energy = env.stored_energy_j()
+        weight_j = 2.0 * 9.81 * float(env.scene.data.xipos[hand, 2])
+        energies.append(energy)
+        without.append(energy - weight_j)
+    assert np.max(np.diff(energies)) <= ENERGY_TOLERANCE_J
+    assert np.max(np.diff(without)) > 100 * ENERGY_TOLERANCE_J  # the payload's work
+    # at rest (no kinetic energy, whose mass differs): the difference is m g z, no more
+    no_payload = ReachEnv(configuration="4-6-E", n_obstacles=0)
+    no_payload.reset(seed=0)
+    no_payload.step(action)
+    state = (env.scene.data.qpos.copy(), np.zeros(env.scene.model.nv))
+    assert env.stored_energy_j(state=state) - no_payload.stored_energy_j(
+        env.last_gains, state=state) == pytest.approx(
+            2.0 * 9.81 * env.scene.data.xipos[hand, 2], rel=1e-9)
 
 
 def test_the_strict_candidate_fails_when_its_cross_term_dominates():

@@ -197,6 +197,62 @@ def test_the_fitted_candidate_is_saved_with_the_model(short_model, tmp_path):
                                model.certificate_values(states), rtol=1e-6)
 
 
+def test_the_candidate_adds_the_stored_energy_of_its_last_column(short_model, tmp_path):
+    """With mu > 0 the certified candidate is L_psi(x) + kappa c_B(o) + mu V, V the last
+    column of its states (the stored energy at the policy's gains); a state without it is
+    refused, and mu is saved with the model."""
+    import copy
+
+    from avmc.rl.lyapunov import CertificateNetwork, LyapunovPPO
+
+    model = copy.deepcopy(short_model)
+    states = _states(model)
+    model.certificate = CertificateNetwork.widened(model.lyapunov_critic, states,
+                                                   model._obs_dim)
+    model.known_weight = 50.0
+    regressed = model.certificate_values(states)
+    model.energy_weight = 20.0
+    assert model.reads_energy
+    energy = np.linspace(0.5, 4.0, len(states))
+    full = np.hstack([states, energy[:, None]])
+    np.testing.assert_allclose(model.certificate_values(full) - regressed, 20.0 * energy,
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="stored energy"):
+        model.certificate_values(states)  # [o, s] without V: refused, not misread
+    model.save(tmp_path / "model.zip")
+    loaded = LyapunovPPO.load(tmp_path / "model.zip")
+    loaded._vec_normalize_env = model.get_vec_normalize_env()
+    assert loaded.energy_weight == 20.0
+    np.testing.assert_allclose(loaded.certificate_values(full), model.certificate_values(full),
+                               rtol=1e-6)
+
+
+def test_the_fits_states_end_in_the_energy_at_the_policys_gains(short_model):
+    """The fit's rollouts and one-step states carry V_eps(x; pi(o)): the strict stored energy
+    at the gains of the deterministic action there (asked_energy_j)."""
+    import copy
+
+    from avmc.envs.reach import CROSS_TIME_S
+    from avmc.rl.lyapunov import asked_energy_j
+    from avmc.robot.scenario import sample_scenarios
+
+    model = copy.deepcopy(short_model)
+    env, _ = model._falsifier()
+    scenario = sample_scenarios(1, 0, "train", env.distribution)[0]
+    rollouts = model._deterministic_rollouts([scenario], np.random.default_rng(0))
+    first = env.reset(options={"scenario": scenario})[0]
+    action = model._deterministic_action()(first)
+    assert rollouts.now[0, -1] == pytest.approx(asked_energy_j(env, action), rel=1e-12)
+    assert asked_energy_j(env, action) == env.stored_energy_j(
+        env.gain_box.to_gains(action), cross_time_s=CROSS_TIME_S)
+    now, after = model._one_step_pairs(8, np.random.default_rng(1))
+    assert now.shape == after.shape == (8, rollouts.now.shape[1])
+    assert np.isfinite(now[:, -1]).all() and (now[:, -1] > 0).all()
+    model.lyapunov = model.lyapunov.model_copy(update={"energy_weight_per_j": 0.0})
+    now, _ = model._one_step_pairs(8, np.random.default_rng(1))
+    assert now.shape[1] == rollouts.now.shape[1] - 1  # mu = 0: no energy column
+
+
 @pytest.mark.slow(weight=6)
 def test_rollouts_bootstrap_the_cost_to_go_where_a_task_is_cut(short_model):
     """In the dynamic family the target jumps: the realised cost-to-go stops there and goes
@@ -211,10 +267,15 @@ def test_rollouts_bootstrap_the_cost_to_go_where_a_task_is_cut(short_model):
     for scenario in sample_scenarios(3, 0, "train", env.distribution):  # one episode each
         rollouts = model._deterministic_rollouts([scenario], np.random.default_rng(0))
         now, after, to_go = rollouts.now, rollouts.after, rollouts.to_go
-        assert now.shape[1] == d + env.system_state_size and np.isfinite(after).all()
+        # [o, s, V]: V the stored energy at the policy's gains (the candidate's mu V term)
+        assert rollouts.energy_column and now.shape[1] == d + env.system_state_size + 1
+        assert np.isfinite(now).all() and np.isfinite(after[:, :-1]).all()
         # the step at the jump: the next o has the new target, its o' the old one
         across = np.append(~np.isclose(now[1:, layout.target],
                                        now[:-1, layout.target]).all(axis=1), False)
+        # the old task's o' at a jump has no energy of its springs: unknown, so not hinged
+        np.testing.assert_array_equal(np.isnan(after[:, -1]), across)
+        np.testing.assert_array_equal(after[~across, -1][:-1], now[1:, -1][~across[:-1]])
         np.testing.assert_allclose(after[:, layout.target], now[:, layout.target])
         jumps += across.sum()
         cost = (task_cost(now, model.n_nodes, settings)
@@ -255,6 +316,7 @@ def test_the_certificate_fit_lowers_the_violations_on_fresh_states(short_model):
     assert model.certificate.validation_rate == max(rates)
     assert rates[stats["certificate/kept_start"]] == max(rates)
     assert model.known_weight == model.lyapunov.known_cost_weight  # the fitted candidate's
+    assert model.energy_weight == model.lyapunov.energy_weight_per_j and model.reads_energy
     assert model.reads_system_state
     assert after < 0.75 * before, (before, after)  # measured: 1.0 -> 0.54
 
@@ -327,11 +389,17 @@ def test_only_the_last_refinement_stage_fits_the_certificate(tmp_path):
 
 def test_the_tables_say_what_the_certified_candidate_reads():
     record = _record()
-    record["critic"] = {"inputs": "o and the system state", "system_state_size": 96,
-                        "known_weight": 50.0, "validation_rate": 0.93}
-    text = "\n".join(certificate_tables([("seed-0", record)]))
-    assert ("seed-0: reads o and the system state (96 numbers), kappa 50, eq. 7 on 0.930 of "
-            "its validation transitions") in text
+    record["critic"] = {"inputs": "o, the system state and the stored energy",
+                        "system_state_size": 96, "known_weight": 50.0,
+                        "energy_weight_per_j": 20.0, "validation_rate": 0.93}
+    older = {**record, "critic": {"inputs": "o and the system state", "system_state_size": 96,
+                                  "known_weight": 50.0, "validation_rate": 0.9}}
+    text = "\n".join(certificate_tables([("seed-0", record), ("older", older)]))
+    assert ("seed-0: reads o, the system state and the stored energy (96 numbers of system "
+            "state), kappa 50, mu 20 per J, eq. 7 on 0.930 of its validation transitions"
+            ) in text
+    assert "older: reads o and the system state (96 numbers of system state), kappa 50, mu 0" \
+        in text  # a record from before the energy term
 
 
 def test_the_fit_can_draw_its_one_step_states_near_the_rollouts(short_model):

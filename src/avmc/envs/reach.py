@@ -509,10 +509,12 @@ class ReachEnv(gym.Env):
                         cross_time_s: float = 0.0) -> float:
         """The closed loop's stored energy [J] under ``gains`` (default: the last applied), now
         or at ``state`` = (qpos, qvel) of this episode (evaluated on a scratch copy): the arm's
-        kinetic energy, the weighted virtual springs (eq. 1, each node to its reference) and the
-        obstacles' penalty springs. Gravity is compensated, so it stores nothing; with constant
-        gains and no saturation the virtual dampers and the joint friction can only remove
-        energy (the physical Lyapunov candidate, rl/certificate.py).
+        kinetic energy, the weighted virtual springs (eq. 1, each node to its reference), the
+        obstacles' penalty springs and a payload's potential energy (the one weight gravity
+        compensation leaves, m g z of the hand's centre of mass; 0 without a payload). The
+        rest of gravity is compensated, so it stores nothing; with constant gains and no
+        saturation the virtual dampers and the joint friction can only remove energy (the
+        physical Lyapunov candidate, rl/certificate.py).
 
         ``cross_time_s`` = eps > 0 adds the cross term eps dU/dt = eps sum_i w_i Kp_i
         (p_i - r_i) . pdot_i of the virtual springs' potential U: the classic strict Lyapunov
@@ -538,9 +540,10 @@ class ReachEnv(gym.Env):
                               np.zeros(model.nv), energy_out=obstacles)
         velocities = (self.vmc.node_kinematics(model, data).velocity_m_s
                       if cross_time_s else None)
+        payload_j = -self.payload_kg * float(model.opt.gravity @ data.xipos[self._hand])
         return closed_loop_energy(0.5 * data.qvel @ m_qdot, weights, gains.stiffness_n_per_m,
                                   self.references_m, positions, obstacles.sum(), cross_time_s,
-                                  velocities)
+                                  velocities) + payload_j
 
     def render(self) -> np.ndarray | None:
         """The scene from the default camera as a 480 x 640 RGB array (``render_mode=

@@ -2,11 +2,13 @@
 
 Three candidates, checked the same way:
 
-* ``learned``: the Lyapunov critic L_phi of a Lyapunov PPO run, against the descent condition of
+* ``learned``: the certified candidate of a Lyapunov PPO run, L = L_psi(o, s) + kappa c_B(o) +
+  mu V_eps(x; pi(o)) (``LyapunovPPO.certificate_values``), against the descent condition of
   eq. 7, Delta = L(o') - L(o) + c cost(o) <= 0 (``rl/lyapunov.py``);
 * ``physical``: the closed loop's stored energy V = kinetic + weighted virtual springs (eq. 1) +
-  obstacle springs (``ReachEnv.stored_energy_j``), evaluated at the gains the policy applied in
-  that step, against V(s') - V(s) <= 0. Gravity is compensated and the virtual dampers, the joint
+  obstacle springs + a payload's potential (``ReachEnv.stored_energy_j``), evaluated at the
+  gains the policy applied in that step, against V(s') - V(s) <= 0. Gravity is compensated
+  (but for a payload, whose weight is counted) and the virtual dampers, the joint
   friction and the obstacles' dampers only dissipate, so with the gains of the step held the
   energy cannot grow (up to integration error and torque saturation) whatever the policy does;
   what can add energy is a gain *change* between steps, which the passivity filter pays from
@@ -53,7 +55,7 @@ from avmc.envs.observation import ObservationLayout
 from avmc.envs.reach import CROSS_TIME_S, ReachEnv
 from avmc.evaluation.episode import Policy
 from avmc.evaluation.records import write_json
-from avmc.rl.lyapunov import descent_violation, lambda_returns
+from avmc.rl.lyapunov import asked_energy_j, descent_violation, lambda_returns
 from avmc.robot import panda
 from avmc.robot.scenario import sample_scenarios, sample_workspace_state
 
@@ -62,7 +64,8 @@ __all__ = ["CANDIDATES", "CROSS_TIME_S", "KINDS", "CandidateReport", "Certificat
            "holds", "known_term_lipschitz", "lipschitz_reach", "search_counterexamples"]
 
 # raw observations (n, d) -> L (n,); with check_certificate's system_state, raw states
-# [o, s] (n, d + k), s the env's system_state
+# [o, s] (n, d + k), s the env's system_state; with its energy, V_eps(x; pi(o)) appended
+# (asked_energy_j: the stored energy at the gains the policy asks at x)
 Critic = Callable[[np.ndarray], np.ndarray]
 Cost = Callable[[np.ndarray], np.ndarray]  # raw observations (n, d) -> c (n,)
 CANDIDATES = ("learned", "physical", "strict")
@@ -224,9 +227,9 @@ class _Checker:
 
     def __init__(self, env: EnvConfig, policy: Policy, critic: Critic | None, cost: Cost,
                  descent_rate: float, region: Region, cross_time_s: float,
-                 system_state: bool = False) -> None:
+                 system_state: bool = False, energy: bool = False) -> None:
         self.env = ReachEnv(config=env)
-        self.system_state = system_state
+        self.system_state, self.energy = system_state, energy
         self.policy, self.critic, self.cost, self.c = policy, critic, cost, descent_rate
         self.region, self.eps = region, cross_time_s
         self.previous_gains: VMCGains | None = None  # of the step before, along a rollout
@@ -239,8 +242,10 @@ class _Checker:
         where = self.region.classify(env, obs)
         tank_before = env.tank.energy_j if env.tank is not None else 0.0
         system = env.system_state() if self.system_state else np.zeros(0)
-        next_obs, _, terminated, truncated, info = env.step(
-            np.asarray(self.policy(obs), dtype=np.float32))
+        action = np.asarray(self.policy(obs), dtype=np.float32)
+        if self.energy:  # the candidate's V_eps(x; pi(o)) rides as the state's last column
+            system = np.append(system, asked_energy_j(env, action))
+        next_obs, _, terminated, truncated, info = env.step(action)
         if "target_jumped" in info:  # the task moved the goal: no decrease is asked of it
             where = "target jump"
         gains = copy.deepcopy(env.last_gains)  # env reuses its buffer
@@ -262,6 +267,9 @@ class _Checker:
                   "cost": float(self.cost(obs[None].astype(float))[0])}
         if self.critic is not None:
             after = env.system_state() if self.system_state else np.zeros(0)
+            if self.energy:  # at o', the gains the policy asks there
+                after = np.append(after, math.nan if terminated else asked_energy_j(
+                    env, np.asarray(self.policy(next_obs), dtype=np.float32)))
             pair = np.stack([np.concatenate([obs, system]),
                              np.concatenate([next_obs, after])]).astype(float)
             values = self.critic(pair)
@@ -350,13 +358,13 @@ def check_certificate(
     cross_time_s: float = CROSS_TIME_S,
     seed: int = 0,
     system_state: bool = False,
+    energy: bool = False,
 ) -> CertificateReport:
-    """Decrease rates of every candidate (``learned`` needs ``critic``, handed [o, s] with
-    ``system_state``: Critic) and the worst counterexamples found (module docstring)."""
-    region = region or Region()
-    rng = np.random.default_rng(seed)
+    """Decrease rates of every candidate (``learned`` needs ``critic``: Critic) and the worst
+    counterexamples found (module docstring)."""
+    region, rng = region or Region(), np.random.default_rng(seed)
     checker = _Checker(env, policy, critic, cost, descent_rate, region, cross_time_s,
-                       system_state)
+                       system_state, energy)
     candidates = [c for c in CANDIDATES if c != "learned" or critic is not None]
     scenarios = sample_scenarios(max(rollout_episodes, workspace_states // 10, 1), seed, "eval",
                                  checker.env.distribution)
@@ -516,12 +524,13 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     run = TrainedRun.open_all(Path(path))[0]
     model, vec_normalize = run.load_model()
     policy = run.policy(model, vec_normalize)
-    critic, reads_system = None, False
+    critic, reads_system, reads_energy = None, False, False
     if isinstance(model, LyapunovPPO):
         settings, n_nodes = model.lyapunov, model.n_nodes
         model._vec_normalize_env = vec_normalize  # where SB3 keeps a VecNormalize env
         if not model.energy_candidate:  # (that candidate's critic values injection: no L)
             critic, reads_system = model.certificate_values, model.reads_system_state
+            reads_energy = model.reads_energy
     else:
         settings, n_nodes = LyapunovSettings(), run.env.n_nodes
     env = (env_choice or EnvChoice()).apply(run.env)
@@ -529,7 +538,7 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
         policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env,
         settings.descent_rate, rollout_episodes=episodes, workspace_states=states,
         region=Region.of(settings), cross_time_s=cross_time_s, seed=seed,
-        system_state=reads_system)
+        system_state=reads_system, energy=reads_energy)
     if critic is not None:
         network = (model.certificate.module() if model.certificate is not None
                    else model.lyapunov_critic)
@@ -550,9 +559,13 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
 def _critic_record(model) -> dict:
     """What a Lyapunov PPO model's certified candidate is (CertificateReport.critic)."""
     certificate = model.certificate
-    return {"inputs": "o and the system state" if model.reads_system_state else "o",
+    inputs = ["o", *(["the system state"] if model.reads_system_state else []),
+              *(["the stored energy"] if model.reads_energy else [])]
+    return {"inputs": ", ".join(inputs[:-1]) + " and " + inputs[-1] if len(inputs) > 1
+            else inputs[0],
             "system_state_size": certificate.system_size if certificate is not None else 0,
             "known_weight": float(model.known_weight),
+            "energy_weight_per_j": float(model.energy_weight),
             "validation_rate": (certificate.validation_rate if certificate is not None
                                 else math.nan)}
 
@@ -631,10 +644,12 @@ def _critic_lines(learned: list[tuple[str, dict]]) -> list[str]:
     critics = [(label, r["critic"]) for label, r in learned if r.get("critic")]
     if not critics:
         return []
-    return ["", "The certified candidate L = L_psi + kappa c_B: " + "; ".join(
+    return ["", "The certified candidate L = L_psi + kappa c_B + mu V_eps: " + "; ".join(
         f"{label}: reads {c['inputs']}"
-        + (f" ({c['system_state_size']} numbers)" if c["system_state_size"] else "")
-        + f", kappa {c['known_weight']:g}, eq. 7 on {_fmt(c['validation_rate'])} of its "
+        + (f" ({c['system_state_size']} numbers of system state)"
+           if c["system_state_size"] else "")
+        + f", kappa {c['known_weight']:g}, mu {c.get('energy_weight_per_j', 0.0):g} per J, "
+        f"eq. 7 on {_fmt(c['validation_rate'])} of its "
         "validation transitions (training scenarios the fit did not see)"
         for label, c in critics) + "."]
 

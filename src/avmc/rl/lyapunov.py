@@ -58,10 +58,11 @@ from avmc.rl.fused import (
     torch_parameters,
 )
 
-__all__ = ["ball_cost", "CertificateNetwork", "combine_advantages", "current_settings",
-           "descent_violation", "dual_ascent", "energy_descent", "goal_observation",
-           "known_cost", "lambda_returns", "LyapunovCritic", "LyapunovPPO", "LyapunovSettings",
-           "outside_ball", "Rollouts", "standardise", "task_cost", "violation_advantage"]
+__all__ = ["asked_energy_j", "ball_cost", "CertificateNetwork", "combine_advantages",
+           "current_settings", "descent_violation", "dual_ascent", "energy_descent",
+           "goal_observation", "known_cost", "lambda_returns", "LyapunovCritic", "LyapunovPPO",
+           "LyapunovSettings", "outside_ball", "Rollouts", "standardise", "task_cost",
+           "violation_advantage"]
 
 
 PAIR_BLOCK = 4096  # the critic fit's pairs are padded to a multiple of this
@@ -143,6 +144,12 @@ class LyapunovSettings(BaseModel):
     # across the workspace: where held-out rollouts fail (0: all across the workspace;
     # measured in docs/stability.md, not yet the default)
     certificate_near_share: float = Field(0.0, ge=0, le=1)
+    # mu: the certified candidate's physical term, mu V_eps(x; pi(o)), the closed loop's strict
+    # stored energy at the gains the policy asks at x (asked_energy_j): at held gains it falls
+    # wherever the virtual springs pull, near obstacles and in the slow approach, where the
+    # network alone fails; the network covers the gain changes that raise it (0: off; per J;
+    # measured in docs/stability.md)
+    energy_weight_per_j: float = Field(20.0, ge=0)
 
 
 def current_settings(settings: LyapunovSettings) -> LyapunovSettings:
@@ -160,6 +167,16 @@ def task_cost(raw_obs: np.ndarray, n_nodes: int, settings: LyapunovSettings) -> 
     e = raw_obs[..., layout.error(ee)] / settings.error_scale_m
     v = raw_obs[..., layout.velocity(ee)] / settings.speed_scale_m_s
     return (e * e).sum(-1) + (v * v).sum(-1)
+
+
+def asked_energy_j(env, action: np.ndarray) -> float:
+    """V_eps(x; g(a)) [J]: the closed loop's strict stored energy (``ReachEnv.stored_energy_j``
+    with its cross term, eps = CROSS_TIME_S) now, at the gains the action asks (before any
+    safety filter): the certified candidate's physical term, with ``a`` the policy's action
+    at x."""
+    from avmc.envs.reach import CROSS_TIME_S
+
+    return env.stored_energy_j(env.gain_box.to_gains(action), cross_time_s=CROSS_TIME_S)
 
 
 def ball_cost(settings: LyapunovSettings) -> float:
@@ -340,13 +357,18 @@ class Rollouts:
     tail_discount: np.ndarray
     # env snapshots of the steps that start outside the ball (certificate_near_share > 0)
     snapshots: list = field(default_factory=list)
+    # whether the rows end in the stored energy V_eps(x; pi(o)) (the candidate's physical
+    # term; NaN where unknown: o' of a jump's step)
+    energy_column: bool = False
 
     def targets(self, value: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-        """The cost-to-go, bootstrapped with ``value`` (L of raw observations) at the cut."""
-        known = np.isfinite(self.tail).all(axis=1)
+        """The cost-to-go, bootstrapped with ``value`` (the regressed part of L, of raw
+        [o, s] rows: the energy column is not handed) at the cut."""
+        tail = self.tail[:, :-1] if self.energy_column else self.tail
+        known = np.isfinite(tail).all(axis=1)
         boot = np.zeros(len(self.to_go))
         if known.any():
-            boot[known] = value(self.tail[known])
+            boot[known] = value(tail[known])
         return self.to_go + self.tail_discount * boot
 
 
@@ -385,6 +407,9 @@ class LyapunovPPO(FusedLearner, PPO):
         # the settings' known_cost_weight from the certificate fit on (saved with the model;
         # a model file without it had no known term)
         self.known_weight = 0.0
+        # mu of its physical term mu V_eps(x; pi(o)): 0 in training, the settings'
+        # energy_weight_per_j from the certificate fit on (saved; an older file has none: 0)
+        self.energy_weight = 0.0
         # the certified candidate's network (fit_certificate; None: none fitted, the candidate
         # is the training critic's L_phi)
         self.certificate: CertificateNetwork | None = None
@@ -426,18 +451,35 @@ class LyapunovPPO(FusedLearner, PPO):
         """Whether the certified candidate reads the system state beside o."""
         return self.certificate is not None and self.certificate.system_size > 0
 
+    @property
+    def reads_energy(self) -> bool:
+        """Whether the certified candidate has the physical term mu V_eps(x; pi(o)), read as
+        the last column of its states."""
+        return self.certificate is not None and self.energy_weight > 0
+
     def certificate_values(self, states: np.ndarray) -> np.ndarray:
-        """The certified candidate L = L_psi(x) + kappa c_B(o) of raw states [o, s] (...,
-        obs_dim + k; s the system state when :attr:`reads_system_state`, else k = 0; another
-        width is a ValueError). With no certificate fitted, L_phi(o) + kappa c_B(o) of the
-        first obs_dim columns (a model file of avmc before the certificate network had its
-        critic fitted in place, kappa saved)."""
-        width = self._obs_dim + (self.certificate.system_size if self.reads_system_state else 0)
+        """The certified candidate L = L_psi(x) + kappa c_B(o) + mu V of raw states [o, s, V]
+        (..., obs_dim + k + 1: s the system state when :attr:`reads_system_state`, else k = 0;
+        V = V_eps(x; pi(o)), ``asked_energy_j``, when :attr:`reads_energy`, else no column;
+        another width is a ValueError). With no certificate fitted, L_phi(o) + kappa c_B(o)
+        of the first obs_dim columns (a model file of avmc before the certificate network
+        had its critic fitted in place, kappa saved)."""
+        system = self.certificate.system_size if self.reads_system_state else 0
+        width = self._obs_dim + system + int(self.reads_energy)
         if states.shape[-1] != width and (self.certificate is not None
                                           or states.shape[-1] < width):
             raise ValueError(f"the certified candidate reads states of {width} numbers (the "
-                             f"policy's observation and the system state), got "
+                             f"policy's observation, the system state"
+                             f"{' and the stored energy' if self.reads_energy else ''}), got "
                              f"{states.shape[-1]}")
+        value = self._regressed_values(states[..., :self._obs_dim + system])
+        if self.reads_energy:
+            value = value + self.energy_weight * states[..., -1]
+        return value
+
+    def _regressed_values(self, states: np.ndarray) -> np.ndarray:
+        """L_psi(x) + kappa c_B(o) of raw [o, s]: the part of the candidate regressed on the
+        cost-to-go (the certificate's, or with none fitted the training critic's)."""
         obs = states[..., :self._obs_dim]
         if self.certificate is None:
             return self.lyapunov_values(self.policy_observations(obs)) + self.known_term(obs)
@@ -589,6 +631,7 @@ class LyapunovPPO(FusedLearner, PPO):
         # training's constraint asks the network alone; an older file's critic, fitted in
         # place with the known term, relearns its offset within a few updates)
         self.known_weight, self.certificate, self._certificate_module = 0.0, None, None
+        self.energy_weight = 0.0
         model = super().learn(*args, **kwargs)
         if (self.lyapunov.certificate_episodes and self.env_config is not None
                 and not self.energy_candidate):
@@ -648,8 +691,9 @@ class LyapunovPPO(FusedLearner, PPO):
         fits, stats = [], {}
         for start in range(settings.certificate_starts):
             network = self.lyapunov_critic if start == 0 else self._fresh_critic(start)
+            states = np.concatenate([rollouts.now, ws_now])
             self.certificate = CertificateNetwork.widened(
-                network, np.concatenate([rollouts.now, ws_now]), self._obs_dim)
+                network, states[:, :states.shape[1] - rollouts.energy_column], self._obs_dim)
             self._certificate_module = None
             found = self._fit_rounds(rollouts, first_targets, pairs_now[asked],
                                      pairs_next[asked], n_states, rng)
@@ -681,15 +725,17 @@ class LyapunovPPO(FusedLearner, PPO):
         self._goal_obs = self.certificate_inputs(goal_observation(raw_now[keep], self.n_nodes))
         self._critic_obs = self.certificate_inputs(raw_now[keep])
         self.known_weight = settings.known_cost_weight  # the certified candidate's kappa
+        self.energy_weight = settings.energy_weight_per_j  # and mu
         self._critic_known = self.known_term(raw_now[keep])
         found = []
         for round_ in range(settings.certificate_rounds + 1):
-            targets = first_targets if round_ == 0 else rollouts.targets(self.certificate_values)
+            targets = (first_targets if round_ == 0
+                       else rollouts.targets(self._regressed_values))
             self._lyapunov_targets = targets[keep]
             self._transitions = (
                 self.certificate_inputs(pairs_now), self.certificate_inputs(pairs_next),
                 task_cost(pairs_now, self.n_nodes, settings),
-                self.known_term(pairs_next) - self.known_term(pairs_now))
+                self._known_change(pairs_now, pairs_next))
             self.train_lyapunov_critic(settings.certificate_epochs,
                                        settings.certificate_descent_weight, certificate=True)
             if round_ < settings.certificate_rounds:  # its counterexamples join the hinge
@@ -698,6 +744,14 @@ class LyapunovPPO(FusedLearner, PPO):
                 pairs_next = np.concatenate([pairs_next, bad_next])
                 found.append(rate)
         return found
+
+    def _known_change(self, now: np.ndarray, after: np.ndarray) -> np.ndarray:
+        """The change of L's known parts over raw state pairs, kappa (c_B(o') - c_B(o)) + mu
+        (V' - V): the part of Delta that is not the network."""
+        change = self.known_term(after[:, :self._obs_dim]) - self.known_term(now[:, :self._obs_dim])
+        if self.reads_energy:
+            change = change + self.energy_weight * (after[:, -1] - now[:, -1])
+        return change
 
     def _validation_rate(self, validation: Rollouts) -> float:
         """The share of validation transitions outside the ball where the certified candidate
@@ -766,31 +820,32 @@ class LyapunovPPO(FusedLearner, PPO):
         there (``_bootstrapped``); that step is a transition of the old task, hinged as any.
         """
         env, _ = self._falsifier()
-        low, high = self.action_space.low, self.action_space.high
-        mean_action = numpy_policy(torch_parameters(self.policy))
+        act = self._deterministic_action()
         features = self._falsifier_features(rng, len(scenarios))
         d = self._obs_dim
         nows, nexts, to_go, tails, discounts = [], [], [], [], []
         snapshots, near = [], self.lyapunov.certificate_near_share > 0
-        gamma = self.lyapunov.critic_gamma
+        gamma, energy = self.lyapunov.critic_gamma, self._fit_reads_energy
         for scenario, feature in zip(scenarios, features, strict=True):
-            first = env.reset(options={"scenario": scenario})[0]
-            obs = np.concatenate([first, feature, self._system_state(env)])
+            first = np.concatenate([env.reset(options={"scenario": scenario})[0], feature])
+            action = act(first)
+            obs = self._certificate_row(env, first, action)
             episode, after, cut = [obs], [], []
             terminated = truncated = False
             while not (terminated or truncated):
                 if near and outside_ball(obs[None, :d], self.n_nodes, self.lyapunov)[0]:
                     snapshots.append(env.snapshot())
-                policy_obs = self.policy_observations(obs[:d]).astype(np.float32)[None]
-                action = np.clip(mean_action(policy_obs)[0][0], low, high).astype(np.float32)
                 step, _, terminated, truncated, info = env.step(action)
-                system = self._system_state(env)
-                obs = np.concatenate([step, feature, system])
+                step = np.concatenate([step, feature])
+                action = act(step)  # the next step's, whose energy is o''s
+                obs = self._certificate_row(env, step, None if terminated else action)
                 episode.append(obs)
                 jumped = bool(info.get("target_jumped", False))
                 old = info.get("observation_before_jump")
+                # a jump's o' as the old task saw it (its energy, of the old springs: unknown)
                 after.append(obs if not jumped else np.full_like(obs, np.nan) if old is None
-                             else np.concatenate([old, feature, system]))
+                             else np.concatenate([old, feature, obs[d:len(obs) - energy],
+                                                  [np.nan] * energy]))
                 cut.append(jumped)
             raw, after = np.asarray(episode, dtype=float), np.asarray(after, dtype=float)
             cost = task_cost(raw[:-1], self.n_nodes, self.lyapunov)
@@ -814,7 +869,32 @@ class LyapunovPPO(FusedLearner, PPO):
             tails.append(tail)
             discounts.append(gamma ** (last - np.arange(len(ends)) + 1.0))
         return Rollouts(*(np.concatenate(x) for x in (nows, nexts, to_go, tails, discounts)),
-                        snapshots=snapshots)
+                        snapshots=snapshots, energy_column=energy)
+
+    @property
+    def _fit_reads_energy(self) -> bool:
+        """Whether the certificate fit's states end in the stored energy (mu > 0)."""
+        return self.lyapunov.energy_weight_per_j > 0
+
+    def _deterministic_action(self) -> Callable[[np.ndarray], np.ndarray]:
+        """The deterministic policy's action of a raw observation (float32, in the box)."""
+        low, high = self.action_space.low, self.action_space.high
+        mean_action = numpy_policy(torch_parameters(self.policy))
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            policy_obs = self.policy_observations(obs).astype(np.float32)[None]
+            return np.clip(mean_action(policy_obs)[0][0], low, high).astype(np.float32)
+
+        return act
+
+    def _certificate_row(self, env, obs: np.ndarray, action: np.ndarray | None) -> np.ndarray:
+        """The raw state [o, s, V] the certificate reads now (o with its Guidance features;
+        s ``_system_state``; V = V_eps(x; a) of the policy's ``action`` here, only with
+        mu > 0: NaN without an action, after an abort)."""
+        parts = [obs, self._system_state(env)]
+        if self._fit_reads_energy:
+            parts.append([math.nan if action is None else asked_energy_j(env, action)])
+        return np.concatenate(parts)
 
     def _workspace_pairs(self, n_states: int, rng: np.random.Generator, system: bool = False,
                          near: list | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -838,8 +918,7 @@ class LyapunovPPO(FusedLearner, PPO):
             q, qd = sample_workspace_state(rng, np.asarray(scenario.start_q_rad))
             starts.append((scenario, q, qd))
         # one reset per state: its deterministic action from its own observation, then the step
-        low, high = self.action_space.low, self.action_space.high
-        mean_action = numpy_policy(torch_parameters(self.policy))
+        act = self._deterministic_action()
         d = self._obs_dim
         now, after = [], []
         features = self._falsifier_features(rng, n_states)
@@ -852,12 +931,14 @@ class LyapunovPPO(FusedLearner, PPO):
             else:
                 env.reset(options={"scenario": start})
             obs = np.concatenate([env.set_state(q, qd), features[i]])
-            now.append(np.concatenate([obs, self._system_state(env)]) if system else obs)
-            policy_obs = self.policy_observations(obs).astype(np.float32)[None]
-            action = np.clip(mean_action(policy_obs)[0][0], low, high)
-            obs = np.concatenate([env.step(action.astype(np.float32))[0], features[i]])
-            after.append(np.concatenate([obs, self._system_state(env)]) if system else obs)
-        width = len(now[0]) if now else d + (self._system_state(env).size if system else 0)
+            action = act(obs)
+            now.append(self._certificate_row(env, obs, action) if system else obs)
+            step, _, terminated, _, _ = env.step(action)
+            obs = np.concatenate([step, features[i]])
+            after.append(self._certificate_row(env, obs, None if terminated else act(obs))
+                         if system else obs)
+        width = len(now[0]) if now else d + (self._system_state(env).size
+                                             + self._fit_reads_energy if system else 0)
         return (np.asarray(now, dtype=float).reshape(-1, width),
                 np.asarray(after, dtype=float).reshape(-1, width))
 
