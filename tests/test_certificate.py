@@ -242,3 +242,35 @@ def test_a_critic_of_the_system_state_is_handed_o_and_s():
     env.reset(options={"scenario": sample_scenarios(1, 0, "eval", env.distribution)[0]})
     np.testing.assert_allclose(seen[0][0, d:d + 3], env.scene.obstacles.center_m[0])
     assert np.isfinite(report.candidates["learned"].rollout_rate)
+
+
+def test_a_critic_with_the_energy_term_is_handed_the_stored_energy():
+    """With energy, each state ends in V_eps(x; pi(o)), the strict stored energy at the gains
+    the policy asks there; the critic's error against the cost-to-go is of L without it."""
+    from avmc.rl.lyapunov import asked_energy_j
+    from avmc.robot.scenario import sample_scenarios
+
+    env_config = EnvConfig(configuration="E")
+    d = ReachEnv(config=env_config).observation_space.shape[0]
+    seen = []
+
+    def reading(states):  # L = 20 V: nothing of it is regressed on the cost-to-go
+        seen.append(states.copy())
+        return 20.0 * states[:, -1]
+
+    policy = _hand_tuned(ReachEnv(config=env_config))
+    report = check_certificate(policy, reading, cost, env_config, 0.1, rollout_episodes=1,
+                               workspace_states=5, counterexamples=1, refine_rounds=1, seed=0,
+                               system_state=True, energy=True)
+    width = d + ReachEnv(config=env_config).system_state_size + 1
+    assert {s.shape[1] for s in seen} == {width}
+    env = ReachEnv(config=env_config)
+    obs = env.reset(options={"scenario": sample_scenarios(1, 0, "eval", env.distribution)[0]})[0]
+    assert seen[0][0, -1] == pytest.approx(asked_energy_j(env, policy(obs)), rel=1e-12)
+    assert seen[0][0, -1] > 0.1  # the springs stretched at the start
+    # the critic's error against the cost-to-go is of L less mu V: here 0 - cost-to-go
+    rows = [row for row in report.candidates["learned"].breakdown.values()
+            if "critic_minus_cost_to_go_median" in row]
+    assert rows
+    for row in rows:
+        assert row["critic_minus_cost_to_go_median"] == pytest.approx(-row["cost_to_go_median"])

@@ -273,7 +273,9 @@ class _Checker:
             pair = np.stack([np.concatenate([obs, system]),
                              np.concatenate([next_obs, after])]).astype(float)
             values = self.critic(pair)
-            record["value"] = float(values[0])
+            # the part of L regressed on the cost-to-go (without mu V_eps: its energy zeroed)
+            record["value"] = float(values[0]) if not self.energy else float(
+                self.critic(np.append(pair[0, :-1], 0.0)[None])[0])
             change["learned"] = float(descent_violation(values[0], values[1], record["cost"],
                                                         self.c))
         return record, next_obs, terminated or truncated
@@ -582,7 +584,7 @@ ENERGY_HEADER = [
     "|---|---|---|---|---|---|---|"]
 KIND_HEADER = [
     "| policy | " + " | ".join(f"{k}: share, rate" for k in KINDS)
-    + " | critic − cost-to-go, median (transient, near obstacle) |",
+    + " | critic − cost-to-go, median (transient, near obstacle; L without μ V_ε) |",
     "|---|" + "---|" * (len(KINDS) + 1)]
 
 
