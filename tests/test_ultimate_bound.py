@@ -53,6 +53,32 @@ def test_ball_and_region_agree_on_random_states():
             assert bool(outside_ball(obs, 3, settings)[0]) is not region.in_ball(error, speed)
 
 
+def test_a_candidate_with_the_energy_term_is_asked_where_the_path_is_blocked():
+    """Region.of(settings, energy=True): only a moving obstacle touching the arm blocks; the
+    task-error region of before (path_blocks) leaves out any contact and a blocked path."""
+    from avmc.envs.reach import ReachEnv
+
+    env = ReachEnv(configuration="4-6-E")
+    settings = LyapunovSettings()
+    old, new = Region.of(settings), Region.of(settings, energy=True)
+    assert old.path_blocks and not new.path_blocks
+    layout = env.layout
+    for seed in range(20):  # a start whose target is far enough for a sphere between
+        obs = env.reset(seed=seed)[0]
+        hand = obs[layout.position(layout.end_effector)].astype(float)
+        if np.linalg.norm(env.scene.target_m - hand) > 0.4:
+            break
+    obstacles = env.scene.obstacles
+    radius = float(obstacles.radius_m[0])
+    # the sphere halfway along the straight path: the path is blocked, the arm untouched
+    obstacles.center_m[0] = 0.5 * (hand + env.scene.target_m)
+    assert old.classify(env, obs) == "blocked" and new.classify(env, obs) == "inside"
+    obstacles.center_m[0] = hand + [0.0, 0.0, radius]  # touching the hand, at rest
+    assert old.classify(env, obs) == "blocked" and new.classify(env, obs) == "inside"
+    obstacles.velocity_m_s[0] = [0.1, 0.0, 0.0]  # the same contact, the sphere moving
+    assert new.classify(env, obs) == "blocked"
+
+
 def test_the_ball_radius_is_bounded_by_the_issue():
     with pytest.raises(ValueError, match="less than or equal to 0.05"):
         LyapunovSettings(ball_radius_m=0.06)

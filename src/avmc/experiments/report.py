@@ -110,8 +110,11 @@ def certificate_section(r: Results) -> list[str]:
              "sampled workspace states, every seed, inside the stated region: outside the "
              "ultimate-boundedness ball of the Lyapunov settings (at rest the hand within its "
              "radius of the target; docs/stability.md) and not where an obstacle blocks the "
-             "way. The learned critic against eq. 7; the closed loop's stored energy V "
-             "(kinetic + virtual springs + obstacle springs) against non-increase at the step's "
+             "way (a moving obstacle touches the arm; for a candidate without the energy term "
+             "also any contact, or an obstacle on the straight path to the target). The "
+             "learned critic against eq. 7; the closed loop's stored energy V (kinetic + "
+             "virtual springs + obstacle springs + a payload's weight) against non-increase at "
+             "the step's "
              "gains, and the strict energy V + eps dU/dt against a strict decrease; *along* "
              "charges the gain change between steps too. A rate over sampled states, not a "
              "proof: no formal verification of the critic is attempted.", ""]

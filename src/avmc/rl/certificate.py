@@ -27,10 +27,12 @@ adds. With the passivity filter on, the tank's energy T is part of the storage t
 
 Where the condition is asked (:class:`Region`): outside a small ball around the goal (where
 noise, not the policy, decides the sign of a tiny Delta) and away from states where an obstacle
-blocks the way (it touches the arm, or the straight segment from the hand to the target passes
-through the sphere grown by the hand capsule's radius, 3 cm): there the hand cannot go straight
-on, and a function of the task error need not decrease. Every rate is reported inside the
-region, with the region's share.
+blocks the way: a moving obstacle touches the arm (it does work on it), and, for a candidate
+of the task error alone (``Region.path_blocks``), any obstacle touches it or the straight
+segment from the hand to the target passes through the sphere grown by the hand capsule's
+radius, 3 cm: there the hand cannot go straight on, and a function of the task error need not
+decrease. The learned candidate with its energy term is asked there too. Every rate is
+reported inside the region, with the region's share.
 
 States checked: every transition of fresh deterministic rollouts (held-out scenarios), and states
 sampled across the workspace (a held-out scenario's target and obstacle, its start pose
@@ -84,18 +86,28 @@ CONDITIONS = {"learned": "L(o') - L(o) + c cost(o) <= 0 (eq. 7)",
 class Region:
     """The states where a decrease is asked (module docstring): outside the ball
     (e / goal_radius)^2 + (v / goal_speed)^2 <= 1 of the hand's error e and speed v, and not
-    blocked. :meth:`of` gives the ball of a Lyapunov PPO run's settings, c(o) <= (r / s_e)^2."""
+    blocked. :meth:`of` gives the ball of a Lyapunov PPO run's settings, c(o) <= (r / s_e)^2.
+
+    *Blocked*: an obstacle in motion touches the arm (it does work on it, which no candidate
+    here accounts for); with ``path_blocks`` (a candidate that is a function of the task error
+    alone) also any contact, and the straight segment from the hand to the target passing
+    within ``blocked_margin_m`` of a sphere: there the hand cannot go straight on. A candidate
+    that reads the obstacles and the stored energy (the energy term, whose obstacle springs are
+    conservative and whose dampers dissipate) is asked there too."""
 
     goal_radius_m: float = 0.03
     goal_speed_m_s: float = 0.1
     blocked_margin_m: float = 0.03  # the hand capsule's radius: its straight path meets the sphere
+    path_blocks: bool = True
 
     @classmethod
-    def of(cls, settings) -> Region:
+    def of(cls, settings, energy: bool = False) -> Region:
         """The ultimate-boundedness ball of ``LyapunovSettings``: radius r at rest, speed
-        r s_v / s_e at the target."""
+        r s_v / s_e at the target; for a candidate with the energy term (``energy``), blocked
+        only where a moving obstacle touches the arm."""
         r = settings.ball_radius_m
-        return cls(r, r * settings.speed_scale_m_s / settings.error_scale_m)
+        return cls(r, r * settings.speed_scale_m_s / settings.error_scale_m,
+                   path_blocks=not energy)
 
     def in_ball(self, error_m: float, speed_m_s: float) -> bool:
         if self.goal_radius_m <= 0 or self.goal_speed_m_s <= 0:
@@ -111,8 +123,12 @@ class Region:
         speed = float(np.linalg.norm(obs[layout.velocity(ee)]))
         if self.in_ball(error, speed):
             return "goal"
-        if _touching(env):
+        touching = _touching(env)
+        moving = np.linalg.norm(env.scene.obstacles.velocity_m_s, axis=1) > 0.0
+        if (touching & moving).any() or (self.path_blocks and touching.any()):
             return "blocked"
+        if not self.path_blocks:
+            return "inside"
         target = env.scene.target_m
         obstacles = env.scene.obstacles
         for center, radius in zip(obstacles.center_m, obstacles.radius_m, strict=True):
@@ -136,13 +152,14 @@ class Region:
         return "transient"
 
 
-def _touching(env: ReachEnv) -> bool:
+def _touching(env: ReachEnv) -> np.ndarray:
+    """Per obstacle, whether it touches the arm (its penalty spring is stretched)."""
     energy = np.zeros(env.scene.obstacles.radius_m.size)
     from avmc.robot.contact import apply_obstacle_forces
 
     apply_obstacle_forces(env.scene.views, env.scene.contact_geoms, env.scene.obstacles,
                           np.zeros(env.scene.model.nv), energy_out=energy)
-    return bool(energy.sum() > 0.0)
+    return energy > 0.0
 
 
 def _segment_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
@@ -539,7 +556,7 @@ def certify_run(path: Path, out_dir: Path, episodes: int, states: int, seed: int
     report = check_certificate(
         policy, critic, lambda raw: task_cost(raw, n_nodes, settings), env,
         settings.descent_rate, rollout_episodes=episodes, workspace_states=states,
-        region=Region.of(settings), cross_time_s=cross_time_s, seed=seed,
+        region=Region.of(settings, reads_energy), cross_time_s=cross_time_s, seed=seed,
         system_state=reads_system, energy=reads_energy)
     if critic is not None:
         network = (model.certificate.module() if model.certificate is not None
