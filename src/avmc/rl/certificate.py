@@ -250,6 +250,8 @@ class _Checker:
         self.policy, self.critic, self.cost, self.c = policy, critic, cost, descent_rate
         self.region, self.eps = region, cross_time_s
         self.previous_gains: VMCGains | None = None  # of the step before, along a rollout
+        # (o', pi(o'), V_eps there): computed for a transition's o', the next one's start
+        self._ahead: tuple | None = None
         self.layout = ObservationLayout(self.env.configuration.n_nodes)
 
     def transition(self, obs: np.ndarray) -> tuple[dict, np.ndarray, bool]:
@@ -259,9 +261,14 @@ class _Checker:
         where = self.region.classify(env, obs)
         tank_before = env.tank.energy_j if env.tank is not None else 0.0
         system = env.system_state() if self.system_state else np.zeros(0)
-        action = np.asarray(self.policy(obs), dtype=np.float32)
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] is obs:  # along a rollout: known from the step before
+            action, energy = ahead[1], ahead[2]
+        else:
+            action = np.asarray(self.policy(obs), dtype=np.float32)
+            energy = asked_energy_j(env, action) if self.energy else math.nan
         if self.energy:  # the candidate's V_eps(x; pi(o)) rides as the state's last column
-            system = np.append(system, asked_energy_j(env, action))
+            system = np.append(system, energy)
         next_obs, _, terminated, truncated, info = env.step(action)
         if "target_jumped" in info:  # the task moved the goal: no decrease is asked of it
             where = "target jump"
@@ -285,8 +292,12 @@ class _Checker:
         if self.critic is not None:
             after = env.system_state() if self.system_state else np.zeros(0)
             if self.energy:  # at o', the gains the policy asks there
-                after = np.append(after, math.nan if terminated else asked_energy_j(
-                    env, np.asarray(self.policy(next_obs), dtype=np.float32)))
+                energy = math.nan
+                if not terminated:
+                    ahead_action = np.asarray(self.policy(next_obs), dtype=np.float32)
+                    energy = asked_energy_j(env, ahead_action)
+                    self._ahead = (next_obs, ahead_action, energy)
+                after = np.append(after, energy)
             pair = np.stack([np.concatenate([obs, system]),
                              np.concatenate([next_obs, after])]).astype(float)
             values = self.critic(pair)
@@ -298,7 +309,7 @@ class _Checker:
         return record, next_obs, terminated or truncated
 
     def reset(self, scenario) -> np.ndarray:
-        self.previous_gains = None
+        self.previous_gains, self._ahead = None, None
         return self.env.reset(options={"scenario": scenario})[0]
 
     def from_state(self, scenario, q: np.ndarray, qd: np.ndarray) -> tuple[dict, np.ndarray]:

@@ -935,8 +935,8 @@ class LyapunovPPO(FusedLearner, PPO):
             now.append(self._certificate_row(env, obs, action) if system else obs)
             step, _, terminated, _, _ = env.step(action)
             obs = np.concatenate([step, features[i]])
-            after.append(self._certificate_row(env, obs, None if terminated else act(obs))
-                         if system else obs)
+            ahead = act(obs) if system and self._fit_reads_energy and not terminated else None
+            after.append(self._certificate_row(env, obs, ahead) if system else obs)
         width = len(now[0]) if now else d + (self._system_state(env).size
                                              + self._fit_reads_energy if system else 0)
         return (np.asarray(now, dtype=float).reshape(-1, width),
